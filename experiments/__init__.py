@@ -1,0 +1,1 @@
+"""Scripts reproducing the report's studies, the benchmarks, and the ``skyscene`` command line."""

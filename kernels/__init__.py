@@ -1,0 +1,1 @@
+"""skyscene's inference: reversible-jump moves, the NumPyro kernel, slice sampling, SMC, diagnostics."""

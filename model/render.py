@@ -1,0 +1,110 @@
+"""Full rendering: which object each pixel shows, per-object sufficient statistics, the log likelihood.
+
+Report eq. 3 with the colour parameters integrated out: given the scene, every pixel is owned by the
+front-most active object whose shape covers its centre (smallest ``depth``), or by the background
+``nu_0``. Pixels of different owners are independent, and each owner's pixels have a closed-form NIG
+marginal, so
+
+    log p(y | scene) = sum_{k = 0..K} log m(n_k, s1_k, s2_k),
+
+a sum over components of the marginal of their sufficient statistics (``model.appearance``). Component
+``c < capacity`` is slot ``c``; component ``capacity`` is the background. A full render costs
+``O(capacity * H * W)``: it is for initialisation and tests; moves use ``model.window``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from model.appearance import NormalInverseGamma, log_likelihood_known_gaussian, log_marginal_nig
+from model.prior import ScenePrior, inside
+from model.scene import Scene
+from model.types import Array, Image, OwnerMap
+
+
+class ComponentStatistics(NamedTuple):
+    """Sufficient statistics per component (slots ``0..C-1``, background ``C``).
+
+    n : (C + 1,) pixel counts.
+    s1 : (C + 1, Ch) sums of ``y - centre``.
+    s2 : (C + 1, Ch) sums of ``(y - centre)^2``.
+    """
+
+    n: Array
+    s1: Array
+    s2: Array
+
+
+def as_channels(image: Image) -> Array:
+    """View a grey ``(H, W)`` or colour ``(H, W, Ch)`` image as ``(H, W, Ch)`` float32."""
+    image = jnp.asarray(image, jnp.float32)
+    return image[..., None] if image.ndim == 2 else image
+
+
+def pixel_centres(shape: tuple[int, int], row0: Array | int = 0, col0: Array | int = 0) -> tuple[Array, Array]:
+    """Centres ``(px, py)`` of the pixels of an ``(h, w)`` block whose top-left pixel is ``(row0, col0)``."""
+    h, w = shape
+    px = (jnp.arange(w, dtype=jnp.float32) + 0.5 + col0)[None, :]
+    py = (jnp.arange(h, dtype=jnp.float32) + 0.5 + row0)[:, None]
+    return px, py
+
+
+def coverage(prior: ScenePrior, scene: Scene, px: Array, py: Array) -> Array:
+    """``(C, ...)`` bool: whether each active object covers each pixel centre ``(px, py)``."""
+    ca, sa = jnp.cos(scene.angle), jnp.sin(scene.angle)
+    expand = (slice(None),) + (None,) * jnp.broadcast_shapes(px.shape, py.shape).__len__()
+    dx, dy = px[None] - scene.x[expand], py[None] - scene.y[expand]
+    # (u, v) = R(-angle) (p - centre)
+    u = ca[expand] * dx + sa[expand] * dy
+    v = -sa[expand] * dx + ca[expand] * dy
+    hit = inside(prior, scene.kind[expand], u, v, scene.size[expand], scene.size2[expand])
+    return hit & scene.active[expand]
+
+
+def owner_from_coverage(cover: Array, depth: Array) -> Array:
+    """Owner index per pixel: the covering slot with the smallest depth, or ``C`` (background)."""
+    capacity = cover.shape[0]
+    expand = (slice(None),) + (None,) * (cover.ndim - 1)
+    keyed = jnp.where(cover, depth[expand], jnp.inf)
+    front = jnp.argmin(keyed, axis=0).astype(jnp.int32)
+    return jnp.where(jnp.any(cover, axis=0), front, capacity)
+
+
+def owner_map(prior: ScenePrior, scene: Scene, shape: tuple[int, int]) -> OwnerMap:
+    """``(H, W)`` int32 owner of every pixel of the image."""
+    px, py = pixel_centres(shape)
+    return owner_from_coverage(coverage(prior, scene, px, py), scene.depth)
+
+
+def component_statistics(owner: OwnerMap, image: Image, num_components: int, centre: float) -> ComponentStatistics:
+    """Per-owner ``(n, s1, s2)`` via segment sums over the flattened image."""
+    y = as_channels(image)
+    z = y.reshape(-1, y.shape[-1]) - centre
+    seg = owner.reshape(-1)
+    n = jax.ops.segment_sum(jnp.ones_like(seg, jnp.float32), seg, num_segments=num_components)
+    s1 = jax.ops.segment_sum(z, seg, num_segments=num_components)
+    s2 = jax.ops.segment_sum(z * z, seg, num_segments=num_components)
+    return ComponentStatistics(n, s1, s2)
+
+
+def component_log_likelihood(prior: ScenePrior, stats: ComponentStatistics) -> Array:
+    """``(C + 1,)`` log marginal of each component's pixels (channels summed); background last."""
+    n = stats.n[:, None]
+    obj = jnp.sum(log_marginal_nig(n[:-1], stats.s1[:-1], stats.s2[:-1], prior.appearance, prior.centre), axis=-1)
+    bg = prior.background
+    if isinstance(bg, NormalInverseGamma):
+        back = log_marginal_nig(n[-1], stats.s1[-1], stats.s2[-1], bg, prior.centre)
+    else:
+        back = log_likelihood_known_gaussian(n[-1], stats.s1[-1], stats.s2[-1], bg.mean, bg.sd, prior.centre)
+    return jnp.concatenate([obj, jnp.sum(back, axis=-1, keepdims=True)])
+
+
+def log_likelihood(prior: ScenePrior, scene: Scene, image: Image) -> Array:
+    """``log p(image | scene)`` by a full render (report eq. 3, colour parameters integrated out)."""
+    shape = image.shape[:2]
+    owner = owner_map(prior, scene, shape)
+    stats = component_statistics(owner, image, scene.active.shape[0] + 1, prior.centre)
+    return jnp.sum(component_log_likelihood(prior, stats))
