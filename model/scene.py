@@ -91,3 +91,22 @@ def scene_from_lists(capacity: int, kind, x, y, size, size2=None, angle=None, de
                  size=pad(size, jnp.float32, 1.0), size2=pad(size2, jnp.float32, 1.0),
                  angle=pad(angle, jnp.float32, 0.0), depth=pad(depth, jnp.float32, 0.0),
                  active=jnp.arange(capacity) < k)
+
+
+def scene_to_sites(scene: Scene) -> dict[str, Array]:
+    """The NumPyro sample-site values of a scene: ``num_objects`` and the compacted slot arrays.
+
+    ``scene_model``'s sites are ``num_objects`` and, under the ``slots`` plate, ``kind, x, y, size,
+    size2, angle, depth``, with slot ``i`` active iff ``i < num_objects``.
+    """
+    c = compact(scene)
+    sites = {name: getattr(c, name) for name in SLOT_FIELDS}
+    sites["num_objects"] = num_objects(scene)
+    return sites
+
+
+def sites_to_scene(sites: dict[str, Array]) -> Scene:
+    """Inverse of ``scene_to_sites``."""
+    capacity = sites["x"].shape[-1]
+    active = jnp.arange(capacity) < jnp.asarray(sites["num_objects"])[..., None]
+    return Scene(**{name: jnp.asarray(sites[name]) for name in SLOT_FIELDS}, active=active)
