@@ -1,0 +1,110 @@
+"""The state a reversible-jump chain carries, and the Metropolis-Hastings step every move shares.
+
+A move is built once from static choices and is then a pure function ``move(key, state) -> (state,
+info)`` (BlackJAX's shape). Every move proposes a new scene that differs from the current one in at
+most two slots, plus the log ratio of reverse to forward proposal densities (including Jacobians);
+``metropolis_hastings_step`` adds the change in log prior (``model.prior.log_prior``) and in log
+likelihood (``model.window``, evaluated only on the window the edit touches), accepts with probability
+``min(1, exp(log_ratio))`` (a NaN ratio is a rejection), and commits the cache only on acceptance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from model.prior import ScenePrior, log_prior
+from model.scene import Scene
+from model.types import Array, Image, PRNGKey
+from model.window import LikelihoodCache, commit, evaluate_change, init_cache
+
+
+class SceneState(NamedTuple):
+    """State of one reversible-jump chain.
+
+    scene : the current objects (fixed-capacity slots).
+    cache : the likelihood cache of ``scene`` (``None`` when sampling the prior: no image).
+    log_prior : ``log p(scene)``.
+    log_likelihood : ``log p(image | scene)`` (0 without an image).
+    """
+
+    scene: Scene
+    cache: LikelihoodCache | None
+    log_prior: Array
+    log_likelihood: Array
+
+
+class MoveInfo(NamedTuple):
+    """Diagnostics of one move.
+
+    move_id : index of the move in the kernel's mixture (set by the mixture).
+    log_accept_ratio : the log Metropolis-Hastings ratio (``-inf`` for an impossible proposal).
+    accepted : whether the proposal was accepted.
+    """
+
+    move_id: Array
+    log_accept_ratio: Array
+    accepted: Array
+
+
+@dataclass(frozen=True, eq=False)
+class MoveContext:
+    """Static inputs every move closes over: the prior, the image (or ``None``), the image shape."""
+
+    prior: ScenePrior
+    image: Image | None
+    shape: tuple[int, int]
+
+    @property
+    def has_likelihood(self) -> bool:
+        """Whether an image is observed (``False`` samples the prior)."""
+        return self.image is not None
+
+
+Move = Callable[[PRNGKey, SceneState], tuple[SceneState, MoveInfo]]
+
+
+def init_state(ctx: MoveContext, scene: Scene) -> SceneState:
+    """Initial state from a scene: full render of the cache and both densities."""
+    lp = log_prior(ctx.prior, scene, ctx.shape)
+    if not ctx.has_likelihood:
+        return SceneState(scene, None, lp, jnp.zeros((), jnp.float32))
+    cache = init_cache(ctx.prior, scene, ctx.image)
+    return SceneState(scene, cache, lp, cache.log_likelihood)
+
+
+def metropolis_hastings_step(key: PRNGKey, ctx: MoveContext, state: SceneState, new_scene: Scene,
+                             slots: Array, log_proposal_ratio: Array, valid: Array = True
+                             ) -> tuple[SceneState, MoveInfo]:
+    """Accept or reject ``new_scene`` (which differs from ``state.scene`` only in ``slots``).
+
+    ``log_proposal_ratio = log q(current | proposed) - log q(proposed | current)`` (+ log Jacobian);
+    ``valid = False`` forces a rejection (e.g. no object to delete). The MH ratio is
+
+        log r = [log p(y | new) - log p(y | old)] + [log p(new) - log p(old)] + log_proposal_ratio.
+    """
+    new_lp = log_prior(ctx.prior, new_scene, ctx.shape)
+    if ctx.has_likelihood:
+        delta, update = evaluate_change(ctx.prior, ctx.image, state.scene, new_scene, state.cache, slots)
+    else:
+        delta, update = jnp.zeros((), jnp.float32), None
+    log_ratio = delta + (new_lp - state.log_prior) + log_proposal_ratio
+    log_ratio = jnp.where(valid & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
+    accept = jnp.log(jax.random.uniform(key)) < log_ratio
+    scene = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new_scene, state.scene)
+    cache = commit(state.cache, update, accept) if ctx.has_likelihood else None
+    new_state = SceneState(
+        scene=scene,
+        cache=cache,
+        log_prior=jnp.where(accept, new_lp, state.log_prior),
+        log_likelihood=jnp.where(accept, state.log_likelihood + delta, state.log_likelihood),
+    )
+    return new_state, MoveInfo(jnp.int32(-1), log_ratio, accept)
+
+
+def replace_slot(scene: Scene, slot: Array, **values: Any) -> Scene:
+    """``scene`` with the given fields of one slot replaced (traced slot index allowed)."""
+    return scene._replace(**{name: getattr(scene, name).at[slot].set(v) for name, v in values.items()})
