@@ -19,9 +19,9 @@ from model.types import Array, PRNGKey
 
 
 def mixture_step(select_key: PRNGKey, move_key: PRNGKey, state: SceneState, moves: Sequence[Move],
-                 log_weights: Array) -> tuple[SceneState, MoveInfo]:
-    """Pick move ``m ~ Categorical(weights)`` with ``select_key`` and apply it with ``move_key``."""
+                 log_weights: Array, scales: Array) -> tuple[SceneState, MoveInfo]:
+    """Pick move ``m ~ Categorical(weights)`` with ``select_key``; apply it with ``move_key``, ``scales[m]``."""
     move_id = jax.random.categorical(select_key, log_weights)
-    branches = [lambda k, s, mv=mv: mv(k, s) for mv in moves]
-    new_state, info = jax.lax.switch(move_id, branches, move_key, state)
+    branches = [lambda k, s, c, mv=mv: mv(k, s, c) for mv in moves]
+    new_state, info = jax.lax.switch(move_id, branches, move_key, state, scales[move_id])
     return new_state, info._replace(move_id=move_id.astype(jnp.int32))

@@ -1,7 +1,8 @@
 """The state a reversible-jump chain carries, and the Metropolis-Hastings step every move shares.
 
-A move is built once from static choices and is then a pure function ``move(key, state) -> (state,
-info)`` (BlackJAX's shape). Every move proposes a new scene that differs from the current one in at
+A move is built once from static choices and is then a pure function ``move(key, state, scale) ->
+(state, info)`` (BlackJAX's shape); ``scale`` is a positive multiplier of the move's local proposal
+width, adapted during warm-up (moves without a tunable width ignore it). Every move proposes a new scene that differs from the current one in at
 most two slots, plus the log ratio of reverse to forward proposal densities (including Jacobians);
 ``metropolis_hastings_step`` adds the change in log prior (``model.prior.log_prior``) and in log
 likelihood (``model.window``, evaluated only on the window the edit touches), accepts with probability
@@ -64,7 +65,7 @@ class MoveContext:
         return self.image is not None
 
 
-Move = Callable[[PRNGKey, SceneState], tuple[SceneState, MoveInfo]]
+Move = Callable[[PRNGKey, SceneState, Array], tuple[SceneState, MoveInfo]]
 
 
 def init_state(ctx: MoveContext, scene: Scene) -> SceneState:
