@@ -1,0 +1,131 @@
+"""Shared machinery of the transdimensional moves' statistical tests (prior recovery, Geweke).
+
+``run_chains`` runs a move mixture on many independent chains (``vmap``) for ``num_steps`` steps
+(``lax.scan``), one compile, the move index drawn from a key shared by all chains (DESIGN.md). With an
+empty start and enough steps the FINAL states of independent chains are iid draws from the target,
+so the recovery checks use only final states: no autocorrelation, exact iid tests.
+
+Under the prior, given ``K`` the objects are iid with density ``f``; pooling the objects of independent
+final scenes gives iid draws from ``f`` (type ``lambda_m / Lambda``, uniform centre, uniform sizes).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import stats
+
+from kernels.move_mixture import mixture_step
+from kernels.scene_state import MoveContext, SceneState, init_state
+from model.prior import ScenePrior, type_table
+from model.scene import empty_scene
+
+P_MIN = 1e-3  # the p-value below which a recovery check fails (fixed seeds: deterministic)
+
+
+def run_chains(ctx: MoveContext, builders: Sequence[tuple[Callable, float]], num_chains: int, num_steps: int,
+               seed: int) -> SceneState:
+    """Final states of ``num_chains`` chains started empty, ``num_steps`` mixture steps each."""
+    moves = [build(ctx) for build, _ in builders]
+    log_w = jnp.log(jnp.asarray([w for _, w in builders], jnp.float32))
+    scales = jnp.ones((len(moves),), jnp.float32)
+    state0 = init_state(ctx, empty_scene(ctx.prior.capacity))
+    states = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (num_chains,) + jnp.shape(a)), state0)
+
+    def step(states, key):
+        k_sel, k_mv = jax.random.split(key)
+        keys = jax.random.split(k_mv, num_chains)
+        new, _ = jax.vmap(lambda k, s: mixture_step(k_sel, k, s, moves, log_w, scales))(keys, states)
+        return new, None
+
+    run = jax.jit(lambda s, k: jax.lax.scan(step, s, jax.random.split(k, num_steps))[0])
+    return run(states, jax.random.PRNGKey(seed))
+
+
+def count_chi_square_pvalue(counts: np.ndarray, log_probs: np.ndarray) -> float:
+    """Chi-square p-value of observed counts ``K`` against ``P(K = k) = exp(log_probs[k])``.
+
+    Bins with expected frequency < 5 are merged into their neighbours (from the tails inwards), so the
+    capacity bin stays in the test whenever it is expected at least 5 times.
+    """
+    n = len(counts)
+    expected = n * np.exp(log_probs)
+    observed = np.bincount(counts, minlength=len(log_probs)).astype(float)
+    assert observed.shape == expected.shape, "a count above the capacity"
+    obs_bins, exp_bins, o, e = [], [], 0.0, 0.0
+    for ob, ex in zip(observed, expected):
+        o, e = o + ob, e + ex
+        if e >= 5:
+            obs_bins.append(o)
+            exp_bins.append(e)
+            o = e = 0.0
+    if e > 0:
+        obs_bins[-1] += o
+        exp_bins[-1] += e
+    return float(stats.chisquare(obs_bins, exp_bins).pvalue)
+
+
+def pooled_objects(scenes) -> dict[str, np.ndarray]:
+    """The active objects of a batch of scenes, pooled: one array per field."""
+    active = np.asarray(scenes.active).reshape(-1)
+    return {name: np.asarray(getattr(scenes, name)).reshape(-1)[active]
+            for name in ("kind", "x", "y", "size", "size2", "angle", "depth")}
+
+
+def prior_recovery_pvalues(prior: ScenePrior, shape: tuple[int, int], scenes) -> dict[str, float]:
+    """p-values of every recovery check on iid final scenes: count, types, location, sizes, angle, depth."""
+    h, w = shape
+    counts = np.asarray(scenes.active).sum(axis=-1)
+    p = {"count": count_chi_square_pvalue(counts, prior.log_count_probabilities(shape))}
+    obj = pooled_objects(scenes)
+    if prior.num_types > 1:
+        observed = np.bincount(obj["kind"], minlength=prior.num_types)
+        p["type"] = float(stats.chisquare(observed, len(obj["kind"]) * prior.type_probabilities).pvalue)
+    p["x"] = float(stats.kstest(obj["x"] / w, "uniform").pvalue)
+    p["y"] = float(stats.kstest(obj["y"] / h, "uniform").pvalue)
+    p["depth"] = float(stats.kstest(obj["depth"], "uniform").pvalue)
+    tab = type_table(prior)
+    for m, t in enumerate(prior.types):
+        sel = obj["kind"] == m
+        if sel.sum() < 20:
+            continue
+        lo, hi = tab["size_lo"][m], tab["size_hi"][m]
+        p[f"size[{t.name}]"] = float(stats.kstest((obj["size"][sel] - lo) / (hi - lo), "uniform").pvalue)
+        if tab["has_size2"][m]:
+            lo2, hi2 = tab["size2_lo"][m], tab["size2_hi"][m]
+            p[f"size2[{t.name}]"] = float(stats.kstest((obj["size2"][sel] - lo2) / (hi2 - lo2), "uniform").pvalue)
+        else:
+            assert np.allclose(obj["size2"][sel], obj["size"][sel]), f"{t.name}: size2 != size"
+        period = tab["angle_period"][m]
+        if period > 0:
+            p[f"angle[{t.name}]"] = float(stats.kstest(obj["angle"][sel] / period, "uniform").pvalue)
+        else:
+            assert np.all(obj["angle"][sel] == 0), f"{t.name}: a rotation-invariant type got an angle"
+    return p
+
+
+def assert_recovered(pvalues: dict[str, float]) -> None:
+    """Every recovery p-value above ``P_MIN``."""
+    bad = {k: v for k, v in pvalues.items() if not (v > P_MIN)}
+    assert not bad, f"prior not recovered: {bad} (all: {pvalues})"
+
+
+def count_moments(prior: ScenePrior, shape: tuple[int, int]) -> tuple[float, float]:
+    """Mean and variance of the truncated Poisson count."""
+    pk = np.exp(prior.log_count_probabilities(shape))
+    k = np.arange(len(pk))
+    mean = float((k * pk).sum())
+    return mean, float(((k - mean) ** 2 * pk).sum())
+
+
+def assert_consistent_state(ctx: MoveContext, states: SceneState) -> None:
+    """The carried log prior equals a fresh evaluation (the moves keep ``SceneState`` consistent)."""
+    from model.prior import log_prior
+
+    fresh = jax.vmap(lambda s: log_prior(ctx.prior, s, ctx.shape))(states.scene)
+    np.testing.assert_allclose(np.asarray(states.log_prior), np.asarray(fresh), rtol=1e-4, atol=1e-3)
+    assert math.isfinite(float(np.max(np.asarray(states.log_prior))))
