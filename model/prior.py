@@ -297,7 +297,8 @@ def log_object_density(prior: ScenePrior, scene: Scene, shape: tuple[int, int]) 
                         _log_uniform_ranges(scene.size2, jnp.asarray(tab["size2_lo"])[k], jnp.asarray(tab["size2_hi"])[k]),
                         0.0)
     period = jnp.asarray(tab["angle_period"])[k]
-    lp = lp + jnp.where(period > 0, -jnp.log(jnp.where(period > 0, period, 1.0)), 0.0)
+    angle_ok = (scene.angle >= 0) & (scene.angle < period)
+    lp = lp + jnp.where(period > 0, jnp.where(angle_ok, -jnp.log(jnp.where(period > 0, period, 1.0)), -jnp.inf), 0.0)
     lp = lp + jnp.where((scene.depth >= 0) & (scene.depth < 1), 0.0, -jnp.inf)
     lp = lp + log_location_density(prior, scene.x, scene.y, shape)
     return jnp.where(scene.active, lp, 0.0)

@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 
 from model.types import Array
@@ -80,7 +81,9 @@ class ObjectType:
     def max_circumradius(self) -> float:
         """Largest circumradius the prior allows (sizes at the top of their ranges)."""
         hi2 = self.size2_range[1] if self.size2_range is not None else self.size_range[1]
-        return float(self.circumradius(jnp.float32(self.size_range[1]), jnp.float32(hi2)))
+        # Static geometry: evaluate eagerly even when called while a jit trace is running.
+        with jax.ensure_compile_time_eval():
+            return float(self.circumradius(jnp.float32(self.size_range[1]), jnp.float32(hi2)))
 
 
 def _inside_circle(u: Array, v: Array, size: Array, size2: Array) -> Array:
