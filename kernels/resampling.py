@@ -101,9 +101,10 @@ def sorted_uniforms(rng_key: PRNGKey, num_samples: int, num_draws: Array | int |
     ``>= R`` are set to 2 (above every cumulative weight, so they are never counted).
     """
     r = num_samples if num_draws is None else num_draws
-    e = jax.random.exponential(rng_key, (num_samples + 1,), jnp.float32)
+    # Draw an even count: jax's threefry bits for an odd count cost several times more (XLA CPU).
+    e = jax.random.exponential(rng_key, (num_samples + 2 - num_samples % 2,), jnp.float32)
     s = jnp.cumsum(e)
-    u = s[:-1] / s[r]
+    u = s[:num_samples] / s[r]
     return jnp.where(jnp.arange(num_samples) < r, u, 2.0)
 
 
