@@ -153,6 +153,18 @@ def summarise_scene_posterior(samples: Mapping[str, np.ndarray], prior: ScenePri
                                 **options)
 
 
+def detections_document(summary: PosteriorSummary, shape: tuple[int, int], diagnostics: Mapping[str, object]) -> dict:
+    """The whole ``detections.json`` document (DESIGN.md): image size, count posterior, objects, diagnostics.
+
+    ``shape`` is the image's ``(H, W)``; ``diagnostics`` holds ``rhat_count``, ``ess_count``,
+    ``rhat_log_lik``, ... as computed by ArviZ.
+    """
+    height, width = int(shape[0]), int(shape[1])
+    return {"width": width, "height": height, "count_distribution": dict(summary.count_distribution),
+            "count_mean": summary.count_mean, "objects": [detection_record(d) for d in summary.detections],
+            "diagnostics": dict(diagnostics)}
+
+
 def detection_record(detection: Detection) -> dict:
     """A detection as a ``detections.json`` object (exactly DESIGN.md's fields)."""
     return {

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from kernels.detection_summary import detection_record, summarise_detections, summarise_scene_posterior
+from kernels.detection_summary import (detection_record, detections_document, summarise_detections,
+                                       summarise_scene_posterior)
 from model import ScenePrior, circle, square
 
 TYPES = ["circle", "square"]
@@ -150,3 +151,14 @@ def test_prior_wrapper_and_bad_arguments():
     bad = dict(samples, num_objects=samples["num_objects"] + CAPACITY)
     with pytest.raises(ValueError, match="num_objects"):
         summarise_detections(bad, TYPES, PERIODS)
+
+
+def test_detections_document_has_the_contract_fields():
+    import json
+
+    summary = summarise_detections(pack(known_posterior(40), np.random.default_rng(7)), TYPES, PERIODS)
+    doc = detections_document(summary, (120, 160), {"rhat_count": 1.0, "ess_count": 400.0})
+    assert list(doc) == ["width", "height", "count_distribution", "count_mean", "objects", "diagnostics"]
+    assert doc["width"] == 160 and doc["height"] == 120 and len(doc["objects"]) == 5
+    assert doc["count_distribution"]["5"] == 0.5
+    json.dumps(doc, allow_nan=False)
