@@ -28,13 +28,17 @@ P_MIN = 1e-3  # the p-value below which a recovery check fails (fixed seeds: det
 
 
 def run_chains(ctx: MoveContext, builders: Sequence[tuple[Callable, float]], num_chains: int, num_steps: int,
-               seed: int) -> SceneState:
-    """Final states of ``num_chains`` chains started empty, ``num_steps`` mixture steps each."""
+               seed: int, init: SceneState | None = None) -> SceneState:
+    """Final states of ``num_chains`` chains, ``num_steps`` mixture steps each, from ``init`` (a batch of
+    states) or else from the empty scene."""
     moves = [build(ctx) for build, _ in builders]
     log_w = jnp.log(jnp.asarray([w for _, w in builders], jnp.float32))
     scales = jnp.ones((len(moves),), jnp.float32)
-    state0 = init_state(ctx, empty_scene(ctx.prior.capacity))
-    states = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (num_chains,) + jnp.shape(a)), state0)
+    if init is None:
+        state0 = init_state(ctx, empty_scene(ctx.prior.capacity))
+        states = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (num_chains,) + jnp.shape(a)), state0)
+    else:
+        states = init
 
     def step(states, key):
         k_sel, k_mv = jax.random.split(key)
