@@ -55,3 +55,22 @@ def test_noise_estimate_and_bad_radius_range():
         hough_circles(image, (5, 3))
     with pytest.raises(ValueError, match="radius_range"):
         log_blobs(image, (0, 3))
+
+
+def test_coins_reference_and_hough_on_the_photograph():
+    data = pytest.importorskip("skimage.data")
+    from experiments.coins_truth import COINS_SHAPE, coin_objects
+
+    image = data.coins() / 255.0  # bundled with scikit-image 0.26, no download
+    assert image.shape == COINS_SHAPE
+    coins = coin_objects()
+    assert len(coins) == 24
+    # every reference disc sits on a coin: brighter inside than in the ring just outside it
+    yy, xx = np.mgrid[0:COINS_SHAPE[0], 0:COINS_SHAPE[1]] + 0.5
+    for c in coins:
+        dist = np.hypot(xx - c["x"], yy - c["y"])
+        inside = image[dist <= 0.8 * c["size"]].mean()
+        ring = image[(dist > 1.15 * c["size"]) & (dist <= 1.4 * c["size"])].mean()
+        assert inside > ring + 0.1, c
+    result = evaluate_image(hough_circles(image, (15, 35)), coins)
+    assert result.tp >= 23 and result.fp <= 1
