@@ -113,7 +113,7 @@ def iou_matrix(predicted: Sequence[Mapping], truth: Sequence[Mapping], *, grid: 
         return out
     # pad the pair count to a power of two so repeated calls reuse a handful of compiled shapes
     n = len(pi)
-    padded = 1 << (n - 1).bit_length()
+    padded = max(16, 1 << (n - 1).bit_length())
     pairs = {name: np.stack([np.resize(pred[name][pi], padded), np.resize(true[name][ti], padded)], axis=1)
              for name in ("kind", "x", "y", "size", "size2", "angle", "radius")}
     values = np.asarray(_pair_iou_fn(prior, grid)(*(jnp.asarray(pairs[name]) for name in

@@ -136,6 +136,8 @@ def _read_with_pillow(path: Path) -> np.ndarray:
         with Image.open(path) as img:
             img.load()
             return _pillow_to_array(img)
+    except Image.DecompressionBombError as err:
+        raise UserError(f"image file {str(path)!r} is too large to read safely: {_first_line(err)}") from None
     except UnidentifiedImageError:
         raise UserError(f"image file {str(path)!r} is not an image Pillow can read (PNG, JPEG, ...)") from None
     except PermissionError:

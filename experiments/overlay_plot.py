@@ -23,6 +23,8 @@ import numpy as np
 from experiments.cli_support import save_figure
 
 LABEL_PROBABILITY = 0.5
+MIN_DRAWN_PROBABILITY = 0.05
+"""Detections less probable than this are not outlined (the occupancy map still shows them)."""
 OUTLINE_POINTS = 96
 
 
@@ -48,7 +50,8 @@ def outline(detection: Mapping) -> np.ndarray:
 
 
 def plot_overlay(image: np.ndarray, detections: Sequence[Mapping], occupancy: np.ndarray, path: str | Path,
-                 *, title: str | None = None, dpi: int = 120) -> None:
+                 *, title: str | None = None, min_probability: float = MIN_DRAWN_PROBABILITY,
+                 dpi: int = 120) -> None:
     """Write the overlay figure to ``path`` (atomically; format from the suffix).
 
     Parameters
@@ -57,6 +60,7 @@ def plot_overlay(image: np.ndarray, detections: Sequence[Mapping], occupancy: np
     detections : ``detections.json`` objects (``type, x, y, size, angle, probability``; ``size2``
         optional for two-size types).
     occupancy : ``(H, W)`` posterior probability that each pixel is covered by an object.
+    min_probability : detections below this existence probability are not outlined.
     """
     import matplotlib
 
@@ -82,7 +86,8 @@ def plot_overlay(image: np.ndarray, detections: Sequence[Mapping], occupancy: np
     cmap = plt.get_cmap("plasma")
     norm = Normalize(0.0, 1.0)
     # least probable first, so confident outlines are drawn on top
-    for det in sorted(detections, key=lambda d: float(d["probability"])):
+    drawn = [d for d in detections if float(d["probability"]) >= min_probability]
+    for det in sorted(drawn, key=lambda d: float(d["probability"])):
         p = float(det["probability"])
         colour = cmap(norm(p))
         left.add_patch(Polygon(outline(det), closed=True, fill=False, edgecolor=colour,

@@ -116,6 +116,22 @@ def test_unreadable_file(tmp_path):
         path.chmod(0o600)
 
 
+def test_permission_errors_are_one_line(tmp_path, monkeypatch):
+    # the same check as above, for runs as root (which bypasses file modes): fake the OS refusal
+    import PIL.Image
+
+    Image.fromarray(np.zeros((10, 10), np.uint8)).save(tmp_path / "locked.png")
+    np.save(tmp_path / "locked.npy", np.zeros((10, 10)))
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(PIL.Image, "open", refuse)
+    expect_user_error(tmp_path / "locked.png", "permission denied")
+    monkeypatch.setattr("builtins.open", refuse)
+    expect_user_error(tmp_path / "locked.npy", "permission denied")
+
+
 def test_text_file_is_not_an_image(tmp_path):
     path = tmp_path / "notes.png"
     path.write_text("this is not a picture\n")
