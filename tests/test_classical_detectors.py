@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 
+pytest.importorskip("skimage")  # scikit-image is the benchmark extra
+
 from experiments.classical_detectors import hough_circles, log_blobs, noise_sd
 from experiments.detection_metrics import evaluate_image
 
@@ -58,7 +60,8 @@ def test_noise_estimate_and_bad_radius_range():
 
 
 def test_coins_reference_and_hough_on_the_photograph():
-    data = pytest.importorskip("skimage.data")
+    from skimage import data
+
     from experiments.coins_truth import COINS_SHAPE, coin_objects
 
     image = data.coins() / 255.0  # bundled with scikit-image 0.26, no download
