@@ -21,6 +21,7 @@ The default prior holds circles of radius 3-8 and squares of half side 3-6 at ab
 from __future__ import annotations
 
 import argparse
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +33,9 @@ MIN_SIDE = 16
 MAX_FRAMES = 10_000
 
 
+@lru_cache(maxsize=1)
 def default_flight_prior():
-    """The default world prior of simulated flights."""
+    """The default world prior of simulated flights (one shared instance: jitted code keys on it)."""
     from model.prior import ScenePrior
     from model.shapes import circle, square
 
@@ -67,6 +69,7 @@ def _validate(args: argparse.Namespace):
 
 def object_records(prior, flight, shape) -> list[dict]:
     """The world's active objects as truth.json records (world coordinates)."""
+    import jax
     import jax.numpy as jnp
 
     from model.flight import Pose, world_visibility
@@ -74,7 +77,7 @@ def object_records(prior, flight, shape) -> list[dict]:
     world = flight.world
     active = np.asarray(world.active)
     poses = Pose(*(jnp.asarray(flight.poses[:, i], jnp.float32) for i in range(3)))
-    seen = np.asarray(world_visibility(poses, shape, world.x, world.y))  # (T, C)
+    seen = np.asarray(jax.jit(world_visibility, static_argnums=1)(poses, tuple(shape), world.x, world.y))  # (T, C)
     colours = np.asarray(flight.appearance.colours)
     records = []
     for i in np.flatnonzero(active):
@@ -92,21 +95,16 @@ def object_records(prior, flight, shape) -> list[dict]:
 
 def world_figure(prior, flight, shape):
     """The world painted at one pixel per world pixel, every frame's footprint, and the trajectory."""
-    import jax.numpy as jnp
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from model.render import coverage, owner_from_coverage
+    from model.flight import paint_world
 
     x0, y0, x1, y1 = flight.world_box
-    wx = (jnp.arange(x0, x1, dtype=jnp.float32) + 0.5)[None, :]
-    wy = (jnp.arange(y0, y1, dtype=jnp.float32) + 0.5)[:, None]
-    wx, wy = jnp.broadcast_arrays(wx, wy)
-    owner = owner_from_coverage(coverage(prior, flight.world, wx, wy), flight.world.depth)
-    colours = np.concatenate([np.asarray(flight.appearance.colours), np.asarray(flight.appearance.background)[None]])
-    picture = colours[np.asarray(owner)][..., 0]
+    picture = np.asarray(paint_world(prior, flight.world, flight.appearance, tuple(int(v) for v in flight.world_box)))
+    picture = picture[..., 0]
     h, w = shape
     fig, ax = plt.subplots(figsize=(7, 7 * (y1 - y0) / max(x1 - x0, 1)))
     ax.imshow(picture, cmap="gray", vmin=0, vmax=1, extent=(x0, x1, y1, y0), interpolation="nearest")

@@ -293,3 +293,17 @@ def _draw_world_and_frames(k_world: PRNGKey, k_colour: PRNGKey, k_noise: PRNGKey
         return paint_frame(k, prior, world, appearance, Pose(p[0], p[1], p[2]), shape, noise_sd)
 
     return world, appearance, jax.lax.map(frame, (keys, poses))
+
+
+@partial(jax.jit, static_argnums=(0, 3))
+def paint_world(prior: ScenePrior, world: Scene, appearance: Appearance,
+                box: tuple[int, int, int, int]) -> Image:
+    """Noise-free picture of the world over ``box = (x0, y0, x1, y1)`` at one pixel per world pixel
+    (``(y1 - y0, x1 - x0, Ch)``), for figures."""
+    x0, y0, x1, y1 = box
+    wx = (jnp.arange(x1 - x0, dtype=jnp.float32) + 0.5 + x0)[None, :]
+    wy = (jnp.arange(y1 - y0, dtype=jnp.float32) + 0.5 + y0)[:, None]
+    wx, wy = jnp.broadcast_arrays(wx, wy)
+    owner = owner_from_coverage(coverage(prior, world, wx, wy), world.depth)
+    colours = jnp.concatenate([appearance.colours, appearance.background[None]], axis=0)
+    return colours[owner]
