@@ -169,40 +169,67 @@ def slice_sweep(key: PRNGKey, x0: Array, log_density_fn: LogDensity, widths: Arr
     return x, logp, n
 
 
+def slice_sample_direction(key: PRNGKey, x0: Array, log_density_fn: LogDensity, direction: Array,
+                           width: Array = 1.0, max_steps_out: int = 32, max_shrink: int = 64,
+                           log_density_x0: Array | None = None) -> tuple[Array, Array, Array]:
+    """One slice update of ``x0 (D,)`` along the line ``x0 + t direction`` (``t`` from 0, unbounded).
+
+    The line's conditional ``t -> f(x0 + t d)`` is sampled with ``slice_sample_1d``; for a direction
+    drawn independently of ``x0`` this leaves ``f`` invariant (hit-and-run slice sampling). Returns
+    ``(x_new, log f(x_new), evaluations)``.
+    """
+    along = lambda t: log_density_fn(x0 + t * direction)  # noqa: E731
+    t, logp, n = slice_sample_1d(key, jnp.zeros((), x0.dtype), along, width, max_steps_out, max_shrink,
+                                 log_density_x0=log_density_fn(x0) if log_density_x0 is None else log_density_x0)
+    return x0 + t * direction, logp, n + (1 if log_density_x0 is None else 0)
+
+
 class SliceState(NamedTuple):
     """State of one ``SliceSampler`` chain."""
 
     i: Array  #: iteration number
     z: dict  #: unconstrained position (the sample field)
     potential_energy: Array  #: ``-log density`` at ``z`` (unconstrained, with the Jacobian)
-    num_evaluations: Array  #: potential evaluations spent in the last sweep
+    num_evaluations: Array  #: potential evaluations spent in the last step
+    scale: Array  #: (D,) per-coordinate scale: widths are ``width_factor * scale`` once adapted
+    moments: tuple  #: Welford ``(count, mean (D,), sum of squares (D,))`` of late warm-up positions
     rng_key: PRNGKey  #: the chain's key (``MCMCKernel.sample`` receives none)
 
 
 class SliceSampler(MCMCKernel):
-    """Coordinate-wise slice sampling of a NumPyro model's latent sites on the unconstrained space.
+    """Slice sampling of a NumPyro model's latent sites on the unconstrained space.
+
+    Each step is a coordinate-wise sweep of univariate slice updates (each axis in turn) followed by
+    ``num_random_directions`` updates along random directions (hit-and-run slice sampling), which let the chain move along
+    diagonals that no single coordinate can follow -- in the interval model, moving one end while the
+    other stays.
 
     Parameters
     ----------
     model : a NumPyro model with continuous latent sites.
-    width : stepping-out width on the unconstrained scale (scalar or one per flattened coordinate).
+    width : initial stepping-out width on the unconstrained scale (scalar).
+    width_factor : after warm-up, widths are ``width_factor`` times each coordinate's posterior sd as
+        estimated over the second half of warm-up (per chain). The kernel is fixed after warm-up, so
+        adaptation does not disturb invariance; a poor width only costs evaluations.
+    num_random_directions : random-direction updates per step (default ``D``, the number of coordinates).
     max_steps_out, max_shrink : loop caps, see ``slice_sample_1d``.
-    init_strategy : NumPyro init strategy for the starting point.
+    init_strategy : NumPyro init strategy for each chain's starting point.
 
     Run it like NUTS: ``MCMC(SliceSampler(model), num_warmup=..., num_samples=..., num_chains=4,
-    chain_method="vectorized").run(key, *model_args)``. The width is fixed (slice sampling needs no
-    tuning to be correct; a poor width only costs evaluations), so warm-up is plain burn-in.
+    chain_method="vectorized").run(key, *model_args)``.
     """
 
-    sample_field = "z"
-
-    def __init__(self, model: Callable, width: float | Array = 1.0, max_steps_out: int = 32,
-                 max_shrink: int = 64, init_strategy: Callable = init_to_uniform) -> None:
+    def __init__(self, model: Callable, width: float = 1.0, width_factor: float = 4.0,
+                 num_random_directions: int | None = None, max_steps_out: int = 32, max_shrink: int = 64,
+                 init_strategy: Callable = init_to_uniform) -> None:
         self._model = model
         self._width = width
+        self._width_factor = width_factor
+        self._num_random_directions = num_random_directions
         self._max_steps_out = max_steps_out
         self._max_shrink = max_shrink
         self._init_strategy = init_strategy
+        self._num_warmup = 0
         self._potential_fn_gen = None
         self._postprocess_fn = None
 
@@ -211,37 +238,36 @@ class SliceSampler(MCMCKernel):
         return self._model
 
     @property
+    def sample_field(self) -> str:
+        return "z"
+
+    @property
     def default_fields(self) -> tuple[str, ...]:
         return ("z",)
 
     def init(self, rng_key: PRNGKey, num_warmup: int, init_params=None, model_args=(), model_kwargs={}):
+        self._num_warmup = int(num_warmup)
         vectorized = not is_prng_key(rng_key)
         if vectorized:
             rng_key, key_init = jnp.swapaxes(jax.vmap(jax.random.split)(rng_key), 0, 1)
-            key_init_model = key_init[0]
         else:
             rng_key, key_init = jax.random.split(rng_key)
-            key_init_model = key_init
+        # A batch of keys gives one starting point per chain (the init strategy's draws), in one call.
         info, potential_fn_gen, postprocess_fn, _ = initialize_model(
-            key_init_model, self._model, init_strategy=self._init_strategy, dynamic_args=True,
+            key_init, self._model, init_strategy=self._init_strategy, dynamic_args=True,
             model_args=model_args, model_kwargs=model_kwargs, validate_grad=False)
         self._potential_fn_gen = potential_fn_gen
         self._postprocess_fn = postprocess_fn
         potential_fn = potential_fn_gen(*model_args, **model_kwargs)
-
-        if vectorized and init_params is None:
-            # One independent starting point per chain, drawn by the init strategy.
-            def init_one(k):
-                z = initialize_model(k, self._model, init_strategy=self._init_strategy, dynamic_args=True,
-                                     model_args=model_args, model_kwargs=model_kwargs,
-                                     validate_grad=False)[0].z
-                return z
-            init_params = jax.vmap(init_one)(key_init)
-        elif init_params is None:
+        if init_params is None:
             init_params = info.z
 
         def make_state(z, key):
-            return SliceState(jnp.int32(0), z, potential_fn(z), jnp.int32(0), key)
+            flat = ravel_pytree(z)[0]
+            zeros = jnp.zeros_like(flat)
+            return SliceState(jnp.int32(0), z, potential_fn(z), jnp.int32(0),
+                              jnp.full_like(flat, self._width / self._width_factor),
+                              (jnp.zeros((), flat.dtype), zeros, zeros), key)
 
         return jax.vmap(make_state)(init_params, rng_key) if vectorized else make_state(init_params, rng_key)
 
@@ -250,20 +276,51 @@ class SliceSampler(MCMCKernel):
             return identity
         return self._postprocess_fn(*args, **kwargs)
 
+    def _adapt(self, s: SliceState, x: Array) -> tuple[Array, tuple]:
+        """Welford moments over the second half of warm-up; at its last step, the scale becomes their sd."""
+        count, mean, m2 = s.moments
+        collect = (s.i >= self._num_warmup // 2) & (s.i < self._num_warmup)
+        count1 = count + 1.0
+        delta = x - mean
+        mean1 = mean + delta / count1
+        m21 = m2 + delta * (x - mean1)
+        count, mean, m2 = (jnp.where(collect, count1, count), jnp.where(collect, mean1, mean),
+                           jnp.where(collect, m21, m2))
+        sd = jnp.sqrt(m2 / jnp.maximum(count - 1.0, 1.0))
+        usable = (s.i == self._num_warmup - 1) & (count >= 2) & jnp.all(jnp.isfinite(sd) & (sd > 0))
+        return jnp.where(usable, sd, s.scale), (count, mean, m2)
+
     def sample(self, state: SliceState, model_args, model_kwargs) -> SliceState:
         potential_fn = self._potential_fn_gen(*model_args, **model_kwargs)
 
         def one_chain(s: SliceState) -> SliceState:
             flat, unravel = ravel_pytree(s.z)
-            key, k_sweep = jax.random.split(s.rng_key)
             log_density = lambda x: -potential_fn(unravel(x))  # noqa: E731
-            x, logp, n = slice_sweep(k_sweep, flat, log_density, self._width, self._max_steps_out,
-                                     self._max_shrink, log_density_x0=-s.potential_energy)
-            return SliceState(s.i + 1, unravel(x), -logp, n, key)
+            key, k_dirs, k_steps = jax.random.split(s.rng_key, 3)
+            widths = self._width_factor * s.scale
+            # The D coordinate axes, then D random directions, all scaled by the widths: one scan over
+            # 2D line updates (one compiled body). Directions do not depend on the state, so each line
+            # update leaves the target invariant.
+            num_random = flat.size if self._num_random_directions is None else self._num_random_directions
+            u = jax.random.normal(k_dirs, (num_random, flat.size), flat.dtype)
+            u = u / jnp.linalg.norm(u, axis=1, keepdims=True)
+            directions = jnp.concatenate([jnp.eye(flat.size, dtype=flat.dtype), u]) * widths
+
+            def along(carry, inputs):
+                x_, logp_, n_ = carry
+                k, direction = inputs
+                x_, logp_, n_d = slice_sample_direction(k, x_, log_density, direction, 1.0,
+                                                        self._max_steps_out, self._max_shrink, logp_)
+                return (x_, logp_, n_ + n_d), None
+
+            init = (flat, -s.potential_energy, jnp.int32(0))
+            (x, logp, n), _ = jax.lax.scan(along, init, (jax.random.split(k_steps, flat.size + num_random), directions))
+            scale, moments = self._adapt(s, x)
+            return SliceState(s.i + 1, unravel(x), -logp, n, scale, moments, key)
 
         if jnp.ndim(state.i) == 0:
             return one_chain(state)
         return jax.vmap(one_chain)(state)
 
     def get_diagnostics_str(self, state: SliceState) -> str:
-        return f"{int(np.mean(np.asarray(state.num_evaluations)))} evals/sweep"
+        return f"{int(np.mean(np.asarray(state.num_evaluations)))} evals/step"
