@@ -3,8 +3,9 @@
     x_0 ~ N(0, 1 / (1 - 0.9^2)),  x_t = 0.9 x_{t-1} + N(0, 1),  y_t = x_t + N(0, 0.2^2),
 
 T = 100 observations (simulated with a fixed seed), N = 100,000 particles, systematic resampling when
-ESS < N/2. Prints the rate in particle-steps per second (N T / run time; compile time excluded and shown
-separately), the log evidence next to the exact Kalman value, and, as a baseline in the same process,
+ESS < N/2. Prints the rate in particle-steps per second (N T / median wall time of a run; compile time
+excluded and shown separately; the best run and the rate per process CPU-second are shown too, since the
+2 cores are shared and the load average is printed beside them), the log evidence next to the exact Kalman value, and, as a baseline in the same process,
 the same filter with resampling by ``searchsorted`` on the cumulative weights. ``--json`` prints one line
 ``{"particle_steps_per_s", "N", "T", "log_evidence", "kalman_log_evidence", ...}``.
 
@@ -64,16 +65,18 @@ def time_filter(scheme, ys, num_particles: int, repeats: int) -> dict:
     compiled = fn.lower(jax.random.PRNGKey(0), ys).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(jax.random.PRNGKey(0), ys))  # warm-up run
-    times, evidences, resampled = [], [], []
+    times, cpu_times, evidences, resampled = [], [], [], []
     for r in range(repeats):
         key = jax.random.PRNGKey(r + 1)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = compiled(key, ys)
         jax.block_until_ready(result)
         times.append(time.perf_counter() - t0)
+        cpu_times.append(time.process_time() - c0)
         evidences.append(float(result.log_evidence))
         resampled.append(int(np.sum(result.info.resampled)))
     return {"compile_s": compile_s, "best_s": min(times), "median_s": float(np.median(times)),
+            "median_cpu_s": float(np.median(cpu_times)),
             "log_evidence": evidences, "resampling_steps": float(np.mean(resampled))}
 
 
@@ -104,6 +107,7 @@ def main(argv=None) -> int:
         "kalman_log_evidence": exact,
         "log_evidence_sd": float(np.std(ours["log_evidence"], ddof=1)) if args.repeats > 1 else None,
         "best_particle_steps_per_s": work / ours["best_s"],
+        "particle_steps_per_cpu_s": work / ours["median_cpu_s"],
         "compile_s": ours["compile_s"],
         "resampling_steps": ours["resampling_steps"],
         "searchsorted_particle_steps_per_s": None if base is None else work / base["median_s"],
@@ -115,7 +119,8 @@ def main(argv=None) -> int:
         return 0
     print(f"bootstrap filter, AR(1) model, N = {args.particles}, T = {args.steps}, systematic at ESS < N/2")
     print(f"  rate (median of {args.repeats}): {rate / 1e6:.1f} M particle-steps/s "
-          f"(best {out['best_particle_steps_per_s'] / 1e6:.1f} M); compile {ours['compile_s']:.2f} s; "
+          f"(best {out['best_particle_steps_per_s'] / 1e6:.1f} M; per CPU-second "
+          f"{out['particle_steps_per_cpu_s'] / 1e6:.1f} M); compile {ours['compile_s']:.2f} s; "
           f"resampled at {ours['resampling_steps']:.0f} of {args.steps} steps")
     if base is not None:
         print(f"  baseline, searchsorted resampling: {out['searchsorted_particle_steps_per_s'] / 1e6:.1f} M "

@@ -39,7 +39,6 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from kernels.ess import ess_from_normalised, normalise_log_weights
 from kernels.resampling import ResamplingScheme, systematic
 from model.types import Array, PRNGKey
 
@@ -143,15 +142,23 @@ def _reweight_and_select(rng_key: PRNGKey, t: Array, particles: Particles, log_w
                          ) -> tuple[SMCState, SMCInfo]:
     """Steps 3-5 of the module docstring from unnormalised ``log_weights`` ``l``."""
     num = log_weights.shape[0]
-    normalised, increment = normalise_log_weights(log_weights)
-    ess = ess_from_normalised(normalised)
-    mean = weighted_mean(normalised, statistic(particles))
+    # One exp pass serves the evidence, the ESS, the mean and the resampling weights:
+    # w = exp(l - max l), log(sum exp l) = max l + log(sum w), W = w / sum w.
+    top = jnp.max(log_weights)
+    scaled = jnp.exp(log_weights - top)
+    total = jnp.sum(scaled)
+    increment = top + jnp.log(total)
+    weights = scaled / total
+    normalised = log_weights - increment
+    ess = 1.0 / jnp.sum(weights * weights)
+    mean = jax.tree.map(lambda v: jnp.tensordot(weights, v.astype(weights.dtype), axes=1), statistic(particles))
     resample = ess < ess_threshold * num
     key_resample, key_move = jax.random.split(rng_key)
 
     def resample_branch(operand):
         parts, _ = operand
-        parts, _ = resample_particles(key_resample, parts, normalised, scheme)
+        ancestors = scheme(key_resample, weights, num)
+        parts = jax.tree.map(lambda leaf: leaf[ancestors], parts)
         if rejuvenate is not None:
             parts = rejuvenate(key_move, t, parts, data)
         return parts, jnp.full((num,), -math.log(num), normalised.dtype)
