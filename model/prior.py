@@ -267,11 +267,11 @@ def type_table(prior: ScenePrior) -> dict[str, np.ndarray]:
 
 def inside(prior: ScenePrior, kind: Array, u: Array, v: Array, size: Array, size2: Array) -> Array:
     """The inside-test of type ``kind`` at object-frame points ``(u, v)`` (broadcasting)."""
-    if prior.num_types == 1:
-        return prior.types[0].inside(u, v, size, size2)
-    tests = jnp.stack(jnp.broadcast_arrays(*[t.inside(u, v, size, size2) for t in prior.types]))
-    kind = jnp.broadcast_to(kind, tests.shape[1:])
-    return jnp.take_along_axis(tests, kind[None], axis=0)[0]
+    # A chain of elementwise selects (not a gather over stacked tests) so XLA fuses it with the tests.
+    hit = prior.types[0].inside(u, v, size, size2)
+    for m, t in enumerate(prior.types[1:], start=1):
+        hit = jnp.where(kind == m, t.inside(u, v, size, size2), hit)
+    return hit
 
 
 def circumradius(prior: ScenePrior, kind: Array, size: Array, size2: Array) -> Array:

@@ -290,7 +290,6 @@ def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Sc
     fits = is_empty | ((boxes[:, 1] - boxes[:, 0] + 1 <= lh) & (boxes[:, 3] - boxes[:, 2] + 1 <= lw))
     exact = jnp.all(fits)
     starts = jnp.stack([jnp.clip(boxes[:, 0], 0, h - lh), jnp.clip(boxes[:, 2], 0, w - lw)], axis=-1)
-    z_image = img - prior.centre
 
     def window(i: int, recompute: bool):
         r0, c0 = starts[i, 0], starts[i, 1]
@@ -308,7 +307,7 @@ def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Sc
         else:
             fresh = _front_of_cached(prior, new_scene, slots, cached, px, py)
         fresh = jnp.where(region, fresh, cached)
-        z = lax.dynamic_slice(z_image, (r0, c0, 0), (lh, lw, img.shape[-1]))
+        z = lax.dynamic_slice(img, (r0, c0, 0), (lh, lw, img.shape[-1])) - prior.centre
         return fresh, region, _moved_statistics(cached, fresh, z, num_components)
 
     def skipped(i: int):
