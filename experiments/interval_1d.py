@@ -220,9 +220,12 @@ def figure3(samples: dict[str, np.ndarray], warm: dict[str, np.ndarray] | None, 
     if offset:
         axes[0].text(offset / 2, 0.05, "burn-in", transform=axes[0].get_xaxis_transform(), ha="center")
     draws = samples["center"]
-    # Zoom the first panel past burn-in so the stationary spread is visible.
+    # Zoom on the post-burn-in spread (early burn-in values may leave the frame) so it stays visible.
     ll = samples["log_lik"]
     axes[0].set_ylim(np.percentile(ll, 0.5) - 2, ll.max() + 1)
+    for ax, name, true_value in ((axes[1], "center", truth.center), (axes[2], "radius", truth.radius)):
+        lo, hi = min(samples[name].min(), true_value), max(samples[name].max(), true_value)
+        ax.set_ylim(lo - 0.15 * (hi - lo) - 0.5, hi + 0.15 * (hi - lo) + 0.5)
     axes[1].legend(loc="upper right", fontsize=8, ncol=draws.shape[0] + 1)
     axes[2].set_xlabel("iteration")
     fig.suptitle(f"Figure 3 - slice sampler, {draws.shape[0]} chains x {draws.shape[1]} draws (collapsed 2-D target)")
