@@ -11,15 +11,14 @@ How the fast schemes work (no ``searchsorted``)
 -----------------------------------------------
 With cumulative weights ``C_i = w_0 + ... + w_i`` and sorted uniforms ``u_0 <= ... <= u_{M-1}`` in
 ``[0, 1)``, inverse-CDF sampling sets ``a_j = min{i : u_j < C_i}``. Rather than binary-search each
-``u_j`` (``O(M log N)``, and XLA's CPU ``searchsorted`` is a serial loop of gathers), count instead how
-many uniforms fall below each ``C_i``:
+``u_j`` (``O(M log N)``: XLA's CPU ``searchsorted`` is ~17 dependent passes of gathers), count how many
+uniforms fall below each ``C_i``,
 
-    S_i = #{j : u_j < C_{i-1}}     (S_0 = 0), the position of particle i's first offspring,
+    K_i = #{j : u_j < C_i},   so that   u_j < C_i  iff  j < K_i   and   a_j = #{i : K_i <= j}.
 
-then particle ``i`` fills positions ``S_i .. S_{i+1} - 1``. Scattering ``+1`` at every ``S_i`` into a
-length-``M`` array and taking a cumulative sum gives ``a_j = #{i : S_i <= j} - 1`` -- a merge of two
-sorted sequences in two ``O(N + M)`` passes. For systematic and stratified uniforms the count has a
-closed form, so the whole scheme is ``O(N + M)``:
+Scattering ``+1`` at every ``K_i`` into a length-``M`` array and taking a cumulative sum gives all the
+``a_j`` -- a merge of two sorted sequences in two ``O(N + M)`` passes. For systematic and stratified
+uniforms ``K_i`` has a closed form, so the whole scheme is ``O(N + M)``:
 
 * systematic, ``u_j = (j + U) / M``, one ``U ~ U[0, 1)``:  ``#{j : u_j < t} = ceil(M t - U)`` clipped to
   ``[0, M]``;
@@ -27,11 +26,12 @@ closed form, so the whole scheme is ``O(N + M)``:
   and ``j = m`` counts iff ``U_m < M t - m``.
 
 Multinomial uses sorted uniforms from normalised exponential spacings (``O(M)``, no sort) and counts
-them below each ``C_i`` with ``searchsorted``; residual keeps ``floor(M w_i)`` copies of each particle
+them below each ``C_i`` with ``searchsorted`` (``O(N log M)``); residual keeps ``floor(M w_i)`` copies of each particle
 (the same scatter/cumsum trick) and fills the rest multinomially from the residual weights.
 
 ``C`` is normalised by its last entry so that ``C_{N-1} = 1`` exactly and the counts always sum to
-``M``; float32 cumulative sums of ``N = 10^5`` weights have absolute error about ``1e-7 * M`` in ``M C_i``,
+``M``. Cumulative sums are blocked matrix products (``cumulative_sum``), several times faster than
+``jnp.cumsum`` on CPU. float32 cumulative sums of ``N = 10^5`` weights have absolute error about ``1e-7 * M`` in ``M C_i``,
 which moves an offspring boundary with probability of that order -- negligible next to Monte Carlo error.
 """
 
@@ -84,19 +84,15 @@ def _cumulative_weights(weights: Array) -> Array:
     return c / c[-1]
 
 
-def _indices_from_starts(starts: Array, num_samples: int) -> Array:
-    """Ancestor indices from each particle's first offspring position ``S_i`` (non-decreasing, ``S_0 = 0``).
+def _indices_from_counts(counts_below: Array, num_samples: int) -> Array:
+    """Ancestor indices from ``K_i = #{j : u_j < C_i}`` (non-decreasing, ``K_{N-1} = M``).
 
-    ``a_j = #{i : S_i <= j} - 1``: a scatter-add of ones at ``S_i`` (positions ``>= M`` dropped), then a
-    cumulative sum. Particles with no offspring share their ``S_i`` with the next particle and are skipped.
+    For sorted ``u``, ``u_j < C_i`` iff ``j < K_i``, so ``a_j = min{i : u_j < C_i} = #{i : K_i <= j}``: a
+    scatter-add of ones at ``K_i`` (``K_i = M`` dropped) and a cumulative sum. Particles without
+    offspring share their ``K_i`` with the particle before them and are skipped.
     """
-    marks = jnp.zeros((num_samples,), jnp.int32).at[starts].add(1, mode="drop")
-    return _cumulative_count(marks) - 1
-
-
-def _exclusive(counts_below: Array) -> Array:
-    """``S_i = count_{i-1}`` with ``S_0 = 0`` from the inclusive counts ``count_i = #{j : u_j < C_i}``."""
-    return jnp.concatenate([jnp.zeros((1,), counts_below.dtype), counts_below[:-1]])
+    marks = jnp.zeros((num_samples,), jnp.int32).at[counts_below].add(1, mode="drop")
+    return _cumulative_count(marks)
 
 
 def systematic(rng_key: PRNGKey, weights: Array, num_samples: int) -> Array:
@@ -108,7 +104,7 @@ def systematic(rng_key: PRNGKey, weights: Array, num_samples: int) -> Array:
     u = jax.random.uniform(rng_key, (), jnp.float32)
     c = _cumulative_weights(weights)
     below = jnp.clip(jnp.ceil(num_samples * c - u), 0, num_samples).astype(jnp.int32)
-    return _indices_from_starts(_exclusive(below), num_samples)
+    return _indices_from_counts(below, num_samples)
 
 
 def stratified(rng_key: PRNGKey, weights: Array, num_samples: int) -> Array:
@@ -121,7 +117,7 @@ def stratified(rng_key: PRNGKey, weights: Array, num_samples: int) -> Array:
     m = jnp.clip(jnp.floor(t), 0, num_samples).astype(jnp.int32)
     extra = (m < num_samples) & (strata[jnp.minimum(m, num_samples - 1)] < t - m)
     below = m + extra.astype(jnp.int32)
-    return _indices_from_starts(_exclusive(below), num_samples)
+    return _indices_from_counts(below, num_samples)
 
 
 def sorted_uniforms(rng_key: PRNGKey, num_samples: int, num_draws: Array | int | None = None) -> Array:
@@ -144,7 +140,7 @@ def _multinomial_sorted(rng_key: PRNGKey, weights: Array, num_samples: int, num_
     u = sorted_uniforms(rng_key, num_samples, num_draws)
     c = _cumulative_weights(weights)
     below = jnp.searchsorted(u, c, side="left").astype(jnp.int32)
-    return _indices_from_starts(_exclusive(below), num_samples)
+    return _indices_from_counts(below, num_samples)
 
 
 def multinomial(rng_key: PRNGKey, weights: Array, num_samples: int) -> Array:
@@ -167,9 +163,9 @@ def residual(rng_key: PRNGKey, weights: Array, num_samples: int) -> Array:
     """
     scaled = num_samples * (weights.astype(jnp.float32) / jnp.sum(weights))
     copies = jnp.floor(scaled).astype(jnp.int32)
-    starts = jnp.cumsum(copies) - copies
-    deterministic = _indices_from_starts(starts, num_samples)
-    num_deterministic = jnp.minimum(jnp.sum(copies), num_samples)
+    filled = _cumulative_count(copies)  # positions below filled[i] hold particles 0..i
+    deterministic = _indices_from_counts(filled, num_samples)
+    num_deterministic = jnp.minimum(filled[-1], num_samples)
     rest = scaled - copies
     # With every residual 0 (all M w_i integers) nothing is drawn; any valid weights do.
     rest = jnp.where(jnp.sum(rest) > 0, rest, jnp.ones_like(rest))

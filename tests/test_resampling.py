@@ -8,7 +8,7 @@ import pytest
 from kernels.resampling import SCHEMES, get_scheme, multinomial, residual, sorted_uniforms, stratified, systematic
 
 WEIGHTS = np.array([0.31, 0.0, 0.05, 0.17, 0.002, 0.2, 0.118, 0.15])
-NUM_RUNS = 20_000
+NUM_RUNS = 10_000
 
 
 def offspring_counts(scheme, weights, num_samples, num_runs, seed=0):

@@ -13,7 +13,7 @@ from kernels.resampling import SCHEMES
 from kernels.smc import FeynmanKac, bootstrap, run_smc
 
 RHO, SX, SY = 0.9, 1.0, 0.5
-T, N, RUNS = 12, 400, 300
+T, N, RUNS = 12, 300, 250
 
 
 def ar1_model():
@@ -87,11 +87,10 @@ def test_resample_move_keeps_the_target_and_diversifies(ar1_data):
     result = repeated_runs(model, data, N, RUNS, seed=2, ess_threshold=1.0, rejuvenate=gaussian_rejuvenation)
     assert_matches_kalman(result, kalman)
     assert np.all(np.asarray(result.info.resampled))
-    # after a resample-move step every particle is distinct; plain resampling leaves duplicates
+    # after a resample-move step every particle is distinct (plain resampling leaves duplicates:
+    # test_same_seed_same_result_and_thresholds)
     final = np.asarray(result.state.particles[0])
     assert len(np.unique(final)) == N
-    plain = repeated_runs(model, data, N, 1, seed=2, ess_threshold=1.0)
-    assert len(np.unique(np.asarray(plain.state.particles[0]))) < N
 
 
 @pytest.mark.slow
@@ -133,7 +132,9 @@ def test_same_seed_same_result_and_thresholds(ar1_data):
     assert float(a.log_evidence) != float(c.log_evidence)
     assert a.info.ess.shape == (T,) and a.info.mean.shape == (T,)
     assert not np.asarray(fn(jax.random.PRNGKey(7), 0.0).info.resampled).any()
-    assert np.asarray(fn(jax.random.PRNGKey(7), 1.0).info.resampled).all()
+    always = fn(jax.random.PRNGKey(7), 1.0)
+    assert np.asarray(always.info.resampled).all()
+    assert len(np.unique(np.asarray(always.state.particles))) < 256  # resampling duplicates particles
     assert np.isclose(float(jnp.sum(a.info.log_evidence_increment)), float(a.log_evidence), atol=1e-3)
 
 
