@@ -18,7 +18,6 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.special import logsumexp
 from numpyro.handlers import seed, trace
 
 from model.types import Array, PRNGKey
@@ -37,8 +36,12 @@ class ImportanceResult(NamedTuple):
 
 def normalise_log_weights(log_weights: Array) -> tuple[Array, Array]:
     """``(W, log mean w)``: normalised weights ``W_i = exp(lw_i - logsumexp(lw))`` and the log evidence estimate."""
-    total = logsumexp(log_weights)
-    return jnp.exp(log_weights - total), total - jnp.log(log_weights.shape[0])
+    # Shift by the maximum before exponentiating and normalise by division: subtracting a large
+    # logsumexp in float32 would lose digits (the spacing at 1000 nats is 6e-5), the shift does not.
+    top = jnp.max(log_weights)
+    unnormalised = jnp.exp(log_weights - top)
+    total = jnp.sum(unnormalised)
+    return unnormalised / total, top + jnp.log(total) - jnp.log(log_weights.shape[0])
 
 
 def effective_sample_size(weights: Array) -> Array:
