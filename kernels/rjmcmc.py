@@ -1,0 +1,272 @@
+"""The reversible-jump MCMC kernel for scenes, as a NumPyro ``MCMCKernel``.
+
+Each iteration draws one move from a fixed mixture (``weights``) and applies it
+(``kernels.move_mixture.mixture_step``); each move is invariant for ``p(scene | image)`` (or for the
+prior when there is no image), so the mixture is. Warm-up may adapt each Metropolis-Hastings move's
+proposal ``scale`` by Robbins-Monro on the log scale,
+
+    log s_m <- log s_m + t^{-0.6} (min(1, r) - a*),      a* = 0.3 by default,
+
+applied to the move just used; the scales are frozen after warm-up, so the collected samples come from a
+fixed, invariant kernel.
+
+Under ``chain_method="vectorized"`` NumPyro hands this kernel a batch of states and the kernel
+``vmap``s its own step over chains. The move is picked with a key that all chains share -- derived
+from a per-run seed and the iteration counter, both identical across chains -- and passed into the
+``vmap`` unbatched, so the ``lax.switch`` index stays unbatched and only the chosen move runs
+(DESIGN.md). A scene's sample sites (``num_objects``, per-type ``counts``, ``log_likelihood``,
+``log_joint = log_prior + log_likelihood``, and the compacted slot arrays of
+``model.scene.scene_to_sites``) are computed from the chain state only for collected draws
+(``postprocess_fn``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from numpyro.infer.mcmc import MCMCKernel
+from numpyro.util import is_prng_key
+
+from kernels.initial_scene import draw_objects, saturated_count
+from kernels.move_mixture import mixture_step
+from kernels.move_registry import MOVES, build_move
+from kernels.scene_state import MoveContext, SceneState, init_state
+from model.prior import ScenePrior
+from model.scene import Scene, counts_by_type, empty_scene, scene_to_sites, sites_to_scene
+from model.types import Array, PRNGKey
+
+DEFAULT_WEIGHTS: dict[str, float] = {
+    "birth_death": 3.0, "location": 3.0, "resize": 2.0, "rotate": 1.0, "split_merge": 1.0, "morph": 1.0,
+    "depth_swap": 0.5,
+}
+
+
+class RJMCMCState(NamedTuple):
+    """State of the kernel for one chain.
+
+    z : the chain's ``SceneState`` (scene, likelihood cache, log prior, log likelihood).
+    move_id : the move used in the last iteration.
+    accepted : whether it was accepted.
+    log_accept_ratio : its log acceptance ratio.
+    iteration : number of iterations done (the same in every chain).
+    log_scales : ``(M,)`` log proposal scales of the moves (adapted in warm-up).
+    num_proposed : ``(M,)`` how often each move was used.
+    num_accepted : ``(M,)`` how often each move was accepted.
+    rng_key : this chain's key (NumPyro's ``sample`` receives none).
+    select_key : seed of the move schedule, shared by all chains of a vectorised run.
+    """
+
+    z: SceneState
+    move_id: Array
+    accepted: Array
+    log_accept_ratio: Array
+    iteration: Array
+    log_scales: Array
+    num_proposed: Array
+    num_accepted: Array
+    rng_key: PRNGKey
+    select_key: PRNGKey
+
+
+def build_step(moves: Sequence[Callable], log_weights: Array, adapt: Array, num_warmup: int,
+               target_accept: float) -> Callable[[PRNGKey, RJMCMCState], RJMCMCState]:
+    """The pure kernel ``step(select_key, state) -> state``; ``select_key`` picks the move."""
+
+    def step(select_key: PRNGKey, state: RJMCMCState) -> RJMCMCState:
+        rng_key, move_key = jax.random.split(state.rng_key)
+        chain, info = mixture_step(select_key, move_key, state.z, moves, log_weights, jnp.exp(state.log_scales))
+        m = info.move_id
+        accept_prob = jnp.exp(jnp.minimum(info.log_accept_ratio, 0.0))
+        gain = (state.iteration.astype(jnp.float32) + 1.0) ** -0.6
+        tune = (state.iteration < num_warmup) & adapt[m]
+        log_scales = state.log_scales.at[m].add(jnp.where(tune, gain * (accept_prob - target_accept), 0.0))
+        return RJMCMCState(
+            z=chain, move_id=m, accepted=info.accepted, log_accept_ratio=info.log_accept_ratio,
+            iteration=state.iteration + 1, log_scales=jnp.clip(log_scales, -6.0, 6.0),
+            num_proposed=state.num_proposed.at[m].add(1), num_accepted=state.num_accepted.at[m].add(info.accepted),
+            rng_key=rng_key, select_key=state.select_key,
+        )
+
+    return step
+
+
+def scene_sites(prior: ScenePrior, chain: SceneState) -> dict[str, Array]:
+    """The per-draw samples of a chain state: sites, per-type counts, log likelihood, log joint."""
+    sites = scene_to_sites(chain.scene)
+    sites["counts"] = counts_by_type(chain.scene, prior.num_types)
+    sites["log_likelihood"] = chain.log_likelihood
+    sites["log_joint"] = chain.log_prior + chain.log_likelihood
+    return sites
+
+
+class SceneRJMCMC(MCMCKernel):
+    """Reversible-jump MCMC over scenes (report §3.1) for ``numpyro.infer.MCMC``.
+
+    Parameters
+    ----------
+    scene_model : the NumPyro scene model (``model.scene_model``); the kernel evaluates the same
+        density incrementally, and exposes the model to ArviZ/NumPyro through ``model``.
+    moves : move names (``kernels.move_registry.MOVES``); default ``DEFAULT_WEIGHTS``' names.
+    weights : relative move probabilities, a sequence matching ``moves`` or a ``{name: weight}`` map
+        (default: ``DEFAULT_WEIGHTS`` where listed, else 1).
+    init : ``"empty"``, ``"saturated"`` or a ``Scene`` to start every chain from.
+    adapt_scales : adapt Metropolis-Hastings proposal scales during warm-up.
+    target_accept : the acceptance rate adaptation aims at.
+    move_options : ``{name: {option: value}}`` static options for the builders.
+    seed : extra seed of the move schedule (mixed with the run's key).
+
+    ``mcmc.run(key, image, prior)`` samples ``p(scene | image)``; ``mcmc.run(key, None, prior,
+    shape=(H, W))`` samples the prior with the same kernel.
+    """
+
+    sample_field = "z"
+
+    def __init__(self, scene_model: Callable | None = None, moves: Sequence[str] | None = None,
+                 weights: Sequence[float] | Mapping[str, float] | None = None, init: str | Scene = "empty",
+                 adapt_scales: bool = True, target_accept: float = 0.3,
+                 move_options: Mapping[str, Mapping[str, Any]] | None = None, seed: int = 0):
+        self._model = scene_model
+        self._moves = tuple(moves) if moves is not None else tuple(DEFAULT_WEIGHTS)
+        if not self._moves:
+            raise ValueError("moves: give at least one move")
+        unknown = [m for m in self._moves if m not in MOVES]
+        if unknown:
+            raise ValueError(f"moves: unknown move(s) {unknown}; known: {sorted(MOVES)}")
+        if weights is None:
+            w = [DEFAULT_WEIGHTS.get(m, 1.0) for m in self._moves]
+        elif isinstance(weights, Mapping):
+            w = [float(weights.get(m, 0.0)) for m in self._moves]
+        else:
+            w = [float(x) for x in weights]
+            if len(w) != len(self._moves):
+                raise ValueError(f"weights: {len(w)} weights for {len(self._moves)} moves")
+        w = np.asarray(w, np.float64)
+        if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
+            raise ValueError(f"weights must be non-negative, finite and not all zero, got {w.tolist()}")
+        self._weights = w / w.sum()
+        if isinstance(init, str) and init not in ("empty", "saturated"):
+            raise ValueError(f"init must be 'empty', 'saturated' or a Scene, got {init!r}")
+        self._init_strategy = init
+        self._adapt_scales = bool(adapt_scales)
+        self._target_accept = float(target_accept)
+        self._move_options = {k: dict(v) for k, v in (move_options or {}).items()}
+        self._seed = int(seed)
+        self._ctx: MoveContext | None = None
+        self._step = None
+        self._vectorized = False
+        self._sample_fn = None
+
+    # -- NumPyro interface ---------------------------------------------------------------------------
+    @property
+    def model(self) -> Callable | None:
+        """The NumPyro scene model this kernel samples."""
+        return self._model
+
+    @property
+    def default_fields(self) -> tuple[str, ...]:
+        """Fields collected every draw: the sample sites and the move diagnostics."""
+        return ("z", "move_id", "accepted", "log_accept_ratio")
+
+    @property
+    def move_names(self) -> tuple[str, ...]:
+        """The moves of the mixture, in ``move_id`` order."""
+        return self._moves
+
+    @property
+    def move_weights(self) -> np.ndarray:
+        """Normalised move probabilities."""
+        return self._weights
+
+    @property
+    def context(self) -> MoveContext:
+        """The move context built by ``init`` (prior, image, shape)."""
+        if self._ctx is None:
+            raise RuntimeError("SceneRJMCMC.init has not run yet")
+        return self._ctx
+
+    def init(self, rng_key: PRNGKey, num_warmup: int, init_params: Any, model_args: tuple,
+             model_kwargs: Mapping[str, Any]) -> RJMCMCState:
+        """Build the moves for ``(image, prior)`` in ``model_args`` and the initial state(s)."""
+        ctx = self._context(model_args, model_kwargs or {})
+        self._ctx = ctx
+        moves = [build_move(m, ctx, **self._move_options.get(m, {})) for m in self._moves]
+        adapt = jnp.asarray([self._adapt_scales and MOVES[m].adapts_scale for m in self._moves])
+        with np.errstate(divide="ignore"):
+            log_weights = jnp.asarray(np.log(self._weights), jnp.float32)
+        self._step = build_step(moves, log_weights, adapt, int(num_warmup), self._target_accept)
+        self._vectorized = not is_prng_key(rng_key)
+        shared = jax.random.fold_in(rng_key[0] if self._vectorized else rng_key, self._seed)
+        init_one = lambda key, params: self._init_one(ctx, key, shared, params)
+        if self._vectorized:
+            state = jax.vmap(init_one)(rng_key, init_params)
+        else:
+            state = init_one(rng_key, init_params)
+        self._sample_fn = self.sample
+        return state
+
+    def sample(self, state: RJMCMCState, model_args: tuple, model_kwargs: Mapping[str, Any]) -> RJMCMCState:
+        """One iteration (of every chain, when vectorised)."""
+        if self._vectorized:
+            # chains share the schedule: take chain 0's (identical) counter and seed, outside the vmap
+            select_key = jax.random.fold_in(state.select_key[0], state.iteration[0])
+            return jax.vmap(self._step, in_axes=(None, 0))(select_key, state)
+        return self._step(jax.random.fold_in(state.select_key, state.iteration), state)
+
+    def postprocess_fn(self, model_args: tuple, model_kwargs: Mapping[str, Any]) -> Callable:
+        """Map a chain's ``SceneState`` to its sample sites (``scene_sites``)."""
+        prior = self._prior_from(model_args, model_kwargs or {})
+        return lambda chain: scene_sites(prior, chain)
+
+    def get_diagnostics_str(self, state: RJMCMCState) -> str:
+        """Progress-bar text: object count and overall acceptance rate."""
+        rate = jnp.sum(state.num_accepted) / jnp.maximum(jnp.sum(state.num_proposed), 1)
+        k = jnp.sum(state.z.scene.active)
+        return f"K={int(k)}, acc. {float(rate):.2f}"
+
+    # -- helpers -------------------------------------------------------------------------------------
+    @staticmethod
+    def _prior_from(model_args: tuple, model_kwargs: Mapping[str, Any]) -> ScenePrior:
+        prior = model_args[1] if len(model_args) > 1 else model_kwargs.get("prior")
+        if not isinstance(prior, ScenePrior):
+            raise ValueError("SceneRJMCMC: call mcmc.run(key, image, prior) with a ScenePrior")
+        return prior
+
+    def _context(self, model_args: tuple, model_kwargs: Mapping[str, Any]) -> MoveContext:
+        image = model_args[0] if len(model_args) > 0 else model_kwargs.get("image")
+        prior = self._prior_from(model_args, model_kwargs)
+        shape = model_kwargs.get("shape")
+        if image is None:
+            if shape is None:
+                raise ValueError("SceneRJMCMC: without an image pass shape=(H, W) to sample the prior")
+            shape = (int(shape[0]), int(shape[1]))
+        else:
+            image = jnp.asarray(image, jnp.float32)
+            if shape is not None and tuple(shape) != tuple(image.shape[:2]):
+                raise ValueError(f"SceneRJMCMC: shape={tuple(shape)} but the image is {tuple(image.shape[:2])}")
+            shape = (int(image.shape[0]), int(image.shape[1]))
+        prior.check_shape(shape)
+        return MoveContext(prior=prior, image=image, shape=shape)
+
+    def _init_one(self, ctx: MoveContext, key: PRNGKey, shared: PRNGKey, init_params: Any) -> RJMCMCState:
+        k_scene, k_chain = jax.random.split(key)
+        if init_params is not None:
+            scene = sites_to_scene(init_params)
+        elif isinstance(self._init_strategy, Scene):
+            scene = self._init_strategy
+        elif self._init_strategy == "saturated":
+            scene = draw_objects(k_scene, ctx.prior, ctx.shape, saturated_count(ctx.prior, ctx.shape))
+        else:
+            scene = empty_scene(ctx.prior.capacity)
+        if scene.active.shape[-1] != ctx.prior.capacity:
+            raise ValueError(f"init: the scene has {scene.active.shape[-1]} slots, the prior {ctx.prior.capacity}")
+        chain = init_state(ctx, scene)
+        m = len(self._moves)
+        return RJMCMCState(
+            z=chain, move_id=jnp.int32(-1), accepted=jnp.bool_(False), log_accept_ratio=jnp.float32(0.0),
+            iteration=jnp.int32(0), log_scales=jnp.zeros((m,), jnp.float32),
+            num_proposed=jnp.zeros((m,), jnp.int32), num_accepted=jnp.zeros((m,), jnp.int32),
+            rng_key=k_chain, select_key=shared,
+        )

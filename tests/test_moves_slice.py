@@ -1,0 +1,29 @@
+"""Slice-sampling moves of location, size and angle: prior recovery, Geweke, SBC, state consistency."""
+
+import pytest
+
+from kernels.moves.slice import build_slice_angle_move, build_slice_location_move, build_slice_size_move
+from model.scene import scene_from_lists
+from within_model_checks import assert_pvalues, geweke, prior_recovery, rank_pvalue, sbc_ranks
+
+BUILDERS = ((build_slice_location_move, 1.0), (build_slice_size_move, 1.0), (build_slice_angle_move, 1.0))
+
+
+@pytest.mark.slow
+def test_slice_moves_recover_the_prior_from_a_fixed_scene():
+    start = scene_from_lists(4, [0, 1], [1.0, 1.5], [1.0, 1.5], [2.0, 2.0])
+    p, scenes, acc = prior_recovery(BUILDERS, start, fields=("x", "y", "size", "angle"), num_steps=60)
+    assert_pvalues(p)
+    assert acc == 1.0  # slice updates always move (no accept/reject step)
+
+
+@pytest.mark.slow
+def test_slice_moves_geweke():
+    p, _ = geweke(BUILDERS, fields=("x", "y", "size", "angle"))  # also checks the committed cache
+    assert_pvalues(p)
+
+
+@pytest.mark.slow
+def test_slice_moves_sbc_one_object():
+    ranks = sbc_ranks(BUILDERS, fields=("x", "y", "size"))
+    assert_pvalues({f: rank_pvalue(r) for f, r in ranks.items()})
