@@ -185,3 +185,12 @@ def test_cli_rejects_zero_frames(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["simulate", "flight", "--frames", "0", "--out", str(tmp_path / "x")])
     assert info.value.code == 2
+
+
+def test_cli_out_must_be_a_directory(tmp_path, capsys):
+    out = tmp_path / "file.txt"
+    out.write_text("keep me")
+    assert main(["simulate", "flight", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a directory" in err[0]
+    assert out.read_text() == "keep me"
