@@ -118,9 +118,12 @@ Rejuvenate = Callable[[PRNGKey, Array, Particles, Data], Particles]
 
 
 def weighted_mean(log_weights: Array, values: Any) -> Any:
-    """``sum_i W_i v_i`` for every leaf ``v`` of shape ``(N, ...)``."""
-    w = jnp.exp(log_weights)
-    return jax.tree.map(lambda v: jnp.tensordot(w, v.astype(w.dtype), axes=1), values)
+    """``sum_i W_i v_i`` for normalised ``log W`` and every leaf ``v`` of shape ``(N, ...)``."""
+    return _mean_under(jnp.exp(log_weights), values)
+
+
+def _mean_under(weights: Array, values: Any) -> Any:
+    return jax.tree.map(lambda v: jnp.tensordot(weights, v.astype(weights.dtype), axes=1), values)
 
 
 def resample_particles(rng_key: PRNGKey, particles: Particles, log_weights: Array,
@@ -151,7 +154,7 @@ def _reweight_and_select(rng_key: PRNGKey, t: Array, particles: Particles, log_w
     weights = scaled / total
     normalised = log_weights - increment
     ess = 1.0 / jnp.sum(weights * weights)
-    mean = jax.tree.map(lambda v: jnp.tensordot(weights, v.astype(weights.dtype), axes=1), statistic(particles))
+    mean = _mean_under(weights, statistic(particles))
     resample = ess < ess_threshold * num
     key_resample, key_move = jax.random.split(rng_key)
 
