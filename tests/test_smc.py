@@ -150,3 +150,15 @@ def test_ess_from_log_weights():
     assert np.isclose(float(jax.nn.logsumexp(normalised)), 0.0, atol=1e-4)
     assert np.isclose(float(ess_from_log_weights(jnp.zeros(10))), 10.0)
     assert np.isclose(float(ess_from_log_weights(jnp.array([0.0, -jnp.inf, -jnp.inf]))), 1.0)
+
+
+def test_resample_particles_and_weighted_mean_on_a_pytree():
+    from kernels.smc import resample_particles, weighted_mean
+
+    particles = {"a": jnp.arange(5.0), "b": jnp.arange(10.0).reshape(5, 2)}
+    log_w = jnp.log(jnp.array([0.0, 0.0, 1.0, 0.0, 0.0]))
+    out, ancestors = resample_particles(jax.random.PRNGKey(0), particles, log_w)
+    assert np.all(np.asarray(ancestors) == 2)
+    assert np.all(np.asarray(out["a"]) == 2.0) and np.all(np.asarray(out["b"]) == [4.0, 5.0])
+    mean = weighted_mean(jnp.log(jnp.full(5, 0.2)), particles)
+    assert np.isclose(float(mean["a"]), 2.0) and np.allclose(np.asarray(mean["b"]), [4.0, 5.0])
