@@ -12,8 +12,8 @@ three ways of building an ensemble over the interval's posterior:
 
 Outputs in ``--out``: ``interval.json``, ``figure2.png`` (image, both particle ensembles shaded by weight,
 weight boxplots, weighted centre/radius scatter with the truth) and ``figure3.png`` (MCMC log likelihood,
-centre and radius traces). ``seconds`` is the time of the compiled computation (a first call compiles,
-a second, timed call runs with ``block_until_ready``). ``numpyro.infer.MCMC.run`` re-traces its loop on
+centre and radius traces). ``seconds`` is the time of the compiled computation (a first call compiles;
+then the best of three timed calls, each ended by ``block_until_ready``). ``numpyro.infer.MCMC.run`` re-traces its loop on
 every call, so the slice sampler's time is taken on the same kernel driven by a jitted ``lax.scan`` over
 the same number of sweeps (warm-up plus draws) and chains.
 """
@@ -68,12 +68,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_options(parser, "interval-out")
 
 
-def _timed(fn: Callable[[PRNGKey], Any], compile_key: PRNGKey, key: PRNGKey) -> tuple[Any, float]:
-    """Compile ``fn`` with a first call on ``compile_key``; return ``fn(key)`` and its wall time."""
+def _timed(fn: Callable[[PRNGKey], Any], compile_key: PRNGKey, key: PRNGKey, repeats: int = 3) -> tuple[Any, float]:
+    """Compile ``fn`` with a first call on ``compile_key``; return ``fn(key)`` and its best wall time.
+
+    The best of ``repeats`` calls (as ``timeit`` does): on a shared CPU the minimum is the run least
+    disturbed by other processes.
+    """
     jax.block_until_ready(fn(compile_key))
-    start = time.perf_counter()
-    out = jax.block_until_ready(fn(key))
-    return out, time.perf_counter() - start
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = jax.block_until_ready(fn(key))
+        best = min(best, time.perf_counter() - start)
+    return out, best
 
 
 def run_particle_methods(key: PRNGKey, image: Array, prior: IntervalPrior,

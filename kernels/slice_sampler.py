@@ -11,8 +11,8 @@ One update of ``x0`` under an unnormalised density ``f`` (Neal 2003, §4, Figs. 
    ``x1``'s side of ``x0`` by ``x1`` and draw again.
 
 Why it leaves ``f`` invariant: the random split of ``m`` makes the interval found from ``x0`` as
-probable as the same interval found from any ``x1`` in it that lies in the slice (Neal's eq. 4.x
-"acceptability" holds for stepping out without a test), intersecting with fixed bounds that contain the
+probable as the same interval found from any ``x1`` in it that lies in the slice (Neal 2003, §4.1:
+with stepping out no acceptability test is needed), intersecting with fixed bounds that contain the
 support is a deterministic map of the interval so keeps that property, and each shrinkage path from
 ``x0`` to ``x1`` has the same probability as the mirrored path from ``x1`` to ``x0`` because a rejected
 point never lies between two points of the slice that both remain reachable.
@@ -21,13 +21,18 @@ Bounded loops. Under ``vmap`` a ``while_loop`` runs until its slowest member sto
 fixed caps: stepping out is capped by ``m = max_steps_out`` (part of Neal's algorithm) and shrinkage by
 ``max_shrink``. If shrinkage exhausts its cap the update returns ``x0`` unchanged. That keeps detailed
 balance: every move ``x0 -> x1`` with ``x1 != x0`` still happens only through a path of fewer than
-``max_shrink`` rejections, whose probability equals its mirror's, and a self-transition cannot break
+``max_shrink`` rejections, whose probability equals that of its mirror ``x1 -> x0`` (the same number of
+rejections, so also under the cap), and a self-transition cannot break
 detailed balance. Returning anything else (the last rejected point, a point of the shrunken interval)
 would. Shrinkage always keeps ``x0`` in the interval, so the cap is reached only when the interval has
 collapsed to float32 resolution around ``x0``.
 
-``SliceSampler`` is a thin ``numpyro.infer.mcmc.MCMCKernel`` over the pure core: a coordinate-wise sweep
-of univariate slice updates on the model's unconstrained space.
+Public pieces: ``slice_sample_1d`` (the univariate update), ``slice_sweep`` (coordinate-wise over a flat
+vector, with per-coordinate bounds), ``slice_sample_direction`` (one update along a line), and
+``SliceSampler``, a thin ``numpyro.infer.mcmc.MCMCKernel`` over them that works on the model's
+unconstrained space: axis updates plus random-direction updates, widths from warm-up.
+
+Reference: R. M. Neal (2003), "Slice sampling", Annals of Statistics 31(3), 705-767.
 """
 
 from __future__ import annotations
