@@ -11,17 +11,21 @@ final scenes gives iid draws from ``f`` (type ``lambda_m / Lambda``, uniform cen
 
 from __future__ import annotations
 
+import importlib
 import math
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
+import kernels.scene_state
 from kernels.move_mixture import mixture_step
+from kernels.move_registry import MOVES
 from kernels.scene_state import MoveContext, SceneState, init_state
 from model.prior import ScenePrior, type_table
+from model.render import ComponentStatistics, component_log_likelihood, component_statistics, owner_map
 from model.scene import empty_scene
 
 P_MIN = 1e-3  # the p-value below which a recovery check fails (fixed seeds: deterministic)
@@ -133,3 +137,47 @@ def assert_consistent_state(ctx: MoveContext, states: SceneState) -> None:
     fresh = jax.vmap(lambda s: log_prior(ctx.prior, s, ctx.shape))(states.scene)
     np.testing.assert_allclose(np.asarray(states.log_prior), np.asarray(fresh), rtol=1e-4, atol=1e-3)
     assert math.isfinite(float(np.max(np.asarray(states.log_prior))))
+
+
+class FullRenderCache(NamedTuple):
+    """Likelihood cache of the full-render reference engine (the whole owner map, re-rendered per move)."""
+
+    owner: jax.Array
+    stats: ComponentStatistics
+    component_log_lik: jax.Array
+    log_likelihood: jax.Array
+
+
+def full_render_init_cache(prior: ScenePrior, scene, image) -> FullRenderCache:
+    """``model.window.init_cache`` by a full render."""
+    owner = owner_map(prior, scene, image.shape[:2])
+    stats = component_statistics(owner, image, scene.active.shape[0] + 1, prior.centre)
+    comp = component_log_likelihood(prior, stats)
+    return FullRenderCache(owner, stats, comp, jnp.sum(comp))
+
+
+def full_render_evaluate_change(prior, image, scene, new_scene, cache, slots):
+    """``model.window.evaluate_change`` by a full render of ``new_scene``: ``(delta, new cache)``."""
+    new = full_render_init_cache(prior, new_scene, image)
+    return new.log_likelihood - cache.log_likelihood, new
+
+
+def full_render_commit(cache, update, accept):
+    """``model.window.commit`` for the full-render cache."""
+    return jax.tree_util.tree_map(lambda new, old: jnp.where(accept, new, old), update, cache)
+
+
+def use_full_render_engine(monkeypatch) -> None:
+    """Swap the window engine for the full-render reference in every move module (and the shared MH step).
+
+    The window engine is exact (its own tests compare it with full renders) but compiles a large
+    program per move; a statistical test of the move ratios on a 16x16 image needs only the density,
+    and the full render of 256 pixels compiles in a fraction of the time.
+    """
+    modules = [kernels.scene_state] + [importlib.import_module(f"kernels.moves.{spec.module}")
+                                       for spec in MOVES.values()]
+    for module in modules:
+        for name, fn in (("init_cache", full_render_init_cache), ("evaluate_change", full_render_evaluate_change),
+                         ("commit", full_render_commit)):
+            if name in vars(module):
+                monkeypatch.setattr(module, name, fn)

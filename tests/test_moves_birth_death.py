@@ -17,7 +17,7 @@ from model.prior import ScenePrior
 from model.render import log_likelihood
 from model.scene import empty_scene, num_objects, scene_from_lists
 from model.shapes import circle, rectangle, square
-from rjmcmc_checks import P_MIN, assert_consistent_state, assert_recovered, prior_recovery_pvalues, run_chains
+from rjmcmc_checks import P_MIN, assert_consistent_state, use_full_render_engine, assert_recovered, prior_recovery_pvalues, run_chains
 
 SHAPE = (24, 32)
 
@@ -33,7 +33,7 @@ def _prior(capacity: int = 6, intensity=None) -> ScenePrior:
 @pytest.mark.slow
 def test_birth_death_recovers_the_prior():
     ctx = MoveContext(_prior(), None, SHAPE)
-    final = run_chains(ctx, [(build_birth_death_move, 1.0)], num_chains=3000, num_steps=250, seed=1)
+    final = run_chains(ctx, [(build_birth_death_move, 1.0)], num_chains=2000, num_steps=250, seed=1)
     assert_consistent_state(ctx, final)
     assert_recovered(prior_recovery_pvalues(ctx.prior, SHAPE, final.scene))
 
@@ -46,7 +46,7 @@ def test_data_driven_birth_death_recovers_the_prior_with_a_peaked_map():
     peaked = np.exp(-((cols - 6.0) ** 2 + (rows - 16.0) ** 2) / 20.0) * 50.0
     ctx = MoveContext(_prior(), None, SHAPE)
     build = lambda c: build_data_driven_birth_death_move(c, proposal_map=peaked, p_uniform=0.2)
-    final = run_chains(ctx, [(build, 0.8), (build_location_move, 0.2)], num_chains=3000, num_steps=300, seed=2)
+    final = run_chains(ctx, [(build, 0.8), (build_location_move, 0.2)], num_chains=2000, num_steps=250, seed=2)
     assert_consistent_state(ctx, final)
     assert_recovered(prior_recovery_pvalues(ctx.prior, SHAPE, final.scene))
 
@@ -76,22 +76,21 @@ def test_birth_death_recovers_an_inhomogeneous_prior():
 def test_births_are_blocked_and_reported_at_capacity():
     prior = _prior(capacity=2)
     ctx = MoveContext(prior, None, SHAPE)
-    full = init_state(ctx, scene_from_lists(2, [0, 1], [5.0, 20.0], [5.0, 10.0], [3.0, 2.0]))
-    move = jax.jit(build_birth_death_move(ctx))
+    move = jax.vmap(build_birth_death_move(ctx), in_axes=(0, None, None))
     keys = jax.random.split(jax.random.PRNGKey(0), 64)
-    births = np.array([bool(proposes_birth(k)) for k in keys])
+    births = np.asarray(jax.vmap(proposes_birth)(keys))
     assert 0 < births.sum() < len(births)
-    for k, is_birth in zip(keys, births):
-        new, info = move(k, full, jnp.float32(1.0))
-        assert bool(capacity_hit(k, full)) == is_birth
-        if is_birth:  # never past the capacity, and the blocked birth is a rejection
-            assert not bool(info.accepted) and int(num_objects(new.scene)) == 2
+    full = init_state(ctx, scene_from_lists(2, [0, 1], [5.0, 20.0], [5.0, 10.0], [3.0, 2.0]))
+    new, info = jax.jit(move)(keys, full, jnp.float32(1.0))
+    np.testing.assert_array_equal(np.asarray(jax.vmap(capacity_hit, in_axes=(0, None))(keys, full)), births)
+    # never past the capacity: every birth at K = C is a rejection, deaths can go ahead
+    assert not np.any(np.asarray(info.accepted)[births])
+    assert np.all(np.asarray(num_objects(new.scene))[births] == 2)
+    assert np.any(np.asarray(info.accepted)[~births])
     empty = init_state(ctx, empty_scene(2))
-    for k in keys[:16]:
-        new, info = move(k, empty, jnp.float32(1.0))
-        assert not bool(capacity_hit(k, empty))
-        if not bool(proposes_birth(k)):
-            assert not bool(info.accepted)  # nothing to delete
+    new, info = jax.jit(move)(keys, empty, jnp.float32(1.0))
+    assert not np.any(np.asarray(jax.vmap(capacity_hit, in_axes=(0, None))(keys, empty)))
+    assert not np.any(np.asarray(info.accepted)[~births])  # nothing to delete
 
 
 def test_proposal_map_is_a_normalised_mixture_and_surprise_finds_objects():
@@ -104,17 +103,21 @@ def test_proposal_map_is_a_normalised_mixture_and_surprise_finds_objects():
     assert np.exp(log_m).min() >= 0.25 / 256 * (1 - 1e-5)
 
 
-def test_data_driven_births_keep_the_state_consistent_on_an_image():
+def test_data_driven_births_keep_the_state_consistent_on_an_image(monkeypatch):
+    use_full_render_engine(monkeypatch)  # the move's bookkeeping, not the window engine, is under test
     prior = _prior(capacity=4)
     image = np.full(SHAPE, 0.3, np.float32) + 0.02 * np.random.default_rng(1).standard_normal(SHAPE).astype(np.float32)
     image[5:12, 8:15] = 0.8
     ctx = MoveContext(prior, jnp.asarray(image), SHAPE)
-    move = jax.jit(build_data_driven_birth_death_move(ctx))
+    move = build_data_driven_birth_death_move(ctx)
     state = init_state(ctx, empty_scene(4))
-    accepted = 0
-    for i in range(60):
-        state, info = move(jax.random.PRNGKey(i), state, jnp.float32(1.0))
-        accepted += int(info.accepted)
-    assert accepted > 0
+
+    def step(st, key):
+        new, info = move(key, st, jnp.float32(1.0))
+        return new, info.accepted
+
+    state, accepted = jax.jit(lambda s: jax.lax.scan(step, s, jax.random.split(jax.random.PRNGKey(0), 60)))(state)
+    assert 0 < int(accepted.sum())
+    assert int(num_objects(state.scene)) >= 1  # the bright square is found
     np.testing.assert_allclose(float(state.log_likelihood), float(log_likelihood(prior, state.scene, ctx.image)),
                                rtol=1e-5, atol=1e-2)

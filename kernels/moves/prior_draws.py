@@ -46,11 +46,15 @@ def draw_uniform_location(key: PRNGKey, shape: tuple[int, int]) -> tuple[Array, 
 
 
 def draw_location_from_map(key: PRNGKey, log_pixel_probs: Array) -> tuple[Array, Array]:
-    """A centre drawn from a per-pixel map: pixel ``~ Categorical(exp(log_pixel_probs))``, then uniform inside."""
-    k_pix, k_jit = jax.random.split(key)
-    h, w = log_pixel_probs.shape
-    flat = jax.random.categorical(k_pix, log_pixel_probs.reshape(-1))
-    row, col = flat // w, flat % w
+    """A centre drawn from a per-pixel map: pixel ``~ Categorical(exp(log_pixel_probs))``, then uniform inside.
+
+    The pixel is drawn as a row from the row sums, then a column within that row, which is the same
+    law (``P(r, c) = M_r * m[r, c] / M_r``) for ``H + W`` instead of ``H W`` categorical draws.
+    """
+    k_row, k_col, k_jit = jax.random.split(key, 3)
+    log_rows = jax.nn.logsumexp(log_pixel_probs, axis=1)
+    row = jax.random.categorical(k_row, log_rows)
+    col = jax.random.categorical(k_col, log_pixel_probs[row] - log_rows[row])
     jitter = jax.random.uniform(k_jit, (2,))
     return col.astype(jnp.float32) + jitter[0], row.astype(jnp.float32) + jitter[1]
 
