@@ -12,10 +12,11 @@ three ways of building an ensemble over the interval's posterior:
 
 Outputs in ``--out``: ``interval.json``, ``figure2.png`` (image, both particle ensembles shaded by weight,
 weight boxplots, weighted centre/radius scatter with the truth) and ``figure3.png`` (MCMC log likelihood,
-centre and radius traces). ``seconds`` is the time of the compiled computation (a first call compiles;
-then the best of three timed calls, each ended by ``block_until_ready``). ``numpyro.infer.MCMC.run`` re-traces its loop on
-every call, so the slice sampler's time is taken on the same kernel driven by a jitted ``lax.scan`` over
-the same number of sweeps (warm-up plus draws) and chains.
+centre and radius traces). ``seconds`` is the time of the compiled computation: a first call
+compiles, then the best of three timed calls, each ended by ``block_until_ready``.
+``numpyro.infer.MCMC.run`` re-traces and recompiles its loop on every call, so the slice sampler's time
+is taken on the same kernel driven by a jitted ``lax.scan`` over the same number of sweeps (warm-up
+plus draws) and chains.
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ from pathlib import Path
 from typing import Any, Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.cli_support import (UserError, add_common_options, non_negative_int, positive_int, save_figure,

@@ -205,9 +205,9 @@ class SliceSampler(MCMCKernel):
     """Slice sampling of a NumPyro model's latent sites on the unconstrained space.
 
     Each step is a coordinate-wise sweep of univariate slice updates (each axis in turn) followed by
-    ``num_random_directions`` updates along random directions (hit-and-run slice sampling), which let the chain move along
-    diagonals that no single coordinate can follow -- in the interval model, moving one end while the
-    other stays.
+    ``num_random_directions`` updates along random directions (hit-and-run slice sampling), which let
+    the chain move along diagonals that no single coordinate can follow -- in the interval model,
+    moving one end while the other stays.
 
     Parameters
     ----------
@@ -319,7 +319,8 @@ class SliceSampler(MCMCKernel):
                 return (x_, logp_, n_ + n_d), None
 
             init = (flat, -s.potential_energy, jnp.int32(0))
-            (x, logp, n), _ = jax.lax.scan(along, init, (jax.random.split(k_steps, flat.size + num_random), directions))
+            keys = jax.random.split(k_steps, flat.size + num_random)
+            (x, logp, n), _ = jax.lax.scan(along, init, (keys, directions))
             scale, moments = self._adapt(s, x)
             return SliceState(s.i + 1, unravel(x), -logp, n, scale, moments, key)
 
