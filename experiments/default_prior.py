@@ -1,0 +1,232 @@
+"""Defaults for ``skyscene detect`` that work without tuning: a prior scaled to the image, and a flat background.
+
+A user who runs ``skyscene detect photo.png`` gives no prior. The defaults here are chosen from the image's
+size and from two robust statistics of its pixels, never from its objects.
+
+**Sizes.** With ``s = min(H, W)`` every type's size range is ``[max(2.5, s / 64), s / 8]`` pixels (a circle's
+radius, a square's half side): an object at least ~5 pixels across (smaller ones are indistinguishable from
+noise clusters) and at most a quarter of the short side across. The upper bound also sets the window of the
+likelihood engine, so it is kept no larger than needed.
+
+**Counts.** Objects of each of the ``M`` types form a Poisson process; the rates are chosen so that objects
+are expected to cover a quarter of the image:
+
+    Lambda |B| = 0.25 H W / (pi r_mid^2),   r_mid = (r_lo + r_hi) / 2,   lambda_m = Lambda / M,
+
+and the slot capacity is ``clip(2 Lambda |B| + 16, 16, 128)`` -- far enough above the prior mean that the
+truncation never binds for a plausible scene (hits are reported by the kernel, never silent).
+
+**Appearance.** Every object's pixel mean and variance have the conjugate prior
+``s2 ~ InvGamma(2, 0.05^2)``, ``mu | s2 ~ N(0.5, s2 / kappa)`` with ``kappa = 0.05^2 / 0.3^2``: the prior mean
+of the noise variance is ``0.05^2`` (8-bit photographs and the benchmark's noise levels 0.02-0.2 lie within a
+factor 4 of that sd, and the inverse-gamma's ``s2^-3`` tail lets the data overrule it at any object size
+that matters), and at that variance an object's colour has a prior sd of 0.3 around mid-grey, i.e. spans
+[0, 1]. The prior deliberately does not depend on the image's pixels: the prior's numbers are compile-time
+constants of the sampler, so every image of one shape gets the same compiled code (``noise_sd`` is still
+reported in the background estimate).
+
+**Background: a sigma-clipped mesh estimate, subtracted before inference.** Real photographs have slowly
+varying backgrounds (the coins photograph is lit unevenly); the collapsed likelihood's background component
+has one mean, so an uneven background would be explained by spurious objects. We estimate the smooth
+background as SExtractor does (Bertin & Arnouts 1996, §3.1): the image is cut into meshes of side
+``s / 4`` (at least 16 px; as wide as the largest object the prior allows); in each mesh the pixel values are
+clipped iteratively at ``median +- 3 sd`` until stable, and the mesh's background is the mode estimate
+``2.5 median - 1.5 mean`` when the clipped distribution is nearly symmetric (``|mean - median| < 0.3 sd``),
+else the median (a crowded mesh). A 3x3 median filter over the mesh grid replaces meshes dominated by an
+object, and a bicubic spline through the mesh centres gives the background ``b(p)`` at every pixel. The
+image passed to the sampler is
+
+    y'(p) = y(p) - b(p) + median_p b(p),
+
+the original with its background flattened at its typical level. On an image whose background is already
+flat, ``b`` is constant up to ~0.05 noise sd (each mesh has hundreds of pixels), so ``y' ~ y``.
+
+Why not model the background inside the likelihood? A background with a low-order polynomial mean would
+need per-component regression statistics (``sum x^a y^b z`` for every monomial) in the window engine and a
+normal-inverse-gamma regression marginal; the engine's components are constant-mean. Local background
+components (many background "objects") would work in principle but cost slots and moves. Subtracting a
+robust smooth estimate first is the standard plug-in (empirical Bayes) step of astronomical source
+detection and keeps the model as it is. The background component itself is then a collapsed NIG with the
+objects' prior (its mean and variance are learnt, so residual texture is absorbed rather than fitted with
+objects).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+from scipy import ndimage
+from scipy.interpolate import RectBivariateSpline
+
+from model.appearance import NormalInverseGamma
+from model.prior import ScenePrior
+from model.shapes import BUILTIN_TYPES, ObjectType
+
+DEFAULT_TYPES = ("circle", "square")
+COVERED_FRACTION = 0.25
+"""Prior expected fraction of the image covered by objects."""
+COLOUR_SD = 0.3
+"""Prior sd of an object's mean colour at the typical noise variance."""
+TYPICAL_NOISE_SD = 0.05
+"""Prior mean noise sd of the appearance prior."""
+MIN_NOISE_SD = 2e-3
+"""Floor of the noise estimate (half an 8-bit grey level): a noise-free image would give 0."""
+CLIP_SIGMA = 3.0
+CLIP_ITERATIONS = 10
+
+
+class BackgroundEstimate(NamedTuple):
+    """A smooth background estimate of a grey image.
+
+    background : (H, W) the background ``b(p)``.
+    level : ``median_p b(p)``, the level the flattened image keeps.
+    noise_sd : robust pixel-noise sd ``sigma``.
+    mesh : the mesh side in pixels.
+    """
+
+    background: np.ndarray
+    level: float
+    noise_sd: float
+    mesh: int
+
+
+def size_range(shape: tuple[int, int]) -> tuple[float, float]:
+    """``(max(2.5, s / 64), s / 8)`` with ``s = min(H, W)``: the default range of every size parameter."""
+    side = float(min(shape[:2]))
+    return max(2.5, side / 64.0), max(side / 8.0, 3.0)
+
+
+def expected_count(shape: tuple[int, int]) -> float:
+    """``Lambda |B| = 0.25 H W / (pi r_mid^2)``: objects cover a quarter of the image on average."""
+    lo, hi = size_range(shape)
+    r_mid = 0.5 * (lo + hi)
+    return COVERED_FRACTION * shape[0] * shape[1] / (math.pi * r_mid * r_mid)
+
+
+def default_capacity(shape: tuple[int, int]) -> int:
+    """``clip(2 Lambda |B| + 16, 16, 128)`` slots."""
+    return int(np.clip(round(2.0 * expected_count(shape) + 16), 16, 128))
+
+
+def noise_sd(image: np.ndarray) -> float:
+    """Robust noise sd ``1.4826 MAD(d) / sqrt(2)`` of horizontal and vertical neighbour differences ``d``
+    (channels pooled); floored at ``MIN_NOISE_SD``."""
+    grey = _as_channels(image)
+    diffs = np.concatenate([np.diff(grey, axis=1).reshape(-1), np.diff(grey, axis=0).reshape(-1)])
+    mad = np.median(np.abs(diffs - np.median(diffs)))
+    return float(max(1.4826 * mad / math.sqrt(2.0), MIN_NOISE_SD))
+
+
+def object_types(names: Sequence[str], shape: tuple[int, int]) -> tuple[ObjectType, ...]:
+    """The named built-in types with the default sizes and rates (module docstring).
+
+    Raises ``ValueError`` for an unknown or repeated name.
+    """
+    names = [n.strip() for n in names]
+    if not names or any(not n for n in names):
+        raise ValueError("types: give at least one type name, e.g. circle,square")
+    unknown = [n for n in names if n not in BUILTIN_TYPES]
+    if unknown:
+        raise ValueError(f"types: unknown type(s) {unknown}; known: {sorted(BUILTIN_TYPES)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"types: repeated type name in {names}")
+    rate = expected_count(shape) / (shape[0] * shape[1]) / len(names)
+    sizes = size_range(shape)
+    made = []
+    for name in names:
+        factory = BUILTIN_TYPES[name]
+        made.append(factory(rate, sizes, sizes) if name in ("rectangle", "ellipse") else factory(rate, sizes))
+    return tuple(made)
+
+
+def appearance_prior(noise: float = TYPICAL_NOISE_SD, mean: float = 0.5) -> NormalInverseGamma:
+    """``s2 ~ InvGamma(2, sigma^2)``, ``mu | s2 ~ N(mean, s2 / kappa)``, ``kappa = sigma^2 / 0.3^2``."""
+    variance = noise * noise
+    return NormalInverseGamma(mean=float(mean), kappa=float(variance / COLOUR_SD ** 2), alpha=2.0,
+                              beta=float(variance))
+
+
+def default_prior(shape: tuple[int, int], types: Sequence[str] = DEFAULT_TYPES) -> ScenePrior:
+    """The default prior for an image of ``shape = (H, W)`` (module docstring): sizes, rates and capacity
+    scaled to the image, the same appearance prior for the objects and the (flattened) background."""
+    shape = tuple(int(s) for s in shape[:2])
+    appearance = appearance_prior()
+    return ScenePrior(types=object_types(types, shape), appearance=appearance, background=appearance,
+                      capacity=default_capacity(shape))
+
+
+def mesh_size(shape: tuple[int, int]) -> int:
+    """Mesh side ``max(16, ceil(2 r_hi))`` = ``s / 4``: about four meshes along the short side, each as wide
+    as the largest object the prior allows (typical objects are much smaller, so most meshes are mostly
+    background; the 3x3 median filter takes care of the others)."""
+    lo, hi = size_range(shape)
+    return int(max(16, math.ceil(2 * hi)))
+
+
+def estimate_background(image: np.ndarray, mesh: int | None = None) -> BackgroundEstimate:
+    """The sigma-clipped mesh background of ``image`` (module docstring); colour images use their grey mean."""
+    grey = _as_channels(image).mean(axis=-1).astype(np.float64)
+    h, w = grey.shape
+    mesh = mesh_size((h, w)) if mesh is None else int(mesh)
+    rows, cols = max(1, round(h / mesh)), max(1, round(w / mesh))
+    row_edges = np.linspace(0, h, rows + 1).round().astype(int)
+    col_edges = np.linspace(0, w, cols + 1).round().astype(int)
+    grid = np.empty((rows, cols))
+    for i in range(rows):
+        for j in range(cols):
+            grid[i, j] = _clipped_mode(grey[row_edges[i]:row_edges[i + 1], col_edges[j]:col_edges[j + 1]])
+    if rows >= 3 or cols >= 3:
+        grid = ndimage.median_filter(grid, size=(min(3, rows), min(3, cols)), mode="nearest")
+    background = _interpolate(grid, row_edges, col_edges, (h, w))
+    return BackgroundEstimate(background=background.astype(np.float32), level=float(np.median(background)),
+                              noise_sd=noise_sd(image), mesh=mesh)
+
+
+def flatten_background(image: np.ndarray, estimate: BackgroundEstimate | None = None
+                       ) -> tuple[np.ndarray, BackgroundEstimate]:
+    """``y' = y - b + median(b)`` (every channel), float32, and the estimate used."""
+    estimate = estimate_background(image) if estimate is None else estimate
+    shift = estimate.background - estimate.level
+    if image.ndim == 3:
+        shift = shift[..., None]
+    return (np.asarray(image, np.float32) - shift).astype(np.float32), estimate
+
+
+def _clipped_mode(values: np.ndarray) -> float:
+    """SExtractor's mesh background: iterative 3-sd clipping around the median, then the mode estimate."""
+    v = values.reshape(-1)
+    for _ in range(CLIP_ITERATIONS):
+        med, sd = np.median(v), v.std()
+        kept = v[np.abs(v - med) <= CLIP_SIGMA * sd]
+        if kept.size == v.size or kept.size < 3:
+            break
+        v = kept
+    med, mean, sd = float(np.median(v)), float(v.mean()), float(v.std())
+    if sd == 0 or abs(mean - med) < 0.3 * sd:
+        return 2.5 * med - 1.5 * mean
+    return med
+
+
+def _interpolate(grid: np.ndarray, row_edges: np.ndarray, col_edges: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Bicubic (or lower-order, for few meshes) spline through the mesh centres, evaluated at every pixel
+    centre; constant extrapolation beyond the outer mesh centres."""
+    h, w = shape
+    rc = 0.5 * (row_edges[:-1] + row_edges[1:])
+    cc = 0.5 * (col_edges[:-1] + col_edges[1:])
+    pr = np.clip(np.arange(h) + 0.5, rc[0], rc[-1])
+    pc = np.clip(np.arange(w) + 0.5, cc[0], cc[-1])
+    if len(rc) == 1 and len(cc) == 1:
+        return np.full(shape, grid[0, 0])
+    if len(rc) == 1:
+        return np.broadcast_to(np.interp(pc, cc, grid[0]), shape).copy()
+    if len(cc) == 1:
+        return np.broadcast_to(np.interp(pr, rc, grid[:, 0])[:, None], shape).copy()
+    spline = RectBivariateSpline(rc, cc, grid, kx=min(3, len(rc) - 1), ky=min(3, len(cc) - 1))
+    return spline(pr, pc)
+
+
+def _as_channels(image: np.ndarray) -> np.ndarray:
+    image = np.asarray(image, np.float64)
+    return image[..., None] if image.ndim == 2 else image

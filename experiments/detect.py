@@ -1,0 +1,343 @@
+"""``skyscene detect IMAGE``: a calibrated posterior over the objects in one image.
+
+Pipeline
+--------
+1. **Validate everything first** -- the image (``experiments.image_io.read_image``), the type names or the
+   prior file (``load_prior_or_fail``), the prior against the image shape -- so a user's mistake ends in one
+   line and no output folder is touched.
+2. **Prior and background.** Without ``--prior`` the defaults of ``experiments.default_prior`` are used
+   (sizes and rates scaled to the image, appearance prior from the image's noise level). Unless
+   ``--background raw``, a sigma-clipped mesh background is subtracted first (``flatten_background``), so a
+   slowly varying background in a photograph is not explained by spurious objects.
+3. **Sampling.** ``numpyro.infer.MCMC(SceneRJMCMC(scene_model, ...), chain_method="vectorized")``: all
+   chains advance together in one compiled step, with one tqdm progress bar on stderr. The move mixture
+   and its weights are ``KERNEL_MOVES``; chains start from ``KERNEL_INIT``.
+4. **Summaries.** Label-invariant detections (``kernels.detection_summary``: Hungarian clustering of the
+   object samples across draws and chains), the occupancy map (``kernels.occupancy``), ArviZ
+   ``InferenceData`` and its R-hat/ESS of the object count and the log likelihood.
+5. **Outputs** (each written to a temporary name and renamed): ``detections.json`` (DESIGN.md's contract),
+   ``overlay.png``, ``trace.png`` (trace and rank plots of the count and the log likelihood),
+   ``posterior.nc`` and ``diagnostics.txt`` (with a ``WARNING`` line when R-hat > 1.01 or the chains
+   disagree on the count).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+from typing import Any, Mapping, NamedTuple, Sequence
+
+import numpy as np
+
+from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail,
+                                     non_negative_int, positive_int, save_figure, write_json)
+
+DEFAULT_CHAINS = 4
+DEFAULT_WARMUP = 1500
+DEFAULT_DRAWS = 1000
+RHAT_LIMIT = 1.01
+MIN_REPORTED_PROBABILITY = 0.01
+"""Detections rarer than this (transient births) are left out of ``detections.json``."""
+
+KERNEL_MOVES: dict[str, float] = {
+    "birth_death_data": 3.0, "birth_death": 1.0, "location": 3.0, "grid": 1.0, "slice_location": 1.0,
+    "slice_size": 1.0, "resize": 2.0, "rotate": 1.0, "split_merge": 1.0, "morph": 1.0, "depth_swap": 0.5,
+}
+"""Move mixture of the detector and its weights (``SceneRJMCMC(moves=..., weights=...)``). Data-driven
+births put new objects where the background fits badly; the grid-search and slice moves let a rough birth
+snap onto its object quickly (on a 64x64 test scene they brought the chains' log likelihood within a few
+nats of the truth's in 8000 iterations, where the kernel's default mixture stayed ~100 nats below)."""
+KERNEL_INIT = "empty"
+
+
+class DetectionResult(NamedTuple):
+    """Everything one detection run produces.
+
+    document : the ``detections.json`` dict.
+    summary : the ``PosteriorSummary`` (detections, count distribution).
+    samples : per-draw sample sites, arrays of shape ``(chains, draws, ...)``.
+    occupancy : (H, W) posterior probability that a pixel is covered by an object.
+    idata : ArviZ ``InferenceData`` of the run.
+    diagnostics : the diagnostics dict (also in ``document``).
+    image : the image the sampler saw (background flattened, if it was).
+    prior : the prior used.
+    seconds : wall time of sampling (compilation included) and summarising.
+    """
+
+    document: dict
+    summary: Any
+    samples: dict
+    occupancy: np.ndarray
+    idata: Any
+    diagnostics: dict
+    image: np.ndarray
+    prior: Any
+    seconds: float
+
+
+# -- command line --------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``skyscene detect``."""
+    parser.add_argument("image", metavar="IMAGE", help="the image: PNG/JPEG (anything Pillow reads) or .npy")
+    parser.add_argument("--types", default=None, metavar="NAMES",
+                        help="comma-separated object types for the default prior (default circle,square)")
+    parser.add_argument("--prior", default=None, metavar="PRIOR.toml",
+                        help="a prior file (ScenePrior TOML) instead of the defaults scaled to the image")
+    parser.add_argument("--chains", type=positive_int, default=DEFAULT_CHAINS,
+                        help=f"number of chains (default {DEFAULT_CHAINS})")
+    parser.add_argument("--warmup", type=non_negative_int, default=DEFAULT_WARMUP,
+                        help=f"warm-up iterations per chain (default {DEFAULT_WARMUP})")
+    parser.add_argument("--draws", type=positive_int, default=DEFAULT_DRAWS,
+                        help=f"posterior draws per chain (default {DEFAULT_DRAWS})")
+    parser.add_argument("--moves", default=None, metavar="NAME:WEIGHT,...",
+                        help="the move mixture, e.g. birth_death_data:3,location:3,resize:2 "
+                             "(default: the detector's tuned mixture)")
+    parser.add_argument("--background", choices=("flatten", "raw"), default="flatten",
+                        help="subtract a smooth sigma-clipped mesh background first (default) or not")
+    add_common_options(parser, default_out="detect_out")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Validate the inputs, sample, and write the outputs into ``args.out``."""
+    from experiments.image_io import read_image
+
+    image = read_image(args.image)
+    if args.prior is not None and args.types is not None:
+        raise UserError("give either --types (for the default prior) or --prior, not both")
+    types = parse_types(args.types) if args.types is not None else None
+    moves = parse_moves(args.moves) if args.moves is not None else KERNEL_MOVES
+    user_prior = load_prior_or_fail(args.prior) if args.prior is not None else None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {str(out)!r} exists and is not a folder")
+    prepared, prior = prepare(image, types=types, prior=user_prior, flatten=args.background == "flatten")
+
+    result = detect(prepared, prior, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws,
+                    moves=moves, progress=True)
+    write_outputs(out, image, result, source=str(args.image))
+    count = sum(1 for o in result.document["objects"] if o["probability"] >= 0.5)
+    print(f"{count} objects with probability >= 0.5 (posterior mean count {result.document['count_mean']:.2f}); "
+          f"outputs in {out}/")
+    for line in warning_lines(result.diagnostics):
+        print(line)
+    return 0
+
+
+def parse_types(text: str) -> tuple[str, ...]:
+    """``"circle,square"`` -> ``("circle", "square")``; ``UserError`` for unknown or repeated names."""
+    from model.shapes import BUILTIN_TYPES
+
+    names = tuple(n.strip() for n in text.split(","))
+    if not names or any(not n for n in names):
+        raise UserError(f"--types: expected comma-separated type names like circle,square, got {text!r}")
+    unknown = [n for n in names if n not in BUILTIN_TYPES]
+    if unknown:
+        raise UserError(f"--types: unknown type(s) {', '.join(unknown)} (known: {', '.join(sorted(BUILTIN_TYPES))})")
+    if len(set(names)) != len(names):
+        raise UserError(f"--types: a type is listed twice in {text!r}")
+    return names
+
+
+def parse_moves(text: str) -> dict[str, float]:
+    """``"location:3,resize"`` -> ``{"location": 3.0, "resize": 1.0}``; ``UserError`` for unknown moves or
+    weights that are not positive numbers."""
+    from kernels.move_registry import MOVES
+
+    moves: dict[str, float] = {}
+    for item in text.split(","):
+        name, _, weight = item.strip().partition(":")
+        if name not in MOVES:
+            raise UserError(f"--moves: unknown move {name!r} (known: {', '.join(MOVES)})")
+        try:
+            value = float(weight) if weight else 1.0
+        except ValueError:
+            value = float("nan")
+        if not (math.isfinite(value) and value > 0):
+            raise UserError(f"--moves: the weight of {name} must be a positive number, got {weight!r}")
+        moves[name] = value
+    return moves
+
+
+def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None, flatten: bool = True):
+    """The image the sampler sees and the prior: ``(prepared_image, prior)``.
+
+    With ``flatten`` the smooth background is subtracted (``experiments.default_prior``); without ``prior``
+    the default prior for ``types`` is built from the image. ``UserError`` if a given prior does not fit
+    the image (an intensity map of another shape).
+    """
+    from experiments.default_prior import DEFAULT_TYPES, default_prior, flatten_background
+
+    prepared = flatten_background(image)[0] if flatten else np.asarray(image, np.float32)
+    if prior is None:
+        prior = default_prior(image.shape[:2], types if types is not None else DEFAULT_TYPES)
+    try:
+        prior.check_shape(tuple(image.shape[:2]))
+    except ValueError as err:
+        raise UserError(f"the prior does not fit the image: {err}") from None
+    return prepared, prior
+
+
+# -- sampling and summaries ----------------------------------------------------------------------------
+def build_kernel(seed: int = 0, moves: Mapping[str, float] | None = None):
+    """The detector's ``SceneRJMCMC``: ``moves`` (default ``KERNEL_MOVES``) with their weights, started
+    from ``KERNEL_INIT``."""
+    from kernels.rjmcmc import SceneRJMCMC
+    from model.scene_model import scene_model
+
+    moves = KERNEL_MOVES if moves is None else moves
+    return SceneRJMCMC(scene_model, moves=tuple(moves), weights=dict(moves), init=KERNEL_INIT, seed=seed)
+
+
+def sample(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
+           draws: int = DEFAULT_DRAWS, moves: Mapping[str, float] | None = None, progress: bool = False):
+    """Run the kernel: a ``numpyro.infer.MCMC`` after ``run`` (chains vectorised, move ids and acceptances
+    collected as extra fields)."""
+    import jax
+    import numpyro
+
+    mcmc = numpyro.infer.MCMC(build_kernel(seed, moves), num_warmup=warmup, num_samples=draws, num_chains=chains,
+                              chain_method="vectorized", progress_bar=progress)
+    mcmc.run(jax.random.PRNGKey(seed), np.asarray(image, np.float32), prior, extra_fields=("move_id", "accepted", "log_accept_ratio"))
+    return mcmc
+
+
+def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
+           draws: int = DEFAULT_DRAWS, moves: Mapping[str, float] | None = None,
+           progress: bool = False) -> DetectionResult:
+    """Sample the posterior of ``image`` under ``prior`` and summarise it (module docstring, steps 3-4)."""
+    from kernels.arviz_conversion import to_inference_data
+    from kernels.detection_summary import detections_document, summarise_scene_posterior
+    from kernels.occupancy import occupancy_map
+
+    start = time.perf_counter()
+    mcmc = sample(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
+                  progress=progress)
+    samples = {name: np.asarray(value) for name, value in mcmc.get_samples(group_by_chain=True).items()}
+    extra = {name: np.asarray(value) for name, value in mcmc.get_extra_fields(group_by_chain=True).items()}
+    move_names = mcmc.sampler.move_names
+    # the occupancy map comes from kernels.occupancy (windowed rasterisation), not a full render per draw
+    idata = to_inference_data(mcmc, occupancy=False)
+    summary = summarise_scene_posterior(samples, prior, min_probability=MIN_REPORTED_PROBABILITY)
+    shape = tuple(image.shape[:2])
+    occupancy = occupancy_map(prior, samples, shape)
+    seconds = time.perf_counter() - start
+    diagnostics = diagnostics_dict(idata, samples, extra, move_names, prior.capacity, warmup=warmup, seconds=seconds)
+    document = detections_document(summary, shape, diagnostics)
+    return DetectionResult(document, summary, samples, occupancy, idata, diagnostics, np.asarray(image), prior, seconds)
+
+
+def diagnostics_dict(idata, samples: Mapping[str, np.ndarray], extra: Mapping[str, np.ndarray],
+                     move_names: Sequence[str], capacity: int, *, warmup: int, seconds: float) -> dict:
+    """R-hat and bulk ESS (ArviZ, rank-normalised) of the count and the log likelihood, acceptance per move
+    over the collected draws, each chain's most frequent count, capacity hits, and warnings."""
+    import arviz as az
+
+    def stat(fn, var):
+        value = float(fn(idata, var_names=[var])[var].values)
+        return value if math.isfinite(value) else None
+
+    counts = samples["num_objects"]
+    chains, draws = counts.shape
+    modes = [int(np.bincount(c).argmax()) for c in counts]
+    move_id, accepted = extra["move_id"].reshape(-1), extra["accepted"].reshape(-1)
+    acceptance = {}
+    for m, name in enumerate(move_names):
+        used = move_id == m
+        acceptance[name] = float(accepted[used].mean()) if used.any() else None
+    diag = {
+        "rhat_count": stat(az.rhat, "num_objects") if chains > 1 else None,
+        "ess_count": stat(az.ess, "num_objects"),
+        "rhat_log_lik": stat(az.rhat, "log_likelihood") if chains > 1 else None,
+        "ess_log_lik": stat(az.ess, "log_likelihood"),
+        "acceptance": acceptance,
+        "chain_count_modes": modes,
+        "num_chains": int(chains), "num_draws": int(draws), "num_warmup": int(warmup),
+        "capacity": int(capacity), "capacity_reached": bool(counts.max() >= capacity),
+        "seconds": float(seconds),
+    }
+    if chains > 1 and all(np.all(c == c[0]) for c in counts) and len(set(modes)) == 1:
+        # every chain sat at the same count: R-hat is undefined (no variance) but the chains agree
+        diag["rhat_count"] = diag["rhat_count"] if diag["rhat_count"] is not None else 1.0
+    diag["warnings"] = warnings(diag)
+    return diag
+
+
+def warnings(diag: Mapping[str, Any]) -> list[str]:
+    """Human-readable convergence problems: R-hat above ``RHAT_LIMIT`` (or undefined), chains whose most
+    frequent counts differ, the capacity reached."""
+    out = []
+    for key, what in (("rhat_count", "object count"), ("rhat_log_lik", "log likelihood")):
+        value = diag.get(key)
+        if diag.get("num_chains", 1) > 1 and (value is None or value > RHAT_LIMIT):
+            shown = "undefined" if value is None else f"{value:.3f}"
+            out.append(f"R-hat of the {what} is {shown} (> {RHAT_LIMIT}): the chains have not converged; "
+                       f"run longer (--warmup/--draws)")
+    modes = diag.get("chain_count_modes", [])
+    if len(set(modes)) > 1:
+        out.append(f"the chains disagree on the number of objects (most frequent count per chain: {modes})")
+    if diag.get("capacity_reached"):
+        out.append(f"the object count reached the slot capacity ({diag['capacity']}); raise 'capacity' in the prior")
+    return out
+
+
+def warning_lines(diag: Mapping[str, Any]) -> list[str]:
+    """``WARNING: ...`` lines for ``diagnostics.txt`` and the terminal."""
+    return [f"WARNING: {w}" for w in diag.get("warnings", [])]
+
+
+# -- outputs -------------------------------------------------------------------------------------------
+def write_outputs(out: Path, image: np.ndarray, result: DetectionResult, source: str = "image") -> None:
+    """Write the five outputs into ``out`` (each atomically)."""
+    from experiments.overlay_plot import plot_overlay
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "detections.json", result.document)
+    plot_overlay(image, result.document["objects"], result.occupancy, out / "overlay.png",
+                 title=f"skyscene detect: {Path(source).name}")
+    plot_trace(result.idata, out / "trace.png")
+    with atomic_path(out / "posterior.nc") as tmp:
+        result.idata.to_netcdf(str(tmp))
+    with atomic_path(out / "diagnostics.txt") as tmp:
+        tmp.write_text(diagnostics_text(result.diagnostics, source))
+
+
+def plot_trace(idata, path: Path) -> None:
+    """ArviZ trace plots (density and trace) and rank plots of the count and the log likelihood."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import arviz as az
+    import matplotlib.pyplot as plt
+
+    names = ["num_objects", "log_likelihood"]
+    fig, axes = plt.subplots(len(names), 3, figsize=(13, 5.5), constrained_layout=True)
+    az.plot_trace(idata, var_names=names, axes=axes[:, :2], compact=True)
+    az.plot_rank(idata, var_names=names, ax=axes[:, 2])
+    save_figure(fig, path, dpi=100)
+
+
+def diagnostics_text(diag: Mapping[str, Any], source: str = "image") -> str:
+    """The ``diagnostics.txt`` report."""
+
+    def fmt(value, digits=3):
+        return "undefined" if value is None else f"{value:.{digits}f}"
+
+    lines = [f"skyscene detect: {source}",
+             f"chains {diag['num_chains']}, warm-up {diag['num_warmup']}, draws {diag['num_draws']} per chain; "
+             f"{diag['seconds']:.1f} s",
+             "",
+             f"object count     R-hat {fmt(diag['rhat_count'])}   ESS {fmt(diag['ess_count'], 0)}",
+             f"log likelihood   R-hat {fmt(diag['rhat_log_lik'])}   ESS {fmt(diag['ess_log_lik'], 0)}",
+             f"most frequent count per chain: {diag['chain_count_modes']}",
+             f"capacity {diag['capacity']}" + (" (reached)" if diag["capacity_reached"] else " (not reached)"),
+             "",
+             "acceptance rate per move (collected draws):"]
+    for name, rate in diag["acceptance"].items():
+        lines.append(f"  {name:<18} {'not used' if rate is None else f'{rate:.3f}'}")
+    lines.append("")
+    warn = warning_lines(diag)
+    lines.extend(warn if warn else [f"OK: R-hat <= {RHAT_LIMIT} for the count and the log likelihood, "
+                                    f"and the chains agree on the count"])
+    return "\n".join(lines) + "\n"
