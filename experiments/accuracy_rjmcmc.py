@@ -1,0 +1,161 @@
+"""Posterior accuracy of the reversible-jump sampler on simulated scenes (issue 4).
+
+    python -m experiments.accuracy_rjmcmc [--scenes 10] [--chains 4] [--warmup 1000] [--samples 1000]
+                                          [--size 128] [--noise-sd 0.05] [--seed 0] [--json] [--out DIR]
+
+For each of ``--scenes`` simulated ``size x size`` images (circles and squares like the report's
+Figure 4, drawn from the study's prior, with the true count spread evenly over 3..10 and flat colours
+plus ``N(0, noise_sd^2)`` noise, ``model.simulate``), run ``SceneRJMCMC`` from an EMPTY scene with
+``--chains`` vectorised chains of ``warmup + samples`` iterations (default 4 x 2,000), and report
+
+* the posterior mode of the object count against the truth (the target: right in at least 9 of 10),
+* the posterior probability of the true count,
+* R-hat of the count and of the log likelihood (ArviZ, rank-normalised split R-hat),
+* the wall time of the run (compile included; it is also reported separately for the first scene).
+
+Prints a table (or one JSON line with ``--json``) and writes ``accuracy.json`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiments.cli_support import UserError, add_common_options, positive_float, positive_int, write_json
+
+MIN_COUNT, MAX_COUNT = 3, 10
+MOVES = ("birth_death", "birth_death_data", "location", "resize", "rotate", "split_merge", "morph", "depth_swap")
+WEIGHTS = (2.0, 2.0, 3.0, 2.0, 1.0, 1.0, 1.0, 0.5)
+
+
+def study_prior(size: int, noise_sd: float):
+    """Circles (radius 4-12) and squares (half side 4-10), ~6.5 objects per 128 x 128; NIG tied to the noise."""
+    from model.appearance import NormalInverseGamma
+    from model.prior import ScenePrior
+    from model.shapes import circle, square
+
+    scale = (size / 128.0) ** 2
+    # colour prior sd 0.3 at the noise variance (experiments.default_prior's rule), noise variance ~ sd^2
+    nig = NormalInverseGamma(mean=0.5, kappa=noise_sd ** 2 / 0.09, alpha=2.0, beta=noise_sd ** 2)
+    return ScenePrior(types=(circle(rate=2.2e-4, radius=(4.0, 12.0)), square(rate=1.8e-4, half_side=(4.0, 10.0))),
+                      appearance=nig, background=nig, capacity=max(24, int(24 * scale)))
+
+
+def true_counts(num_scenes: int) -> list[int]:
+    """Counts spread evenly over ``MIN_COUNT..MAX_COUNT``."""
+    return [int(round(c)) for c in np.linspace(MIN_COUNT, MAX_COUNT, num_scenes)]
+
+
+def simulate(seed: int, prior, size: int, noise_sd: float, count: int):
+    """An image whose scene is a prior draw with exactly ``count`` objects: ``(image, scene)``."""
+    import jax
+    import jax.numpy as jnp
+
+    from model.simulate import paint, sample_appearance, sample_scene
+
+    key = jax.random.PRNGKey(seed)
+    k_scene, k_colour, k_noise = jax.random.split(key, 3)
+    scene = sample_scene(k_scene, prior, (size, size))
+    scene = scene._replace(active=jnp.arange(prior.capacity) < count)  # the objects are iid given K
+    appearance = sample_appearance(k_colour, prior.capacity)
+    return paint(k_noise, prior, scene, appearance, (size, size), noise_sd), scene
+
+
+def run_scene(seed: int, image, prior, chains: int, warmup: int, samples: int) -> dict:
+    """One empty-start ``SceneRJMCMC`` run: count posterior, R-hats, wall time."""
+    import arviz as az
+    import jax
+    import numpyro
+
+    from kernels.arviz_conversion import to_inference_data
+    from kernels.rjmcmc import SceneRJMCMC
+    from model.scene_model import scene_model
+
+    kernel = SceneRJMCMC(scene_model, moves=MOVES, weights=WEIGHTS, init="empty")
+    mcmc = numpyro.infer.MCMC(kernel, num_warmup=warmup, num_samples=samples, num_chains=chains,
+                              chain_method="vectorized", progress_bar=False)
+    start = time.perf_counter()
+    mcmc.run(jax.random.PRNGKey(seed), image, prior)
+    counts = np.asarray(mcmc.get_samples(group_by_chain=True)["num_objects"])
+    wall = time.perf_counter() - start
+    idata = to_inference_data(mcmc, occupancy=False)
+    rhat = az.rhat(idata, var_names=["num_objects", "log_likelihood"])
+    freq = np.bincount(counts.reshape(-1), minlength=prior.capacity + 1) / counts.size
+    return {"mode": int(np.argmax(freq)), "count_probabilities": freq, "wall_seconds": wall,
+            "rhat_count": float(rhat["num_objects"]), "rhat_log_lik": float(rhat["log_likelihood"])}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of the accuracy study."""
+    parser.add_argument("--scenes", type=positive_int, default=10, help="number of simulated scenes (default 10)")
+    parser.add_argument("--chains", type=positive_int, default=4, help="chains per scene (default 4)")
+    parser.add_argument("--warmup", type=positive_int, default=1000, help="warm-up iterations (default 1000)")
+    parser.add_argument("--samples", type=positive_int, default=1000, help="kept iterations (default 1000)")
+    parser.add_argument("--size", type=positive_int, default=128, help="image side in pixels (default 128)")
+    parser.add_argument("--noise-sd", type=positive_float, default=0.05, help="pixel noise sd (default 0.05)")
+    parser.add_argument("--json", action="store_true", help="print one JSON line instead of the table")
+    add_common_options(parser, default_out="accuracy")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the study; print the table or JSON; write ``accuracy.json``."""
+    if args.size < 32:
+        raise UserError(f"--size must be at least 32, got {args.size}")
+    if args.chains < 2:
+        raise UserError("--chains must be at least 2 (R-hat needs several chains)")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {str(out)!r} exists and is not a folder")
+    from tqdm import tqdm
+
+    prior = study_prior(args.size, args.noise_sd)
+    rows = []
+    for i, count in enumerate(tqdm(true_counts(args.scenes), desc="scenes", file=sys.stderr)):
+        image, _ = simulate(args.seed * 1000 + i, prior, args.size, args.noise_sd, count)
+        res = run_scene(args.seed * 1000 + 500 + i, image, prior, args.chains, args.warmup, args.samples)
+        rows.append({"scene": i, "true_count": count, "posterior_mode": res["mode"],
+                     "p_true_count": float(res["count_probabilities"][count]), "correct": res["mode"] == count,
+                     "rhat_count": res["rhat_count"], "rhat_log_lik": res["rhat_log_lik"],
+                     "wall_seconds": res["wall_seconds"]})
+    summary = {
+        "num_scenes": len(rows), "num_correct": int(sum(r["correct"] for r in rows)),
+        "chains": args.chains, "iterations_per_chain": args.warmup + args.samples, "size": args.size,
+        "noise_sd": args.noise_sd, "total_wall_seconds": float(sum(r["wall_seconds"] for r in rows)),
+        "max_rhat_count": float(np.nanmax([r["rhat_count"] for r in rows])),
+        "max_rhat_log_lik": float(np.nanmax([r["rhat_log_lik"] for r in rows])),
+        "scenes": rows,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "accuracy.json", summary)
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(f"{'scene':>5} {'true K':>6} {'mode':>5} {'P(true)':>8} {'R-hat K':>8} {'R-hat LL':>9} {'wall s':>7}")
+    for r in rows:
+        print(f"{r['scene']:>5} {r['true_count']:>6} {r['posterior_mode']:>5} {r['p_true_count']:>8.3f} "
+              f"{r['rhat_count']:>8.3f} {r['rhat_log_lik']:>9.3f} {r['wall_seconds']:>7.1f}")
+    print(f"posterior mode = truth in {summary['num_correct']}/{summary['num_scenes']} scenes; "
+          f"{args.chains} chains x {args.warmup + args.samples} iterations; "
+          f"total wall {summary['total_wall_seconds']:.0f} s")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m experiments.accuracy_rjmcmc``."""
+    parser = argparse.ArgumentParser(prog="python -m experiments.accuracy_rjmcmc", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except UserError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
