@@ -52,37 +52,31 @@ def save_figure(fig: Any, path: str | Path, **kwargs: Any) -> None:
     plt.close(fig)
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+def _bounded_number(convert, minimum: float, strict: bool, what: str):
+    """An argparse type converting with ``convert`` and requiring ``value > minimum`` (``>=`` unless
+    ``strict``), finite."""
+
+    def parse(text: str):
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if value != value or value in (float("inf"), float("-inf")):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
+        if value < minimum or (strict and value == minimum):
+            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {minimum:g}, got {text}")
+        return value
+
+    parse.__name__ = what.replace(" ", "_")
+    return parse
 
 
-def non_negative_int(text: str) -> int:
-    """argparse type: an integer >= 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (value > 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
-    return value
+positive_int = _bounded_number(int, 1, False, "a positive integer")
+"""argparse type: an integer >= 1."""
+non_negative_int = _bounded_number(int, 0, False, "a non-negative integer")
+"""argparse type: an integer >= 0."""
+positive_float = _bounded_number(float, 0.0, True, "a positive number")
+"""argparse type: a finite number > 0."""
 
 
 def add_common_options(parser: argparse.ArgumentParser, default_out: str) -> None:
