@@ -1,12 +1,17 @@
 """Slice-sampling moves of location, size and angle: prior recovery, Geweke, SBC, state consistency."""
 
+import functools
+
 import pytest
 
 from kernels.moves.slice import build_slice_angle_move, build_slice_location_move, build_slice_size_move
 from model.scene import scene_from_lists
 from within_model_checks import assert_pvalues, geweke, prior_recovery, rank_pvalue, sbc_ranks
 
-BUILDERS = ((build_slice_location_move, 1.0), (build_slice_size_move, 1.0), (build_slice_angle_move, 1.0))
+# smaller loop caps: under vmap every chain waits for the slowest one's stepping out and shrinkage
+BUILDERS = tuple((functools.partial(build, max_steps_out=6, max_shrink=16), 1.0)
+                 for build in (build_slice_location_move, build_slice_size_move, build_slice_angle_move))
+CHAINS = 300
 
 
 @pytest.mark.slow
@@ -19,11 +24,11 @@ def test_slice_moves_recover_the_prior_from_a_fixed_scene():
 
 @pytest.mark.slow
 def test_slice_moves_geweke():
-    p, _ = geweke(BUILDERS, fields=("x", "y", "size", "angle"))  # also checks the committed cache
+    p, _ = geweke(BUILDERS, fields=("x", "y", "size", "angle"), num_chains=CHAINS)  # also checks the committed cache
     assert_pvalues(p)
 
 
 @pytest.mark.slow
 def test_slice_moves_sbc_one_object():
-    ranks = sbc_ranks(BUILDERS, fields=("x", "y", "size"))
+    ranks = sbc_ranks(BUILDERS, fields=("x", "y", "size"), num_chains=CHAINS)
     assert_pvalues({f: rank_pvalue(r) for f, r in ranks.items()})

@@ -11,9 +11,12 @@ one compile per check:
   ``y ~ p(y | theta)`` and ``L`` kernel steps targeting ``p(theta | y, K)``; each round preserves the
   joint, so the final ``theta`` must again be distributed as ``p(theta | K)``;
 - SBC for one-object posteriors: ``theta_0 ~ prior``, ``y ~ p(y | theta_0)``; a reversible kernel run
-  forward ``L - I`` and backward ``I`` steps from ``theta_0`` (``I ~ U{0..L}``) gives a stationary
-  sequence with ``theta_0`` at a uniform position, so the rank of ``theta_0`` among the ``L + 1``
-  values (ties broken at random) is uniform on ``0..L``.
+  forward ``L - I`` and backward ``I`` steps from ``theta_0`` (``I ~ U{0..L}``, two independent
+  chains) gives a stationary sequence with ``theta_0`` at a uniform position, so the rank of
+  ``theta_0`` among the ``L + 1`` values (ties broken at random) is uniform on ``0..L``. This needs
+  every chain to draw its own moves: with a schedule shared by the forward and backward chains the
+  sequence's law would depend on ``I``. So the image-conditioned runs give each chain its own move
+  choice (Geweke is exact under any schedule, so it shares the same compiled runs).
 
 Images are simulated from the collapsed model: per component ``s2 ~ InvGamma(alpha, beta)``,
 ``mu ~ N(mean, s2 / kappa)``, pixels ``N(mu, s2)``.
@@ -108,14 +111,18 @@ def initial_states(prior, shape, scenes: Scene, images) -> SceneState:
     return jax.vmap(lambda s, im: init_state(MoveContext(prior, im, shape), s))(scenes, images)
 
 
-def run_steps(chain_step, states: SceneState, images, key, num_steps: int, record=None):
-    """``num_steps`` mixture steps of every chain (move choice shared): the final states and, per step,
-    the infos (or ``(info, record(state))`` when ``record`` is given)."""
+def run_steps(chain_step, states: SceneState, images, key, num_steps: int, record=None, shared: bool = True):
+    """``num_steps`` mixture steps of every chain: the final states and, per step, the infos (or
+    ``(info, record(state))`` when ``record`` is given). ``shared`` draws the move with one key for all
+    chains (only the chosen move runs); ``shared=False`` gives every chain its own move choice (every
+    branch runs under ``vmap``, but the chains are independent, as the SBC argument needs)."""
     n = states.log_prior.shape[0]
 
     def body(st, k):
         k_sel, k_mv = jax.random.split(k)
-        new, info = jax.vmap(chain_step, in_axes=(None, 0, 0, 0))(k_sel, jax.random.split(k_mv, n), st, images)
+        sel = k_sel if shared else jax.random.split(k_sel, n)
+        new, info = jax.vmap(chain_step, in_axes=(None if shared else 0, 0, 0, 0))(
+            sel, jax.random.split(k_mv, n), st, images)
         return new, (info if record is None else (info, record(new)))
 
     return jax.lax.scan(body, states, jax.random.split(key, num_steps))
@@ -202,8 +209,9 @@ RUN_LENGTH = 15  # kernel steps per run
 
 @functools.lru_cache(maxsize=None)
 def image_runner(builders: tuple, scales: tuple | None = None, num_chains: int = NUM_CHAINS):
-    """Compiled ``run(scenes, images, key) -> (final scenes, acceptance rate, path)``: ``RUN_LENGTH``
-    steps of ``NUM_CHAINS`` chains on their own images; ``path`` records slot 0's fields per step."""
+    """Compiled ``run(scenes, images, key) -> (final scenes, acceptance rate, path, state error)``:
+    ``RUN_LENGTH`` steps of ``num_chains`` independent chains (each its own move choice) on their own
+    images; ``path`` records slot 0's fields per step."""
     prior, shape = tiny_prior(), SHAPE
     step = make_chain_step(prior, shape, builders, scales)
     record = lambda st: {f: getattr(st.scene, f)[:, 0] for f in ("x", "y", "size", "angle", "depth")}  # noqa: E731
@@ -211,7 +219,7 @@ def image_runner(builders: tuple, scales: tuple | None = None, num_chains: int =
     @jax.jit
     def run(scenes, images, key):
         states = initial_states(prior, shape, scenes, images)
-        final, (info, path) = run_steps(step, states, images, key, RUN_LENGTH, record)
+        final, (info, path) = run_steps(step, states, images, key, RUN_LENGTH, record, shared=False)
         # the carried densities must match a fresh evaluation (moves keep the state consistent)
         fresh_lp = jax.vmap(lambda s: log_prior(prior, s, shape))(final.scene)
         fresh_ll = jax.vmap(lambda s, im: log_likelihood(prior, s, im))(final.scene, images)
@@ -246,25 +254,24 @@ def geweke(builders, k: int = 2, rounds: int = 2, seed=0, scales=None,
 def sbc_ranks(builders, fields=("x", "size"), seed=0, scales=None, k: int = 1,
               num_chains: int = NUM_CHAINS) -> dict[str, np.ndarray]:
     """SBC ranks (0..RUN_LENGTH) of slot 0's true parameters in ``k``-object posteriors (one-object by
-    default; forward/backward construction, ``NUM_CHAINS / 2`` replicates: each runs one forward and
-    one backward chain)."""
+    default), by the forward/backward construction: ``num_chains`` replicates, each with one forward
+    and one independent backward chain (two runs of the compiled function)."""
     prior, shape = tiny_prior(), SHAPE
     rng = np.random.default_rng(seed)
     run = image_runner(tuple(builders), scales, num_chains)
-    n, length = num_chains // 2, RUN_LENGTH
+    n, length = num_chains, RUN_LENGTH
     scenes = fixed_k_scenes(rng, prior, shape, k, n)
     images = simulate_images(rng, prior, scenes, shape)
-    twice = lambda a: jnp.concatenate([a, a])  # noqa: E731
-    _, _, path, _ = run(jax.tree_util.tree_map(twice, scenes), twice(images), jax.random.PRNGKey(seed))
+    fwd = {f: np.asarray(v) for f, v in run(scenes, images, jax.random.PRNGKey(2 * seed))[2].items()}
+    bwd = {f: np.asarray(v) for f, v in run(scenes, images, jax.random.PRNGKey(2 * seed + 1))[2].items()}
     position = rng.integers(0, length + 1, n)  # theta_0's index I in the stationary sequence
     t = np.arange(length)[:, None]
     use_fwd, use_bwd = t < (length - position)[None], t < position[None]
     ranks = {}
     for f in fields:
         truth = np.asarray(getattr(scenes, f))[:, 0]
-        fwd, bwd = np.asarray(path[f])[:, :n], np.asarray(path[f])[:, n:]
-        below = np.sum(use_fwd & (fwd < truth), 0) + np.sum(use_bwd & (bwd < truth), 0)
-        ties = np.sum(use_fwd & (fwd == truth), 0) + np.sum(use_bwd & (bwd == truth), 0)
+        below = np.sum(use_fwd & (fwd[f] < truth), 0) + np.sum(use_bwd & (bwd[f] < truth), 0)
+        ties = np.sum(use_fwd & (fwd[f] == truth), 0) + np.sum(use_bwd & (bwd[f] == truth), 0)
         ranks[f] = below + rng.integers(0, ties + 1)
     return ranks
 
