@@ -178,7 +178,10 @@ def estimate_background(image: np.ndarray, mesh: int | None = None) -> Backgroun
         for j in range(cols):
             grid[i, j] = _clipped_mode(grey[row_edges[i]:row_edges[i + 1], col_edges[j]:col_edges[j + 1]])
     if rows >= 3 or cols >= 3:
-        grid = ndimage.median_filter(grid, size=(min(3, rows), min(3, cols)), mode="nearest")
+        # odd reflection continues a gradient past the border, so the filter leaves a plane unchanged
+        padded = np.pad(grid, 1, mode="reflect", reflect_type="odd") if min(rows, cols) >= 2 else grid
+        filtered = ndimage.median_filter(padded, size=(min(3, rows), min(3, cols)), mode="nearest")
+        grid = filtered[1:-1, 1:-1] if padded is not grid else filtered
     background = _interpolate(grid, row_edges, col_edges, (h, w))
     return BackgroundEstimate(background=background.astype(np.float32), level=float(np.median(background)),
                               noise_sd=noise_sd(image), mesh=mesh)
@@ -210,19 +213,24 @@ def _clipped_mode(values: np.ndarray) -> float:
 
 
 def _interpolate(grid: np.ndarray, row_edges: np.ndarray, col_edges: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Bicubic (or lower-order, for few meshes) spline through the mesh centres, evaluated at every pixel
-    centre; constant extrapolation beyond the outer mesh centres."""
+    """Bicubic (or lower-order, for few meshes) interpolating spline through the mesh centres, evaluated
+    at every pixel centre; its end polynomials continue to the image border (a gradient stays a gradient)."""
     h, w = shape
     rc = 0.5 * (row_edges[:-1] + row_edges[1:])
     cc = 0.5 * (col_edges[:-1] + col_edges[1:])
-    pr = np.clip(np.arange(h) + 0.5, rc[0], rc[-1])
-    pc = np.clip(np.arange(w) + 0.5, cc[0], cc[-1])
+    pr = np.arange(h) + 0.5
+    pc = np.arange(w) + 0.5
     if len(rc) == 1 and len(cc) == 1:
         return np.full(shape, grid[0, 0])
     if len(rc) == 1:
         return np.broadcast_to(np.interp(pc, cc, grid[0]), shape).copy()
     if len(cc) == 1:
         return np.broadcast_to(np.interp(pr, rc, grid[:, 0])[:, None], shape).copy()
+    # one ring of virtual meshes beyond the border (odd reflection: the gradient continues), so every
+    # pixel lies between mesh centres and nothing is extrapolated
+    grid = np.pad(grid, 1, mode="reflect", reflect_type="odd")
+    rc = np.concatenate([[2 * rc[0] - rc[1]], rc, [2 * rc[-1] - rc[-2]]])
+    cc = np.concatenate([[2 * cc[0] - cc[1]], cc, [2 * cc[-1] - cc[-2]]])
     spline = RectBivariateSpline(rc, cc, grid, kx=min(3, len(rc) - 1), ky=min(3, len(cc) - 1))
     return spline(pr, pc)
 

@@ -1,0 +1,101 @@
+"""Tests of experiments.default_prior: sizes and rates scaled to the image, noise estimate, mesh background."""
+
+import math
+
+import numpy as np
+import pytest
+
+from experiments import default_prior as dp
+
+
+def test_sizes_rates_and_capacity_scale_with_the_image():
+    small, large = dp.default_prior((64, 64)), dp.default_prior((303, 384))
+    assert small.types[0].size_range == (2.5, 8.0)
+    assert large.types[0].size_range == pytest.approx((303 / 64, 303 / 8))
+    for prior, shape in ((small, (64, 64)), (large, (303, 384))):
+        lo, hi = prior.types[0].size_range
+        covered = prior.expected_count(shape) * math.pi * (0.5 * (lo + hi)) ** 2 / (shape[0] * shape[1])
+        assert covered == pytest.approx(dp.COVERED_FRACTION)
+        # the truncation sits far above the prior mean: P(K = capacity) is negligible
+        assert np.exp(prior.log_count_probabilities(shape)[-1]) < 1e-6
+        assert prior.rates[0] == pytest.approx(prior.rates[1])
+
+
+def test_types_by_name():
+    prior = dp.default_prior((100, 120), types=("circle", "rectangle"))
+    assert [t.name for t in prior.types] == ["circle", "rectangle"]
+    assert prior.types[1].size2_range == prior.types[1].size_range
+    with pytest.raises(ValueError, match="unknown type"):
+        dp.default_prior((64, 64), types=("circle", "blob"))
+    with pytest.raises(ValueError, match="repeated"):
+        dp.default_prior((64, 64), types=("circle", "circle"))
+
+
+def test_appearance_prior_spans_the_unit_interval_at_the_typical_noise():
+    nig = dp.appearance_prior()
+    mean_variance = nig.beta / (nig.alpha - 1)
+    assert math.sqrt(mean_variance) == pytest.approx(dp.TYPICAL_NOISE_SD)
+    assert math.sqrt(mean_variance / nig.kappa) == pytest.approx(dp.COLOUR_SD)
+    assert nig.mean == 0.5
+
+
+@pytest.mark.parametrize("sd", [0.02, 0.1])
+def test_noise_sd_recovers_gaussian_noise_despite_objects(sd):
+    rng = np.random.default_rng(1)
+    h = w = 128
+    image = 0.4 + sd * rng.standard_normal((h, w))
+    yy, xx = np.mgrid[:h, :w] + 0.5
+    image[(xx - 40) ** 2 + (yy - 50) ** 2 < 12 ** 2] += 0.4
+    n = 2 * h * (w - 1)
+    # relative sd of a normal MAD estimate ~ 1.17 / sqrt(n); neighbouring differences share pixels, so
+    # allow 4 sd of twice that (object edges add a small upward bias)
+    assert abs(dp.noise_sd(image) / sd - 1) < 4 * 2 * 1.17 / math.sqrt(n)
+
+
+def test_noise_sd_has_a_floor():
+    assert dp.noise_sd(np.full((16, 16), 0.5)) == dp.MIN_NOISE_SD
+
+
+def test_mesh_background_recovers_a_gradient_under_objects():
+    rng = np.random.default_rng(2)
+    h, w, sd = 150, 200, 0.02
+    yy, xx = np.mgrid[:h, :w] + 0.5
+    background = 0.15 + 0.25 * xx / w + 0.1 * yy / h
+    image = background + sd * rng.standard_normal((h, w))
+    objects = np.zeros((h, w), bool)
+    for cx, cy, r in ((40, 40, 12), (120, 60, 15), (160, 120, 10), (70, 110, 14)):
+        objects |= (xx - cx) ** 2 + (yy - cy) ** 2 < r * r
+    image[objects] += 0.45
+    estimate = dp.estimate_background(image)
+    error = estimate.background - background
+    # mesh estimates of ~1000 background pixels are good to a fraction of the noise sd; meshes partly
+    # covered by objects and the spline's border segments are off by up to about one noise sd
+    assert np.abs(error).mean() < 0.25 * sd
+    assert np.abs(error).max() < 1.0 * sd
+    flat, _ = dp.flatten_background(image, estimate)
+    assert flat[~objects].std() < 1.1 * sd
+    assert abs(np.median(flat[~objects]) - estimate.level) < 0.2 * sd
+
+
+def test_flat_background_is_left_almost_unchanged():
+    rng = np.random.default_rng(3)
+    sd = 0.05
+    image = np.clip(0.3 + sd * rng.standard_normal((128, 128)), 0, 1)
+    yy, xx = np.mgrid[:128, :128] + 0.5
+    image[(xx - 64) ** 2 + (yy - 64) ** 2 < 10 ** 2] = 0.8
+    flat, estimate = dp.flatten_background(image)
+    assert np.abs(flat - image).max() < 0.3 * sd
+    assert abs(estimate.level - 0.3) < 0.1 * sd
+
+
+def test_colour_images_are_flattened_per_channel():
+    rng = np.random.default_rng(4)
+    yy, xx = np.mgrid[:64, :64] + 0.5
+    grey = 0.2 + 0.2 * xx / 64
+    image = np.stack([grey, grey + 0.1, grey + 0.2], axis=-1) + 0.01 * rng.standard_normal((64, 64, 3))
+    flat, estimate = dp.flatten_background(image)
+    assert flat.shape == image.shape and flat.dtype == np.float32
+    # the gradient is gone from every channel, the channel offsets stay
+    for c in range(3):
+        assert abs(np.polyfit(xx[0], flat[..., c].mean(axis=0), 1)[0]) < 2e-4
+    assert flat[..., 2].mean() - flat[..., 0].mean() == pytest.approx(0.2, abs=0.01)

@@ -1,0 +1,135 @@
+"""Tests of ``skyscene detect``: end to end on a small simulated image, and every kind of bad input."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from experiments import detect
+from experiments.cli import main
+
+CONTRACT_KEYS = {"width", "height", "count_distribution", "count_mean", "objects", "diagnostics"}
+OBJECT_KEYS = {"type", "x", "y", "size", "angle", "probability", "type_probabilities", "x_sd", "y_sd", "size_sd"}
+OUTPUTS = {"detections.json", "overlay.png", "trace.png", "posterior.nc", "diagnostics.txt"}
+# a small mixture keeps the one compilation of this test cheap; the default mixture is the same code path
+FAST = ["--chains", "2", "--warmup", "40", "--draws", "30", "--moves", "birth_death_data:3,location:3,resize:1"]
+
+
+def _scene_image(tmp_path):
+    """A 32x32 grey image: a bright disc and a dark square on a mid-grey background, light noise."""
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[:32, :32] + 0.5
+    image = np.full((32, 32), 0.45)
+    image[(xx - 10) ** 2 + (yy - 11) ** 2 <= 4.5 ** 2] = 0.9
+    image[(np.abs(xx - 23) <= 4) & (np.abs(yy - 22) <= 4)] = 0.1
+    image = np.clip(image + 0.02 * rng.standard_normal(image.shape), 0, 1).astype(np.float32)
+    path = tmp_path / "scene.npy"
+    np.save(path, image)
+    return path
+
+
+def test_detect_end_to_end_writes_the_contract(tmp_path, capsys):
+    import arviz as az
+
+    out = tmp_path / "out"
+    assert main(["detect", str(_scene_image(tmp_path)), *FAST, "--seed", "3", "--out", str(out)]) == 0
+    assert {p.name for p in out.iterdir()} == OUTPUTS  # no temporary files left behind
+    doc = json.loads((out / "detections.json").read_text())
+    assert set(doc) == CONTRACT_KEYS
+    assert (doc["width"], doc["height"]) == (32, 32)
+    assert math.isclose(sum(doc["count_distribution"].values()), 1.0, rel_tol=1e-9)
+    mean = sum(int(k) * p for k, p in doc["count_distribution"].items())
+    assert doc["count_mean"] == pytest.approx(mean)
+    for obj in doc["objects"]:
+        assert set(obj) == OBJECT_KEYS
+        assert obj["type"] in ("circle", "square")
+        assert 0.0 < obj["probability"] <= 1.0
+        assert sum(obj["type_probabilities"].values()) == pytest.approx(1.0)
+    diag = doc["diagnostics"]
+    for key in ("rhat_count", "ess_count", "rhat_log_lik", "ess_log_lik", "acceptance", "warnings"):
+        assert key in diag
+    assert set(diag["acceptance"]) == {"birth_death_data", "location", "resize"}
+    idata = az.from_netcdf(out / "posterior.nc")
+    assert idata.posterior["num_objects"].shape == (2, 30)
+    assert "log_likelihood" in idata.posterior
+    text = (out / "diagnostics.txt").read_text()
+    assert "R-hat" in text and "ESS" in text and "birth_death_data" in text
+    assert ("WARNING" in text) == bool(diag["warnings"])
+    assert "objects with probability" in capsys.readouterr().out
+
+
+def test_warnings_flag_rhat_and_disagreeing_chains():
+    ok = {"num_chains": 4, "rhat_count": 1.004, "rhat_log_lik": 1.0, "chain_count_modes": [3, 3, 3, 3],
+          "capacity_reached": False, "capacity": 16}
+    assert detect.warnings(ok) == []
+    bad = dict(ok, rhat_log_lik=1.2, chain_count_modes=[3, 4, 3, 3])
+    found = detect.warnings(bad)
+    assert any("log likelihood" in w and "1.200" in w for w in found)
+    assert any("disagree" in w for w in found)
+    assert any("undefined" in w for w in detect.warnings(dict(ok, rhat_count=None)))
+    text = detect.diagnostics_text({**bad, "ess_count": 50.0, "ess_log_lik": 40.0, "num_draws": 10,
+                                    "num_warmup": 5, "seconds": 1.0, "acceptance": {"location": 0.3},
+                                    "warnings": found})
+    assert text.count("WARNING:") == len(found) == 2
+
+
+def _bad_inputs(tmp_path):
+    text = tmp_path / "notes.png"
+    text.write_text("not an image")
+    nan = np.full((16, 16), 0.5)
+    nan[3, 4] = np.nan
+    inf = np.full((16, 16), 0.5)
+    inf[0, 0] = np.inf
+    arrays = {"nan.npy": nan, "inf.npy": inf, "tiny.npy": np.full((1, 1), 0.5), "four_d.npy": np.zeros((2, 16, 16, 3))}
+    for name, array in arrays.items():
+        np.save(tmp_path / name, array)
+    good = tmp_path / "good.npy"
+    np.save(good, np.full((16, 16), 0.5, np.float32))
+    negative = tmp_path / "negative.toml"
+    negative.write_text('[[types]]\nkind = "circle"\nrate = -1e-3\nradius = [2, 4]\n')
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[[types]\nkind = circle\n")
+    inverted = tmp_path / "inverted.toml"
+    inverted.write_text('capacity = 8\n[[types]]\nkind = "circle"\nrate = 1e-3\nradius = [6, 2]\n')
+    return {
+        "missing file": ([str(tmp_path / "absent.png")], "does not exist"),
+        "not an image": ([str(text)], "not an image"),
+        "NaN pixels": ([str(tmp_path / "nan.npy")], "NaN"),
+        "inf pixels": ([str(tmp_path / "inf.npy")], "inf"),
+        "1x1 image": ([str(tmp_path / "tiny.npy")], "1x1"),
+        "4-D array": ([str(tmp_path / "four_d.npy")], "4-D"),
+        "negative rate": ([str(good), "--prior", str(negative)], "rate"),
+        "invalid TOML": ([str(good), "--prior", str(broken)], "TOML"),
+        "min > max": ([str(good), "--prior", str(inverted)], "min > max"),
+        "missing prior": ([str(good), "--prior", str(tmp_path / "absent.toml")], "absent.toml"),
+        "unknown type": ([str(good), "--types", "circle,blob"], "blob"),
+        "types and prior": ([str(good), "--types", "circle", "--prior", str(inverted)], "not both"),
+        "unknown move": ([str(good), "--moves", "teleport:1"], "teleport"),
+    }
+
+
+@pytest.mark.parametrize("case", ["missing file", "not an image", "NaN pixels", "inf pixels", "1x1 image",
+                                  "4-D array", "negative rate", "invalid TOML", "min > max", "missing prior",
+                                  "unknown type", "types and prior", "unknown move"])
+def test_bad_input_is_one_line_and_no_output(tmp_path, capsys, case):
+    argv, needle = _bad_inputs(tmp_path)[case]
+    out = tmp_path / "out"
+    code = main(["detect", *argv, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code != 0
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("skyscene detect: error:") and needle in lines[0]
+    assert "Traceback" not in err
+    assert not out.exists()
+
+
+def test_out_must_be_a_folder(tmp_path, capsys):
+    image = tmp_path / "good.npy"
+    np.save(image, np.full((16, 16), 0.5, np.float32))
+    taken = tmp_path / "taken"
+    taken.write_text("a file")
+    assert main(["detect", str(image), "--out", str(taken)]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    assert taken.read_text() == "a file"
