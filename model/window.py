@@ -216,9 +216,10 @@ def nig_log_marginal_change(n: Array, s1: Array, s2: Array, dn: Array, ds1: Arra
     With statistics ``t1, t2`` about ``m0``, ``kappa_n = kappa + n`` and ``mu = t1 / kappa_n``, the change
     of ``quad = t2 - t1^2 / kappa_n`` is
 
-        dquad = (dt2 - 2 mu dt1 + mu^2 dn) + ((2 mu dt1 - mu^2 dn) dn - dt1^2) / kappa_n',
+        dquad = e2 - e1^2 / kappa_n',   e1 = dt1 - mu dn,   e2 = dt2 - 2 mu dt1 + mu^2 dn,
 
-    whose terms are all of the size of the moved pixels' own spread, so no large sums cancel. Then
+    the moved pixels' signed sum and sum of squares about ``mu``: they are of the size of the moved
+    pixels' own spread, so no large sums cancel (and ``e1`` is small where ``kappa_n'`` is). Then
 
         d log m = dlgamma(alpha_n, dn/2) - alpha_n' log1p(dquad / (2 beta_n)) - (dn/2) log beta_n
                   - log1p(dn / kappa_n) / 2 - (dn/2) log(2 pi).
@@ -231,7 +232,10 @@ def nig_log_marginal_change(n: Array, s1: Array, s2: Array, dn: Array, ds1: Arra
     kappa_n = prior.kappa + n
     kappa_new = kappa_n + dn
     mu = t1 / kappa_n
-    dquad = (dt2 - 2.0 * mu * dt1 + mu * mu * dn) + ((2.0 * mu * dt1 - mu * mu * dn) * dn - dt1 * dt1) / kappa_new
+    # e1, e2: the moved pixels' signed sum and sum of squares about mu, formed before anything is divided.
+    e1 = dt1 - mu * dn
+    e2 = (dt2 - mu * dt1) - mu * e1
+    dquad = e2 - e1 * e1 / kappa_new
     alpha_n = prior.alpha + 0.5 * n
     beta_n = prior.beta + 0.5 * jnp.maximum(t2 - t1 * t1 / kappa_n, 0.0)
     dlog_beta = jnp.log1p(jnp.maximum(dquad / (2.0 * beta_n), -1.0 + 1e-7))

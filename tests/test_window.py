@@ -1,0 +1,146 @@
+"""The window-local engine: its delta equals the difference of two full renders, and commits are exact.
+
+Thousands of random states and edits of every kind (add, remove, near/far moves, resize, rotate, retype,
+depth swap, two-slot changes, moves onto the border) on grey and RGB images, with a collapsed-NIG and a
+known-Gaussian background, including empty scenes, full capacity, hidden objects and objects as large as
+the prior allows (windows as tall as the image). The reference is a float64 NumPy evaluation of the
+likelihood from full-render owner maps; the float32 full render is checked against it as well.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from model import render, window
+from model.prior import KnownGaussian, ScenePrior
+from model.shapes import circle, ellipse, rectangle, square
+from model.simulate import paint, sample_appearance
+from scene_cases import EDITS, random_edit, random_state, reference_log_likelihood
+
+SMALL_TYPES = (circle(2e-3, (2.0, 6.0)), square(1e-3, (2.0, 5.0)), rectangle(1e-3, (1.5, 4.0), (2.0, 5.0)),
+               ellipse(1e-3, (2.0, 5.0), (1.5, 4.0)))
+
+CASES = {
+    # name: (prior, image shape, channels, states per edit kind)
+    "grey_nig": (ScenePrior(types=SMALL_TYPES, capacity=12), (40, 52), 1, 100),
+    "rgb_known": (ScenePrior(types=SMALL_TYPES, capacity=10, background=KnownGaussian(0.3, 0.05)), (33, 45), 3, 30),
+    "largest": (ScenePrior(types=(circle(1e-3, (8.0, 14.0)), square(1e-3, (6.0, 10.0))), capacity=6), (24, 61), 1, 30),
+}
+
+
+def _image(key, prior, shape, channels):
+    """A structured image: a painted random state plus noise (so components differ)."""
+    k_s, k_c, k_n = jax.random.split(key, 3)
+    scene = random_state(k_s, prior, shape)
+    return paint(k_n, prior, scene, sample_appearance(k_c, prior.capacity, channels), shape, 0.05)
+
+
+def _run_case(name):
+    prior, shape, channels, per_edit = CASES[name]
+    image = _image(jax.random.PRNGKey(1), prior, shape, channels)
+    num = per_edit * len(EDITS)
+    edits = jnp.arange(num) % len(EDITS)
+
+    @jax.jit
+    @jax.vmap
+    def one(key, edit):
+        k_state, k_edit = jax.random.split(key)
+        scene = random_state(k_state, prior, shape)
+        new, slots = random_edit(k_edit, prior, shape, scene, edit)
+        cache = window.init_cache(prior, scene, image)
+        delta, update = window.evaluate_change(prior, image, scene, new, cache, slots)
+        committed = window.commit(cache, update, True)
+        kept = window.commit(cache, update, False)
+        fresh = window.init_cache(prior, new, image)
+        full32 = render.log_likelihood(prior, new, image) - render.log_likelihood(prior, scene, image)
+        return dict(delta=delta, full32=full32, log_lik=fresh.log_likelihood, exact=update.exact, owner_old=cache.owner, owner_new=fresh.owner,
+                    committed=committed, fresh=fresh, kept_same=jnp.all(kept.owner == cache.owner)
+                    & jnp.all(kept.stats.n == cache.stats.n) & (kept.log_likelihood == cache.log_likelihood),
+                    n_changed=jnp.sum(cache.owner != fresh.owner))
+
+    out = jax.device_get(one(jax.random.split(jax.random.PRNGKey(7), num), edits))
+    img = np.asarray(image)
+    ref = np.array([reference_log_likelihood(prior, out["owner_new"][i], img)
+                    - reference_log_likelihood(prior, out["owner_old"][i], img) for i in range(num)])
+    return prior, out, ref, np.asarray(edits)
+
+
+@pytest.fixture(scope="module", params=sorted(CASES))
+def case(request):
+    return request.param, _run_case(request.param)
+
+
+def test_every_edit_kind_changes_pixels(case):
+    name, (_, out, _, edits) = case
+    for e in range(len(EDITS)):
+        # Each kind of edit must actually move owners in a good fraction of the states tested.
+        assert np.mean(out["n_changed"][edits == e] > 0) > 0.1, (name, EDITS[e])
+
+
+def test_window_delta_equals_difference_of_full_renders(case):
+    name, (_, out, ref, edits) = case
+    assert out["exact"].all()
+    err = np.abs(out["delta"] - ref)
+    # The window delta is formed from the changed pixels' statistics (no large sums cancel); what is
+    # left is float32 rounding of each component's cached scatter, ~1e-7 of its sums (hence |log lik|).
+    tol = 2e-3 + 1e-5 * np.abs(ref) + 5e-6 * np.abs(out["log_lik"])
+    worst = np.argmax(err - tol)
+    assert np.all(err <= tol), (name, EDITS[edits[worst]], out["delta"][worst], ref[worst])
+    # Each float32 full render carries rounding of a few 1e-7 |log lik| (large sums, lgamma of large
+    # counts), so their difference is only that good.
+    err32 = np.abs(out["full32"] - ref)
+    assert np.all(err32 <= 1e-2 + 2e-5 * np.abs(out["log_lik"])), name
+
+
+def test_committed_cache_equals_fresh_render(case):
+    name, (_, out, _, _) = case
+    com, fresh = out["committed"], out["fresh"]
+    np.testing.assert_array_equal(com.owner, fresh.owner)
+    np.testing.assert_array_equal(com.stats.n, fresh.stats.n)
+    np.testing.assert_allclose(com.stats.s1, fresh.stats.s1, atol=2e-3)
+    np.testing.assert_allclose(com.stats.s2, fresh.stats.s2, atol=2e-3)
+    np.testing.assert_allclose(com.component_log_lik, fresh.component_log_lik, atol=5e-2, rtol=1e-5)
+    assert out["kept_same"].all()
+
+
+def test_long_chain_of_commits_stays_exact():
+    """300 random edits accepted at random: the cache never drifts from a fresh render."""
+    prior, shape, channels, _ = CASES["grey_nig"]
+    image = _image(jax.random.PRNGKey(2), prior, shape, channels)
+
+    @jax.jit
+    def chain(key):
+        scene0 = random_state(jax.random.PRNGKey(5), prior, shape)
+
+        def step(carry, k):
+            scene, cache = carry
+            k_e, k_kind, k_acc = jax.random.split(k, 3)
+            new, slots = random_edit(k_e, prior, shape, scene, jax.random.randint(k_kind, (), 0, len(EDITS)))
+            delta, update = window.evaluate_change(prior, image, scene, new, cache, slots)
+            accept = jax.random.uniform(k_acc) < 0.5
+            scene = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, scene)
+            return (scene, window.commit(cache, update, accept)), delta
+
+        (scene, cache), _ = jax.lax.scan(step, (scene0, window.init_cache(prior, scene0, image)),
+                                         jax.random.split(key, 300))
+        return scene, cache, window.init_cache(prior, scene, image)
+
+    scene, cache, fresh = jax.device_get(chain(jax.random.PRNGKey(3)))
+    np.testing.assert_array_equal(cache.owner, fresh.owner)
+    ref = reference_log_likelihood(prior, fresh.owner, np.asarray(image))
+    assert abs(float(cache.log_likelihood) - ref) < 5e-2
+
+
+def test_object_larger_than_prior_is_flagged_not_wrong():
+    prior, shape, channels, _ = CASES["grey_nig"]
+    image = _image(jax.random.PRNGKey(2), prior, shape, channels)
+    scene = random_state(jax.random.PRNGKey(4), prior, shape)
+    slot = int(np.argmax(np.asarray(scene.active))) if bool(np.any(scene.active)) else 0
+    new = scene._replace(size=scene.size.at[slot].set(30.0), size2=scene.size2.at[slot].set(30.0),
+                         active=scene.active.at[slot].set(True))
+    cache = window.init_cache(prior, scene, image)
+    delta, update = window.evaluate_change(prior, image, scene, new, cache, jnp.array([slot, slot]))
+    assert np.isnan(delta) and not bool(update.exact)
+    after = window.commit(cache, update, True)
+    np.testing.assert_array_equal(after.owner, cache.owner)
