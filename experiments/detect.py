@@ -42,13 +42,15 @@ MIN_REPORTED_PROBABILITY = 0.01
 """Detections rarer than this (transient births) are left out of ``detections.json``."""
 
 KERNEL_MOVES: dict[str, float] = {
-    "birth_death_data": 3.0, "birth_death": 1.0, "location": 3.0, "grid": 1.0, "slice_location": 1.0,
-    "slice_size": 1.0, "resize": 2.0, "rotate": 1.0, "split_merge": 1.0, "morph": 1.0, "depth_swap": 0.5,
+    "birth_death_data": 3.0, "birth_death": 1.0, "location": 3.0, "slice_location": 0.5, "slice_size": 0.5,
+    "resize": 2.0, "rotate": 1.0, "split_merge": 1.0, "morph": 1.0, "depth_swap": 0.5,
 }
 """Move mixture of the detector and its weights (``SceneRJMCMC(moves=..., weights=...)``). Data-driven
-births put new objects where the background fits badly; the grid-search and slice moves let a rough birth
-snap onto its object quickly (on a 64x64 test scene they brought the chains' log likelihood within a few
-nats of the truth's in 8000 iterations, where the kernel's default mixture stayed ~100 nats below)."""
+births put new objects where the background fits badly; the slice moves let a rough birth snap onto its
+object (on a 64x64 test scene, slice and grid-search moves brought the chains' log likelihood within a few
+nats of the truth's in 8000 iterations, where the kernel's default mixture stayed ~100 nats below). The
+grid-search move is left out: it scores up to 32 x 32 cells with one window evaluation each, which on a
+300 x 400 photograph made an iteration ~100 times dearer than the other moves."""
 KERNEL_INIT = "empty"
 
 
