@@ -1,0 +1,98 @@
+"""Simulation-based calibration (Talts et al. 2018) of one-object posteriors with the transdimensional moves.
+
+Prior: at most ONE object (capacity 1, ``P(K = 1) ~ 0.7``) on a 16x16 image. For each replication draw
+``theta* ~ p(theta)``, ``y ~ p(y | theta*)`` (``test_geweke.simulate_image``: the collapsed model's own
+likelihood), run the move mixture from the empty scene on ``y``, keep ``L`` thinned draws and record the
+rank of ``g(theta*)`` among ``g(theta_1..L)``. If the sampler targets ``p(theta | y)`` the ranks are
+uniform on ``0..L``. Statistics: the count ``K``, and the object's ``x`` and ``size`` (``-1`` when
+``K = 0``); ties (every ``K``, and the ``-1``s) are broken uniformly at random, which keeps the ranks
+uniform. Birth/death (both variants) and morph carry the chain between ``K = 0``, ``K = 1`` and the
+types; the location and resize moves tune the object within a model.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from kernels.move_mixture import mixture_step
+from kernels.move_registry import build_move
+from kernels.scene_state import MoveContext, init_state
+from model.appearance import NormalInverseGamma
+from model.prior import ScenePrior
+from model.scene import empty_scene
+from model.shapes import circle, square
+from model.simulate import sample_scene
+from rjmcmc_checks import P_MIN, use_full_render_engine
+from test_geweke import simulate_image
+
+SHAPE = (16, 16)
+NUM_REPS, NUM_DRAWS, THIN, BURN = 400, 9, 100, 500
+MOVES = ("birth_death", "birth_death_data", "morph", "location", "resize")
+WEIGHTS = (2.0, 2.0, 1.0, 2.0, 2.0)
+# A pixelated object's likelihood is flat while its coverage pattern stays the same and drops at the
+# pattern's edges, so its posterior in x/size is a plateau well under a pixel wide: small local steps mix
+# it (the default 2-pixel box rarely lands on it, and SBC would flag the stuck chains, not a wrong ratio).
+OPTIONS = {"location": {"local_width": 0.3}, "resize": {"step": 0.15}}
+
+
+def _prior() -> ScenePrior:
+    area = SHAPE[0] * SHAPE[1]
+    nig = NormalInverseGamma(mean=0.5, kappa=1.0, alpha=3.0, beta=0.08)
+    return ScenePrior(types=(circle(rate=0.7 / area, radius=(2, 4)), square(rate=0.5 / area, half_side=(1.5, 3.5))),
+                      appearance=nig, background=nig, capacity=1)
+
+
+def _statistics(scene) -> jnp.ndarray:
+    active = scene.active[0]
+    return jnp.stack([active.astype(jnp.float32), jnp.where(active, scene.x[0], -1.0),
+                      jnp.where(active, scene.size[0], -1.0)])
+
+
+@pytest.mark.slow
+def test_one_object_posteriors_are_calibrated(monkeypatch):
+    use_full_render_engine(monkeypatch)  # the moves are under test; 16x16 full renders are cheap
+    prior = _prior()
+    log_w = jnp.log(jnp.asarray(WEIGHTS, jnp.float32))
+    scales = jnp.ones((len(MOVES),), jnp.float32)
+
+    def replication(key, sel_keys):
+        k_scene, k_image, k_run = jax.random.split(key, 3)
+        truth = sample_scene(k_scene, prior, SHAPE)
+        image = simulate_image(k_image, prior, truth)
+        ctx = MoveContext(prior, image, SHAPE)
+        with jax.ensure_compile_time_eval():
+            moves = [build_move(name, ctx, **OPTIONS.get(name, {})) for name in MOVES]
+
+        def step(st, ks):
+            return mixture_step(ks[0], ks[1], st, moves, log_w, scales)[0], None
+
+        keys = jax.random.split(k_run, BURN + NUM_DRAWS * THIN)
+        state, _ = jax.lax.scan(step, init_state(ctx, empty_scene(1)), (sel_keys[:BURN], keys[:BURN]))
+
+        def draw(st, ks):
+            st, _ = jax.lax.scan(step, st, ks)
+            return st, _statistics(st.scene)
+
+        blocks = (sel_keys[BURN:].reshape(NUM_DRAWS, THIN, -1), keys[BURN:].reshape(NUM_DRAWS, THIN, -1))
+        _, draws = jax.lax.scan(draw, state, blocks)
+        return _statistics(truth), draws  # (3,), (L, 3)
+
+    @jax.jit
+    def run(key):
+        k_sel, k_reps = jax.random.split(key)
+        sel_keys = jax.random.split(k_sel, BURN + NUM_DRAWS * THIN)  # one move schedule for all replications
+        return jax.vmap(replication, in_axes=(0, None))(jax.random.split(k_reps, NUM_REPS), sel_keys)
+
+    truth, draws = (np.asarray(a) for a in run(jax.random.PRNGKey(3)))
+    rng = np.random.default_rng(0)
+    for s, name in enumerate(("count", "x", "size")):
+        below = (draws[:, :, s] < truth[:, None, s]).sum(axis=1)
+        ties = (draws[:, :, s] == truth[:, None, s]).sum(axis=1)
+        ranks = below + rng.integers(0, ties + 1)  # uniform position among the ties
+        hist = np.bincount(ranks, minlength=NUM_DRAWS + 1)
+        p = stats.chisquare(hist).pvalue
+        assert p > P_MIN, f"{name}: rank histogram not uniform (p = {p:.2g}): {hist.tolist()}"
