@@ -65,3 +65,37 @@ def test_merge_picks_only_objects_centred_in_the_box_and_split_respects_capacity
             assert not bool(info.accepted)
         elif bool(info.accepted):  # a merge removes object 0 or 1 (each in the other's box), never 2
             assert bool(new.scene.active[2]) and int(num_objects(new.scene)) == 2
+
+
+def test_transdimensional_moves_keep_the_window_cache_exact():
+    # the real window engine: every accepted birth, death, split, merge and morph must leave the carried
+    # log likelihood equal to a full render (the moves pass the right changed slots to the engine)
+    from kernels.moves.birth_death import build_data_driven_birth_death_move
+    from kernels.moves.morph import build_morph_move
+    from model.render import log_likelihood
+    from model.scene import empty_scene
+
+    prior = _prior()
+    rng = np.random.default_rng(4)
+    image = np.full(SHAPE, 0.3, np.float32) + 0.03 * rng.standard_normal(SHAPE).astype(np.float32)
+    image[4:11, 5:12] = 0.8
+    image[14:20, 20:28] = 0.6
+    ctx = MoveContext(prior, jnp.asarray(image), SHAPE)
+    moves = [build_data_driven_birth_death_move(ctx), build_birth_death_move(ctx), build_split_merge_move(ctx),
+             build_morph_move(ctx)]
+    from kernels.move_mixture import mixture_step
+
+    log_w = jnp.log(jnp.asarray([0.3, 0.2, 0.3, 0.2]))
+    scales = jnp.ones((4,), jnp.float32)
+
+    def step(st, key):
+        k_sel, k_mv = jax.random.split(key)
+        st, info = mixture_step(k_sel, k_mv, st, moves, log_w, scales)
+        return st, (info.move_id, info.accepted)
+
+    state, (ids, acc) = jax.jit(lambda s: jax.lax.scan(step, s, jax.random.split(jax.random.PRNGKey(9), 300)))(
+        init_state(ctx, empty_scene(prior.capacity)))
+    ids, acc = np.asarray(ids), np.asarray(acc)
+    assert all(acc[ids == m].any() for m in range(4)), "every move should have been accepted at least once"
+    np.testing.assert_allclose(float(state.log_likelihood), float(log_likelihood(prior, state.scene, ctx.image)),
+                               rtol=1e-5, atol=2e-2)
