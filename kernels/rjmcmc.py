@@ -14,7 +14,9 @@ Under ``chain_method="vectorized"`` NumPyro hands this kernel a batch of states 
 ``vmap``s its own step over chains. The move is picked with a key that all chains share -- derived
 from a per-run seed and the iteration counter, both identical across chains -- and passed into the
 ``vmap`` unbatched, so the ``lax.switch`` index stays unbatched and only the chosen move runs
-(DESIGN.md). A scene's sample sites (``num_objects``, per-type ``counts``, ``log_likelihood``,
+(DESIGN.md). ``"sequential"`` and ``"parallel"`` run one chain per call (each chain then has its own
+schedule). A user-level ``jax.vmap`` over the kernel (``chain_method=jax.vmap``) batches the counter
+too; that stays correct but makes the switch run every move. A scene's sample sites (``num_objects``, per-type ``counts``, ``log_likelihood``,
 ``log_joint = log_prior + log_likelihood``, and the compacted slot arrays of
 ``model.scene.scene_to_sites``) are computed from the chain state only for collected draws
 (``postprocess_fn``).

@@ -122,9 +122,11 @@ def test_registry_imports_lazily_and_names_a_broken_move(monkeypatch):
 @pytest.mark.slow
 def test_kernel_recovers_the_prior_with_births_and_deaths():
     """``mcmc.run(key, None, prior, shape=...)``: the last draws of 400 independent chains, started
-    empty, are iid prior draws (count chi-square vs the truncated Poisson, types, centres, sizes)."""
+    empty, are iid prior draws (count chi-square vs the truncated Poisson, types, centres, sizes,
+    angles, depths) -- every within-model move paired with births and deaths."""
     prior = tiny_prior()
-    kernel = SceneRJMCMC(None, moves=MOVE_SET, weights=(2.0, 1.0, 1.0, 1.0))
+    moves = MOVE_SET + ("grid", "slice_location", "slice_size", "slice_angle", "depth_swap")
+    kernel = SceneRJMCMC(None, moves=moves, weights={m: 4.0 if m == "birth_death" else 1.0 for m in moves})
     mcmc = numpyro.infer.MCMC(kernel, num_warmup=200, num_samples=1, num_chains=400, chain_method="vectorized",
                               progress_bar=False)
     mcmc.run(jax.random.PRNGKey(3), None, prior, shape=SHAPE)

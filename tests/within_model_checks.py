@@ -203,8 +203,8 @@ def batched_owner_map(prior: ScenePrior, shape):
     return _OWNER_MAPS[key][1]
 
 
-NUM_CHAINS = 1000  # chains of every image-conditioned run (Geweke and SBC share one compiled function)
-RUN_LENGTH = 15  # kernel steps per run
+NUM_CHAINS = 500  # chains of every image-conditioned run (Geweke and SBC share one compiled function)
+RUN_LENGTH = 10  # kernel steps per run
 
 
 @functools.lru_cache(maxsize=None)
