@@ -45,9 +45,9 @@ def run_coins(out: Path, *, seed: int = 0, progress: bool = True, chains: int | 
                            chains=chains or detect.DEFAULT_CHAINS, warmup=warmup if warmup is not None else
                            detect.DEFAULT_WARMUP, draws=draws or detect.DEFAULT_DRAWS)
     seconds = time.perf_counter() - start
-    detect.write_outputs(out, image, result, source="skimage.data.coins()")
     truth = coin_objects()
     match = evaluate_image(result.document["objects"], truth)
+    detect.write_outputs(out, image, result, source="skimage.data.coins()")
     summary = {
         "coins": len(truth), "found": match.tp, "false_positives": match.fp, "missed": match.fn,
         "detections_p_ge_0.5": match.tp + match.fp, "count_mean": result.document["count_mean"],

@@ -33,7 +33,11 @@ background as SExtractor does (Bertin & Arnouts 1996, §3.1): the image is cut i
 clipped iteratively at ``median +- 3 sd`` until stable, and the mesh's background is the mode estimate
 ``2.5 median - 1.5 mean`` when the clipped distribution is nearly symmetric (``|mean - median| < 0.3 sd``),
 else the median (a crowded mesh). A 3x3 median filter over the mesh grid replaces meshes dominated by an
-object, and a bicubic spline through the mesh centres gives the background ``b(p)`` at every pixel. The
+object, and a bicubic spline through the mesh centres gives the background ``b(p)`` at every pixel. In a
+crowded photograph (the coins cover a third of the picture) clipping alone leaves the meshes biased
+towards the objects, so, as in SExtractor's second pass, pixels more than 3 clipped sd from the current
+background (either polarity), grown by 2 pixels, are masked and the meshes re-estimated from the rest
+(three passes; a mesh left with under 20% of its pixels takes its neighbours' mean). The
 image passed to the sampler is
 
     y'(p) = y(p) - b(p) + median_p b(p),
@@ -75,6 +79,12 @@ MIN_NOISE_SD = 2e-3
 """Floor of the noise estimate (half an 8-bit grey level): a noise-free image would give 0."""
 CLIP_SIGMA = 3.0
 CLIP_ITERATIONS = 10
+MASK_ITERATIONS = 3
+"""Passes of masking object pixels and re-estimating the meshes."""
+MASK_DILATION = 2
+"""Pixels by which the object mask is grown (objects' soft edges)."""
+MIN_MESH_FRACTION = 0.2
+"""A mesh with fewer unmasked pixels than this fraction takes its neighbours' value."""
 
 
 class BackgroundEstimate(NamedTuple):
@@ -166,25 +176,66 @@ def mesh_size(shape: tuple[int, int]) -> int:
 
 
 def estimate_background(image: np.ndarray, mesh: int | None = None) -> BackgroundEstimate:
-    """The sigma-clipped mesh background of ``image`` (module docstring); colour images use their grey mean."""
+    """The sigma-clipped mesh background of ``image`` with object masking (module docstring); colour
+    images use their grey mean."""
     grey = _as_channels(image).mean(axis=-1).astype(np.float64)
     h, w = grey.shape
     mesh = mesh_size((h, w)) if mesh is None else int(mesh)
     rows, cols = max(1, round(h / mesh)), max(1, round(w / mesh))
     row_edges = np.linspace(0, h, rows + 1).round().astype(int)
     col_edges = np.linspace(0, w, cols + 1).round().astype(int)
-    grid = np.empty((rows, cols))
+    masked = np.zeros((h, w), bool)
+    for _ in range(MASK_ITERATIONS + 1):
+        grid = _mesh_grid(grey, masked, row_edges, col_edges)
+        background = _interpolate(grid, row_edges, col_edges, (h, w))
+        residual = grey - background
+        # pixels far from the current background (either polarity) belong to objects: leave them out of
+        # the next pass; the spread is the clipped sd of the residual, so background texture is not masked
+        spread = _clipped_sd(residual[~masked])
+        masked = ndimage.binary_dilation(np.abs(residual) > CLIP_SIGMA * spread, iterations=MASK_DILATION)
+    return BackgroundEstimate(background=background.astype(np.float32), level=float(np.median(background)),
+                              noise_sd=noise_sd(image), mesh=mesh)
+
+
+def _mesh_grid(grey: np.ndarray, masked: np.ndarray, row_edges: np.ndarray, col_edges: np.ndarray) -> np.ndarray:
+    """Per mesh, the clipped mode of its unmasked pixels (NaN when fewer than ``MIN_MESH_FRACTION`` are
+    left), holes filled from their neighbours, then the 3x3 median filter."""
+    rows, cols = len(row_edges) - 1, len(col_edges) - 1
+    grid = np.full((rows, cols), np.nan)
     for i in range(rows):
         for j in range(cols):
-            grid[i, j] = _clipped_mode(grey[row_edges[i]:row_edges[i + 1], col_edges[j]:col_edges[j + 1]])
+            block = (slice(row_edges[i], row_edges[i + 1]), slice(col_edges[j], col_edges[j + 1]))
+            values = grey[block][~masked[block]]
+            if values.size >= MIN_MESH_FRACTION * grey[block].size:
+                grid[i, j] = _clipped_mode(values)
+    if np.all(np.isnan(grid)):
+        grid[:] = _clipped_mode(grey)
+    while np.any(np.isnan(grid)):
+        # a mesh covered by objects takes the mean of its estimated neighbours
+        padded = np.pad(grid, 1, constant_values=np.nan)
+        stack = np.stack([padded[1 + di:1 + di + rows, 1 + dj:1 + dj + cols]
+                          for di in (-1, 0, 1) for dj in (-1, 0, 1)])
+        counts = np.sum(~np.isnan(stack), axis=0)
+        fill = np.where(counts > 0, np.nansum(stack, axis=0) / np.maximum(counts, 1), np.nan)
+        grid = np.where(np.isnan(grid), fill, grid)
     if rows >= 3 or cols >= 3:
         # odd reflection continues a gradient past the border, so the filter leaves a plane unchanged
         padded = np.pad(grid, 1, mode="reflect", reflect_type="odd") if min(rows, cols) >= 2 else grid
         filtered = ndimage.median_filter(padded, size=(min(3, rows), min(3, cols)), mode="nearest")
         grid = filtered[1:-1, 1:-1] if padded is not grid else filtered
-    background = _interpolate(grid, row_edges, col_edges, (h, w))
-    return BackgroundEstimate(background=background.astype(np.float32), level=float(np.median(background)),
-                              noise_sd=noise_sd(image), mesh=mesh)
+    return grid
+
+
+def _clipped_sd(values: np.ndarray) -> float:
+    """sd of ``values`` after iterative 3-sd clipping around the median."""
+    v = values.reshape(-1)
+    for _ in range(CLIP_ITERATIONS):
+        med, sd = np.median(v), v.std()
+        kept = v[np.abs(v - med) <= CLIP_SIGMA * sd]
+        if kept.size == v.size or kept.size < 3:
+            break
+        v = kept
+    return float(max(v.std(), MIN_NOISE_SD))
 
 
 def flatten_background(image: np.ndarray, estimate: BackgroundEstimate | None = None

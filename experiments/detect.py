@@ -306,7 +306,11 @@ def write_outputs(out: Path, image: np.ndarray, result: DetectionResult, source:
 
 
 def plot_trace(idata, path: Path) -> None:
-    """ArviZ trace plots (density and trace) and rank plots of the count and the log likelihood."""
+    """ArviZ trace plots (density and trace) and rank plots of the count and the log likelihood.
+
+    A variable that never changed (e.g. a count stuck at one value) has no ranks or density to draw; its
+    row says so instead of failing the whole figure.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -315,8 +319,16 @@ def plot_trace(idata, path: Path) -> None:
 
     names = ["num_objects", "log_likelihood"]
     fig, axes = plt.subplots(len(names), 3, figsize=(13, 5.5), constrained_layout=True)
-    az.plot_trace(idata, var_names=names, axes=axes[:, :2], compact=True)
-    az.plot_rank(idata, var_names=names, ax=axes[:, 2])
+    for row, name in zip(axes, names):
+        values = np.asarray(idata.posterior[name].values, float)
+        if np.ptp(values) == 0:
+            for ax in row:
+                ax.text(0.5, 0.5, f"{name} constant at {values.flat[0]:g}", ha="center", va="center",
+                        transform=ax.transAxes)
+                ax.set_title(name)
+            continue
+        az.plot_trace(idata, var_names=[name], axes=row[None, :2], compact=True)
+        az.plot_rank(idata, var_names=[name], ax=row[2])
     save_figure(fig, path, dpi=100)
 
 
