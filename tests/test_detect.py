@@ -133,3 +133,19 @@ def test_out_must_be_a_folder(tmp_path, capsys):
     assert main(["detect", str(image), "--out", str(taken)]) == 2
     assert "not a folder" in capsys.readouterr().err
     assert taken.read_text() == "a file"
+
+
+def test_trace_plot_copes_with_a_constant_count(tmp_path):
+    import arviz as az
+
+    rng = np.random.default_rng(0)
+    idata = az.from_dict(posterior={"num_objects": np.full((2, 20), 4), "log_likelihood": rng.normal(size=(2, 20))})
+    detect.plot_trace(idata, tmp_path / "trace.png")
+    assert (tmp_path / "trace.png").stat().st_size > 0
+
+
+def test_parse_moves():
+    assert detect.parse_moves("location:3,resize") == {"location": 3.0, "resize": 1.0}
+    for bad in ("location:-1", "location:x", "teleport"):
+        with pytest.raises(detect.UserError):
+            detect.parse_moves(bad)
