@@ -119,6 +119,9 @@ class SceneRJMCMC(MCMCKernel):
     target_accept : the acceptance rate adaptation aims at.
     move_options : ``{name: {option: value}}`` static options for the builders.
     seed : extra seed of the move schedule (mixed with the run's key).
+    resync_every : every so many iterations the likelihood cache and both densities are recomputed
+        from the scene by a full render, so float32 rounding in the incremental updates cannot
+        accumulate (the scene, hence the chain, is unchanged by it); 0 turns it off.
 
     ``mcmc.run(key, image, prior)`` samples ``p(scene | image)``; ``mcmc.run(key, None, prior,
     shape=(H, W))`` samples the prior with the same kernel.
@@ -129,7 +132,8 @@ class SceneRJMCMC(MCMCKernel):
     def __init__(self, scene_model: Callable | None = None, moves: Sequence[str] | None = None,
                  weights: Sequence[float] | Mapping[str, float] | None = None, init: str | Scene = "empty",
                  adapt_scales: bool = True, target_accept: float = 0.3,
-                 move_options: Mapping[str, Mapping[str, Any]] | None = None, seed: int = 0):
+                 move_options: Mapping[str, Mapping[str, Any]] | None = None, seed: int = 0,
+                 resync_every: int = 1000):
         self._model = scene_model
         self._moves = tuple(moves) if moves is not None else tuple(DEFAULT_WEIGHTS)
         if not self._moves:
@@ -156,6 +160,9 @@ class SceneRJMCMC(MCMCKernel):
         self._target_accept = float(target_accept)
         self._move_options = {k: dict(v) for k, v in (move_options or {}).items()}
         self._seed = int(seed)
+        if int(resync_every) < 0:
+            raise ValueError(f"resync_every must be >= 0, got {resync_every!r}")
+        self._resync_every = int(resync_every)
         self._ctx: MoveContext | None = None
         self._step = None
         self._vectorized = False
@@ -213,9 +220,21 @@ class SceneRJMCMC(MCMCKernel):
         """One iteration (of every chain, when vectorised)."""
         if self._vectorized:
             # chains share the schedule: take chain 0's (identical) counter and seed, outside the vmap
-            select_key = jax.random.fold_in(state.select_key[0], state.iteration[0])
-            return jax.vmap(self._step, in_axes=(None, 0))(select_key, state)
-        return self._step(jax.random.fold_in(state.select_key, state.iteration), state)
+            iteration = state.iteration[0]
+            select_key = jax.random.fold_in(state.select_key[0], iteration)
+            state = jax.vmap(self._step, in_axes=(None, 0))(select_key, state)
+            resync = jax.vmap(self._resync)
+        else:
+            iteration = state.iteration
+            state = self._step(jax.random.fold_in(state.select_key, iteration), state)
+            resync = self._resync
+        if self._resync_every and self._ctx.has_likelihood:
+            # an unbatched predicate (the shared counter): only every resync_every-th step renders
+            state = jax.lax.cond((iteration + 1) % self._resync_every == 0, resync, lambda s: s, state)
+        return state
+
+    def _resync(self, state: RJMCMCState) -> RJMCMCState:
+        return state._replace(z=init_state(self._ctx, state.z.scene))
 
     def postprocess_fn(self, model_args: tuple, model_kwargs: Mapping[str, Any]) -> Callable:
         """Map a chain's ``SceneState`` to its sample sites (``scene_sites``)."""
