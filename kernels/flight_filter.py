@@ -1,0 +1,1034 @@
+"""The Rao-Blackwellised flight filter: aircraft pose and world object map, frame by frame.
+
+What a particle is
+------------------
+Each particle carries the aircraft's motion state (``model.flight.FlightState``: pose, velocity, turn
+rate), a world scene (``C`` fixed slots in world coordinates, DESIGN.md), the poses of the last ``L + 1``
+frames, and sufficient statistics. Every object's colour mean/variance and the background's stay
+integrated out ACROSS frames: a component's pixels over all frames seen so far are one NIG sample
+(``model.appearance``), so with ``S_c(1:t)`` the accumulated ``(n, sum z, sum z^2)`` of component ``c``
+
+    log p(y_{0:t} | poses, objects) = sum_c log m(S_c(0:t)),
+    log G_t = log p(y_t | y_{0:t-1}, ...) = sum_c [log m(S_c(0:t)) - log m(S_c(0:t-1))]
+
+(the Rao-Blackwellisation: no colour is ever sampled; ``model.window.component_log_likelihood_change``
+evaluates the increment without float32 cancellation). The per-frame statistics of the last ``L``
+frames are kept separately (``lag_stats``) and older ones summed (``frozen_stats``), so objects that
+first appeared within the lag can still be moved exactly: their pixels lie only in lag frames.
+
+The filtering target
+--------------------
+The world prior is a homogeneous Poisson process of intensity ``Lambda = sum_m lambda_m`` per pixel^2
+with iid marks (type ``lambda_m / Lambda``, uniform sizes/angle, depth ``U(0, 1)``), truncated at ``C``
+objects. Only objects whose centre lies in ``D_t``, the union of the frame footprints dilated by the
+largest circumradius ``R``, can touch a pixel of frames ``0..t``; the others integrate out (Poisson
+independence). The target at frame ``t`` is
+
+    pi_t(x_{0:t}, X cap D_t) propto p(x_0) prod_s p(x_s | x_{s-1}) * PP_Lambda(X cap D_t) * prod_c m(S_c(0:t)).
+
+Frame 0's pose is ``(W/2, H/2, 0)`` by definition of world coordinates; its velocity and turn rate get
+the prior ``N(0, initial_speed_sd^2)`` per axis and ``N(0, initial_turn_sd^2)``.
+
+The algorithm per frame (annealed resample-move)
+------------------------------------------------
+1. *Shift the lag*: the oldest lag frame's statistics join ``frozen_stats``.
+2. *Propagate*: ``x_t ~ p(x_t | x_{t-1})`` (constant velocity, ``model.flight.step_flight``); objects in
+   the new part of ``D_t`` start absent (they are added by births below; absent = the prior's draw
+   conditioned on no object, corrected exactly by the MCMC that follows, which targets ``pi_t``).
+3. *Weight, tempered*: ``l^i = log G_t`` is often hundreds of nats apart between particles (a pose off
+   by 0.02 px moves edge pixels between objects), so one reweighting would leave ESS ~ 1 (the SIR
+   baseline shows it). Instead the likelihood is brought in through ``0 = b_0 < b_1 < ... < b_K = 1``
+   (annealed importance sampling inside the frame; BlackJAX's adaptive tempered SMC): each ``b_{k+1}``
+   is chosen by bisection so that the ESS of ``W exp((b_{k+1} - b_k) l)`` is ``target_ess * N``,
+   weights are multiplied by ``exp((b_{k+1} - b_k) l)``, ``log(L_t / L_{t-1})`` gains the log of their
+   mean, and particles are resampled (always at intermediate stages; at the last stage only when ESS <
+   ``resample_threshold * N``).
+4. *Rejuvenate (move)* after each stage with MCMC kernels invariant for the tempered target
+   ``pi_{t,b} propto pi_{t-1} p(x_t | x_{t-1}) exp(b l_t)``: random-walk Metropolis on the current pose
+   (with or without the velocity shifted along, so both the position residual and the velocity
+   increment can change), steps scaled to the particle cloud's spread; at ``b = 1`` also the
+   reversible-jump *exploration* of newly visible pixels: births, deaths, and local moves (location,
+   size, angle) of *recent* objects -- those whose centre lies outside the dilated footprint of frame
+   ``t - L``, so their pixels are all in the lag frames, which are re-rendered (windowed renderer
+   below, in frame coordinates: object at ``c + R(-heading)(w - (x, y))``, angle ``- heading``) to get
+   the exact change of ``sum_c log m``. Older objects are frozen: moving them would need frames no
+   longer held.
+5. ESS, the evidence increment and the weighted pose moments are reported.
+
+Why it targets the filtering distribution: steps 2-3 are sequential importance sampling from
+``pi_{t-1} x p(x_t | x_{t-1})`` (an exact draw when the particles target ``pi_{t-1}``) to ``pi_t``
+through the tempered bridge, each stage an exact importance reweighting from ``pi_{t,b_k}`` to
+``pi_{t,b_{k+1}}``; resampling is unbiased; every MCMC kernel leaves the stage's target invariant, so
+a particle system targeting ``pi_{t,b_k}`` still targets it after the move (Gilks & Berzuini 2001;
+Del Moral, Doucet & Jasra 2006 for adaptive tempering). The product of the stage normalisers is an
+unbiased estimate of ``p(y_t | y_{0:t-1})`` up to the adaptivity of the ``b``'s.
+
+Options weighed
+---------------
+* Resample-move alone (Gilks & Berzuini) keeps the weights' variance of one full step: with a
+  likelihood this peaked the ESS collapses before the MCMC can act. Kept, as the move step.
+* Adaptive likelihood tempering inside a frame (annealed particle filter; BlackJAX adaptive tempered
+  SMC): ESS controlled by construction, cost grows with the information a frame brings (more stages
+  at frame 1, where the velocity is unknown, than later). Chosen.
+* The MCMC-based particle filter (Khan, Balch & Dellaert 2005) replaces importance sampling by one
+  long MCMC chain on ``x_t`` against the mixture ``sum_i p(x_t | x^i_{t-1})``: no weights, but no
+  evidence estimate, serial in the chain (our vmapped particles would idle), and the mixture
+  prediction costs ``N`` terms per evaluation. Rejected, though its varying-number-of-targets
+  reversible-jump moves are what step 4's births/deaths are.
+
+Approximations, stated
+----------------------
+* ``D_{t-1}`` near the current frame is taken to be the dilated footprint of frame ``t - L`` together
+  with the lag frames (exact for straight flight: footprints are convex, so one lying between two
+  others contains their intersection; a turn of a few milliradians per frame changes nothing visible).
+* The void probability ``exp(-Lambda |D_t|)`` depends on the current pose through ``|D_t|``; pose moves
+  ignore it (a 0.05 px move changes it by ``~Lambda * 0.05 * 2 (W + H) ~ 1e-2`` nats, against likelihood
+  changes of hundreds).
+* More than ``max_visible`` objects touching one frame is reported (``FrameInfo.overflow``), never silent.
+
+Everything is ``vmap``-ed over particles with fixed shapes; MCMC steps are ``lax.scan``, the tempering
+stages a bounded ``lax.while_loop``, and move types are drawn from keys shared by all particles so a
+``lax.switch`` runs one branch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from kernels.ess import ess_from_log_weights, normalise_log_weights
+from kernels.resampling import get_scheme
+from model.flight import FlightDynamics, FlightState, Pose, frame_to_world, log_motion_density, step_flight, world_to_frame
+from model.prior import ScenePrior, circumradius, inside, type_table
+from model.render import ComponentStatistics, as_channels
+from model.scene import Scene, empty_scene
+from model.types import Array, Image, PRNGKey
+from model.window import component_log_likelihood_change, window_shape
+
+# Exploration move schedule (indices into the switch in ``_explore_step``).
+BIRTH, DEATH, LOCATION, SIZE, ANGLE = range(5)
+EXPLORE_LOG_WEIGHTS = (math.log(0.25), math.log(0.25), math.log(0.3), math.log(0.12), math.log(0.08))
+
+
+@dataclass(frozen=True, eq=False)
+class FlightFilterConfig:
+    """Static choices of the flight filter (module docstring).
+
+    prior : the scene prior (object types, appearance and background NIG priors).
+    shape : ``(H, W)`` of every frame.
+    capacity : world object slots per particle.
+    dynamics : the motion model's noise scales.
+    initial_speed_sd, initial_turn_sd : prior sd of frame 0's velocity (px/frame) and turn rate (rad/frame).
+    lag : ``L``, frames over which recent objects stay movable.
+    max_visible : objects one frame may show (fixed-shape renderer).
+    target_ess : ESS fraction each tempering stage aims at.
+    resample_threshold : resample the last stage when ESS < this fraction of N.
+    max_stages : bound on tempering stages per frame (the last one jumps to b = 1).
+    pose_steps : pose Metropolis steps after every stage.
+    explore_steps : reversible-jump steps at ``b = 1`` per frame (``initial_explore_steps`` at frame 0).
+    temper : ``False`` gives one reweighting per frame (the SIR baseline).
+    move_pose : ``False`` switches pose rejuvenation off (the SIR baseline).
+    scheme : resampling scheme name (``kernels.resampling.get_scheme``).
+    birth_uniform_fraction : share of births with a centre uniform over the dilated frame (else
+        data-driven: a pixel drawn by contrast with the frame's median, plus a uniform offset).
+    """
+
+    prior: ScenePrior
+    shape: tuple[int, int]
+    capacity: int = 40
+    dynamics: FlightDynamics = field(default_factory=FlightDynamics)
+    initial_speed_sd: float = 3.0
+    initial_turn_sd: float = 0.01
+    lag: int = 3
+    max_visible: int = 16
+    target_ess: float = 0.5
+    resample_threshold: float = 0.5
+    max_stages: int = 24
+    pose_steps: int = 2
+    explore_steps: int = 12
+    initial_explore_steps: int = 300
+    temper: bool = True
+    move_pose: bool = True
+    scheme: str = "systematic"
+    birth_uniform_fraction: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.prior.intensity is not None:
+            raise ValueError("the flight filter needs a homogeneous prior (no intensity map)")
+        if self.lag < 1 or self.capacity < 1 or self.max_visible < 1 or self.max_stages < 1:
+            raise ValueError("lag, capacity, max_visible and max_stages must be >= 1")
+        if not 0 < self.target_ess < 1 or not 0 < self.resample_threshold <= 1:
+            raise ValueError("target_ess must lie in (0, 1) and resample_threshold in (0, 1]")
+        object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
+
+    @property
+    def dilation(self) -> float:
+        """``R``: the largest circumradius the prior allows."""
+        return self.prior.max_circumradius()
+
+    @property
+    def window(self) -> int:
+        """Side of the per-object render window (``model.window.window_shape``)."""
+        return max(window_shape(self.prior, (10**6, 10**6)))
+
+
+class FlightParticles(NamedTuple):
+    """What every particle carries (leading axis N on every leaf).
+
+    flight : the motion state at the current frame.
+    world : the world scene, ``C`` slots in world coordinates.
+    lag_poses : (L + 1, 3) ``(x, y, heading)`` of frames ``t - L .. t`` (oldest first).
+    lag_stats : per-frame component statistics of frames ``t - L + 1 .. t``, leaves ``(L, C + 1, ...)``.
+    frozen_stats : accumulated component statistics of frames ``0 .. t - L``.
+    """
+
+    flight: FlightState
+    world: Scene
+    lag_poses: Array
+    lag_stats: ComponentStatistics
+    frozen_stats: ComponentStatistics
+
+
+class FlightFilterState(NamedTuple):
+    """The whole filter after frame ``t``.
+
+    particles : the particles.
+    log_weights : (N,) normalised log weights.
+    log_evidence : running estimate of ``log p(y_{0:t})``.
+    t : index of the last frame assimilated.
+    lag_frames : (L, H + 2P, W + 2P, Ch) zero-padded centred frames ``t - L + 1 .. t``.
+    """
+
+    particles: FlightParticles
+    log_weights: Array
+    log_evidence: Array
+    t: Array
+    lag_frames: Array
+
+
+class FrameInfo(NamedTuple):
+    """Diagnostics of one frame.
+
+    pose_mean, pose_sd : (3,) weighted mean and sd of ``(x, y, heading)`` before any final resampling.
+    ess : smallest ESS over the frame's tempering stages (after reweighting, before resampling).
+    ess_one_step : ESS a single full reweighting would have given (what SIR sees).
+    log_evidence_increment : ``log p(y_t | y_{0:t-1})`` estimate.
+    resampled : whether any stage resampled.
+    num_stages : tempering stages used.
+    pose_acceptance, explore_acceptance : mean acceptance rates of the pose and exploration moves.
+    num_objects_mean : weighted mean number of world objects.
+    overflow : some particle showed more than ``max_visible`` objects in a frame.
+    """
+
+    pose_mean: Array
+    pose_sd: Array
+    ess: Array
+    ess_one_step: Array
+    log_evidence_increment: Array
+    resampled: Array
+    num_stages: Array
+    pose_acceptance: Array
+    explore_acceptance: Array
+    num_objects_mean: Array
+    overflow: Array
+
+
+class _Work(NamedTuple):
+    """Per-particle within-frame carry: the particle, its previous motion state, ``l_t``, overflow."""
+
+    particle: FlightParticles
+    previous: FlightState
+    increment: Array
+    overflow: Array
+
+
+# ------------------------------------------------------------------------------------------------
+# Rendering a frame from a world scene and a pose: windowed, fixed shape
+# ------------------------------------------------------------------------------------------------
+_SCATTER_WINDOWS = lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(),
+                                               scatter_dims_to_operand_dims=(0, 1))
+_GATHER_WINDOWS = lax.GatherDimensionNumbers(offset_dims=(1, 2), collapsed_slice_dims=(), start_index_map=(0, 1))
+_GATHER_WINDOWS_CH = lax.GatherDimensionNumbers(offset_dims=(1, 2, 3), collapsed_slice_dims=(),
+                                                start_index_map=(0, 1, 2))
+
+
+def pad_frame(config: FlightFilterConfig, frame: Image) -> Array:
+    """``(H + 2P, W + 2P, Ch)`` frame minus the prior's centre, zero outside the image (``P`` = window)."""
+    p = config.window
+    z = as_channels(frame) - config.prior.centre
+    return jnp.pad(z, ((p, p), (p, p), (0, 0)))
+
+
+def _pose_of(row: Array) -> Pose:
+    return Pose(row[..., 0], row[..., 1], row[..., 2])
+
+
+def render_frame_statistics(config: FlightFilterConfig, world: Scene, pose: Pose, padded: Array
+                            ) -> tuple[ComponentStatistics, Array]:
+    """Per-component ``(n, sum z, sum z^2)`` of one frame seen from ``pose``, and an overflow flag.
+
+    World objects go to frame coordinates (centre ``c + R(-heading)(w - (x, y))``, angle ``- heading``:
+    the same inside-tests as ``model.flight.frame_owner_map``). The ``max_visible`` objects whose disc
+    meets the frame are rendered on ``P x P`` windows; a scatter-min of their depth ranks gives the
+    front-most owner of each pixel (ties to the lower slot, as ``model.render.owner_from_coverage``);
+    each object's statistics are summed over its own window, the background's over the frame.
+    """
+    prior, (h, w), p = config.prior, config.shape, config.window
+    cap, vmax = world.active.shape[0], min(config.max_visible, world.active.shape[0])
+    fx, fy = world_to_frame(pose, (h, w), world.x, world.y)
+    radius = circumradius(prior, world.kind, world.size, world.size2)
+    visible = world.active & (fx + radius >= 0) & (fx - radius <= w) & (fy + radius >= 0) & (fy - radius <= h)
+    order = jnp.argsort(~visible, stable=True)[:vmax]
+    overflow = jnp.sum(visible) > vmax
+    on = visible[order]
+    kind, size, size2 = world.kind[order], world.size[order], world.size2[order]
+    sx, sy, angle = fx[order], fy[order], world.angle[order] - pose.heading
+    depth = jnp.where(on, world.depth[order], jnp.inf)
+    rank = jnp.zeros((vmax,), jnp.int32).at[jnp.argsort(depth, stable=True)].set(jnp.arange(vmax, dtype=jnp.int32))
+    half = config.dilation
+    r0 = jnp.clip(jnp.floor(jnp.where(on, sy, -2.0 * p) - half - 0.5), -p, h).astype(jnp.int32)
+    c0 = jnp.clip(jnp.floor(jnp.where(on, sx, -2.0 * p) - half - 0.5), -p, w).astype(jnp.int32)
+    rows = r0[:, None] + jnp.arange(p, dtype=jnp.int32)  # (V, P) image rows
+    cols = c0[:, None] + jnp.arange(p, dtype=jnp.int32)
+    dx = (cols[:, None, :] + 0.5) - sx[:, None, None]
+    dy = (rows[:, :, None] + 0.5) - sy[:, None, None]
+    ca, sa = jnp.cos(angle)[:, None, None], jnp.sin(angle)[:, None, None]
+    u, v = ca * dx + sa * dy, -sa * dx + ca * dy
+    cover = inside(prior, kind[:, None, None], u, v, size[:, None, None], size2[:, None, None]) & on[:, None, None]
+    # Window-shaped scatter/gather (one index pair per object, P x P blocks): several times faster on
+    # CPU than element-wise indexing.
+    starts = jnp.stack([r0 + p, c0 + p], axis=-1)
+    key = jnp.where(cover, rank[:, None, None], vmax)
+    canvas = lax.scatter_min(jnp.full((h + 2 * p, w + 2 * p), vmax, jnp.int32), starts, key, _SCATTER_WINDOWS)
+    in_image = ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :]
+    own = (lax.gather(canvas, starts, _GATHER_WINDOWS, (p, p)) == rank[:, None, None]) & cover & in_image
+    zw = lax.gather(padded, jnp.concatenate([starts, jnp.zeros_like(starts[:, :1])], axis=-1), _GATHER_WINDOWS_CH,
+                    (p, p, padded.shape[-1]))  # (V, P, P, Ch)
+    ownf = own.astype(jnp.float32)
+    n_obj = jnp.sum(ownf, axis=(1, 2))
+    s1_obj = jnp.einsum("vab,vabc->vc", ownf, zw)
+    s2_obj = jnp.einsum("vab,vabc->vc", ownf, zw * zw)
+    image_canvas = canvas[p:p + h, p:p + w]
+    back = (image_canvas == vmax).astype(jnp.float32)
+    zi = padded[p:p + h, p:p + w]
+    n_bg = jnp.sum(back)
+    s1_bg = jnp.einsum("ab,abc->c", back, zi)
+    s2_bg = jnp.einsum("ab,abc->c", back, zi * zi)
+    ch = padded.shape[-1]
+    n = jnp.zeros((cap + 1,), jnp.float32).at[order].set(n_obj).at[cap].set(n_bg)
+    s1 = jnp.zeros((cap + 1, ch), jnp.float32).at[order].set(s1_obj).at[cap].set(s1_bg)
+    s2 = jnp.zeros((cap + 1, ch), jnp.float32).at[order].set(s2_obj).at[cap].set(s2_bg)
+    return ComponentStatistics(n, s1, s2), overflow
+
+
+def _add(a: ComponentStatistics, b: ComponentStatistics) -> ComponentStatistics:
+    return ComponentStatistics(a.n + b.n, a.s1 + b.s1, a.s2 + b.s2)
+
+
+def _sub(a: ComponentStatistics, b: ComponentStatistics) -> ComponentStatistics:
+    return ComponentStatistics(a.n - b.n, a.s1 - b.s1, a.s2 - b.s2)
+
+
+def log_marginal_change(prior: ScenePrior, stats: ComponentStatistics, change: ComponentStatistics) -> Array:
+    """``sum_c [log m(S_c + dS_c) - log m(S_c)]`` (cancellation-free, ``model.window``)."""
+    return jnp.sum(component_log_likelihood_change(prior, stats, change.n, change.s1, change.s2))
+
+
+def _lag_valid(config: FlightFilterConfig, t: Array) -> Array:
+    """(L,) whether lag frame ``j`` (frame ``t - L + 1 + j``) exists."""
+    return t - config.lag + 1 + jnp.arange(config.lag) >= 0
+
+
+def _render_lag(config: FlightFilterConfig, world: Scene, lag_poses: Array, lag_frames: Array, valid: Array,
+                rendered: int) -> tuple[ComponentStatistics, Array]:
+    """Statistics of every lag frame (frames before 0 give zeros); only the last ``rendered`` (static)
+    are rendered, the others are known to precede frame 0."""
+    stats, overflow = jax.vmap(lambda pose, frame: render_frame_statistics(config, world, _pose_of(pose), frame)
+                               )(lag_poses[-rendered:], lag_frames[-rendered:])
+    skipped = config.lag - rendered
+    stats = jax.tree.map(lambda s: jnp.concatenate([jnp.zeros((skipped,) + s.shape[1:], s.dtype), s])
+                         * valid.reshape((-1,) + (1,) * (s.ndim - 1)), stats)
+    return stats, jnp.any(overflow & valid[-rendered:])
+
+
+def _split_lag(stats: ComponentStatistics, frozen: ComponentStatistics) -> tuple[ComponentStatistics, ComponentStatistics]:
+    """``(S(0:t-1), s_t)``: everything before the current frame, and the current frame."""
+    before = jax.tree.map(lambda f, s: f + jnp.sum(s[:-1], axis=0), frozen, stats)
+    return before, jax.tree.map(lambda s: s[-1], stats)
+
+
+# ------------------------------------------------------------------------------------------------
+# Regions: dilated footprints
+# ------------------------------------------------------------------------------------------------
+def disc_meets_frame(config: FlightFilterConfig, pose: Pose, wx: Array, wy: Array, radius: Array) -> Array:
+    """Whether discs (world centre, radius) meet the frame rectangle ``[0, W] x [0, H]`` at ``pose``."""
+    h, w = config.shape
+    fx, fy = world_to_frame(pose, (h, w), wx, wy)
+    dx = jnp.maximum(jnp.abs(fx - w / 2) - w / 2, 0.0)
+    dy = jnp.maximum(jnp.abs(fy - h / 2) - h / 2, 0.0)
+    return dx * dx + dy * dy <= radius * radius
+
+
+def _recent(config: FlightFilterConfig, particle: FlightParticles, t: Array, wx: Array, wy: Array,
+            radius: Array) -> Array:
+    """Movable: the object's disc misses frame ``t - L`` (so, by convexity of the swept footprints, every
+    earlier frame too: its pixels all lie in the lag frames). Everything is movable before frame L."""
+    old = disc_meets_frame(config, _pose_of(particle.lag_poses[0]), wx, wy, radius)
+    return ~old | (t - config.lag < 0)
+
+
+def _relevant(config: FlightFilterConfig, particle: FlightParticles, t: Array, wx: Array, wy: Array,
+              radius: Array) -> Array:
+    """The object's disc meets some lag frame (the part of ``D_t`` recent objects may occupy)."""
+    valid = _lag_valid(config, t)
+    meets = jax.vmap(lambda pose: disc_meets_frame(config, _pose_of(pose), wx, wy, radius))(particle.lag_poses[1:])
+    return jnp.any(meets & valid.reshape((-1,) + (1,) * (meets.ndim - 1)), axis=0)
+
+
+def _radius(config: FlightFilterConfig, world: Scene) -> Array:
+    return circumradius(config.prior, world.kind, world.size, world.size2)
+
+
+# ------------------------------------------------------------------------------------------------
+# Pose Metropolis (tempered)
+# ------------------------------------------------------------------------------------------------
+def _pose_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, beta: Array, scales: Array,
+               with_velocity: Array, lag_frames: Array) -> tuple[_Work, Array]:
+    """Random-walk MH on ``(x, y, heading)`` of the current frame (velocity shifted along when
+    ``with_velocity``): symmetric proposal, target ``log p(x_t | x_{t-1}) + b l_t``."""
+    k_step, k_acc = jax.random.split(key)
+    part = work.particle
+    d = scales * jax.random.normal(k_step, (3,))
+    f = part.flight
+    shift = with_velocity.astype(jnp.float32)
+    new_flight = FlightState(Pose(f.pose.x + d[0], f.pose.y + d[1], f.pose.heading + d[2]),
+                             f.vx + shift * d[0], f.vy + shift * d[1], f.omega + shift * d[2])
+    before, _ = _split_lag(part.lag_stats, part.frozen_stats)
+    stats_t, overflow = render_frame_statistics(config, part.world, new_flight.pose, lag_frames[-1])
+    new_increment = log_marginal_change(config.prior, before, stats_t)
+    dyn = config.dynamics
+    log_ratio = (log_motion_density(dyn, work.previous, new_flight) - log_motion_density(dyn, work.previous, f)
+                 + beta * (new_increment - work.increment))
+    new_row = jnp.stack([new_flight.pose.x, new_flight.pose.y, new_flight.pose.heading])
+    moved = part._replace(lag_poses=part.lag_poses.at[-1].set(new_row))
+    world = part.world
+    radius = _radius(config, world)
+    recent = _recent(config, part, t, world.x, world.y, radius)
+    stay = _relevant(config, moved, t, world.x, world.y, radius)
+    valid = jnp.all(~(world.active & recent) | stay)
+    log_ratio = jnp.where(valid & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
+    accept = jnp.log(jax.random.uniform(k_acc)) < log_ratio
+    new_particle = moved._replace(flight=new_flight,
+                                  lag_stats=jax.tree.map(lambda s, x: s.at[-1].set(x), part.lag_stats, stats_t))
+    pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
+    out = _Work(jax.tree.map(pick, new_particle, part), work.previous, pick(new_increment, work.increment),
+                work.overflow | (accept & overflow))
+    return out, accept
+
+
+# ------------------------------------------------------------------------------------------------
+# Reversible-jump exploration of recent objects (tempered)
+# ------------------------------------------------------------------------------------------------
+class BirthProposal(NamedTuple):
+    """A frame's data-driven birth proposal (shared by all particles; depends on the image only).
+
+    log_pixel : (H * W,) log probability of each frame pixel.
+    log_box : (H + 2E, W + 2E) log of the box-summed pixel probabilities around each grid cell.
+    centres : (M, 2) blob-detector candidate centres (frame coordinates).
+    radii : (M,) candidate radii (equal-area circle radius).
+    log_cand : (M,) normalised log probabilities of the candidates (``-inf`` for none).
+    """
+
+    log_pixel: Array
+    log_box: Array
+    centres: Array
+    radii: Array
+    log_cand: Array
+
+
+NUM_CANDIDATES = 24
+INITIAL_ANNEAL = 0.05
+CANDIDATE_FRACTION = 0.6
+CANDIDATE_CENTRE_SD = 0.6
+CANDIDATE_SIZE_SD = 0.6
+
+
+def _gaussian_blur(image: Array, sigma: float) -> Array:
+    half = int(math.ceil(3 * sigma))
+    x = jnp.arange(-half, half + 1, dtype=jnp.float32)
+    g = jnp.exp(-0.5 * (x / sigma) ** 2)
+    g = g / jnp.sum(g)
+    out = jax.scipy.signal.convolve2d(image, g[None, :], mode="same")
+    return jax.scipy.signal.convolve2d(out, g[:, None], mode="same")
+
+
+def blob_candidates(config: FlightFilterConfig, contrast: Array, emphasis: Array) -> tuple[Array, Array, Array]:
+    """Scale-normalised Laplacian-of-Gaussian blobs of the contrast map: the ``M`` strongest local maxima
+    over space and scale (Lindeberg), radius ``sigma sqrt 2``; weights favour ``emphasis`` pixels."""
+    lo = min(t.size_range[0] for t in config.prior.types)
+    hi = max(t.size_range[1] for t in config.prior.types)
+    radii = [lo + (hi - lo) * i / 4 for i in range(5)]
+    responses = []
+    for r in radii:
+        sigma = r / math.sqrt(2.0)
+        b = jnp.pad(_gaussian_blur(contrast, sigma), 1, mode="edge")
+        lap = b[:-2, 1:-1] + b[2:, 1:-1] + b[1:-1, :-2] + b[1:-1, 2:] - 4 * b[1:-1, 1:-1]
+        responses.append(-sigma * sigma * lap)
+    resp = jnp.stack(responses)
+    peak = lax.reduce_window(resp, -jnp.inf, lax.max, (3, 3, 3), (1, 1, 1), "SAME")
+    score = jnp.where((resp >= peak) & (resp > 0.2 * jnp.max(resp)), resp, -jnp.inf)
+    top, idx = lax.top_k(score.reshape(-1), NUM_CANDIDATES)
+    h, w = config.shape
+    si, rest = idx // (h * w), idx % (h * w)
+    row, col = rest // w, rest % w
+    centres = jnp.stack([col + 0.5, row + 0.5], axis=-1).astype(jnp.float32)
+    logw = jnp.where(jnp.isfinite(top), jnp.log1p(30.0 * emphasis[row, col].astype(jnp.float32)), -jnp.inf)
+    # a blank frame has no peaks: the candidates are then M arbitrary pixels, still a proper density
+    logw = jnp.where(jnp.any(jnp.isfinite(top)), logw - jax.nn.logsumexp(logw), -math.log(NUM_CANDIDATES))
+    return centres, jnp.asarray(radii, jnp.float32)[si], logw
+
+
+def _offset_half(config: FlightFilterConfig) -> int:
+    return int(math.ceil(config.dilation / 2.0))
+
+
+def _box_margin(config: FlightFilterConfig) -> int:
+    return int(math.ceil(config.dilation)) + 2
+
+
+def birth_proposal(config: FlightFilterConfig, frame_padded: Array, new_pixels: Array) -> BirthProposal:
+    """Pixel weights ``(10^-3 + |y - median|^2) (1 + 30 [pixel new])``; a centre is a drawn pixel's centre
+    plus an offset uniform on ``[-(k + 1/2), k + 1/2]^2``, whose density at ``c`` is the box sum of
+    pixel probabilities over the ``(2k + 1)^2`` cells around ``floor(c)`` divided by ``(2k + 1)^2``."""
+    h, w = config.shape
+    p = config.window
+    z = frame_padded[p:p + h, p:p + w]
+    contrast = jnp.mean(jnp.abs(z - jnp.median(z.reshape(-1, z.shape[-1]), axis=0)), axis=-1)
+    weight = (1e-3 + contrast * contrast) * (1.0 + 30.0 * new_pixels.astype(jnp.float32))
+    prob = weight / jnp.sum(weight)
+    k, e = _offset_half(config), _box_margin(config)
+    padded = jnp.pad(prob, ((e + k, e + k), (e + k, e + k)))
+    box = lax.reduce_window(padded, 0.0, lax.add, (2 * k + 1, 2 * k + 1), (1, 1), "VALID")
+    centres, radii, log_cand = blob_candidates(config, contrast, new_pixels)
+    return BirthProposal(jnp.log(prob).reshape(-1), jnp.log(box), centres, radii, log_cand)
+
+
+def _equal_area_factors(config: FlightFilterConfig) -> Array:
+    """Per type, the size whose area equals a unit circle's (candidate radius -> type size)."""
+    return jnp.asarray([math.sqrt(math.pi / float(t.area(1.0, 1.0))) for t in config.prior.types], jnp.float32)
+
+
+def _log_birth_density(config: FlightFilterConfig, proposal: BirthProposal, fx: Array, fy: Array, kind: Array,
+                       size: Array) -> Array:
+    """``log [q(c, s) / f(s)]``: the birth proposal density of centre ``c`` (frame coordinates) and first
+    size ``s`` divided by the prior size density (type, second size, angle and depth come from the prior
+    and cancel). ``q = (e_u U_Q(c) + e_p q_pix(c)) f(s) + e_c sum_j w_j N(c; m_j, sc^2) N(s; a_k r_j, ss^2)``."""
+    h, w = config.shape
+    r = config.dilation
+    k, e = _offset_half(config), _box_margin(config)
+    in_q = (fx >= -r) & (fx <= w + r) & (fy >= -r) & (fy <= h + r)
+    area = (w + 2 * r) * (h + 2 * r)
+    row = jnp.clip(jnp.floor(fy).astype(jnp.int32) + e, 0, proposal.log_box.shape[0] - 1)
+    col = jnp.clip(jnp.floor(fx).astype(jnp.int32) + e, 0, proposal.log_box.shape[1] - 1)
+    eps_u = config.birth_uniform_fraction
+    eps_c = CANDIDATE_FRACTION
+    eps_p = 1.0 - eps_u - eps_c
+    log_pix = math.log(eps_p) + proposal.log_box[row, col] - 2.0 * math.log(2 * k + 1)
+    log_uniform = math.log(eps_u) - math.log(area)
+    tab = type_table(config.prior)
+    lo, hi = jnp.asarray(tab["size_lo"])[kind], jnp.asarray(tab["size_hi"])[kind]
+    log_f = -jnp.log(hi - lo)
+    target_size = proposal.radii * _equal_area_factors(config)[kind]
+    sc, ss = CANDIDATE_CENTRE_SD, CANDIDATE_SIZE_SD
+    log_c = (proposal.log_cand - 0.5 * ((fx - proposal.centres[:, 0]) ** 2 + (fy - proposal.centres[:, 1]) ** 2) / sc ** 2
+             - math.log(2 * math.pi * sc * sc) - 0.5 * ((size - target_size) / ss) ** 2 - math.log(ss * math.sqrt(2 * math.pi)))
+    log_cand = math.log(eps_c) + jax.nn.logsumexp(log_c) - log_f
+    return jnp.where(in_q, jnp.logaddexp(jnp.logaddexp(log_pix, log_uniform), log_cand), -jnp.inf)
+
+
+def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array,
+                  beta: Array, lag_frames: Array, proposal: BirthProposal, rendered: int) -> tuple[_Work, Array]:
+    """One reversible-jump move on recent objects; the move type comes from the shared ``select_key``.
+
+    Target (tempered): ``(1 - b) log pi_{t-1} + b log pi_t`` in the objects, i.e. the change
+    ``(1 - b) D(0:t-1) + b D(0:t)`` of ``sum_c log m`` plus the Poisson prior change. With ``K_R``
+    recent objects, ``Lambda`` the total rate and ``q`` the birth centre density (frame coordinates;
+    the rigid map to the world has unit Jacobian) and marks drawn from their prior (so they cancel),
+
+        birth:  log r = dL + log Lambda - log q(c) - log(K_R + 1),
+        death:  log r = dL - log Lambda + log q(c) + log K_R          (a uniformly chosen recent object),
+
+    the Geyer-Moller ratios for a Poisson process restricted to the recent region (birth and death are
+    chosen equally often; a birth with no free slot or outside the recent region is rejected).
+    Location / size / angle moves are symmetric random walks on one uniformly chosen recent object:
+    ``log r = dL`` when the result stays in the prior's support and the recent region.
+    """
+    prior = config.prior
+    part = work.particle
+    world = part.world
+    cap = world.active.shape[0]
+    tab = {name: jnp.asarray(v) for name, v in type_table(prior).items()}
+    pose_t = _pose_of(part.lag_poses[-1])
+    ks = jax.random.split(key, 10)
+    radius = _radius(config, world)
+    recent = world.active & _recent(config, part, t, world.x, world.y, radius)
+    num_recent = jnp.sum(recent)
+    log_rate = math.log(prior.total_rate)
+    h, w = config.shape
+
+    def birth():
+        slot = jnp.argmin(world.active.astype(jnp.int32))
+        has_free = ~world.active[slot]
+        which = jax.random.uniform(ks[0])
+        use_uniform = which < config.birth_uniform_fraction
+        use_cand = which >= 1.0 - CANDIDATE_FRACTION
+        r = config.dilation
+        ux = jax.random.uniform(ks[1], minval=-r, maxval=w + r)
+        uy = jax.random.uniform(ks[2], minval=-r, maxval=h + r)
+        pix = jax.random.categorical(ks[3], proposal.log_pixel)
+        k = _offset_half(config) + 0.5
+        off = jax.random.uniform(ks[4], (2,), minval=-k, maxval=k)
+        dx = (pix % w).astype(jnp.float32) + 0.5 + off[0]
+        dy = (pix // w).astype(jnp.float32) + 0.5 + off[1]
+        kind = jax.random.categorical(ks[5], jnp.log(jnp.asarray(prior.type_probabilities, jnp.float32))).astype(jnp.int32)
+        j = jax.random.categorical(jax.random.fold_in(ks[3], 1), proposal.log_cand)
+        kc = jax.random.split(ks[4], 2)
+        cxy = proposal.centres[j] + CANDIDATE_CENTRE_SD * jax.random.normal(kc[0], (2,))
+        csize = proposal.radii[j] * _equal_area_factors(config)[kind] + CANDIDATE_SIZE_SD * jax.random.normal(kc[1])
+        fx = jnp.where(use_uniform, ux, jnp.where(use_cand, cxy[0], dx))
+        fy = jnp.where(use_uniform, uy, jnp.where(use_cand, cxy[1], dy))
+        wx, wy = frame_to_world(pose_t, (h, w), fx, fy)
+        size = jnp.where(use_cand, csize,
+                         jax.random.uniform(ks[6], minval=tab["size_lo"][kind], maxval=tab["size_hi"][kind]))
+        size2 = jnp.where(tab["has_size2"][kind],
+                          jax.random.uniform(ks[7], minval=tab["size2_lo"][kind], maxval=tab["size2_hi"][kind]), size)
+        angle = jax.random.uniform(ks[8]) * tab["angle_period"][kind]
+        depth = jax.random.uniform(ks[9])
+        new_world = Scene(*(getattr(world, name).at[slot].set(value) for name, value in
+                            (("kind", kind), ("x", wx), ("y", wy), ("size", size), ("size2", size2),
+                             ("angle", angle), ("depth", depth), ("active", True))))
+        r_new = circumradius(prior, kind, size, size2)
+        in_range = (size >= tab["size_lo"][kind]) & (size <= tab["size_hi"][kind])
+        ok = (has_free & in_range & _recent(config, part, t, wx, wy, r_new)
+              & _relevant(config, part, t, wx, wy, r_new))
+        extra = log_rate - _log_birth_density(config, proposal, fx, fy, kind, size) - jnp.log(num_recent + 1.0)
+        return new_world, ok, extra
+
+    def pick_recent(k):
+        logits = jnp.where(recent, 0.0, -jnp.inf)
+        return jax.random.categorical(k, logits)
+
+    def death():
+        slot = pick_recent(ks[0])
+        ok = num_recent > 0
+        fx, fy = world_to_frame(pose_t, (h, w), world.x[slot], world.y[slot])
+        new_world = world._replace(active=world.active.at[slot].set(False))
+        extra = (-log_rate + _log_birth_density(config, proposal, fx, fy, world.kind[slot], world.size[slot])
+                 + jnp.log(jnp.maximum(num_recent, 1.0)))
+        return new_world, ok, extra
+
+    def location():
+        slot = pick_recent(ks[0])
+        d = 0.7 * jax.random.normal(ks[1], (2,))
+        nx, ny = world.x[slot] + d[0], world.y[slot] + d[1]
+        new_world = world._replace(x=world.x.at[slot].set(nx), y=world.y.at[slot].set(ny))
+        r = radius[slot]
+        ok = (num_recent > 0) & _recent(config, part, t, nx, ny, r) & _relevant(config, part, t, nx, ny, r)
+        return new_world, ok, jnp.float32(0.0)
+
+    def resize():
+        slot = pick_recent(ks[0])
+        kind = world.kind[slot]
+        ds = 0.4 * jax.random.normal(ks[1], (2,))
+        s = world.size[slot] + ds[0]
+        s2 = jnp.where(tab["has_size2"][kind], world.size2[slot] + ds[1], s)
+        new_world = world._replace(size=world.size.at[slot].set(s), size2=world.size2.at[slot].set(s2))
+        r = circumradius(prior, kind, s, s2)
+        x, y = world.x[slot], world.y[slot]
+        ok = ((num_recent > 0) & (s >= tab["size_lo"][kind]) & (s <= tab["size_hi"][kind])
+              & (s2 >= tab["size2_lo"][kind]) & (s2 <= tab["size2_hi"][kind])
+              & _recent(config, part, t, x, y, r) & _relevant(config, part, t, x, y, r))
+        return new_world, ok, jnp.float32(0.0)
+
+    def rotate():
+        slot = pick_recent(ks[0])
+        period = tab["angle_period"][world.kind[slot]]
+        a = jnp.where(period > 0, jnp.mod(world.angle[slot] + 0.15 * jax.random.normal(ks[1]),
+                                          jnp.where(period > 0, period, 1.0)), 0.0)
+        new_world = world._replace(angle=world.angle.at[slot].set(a))
+        return new_world, (num_recent > 0) & (period > 0), jnp.float32(0.0)
+
+    move = jax.random.categorical(select_key, jnp.asarray(EXPLORE_LOG_WEIGHTS))
+    new_world, ok, extra = lax.switch(move, [birth, death, location, resize, rotate])
+    valid = _lag_valid(config, t)
+    new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
+    before, now = _split_lag(part.lag_stats, part.frozen_stats)
+    new_before, new_now = _split_lag(new_lag, part.frozen_stats)
+    # a sum of per-frame differences, not a difference of sums: no large cancellation
+    d_before = jax.tree.map(lambda a, b: jnp.sum(a[:-1] - b[:-1], axis=0), new_lag, part.lag_stats)
+    d_before = ComponentStatistics(*d_before)
+    change_before = log_marginal_change(prior, before, d_before)
+    change_all = log_marginal_change(prior, _add(before, now), _add(d_before, _sub(new_now, now)))
+    log_ratio = (1.0 - beta) * change_before + beta * change_all + extra
+    log_ratio = jnp.where(ok & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
+    accept = jnp.log(jax.random.uniform(jax.random.fold_in(key, 7))) < log_ratio
+    new_particle = part._replace(world=new_world, lag_stats=new_lag)
+    new_increment = log_marginal_change(prior, new_before, new_now)
+    pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
+    return _Work(jax.tree.map(pick, new_particle, part), work.previous, pick(new_increment, work.increment),
+                 work.overflow | (accept & overflow)), accept
+
+
+# ------------------------------------------------------------------------------------------------
+# One frame
+# ------------------------------------------------------------------------------------------------
+def _weighted_pose_moments(log_weights: Array, lag_poses: Array) -> tuple[Array, Array]:
+    wts = jnp.exp(log_weights)
+    pose = lag_poses[:, -1]
+    mean = wts @ pose
+    sd = jnp.sqrt(jnp.maximum(wts @ (pose - mean) ** 2, 0.0))
+    return mean, sd
+
+
+def _choose_increment(log_weights: Array, increment: Array, room: Array, target: float) -> Array:
+    """Largest ``delta <= room`` with ESS(``log W + delta l``) >= ``target`` (bisection, 30 halvings)."""
+
+    finite = jnp.isfinite(increment)
+    centred = jnp.where(finite, increment - jnp.max(jnp.where(finite, increment, -jnp.inf)), -1e30)
+
+    def ess(delta):
+        return ess_from_log_weights(log_weights + delta * centred)
+
+    def body(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        good = ess(mid) >= target
+        return jnp.where(good, mid, lo), jnp.where(good, hi, mid)
+
+    lo, _ = lax.fori_loop(0, 30, body, (jnp.float32(0.0), room))
+    return jnp.where(ess(room) >= target, room, jnp.maximum(lo, 1e-6 * room))
+
+
+def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weights: Array, t: Array,
+                lag_frames: Array, explore_steps: int, new_pixels: Array, pose_moves: bool, rendered: int,
+                anneal: bool = False) -> tuple[_Work, Array, FrameInfo]:
+    """Tempered reweighting, resampling and MCMC for frame ``t`` (module docstring, steps 3-5)."""
+    num = log_weights.shape[0]
+    scheme = get_scheme(config.scheme)
+    one_step_ess = ess_from_log_weights(log_weights + work.increment - jnp.max(work.increment))
+    target = config.target_ess * num
+    proposal = birth_proposal(config, lag_frames[-1], new_pixels)
+    pose_stepper = jax.vmap(lambda k, w, b, s, v: _pose_step(k, config, w, t, b, s, v, lag_frames),
+                            in_axes=(0, 0, None, None, None))
+    explore_stepper = jax.vmap(lambda ks, k, w, b: _explore_step(ks, k, config, w, t, b, lag_frames, proposal, rendered),
+                               in_axes=(None, 0, 0, None))
+
+    def mcmc(k, work, beta, log_weights, final):
+        mean, sd = _weighted_pose_moments(log_weights, work.particle.lag_poses)
+        scales = jnp.maximum(2.38 / math.sqrt(3.0) * sd, jnp.array([1e-3, 1e-3, 1e-5]))
+        k_pose, k_explore = jax.random.split(k)
+        pose_acc = jnp.float32(0.0)
+        if pose_moves and config.move_pose and config.pose_steps > 0:
+            def pose_body(w, kk):
+                k_sel, k_run = jax.random.split(kk)
+                with_velocity = jax.random.bernoulli(k_sel)
+                w, acc = pose_stepper(jax.random.split(k_run, num), w, beta, scales, with_velocity)
+                return w, jnp.mean(acc)
+
+            moved, accs = lax.scan(pose_body, work, jax.random.split(k_pose, config.pose_steps))
+            pose_acc = jnp.mean(accs)
+        else:
+            moved = work
+
+        # Frame 0 starts from an empty map, not from pi_0, so its exploration is an MCMC initialisation
+        # (report §3.2) whose first 60% of steps anneal the likelihood up from INITIAL_ANNEAL: a flatter
+        # target lets births and deaths undo the early, wrongly shaped objects. Later frames run at b.
+        if anneal:
+            ramp = INITIAL_ANNEAL + (1.0 - INITIAL_ANNEAL) * jnp.arange(explore_steps) / (0.6 * explore_steps)
+            betas = jnp.minimum(ramp, 1.0) * beta
+        else:
+            betas = jnp.full((explore_steps,), 1.0) * beta
+
+        def explore(w):
+            def body(w, inputs):
+                kk, b = inputs
+                k_sel, k_run = jax.random.split(kk)
+                w, acc = explore_stepper(k_sel, jax.random.split(k_run, num), w, b)
+                return w, jnp.mean(acc)
+
+            w, accs = lax.scan(body, w, (jax.random.split(k_explore, explore_steps), betas))
+            return w, jnp.mean(accs)
+
+        if explore_steps > 0:
+            moved, explore_acc = lax.cond(final, explore, lambda w: (w, jnp.float32(0.0)), moved)
+        else:
+            explore_acc = jnp.float32(0.0)
+        return moved, pose_acc, explore_acc
+
+    class Carry(NamedTuple):
+        key: PRNGKey
+        work: _Work
+        log_weights: Array
+        beta: Array
+        stage: Array
+        min_ess: Array
+        log_increment: Array
+        resampled: Array
+        pose_mean: Array
+        pose_sd: Array
+        pose_acc: Array
+        explore_acc: Array
+
+    def cond(c):
+        return c.beta < 1.0
+
+    def body(c):
+        k_next, k_res, k_mcmc = jax.random.split(c.key, 3)
+        room = 1.0 - c.beta
+        last = c.stage >= config.max_stages - 1
+        if config.temper:
+            delta = jnp.where(last, room, _choose_increment(c.log_weights, c.work.increment, room, target))
+        else:
+            delta = room
+        beta = jnp.where(delta >= room, 1.0, c.beta + delta)
+        # centre the increments (they are ~1e4 at frame 0: float32 weights would lose 1e-3 in the sum)
+        inc = c.work.increment
+        top = jnp.max(jnp.where(jnp.isfinite(inc), inc, -jnp.inf))
+        unnorm = c.log_weights + delta * jnp.where(jnp.isfinite(inc), inc - top, -jnp.inf)
+        log_w, total = normalise_log_weights(unnorm)
+        total = total + delta * top
+        ess = ess_from_log_weights(log_w)
+        mean, sd = _weighted_pose_moments(log_w, c.work.particle.lag_poses)
+        final = beta >= 1.0
+        do_resample = (~final) | (ess < config.resample_threshold * num)
+
+        def resample(args):
+            work, lw = args
+            idx = scheme(k_res, jnp.exp(lw), num)
+            return jax.tree.map(lambda leaf: leaf[idx], work), jnp.full((num,), -math.log(num), jnp.float32)
+
+        work, log_w = lax.cond(do_resample, resample, lambda a: a, (c.work, log_w))
+        work, pose_acc, explore_acc = mcmc(k_mcmc, work, beta, log_w, final)
+        n_st = c.stage + 1
+        return Carry(k_next, work, log_w, beta, n_st, jnp.minimum(c.min_ess, ess), c.log_increment + total,
+                     c.resampled | do_resample, mean, sd, c.pose_acc + (pose_acc - c.pose_acc) / n_st,
+                     jnp.where(final, explore_acc, c.explore_acc))
+
+    init = Carry(key, work, log_weights, jnp.float32(0.0), jnp.int32(0), jnp.float32(num), jnp.float32(0.0),
+                 jnp.bool_(False), jnp.zeros(3), jnp.zeros(3), jnp.float32(0.0), jnp.float32(0.0))
+    out = lax.while_loop(cond, body, init)
+    count = jnp.sum(jnp.exp(out.log_weights) * jnp.sum(out.work.particle.world.active, axis=-1))
+    info = FrameInfo(pose_mean=out.pose_mean, pose_sd=out.pose_sd, ess=out.min_ess, ess_one_step=one_step_ess,
+                     log_evidence_increment=out.log_increment, resampled=out.resampled, num_stages=out.stage,
+                     pose_acceptance=out.pose_acc, explore_acceptance=out.explore_acc, num_objects_mean=count,
+                     overflow=jnp.any(out.work.overflow))
+    return out.work, out.log_weights, info
+
+
+def _new_pixels(config: FlightFilterConfig, particles: FlightParticles, log_weights: Array, t: Array) -> Array:
+    """(H, W) frame-t pixels outside frame ``t - L``'s footprint under the weighted mean poses (the
+    birth proposal's emphasis; a function of the population before the moves, so a valid proposal)."""
+    from model.flight import newly_visible_pixels
+
+    wts = jnp.exp(log_weights)
+    old = _pose_of(wts @ particles.lag_poses[:, 0])
+    now = _pose_of(wts @ particles.lag_poses[:, -1])
+    fresh = newly_visible_pixels(old, now, config.shape)
+    return fresh | (t - config.lag < 0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Public API
+# ------------------------------------------------------------------------------------------------
+def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: int, channels: int) -> FlightParticles:
+    h, w = config.shape
+    k_v, k_o = jax.random.split(key)
+    vel = config.initial_speed_sd * jax.random.normal(k_v, (num_particles, 2))
+    omega = config.initial_turn_sd * jax.random.normal(k_o, (num_particles,))
+    x = jnp.full((num_particles,), w / 2, jnp.float32)
+    y = jnp.full((num_particles,), h / 2, jnp.float32)
+    zero = jnp.zeros((num_particles,), jnp.float32)
+    flight = FlightState(Pose(x, y, zero), vel[:, 0], vel[:, 1], omega)
+    world = jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, (num_particles,) + leaf.shape), empty_scene(config.capacity))
+    row = jnp.array([w / 2, h / 2, 0.0], jnp.float32)
+    lag_poses = jnp.broadcast_to(row, (num_particles, config.lag + 1, 3))
+    cap = config.capacity + 1
+    stats = lambda lead: ComponentStatistics(jnp.zeros(lead + (cap,)), jnp.zeros(lead + (cap, channels)),  # noqa: E731
+                                             jnp.zeros(lead + (cap, channels)))
+    return FlightParticles(flight, world, lag_poses, stats((num_particles, config.lag)), stats((num_particles,)))
+
+
+@partial(jax.jit, static_argnums=(1, 2))
+def flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: int, frame: Image
+                       ) -> tuple[FlightFilterState, FrameInfo]:
+    """Assimilate frame 0: pose ``(W/2, H/2, 0)``, velocity from its prior, objects explored from none."""
+    k_init, k_run = jax.random.split(key)
+    frame = as_channels(frame)
+    particles = _initial_particles(k_init, config, num_particles, frame.shape[-1])
+    padded = pad_frame(config, frame)
+    lag_frames = jnp.zeros((config.lag,) + padded.shape, jnp.float32).at[-1].set(padded)
+    t = jnp.int32(0)
+    work = _start_frame(config, particles, t, lag_frames)
+    log_w = jnp.full((num_particles,), -math.log(num_particles), jnp.float32)
+    fresh = jnp.ones(config.shape, bool)
+    work, log_w, info = _assimilate(k_run, config, work, log_w, t, lag_frames, config.initial_explore_steps, fresh, False, 1,
+                                    anneal=True)
+    state = FlightFilterState(work.particle, log_w, info.log_evidence_increment, t, lag_frames)
+    return state, info
+
+
+def _start_frame(config: FlightFilterConfig, particles: FlightParticles, t: Array, lag_frames: Array,
+                 previous: FlightState | None = None) -> _Work:
+    """Render the current frame for every particle and compute ``l_t``."""
+
+    def one(part):
+        before, _ = _split_lag(part.lag_stats, part.frozen_stats)
+        stats_t, overflow = render_frame_statistics(config, part.world, _pose_of(part.lag_poses[-1]), lag_frames[-1])
+        part = part._replace(lag_stats=jax.tree.map(lambda s, x: s.at[-1].set(x), part.lag_stats, stats_t))
+        return part, log_marginal_change(config.prior, before, stats_t), overflow
+
+    parts, increment, overflow = jax.vmap(one)(particles)
+    previous = particles.flight if previous is None else previous
+    return _Work(parts, previous, increment, overflow)
+
+
+@partial(jax.jit, static_argnums=(1,))
+def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFilterState, frame: Image
+                       ) -> tuple[FlightFilterState, FrameInfo]:
+    """Assimilate the next frame (module docstring, steps 1-5). ``key`` should be ``fold_in(key, t)``."""
+    k_move, k_run = jax.random.split(key)
+    t = state.t + 1
+    num = state.log_weights.shape[0]
+    parts = state.particles
+    padded = pad_frame(config, frame)
+    lag_frames = jnp.concatenate([state.lag_frames[1:], padded[None]], axis=0)
+    # 1. shift the lag: frame t - L's statistics join the frozen sum
+    frozen = jax.tree.map(lambda f, s: f + s[:, 0], parts.frozen_stats, parts.lag_stats)
+    lag_stats = jax.tree.map(lambda s: jnp.concatenate([s[:, 1:], jnp.zeros_like(s[:, :1])], axis=1), parts.lag_stats)
+    # 2. propagate the motion state
+    previous = parts.flight
+    flight = jax.vmap(lambda k, f: step_flight(k, config.dynamics, f))(jax.random.split(k_move, num), previous)
+    row = jnp.stack([flight.pose.x, flight.pose.y, flight.pose.heading], axis=-1)
+    lag_poses = jnp.concatenate([parts.lag_poses[:, 1:], row[:, None]], axis=1)
+    # frame 1: the velocity is unknown to +-initial_speed_sd; propose the position from phase correlation
+    k_first = jax.random.fold_in(k_move, 1)
+    flight, previous, log_correction = lax.cond(
+        t == 1, lambda: _first_shift_proposal(k_first, config, flight, previous, lag_frames),
+        lambda: (flight, previous, jnp.zeros((num,), jnp.float32)))
+    row = jnp.stack([flight.pose.x, flight.pose.y, flight.pose.heading], axis=-1)
+    lag_poses = jnp.concatenate([parts.lag_poses[:, 1:], row[:, None]], axis=1)
+    moved = FlightParticles(flight, parts.world, lag_poses, lag_stats, frozen)
+    work = _start_frame(config, moved, t, lag_frames, previous)
+    # the proposal's importance correction joins the weights before tempering (it is not tempered)
+    log_weights, log_norm = normalise_log_weights(state.log_weights + log_correction)
+    fresh = _new_pixels(config, moved, log_weights, t)
+    work, log_w, info = _assimilate(k_run, config, work, log_weights, t, lag_frames, config.explore_steps, fresh, True,
+                                    config.lag)
+    info = info._replace(log_evidence_increment=info.log_evidence_increment + log_norm)
+    new_state = FlightFilterState(work.particle, log_w, state.log_evidence + info.log_evidence_increment, t, lag_frames)
+    return new_state, info
+
+
+def phase_correlation_shift(config: FlightFilterConfig, previous: Array, current: Array) -> Array:
+    """``(dx, dy)`` with ``current(p) ~ previous(p + d)``: the peak of the phase correlation (sub-pixel
+    by a parabola through the peak and its neighbours). Frames are padded centred images."""
+    h, w = config.shape
+    p = config.window
+    a = jnp.mean(previous[p:p + h, p:p + w], axis=-1)
+    b = jnp.mean(current[p:p + h, p:p + w], axis=-1)
+    fa, fb = jnp.fft.fft2(a - jnp.mean(a)), jnp.fft.fft2(b - jnp.mean(b))
+    cross = fa * jnp.conj(fb)
+    corr = jnp.real(jnp.fft.ifft2(cross / (jnp.abs(cross) + 1e-6)))
+    peak = jnp.argmax(corr)
+    r, c = peak // w, peak % w
+
+    def refine(m, z0, idx, size):
+        zm = m(jnp.mod(idx - 1, size))
+        zp = m(jnp.mod(idx + 1, size))
+        denom = zm - 2 * z0 + zp
+        off = jnp.where(jnp.abs(denom) > 1e-9, 0.5 * (zm - zp) / denom, 0.0)
+        return jnp.clip(off, -0.5, 0.5)
+
+    z0 = corr[r, c]
+    dy = r + refine(lambda i: corr[i, c], z0, r, h)
+    dx = c + refine(lambda j: corr[r, j], z0, c, w)
+    dy = jnp.where(dy > h / 2, dy - h, dy)
+    dx = jnp.where(dx > w / 2, dx - w, dx)
+    return jnp.stack([dx, dy])
+
+
+FIRST_SHIFT_SD = 0.5
+FIRST_SHIFT_DEFENSIVE = 0.1
+
+
+def _first_shift_proposal(key: PRNGKey, config: FlightFilterConfig, flight: FlightState, previous: FlightState,
+                          lag_frames: Array) -> tuple[FlightState, FlightState, Array]:
+    """Frame 1's position from ``q = 0.9 N(x_0 + d, 0.5^2 I) + 0.1 p(x_1 | x_0)`` (``d`` the phase
+    correlation shift, turned into world axes by the particle's heading), then the velocities from
+    their exact conditional given it. Returns the new states and ``log p(x_1 | x_0) - log q(x_1)``.
+
+    With ``v_0 ~ N(0, s0^2)``, ``v_1 = v_0 + N(0, sv^2)``, ``x_1 = x_0 + v_1 + N(0, sp^2)`` per axis,
+    ``x_1 - x_0 ~ N(0, A + sp^2)`` (``A = s0^2 + sv^2``); ``v_1 | x_1 ~ N(A D / (A + sp^2),
+    A sp^2 / (A + sp^2))`` and ``v_0 | v_1 ~ N(s0^2 v_1 / A, s0^2 sv^2 / A)``.
+    """
+    dyn = config.dynamics
+    num = flight.vx.shape[0]
+    d = phase_correlation_shift(config, lag_frames[-2], lag_frames[-1])
+    ks = jax.random.split(key, 4)
+    ch, sh = jnp.cos(flight.pose.heading), jnp.sin(flight.pose.heading)
+    # the frame shift d is along the frame axes: world displacement R(heading) d
+    mx = previous.pose.x + ch * d[0] - sh * d[1]
+    my = previous.pose.y + sh * d[0] + ch * d[1]
+    s0, sv, sp = config.initial_speed_sd, dyn.velocity_sd, dyn.position_sd
+    a = s0 * s0 + sv * sv
+    marg_sd = math.sqrt(a + sp * sp)
+    use_prior = jax.random.uniform(ks[0], (num,)) < FIRST_SHIFT_DEFENSIVE
+    eps = jax.random.normal(ks[1], (2, num))
+    x = jnp.where(use_prior, previous.pose.x + marg_sd * eps[0], mx + FIRST_SHIFT_SD * eps[0])
+    y = jnp.where(use_prior, previous.pose.y + marg_sd * eps[1], my + FIRST_SHIFT_SD * eps[1])
+
+    def log_normal(z, sd):
+        return -0.5 * (z / sd) ** 2 - math.log(sd * math.sqrt(2 * math.pi))
+
+    dx_, dy_ = x - previous.pose.x, y - previous.pose.y
+    log_p = log_normal(dx_, marg_sd) + log_normal(dy_, marg_sd)
+    log_q = jnp.logaddexp(math.log(1 - FIRST_SHIFT_DEFENSIVE) + log_normal(x - mx, FIRST_SHIFT_SD)
+                          + log_normal(y - my, FIRST_SHIFT_SD), math.log(FIRST_SHIFT_DEFENSIVE) + log_p)
+    gain = a / (a + sp * sp)
+    v_sd = math.sqrt(a * sp * sp / (a + sp * sp))
+    ev = jax.random.normal(ks[2], (2, num))
+    vx1, vy1 = gain * dx_ + v_sd * ev[0], gain * dy_ + v_sd * ev[1]
+    g0, v0_sd = s0 * s0 / a, math.sqrt(s0 * s0 * sv * sv / a)
+    e0 = jax.random.normal(ks[3], (2, num))
+    new_prev = previous._replace(vx=g0 * vx1 + v0_sd * e0[0], vy=g0 * vy1 + v0_sd * e0[1])
+    new = FlightState(Pose(x, y, flight.pose.heading), vx1, vy1, flight.omega)
+    return new, new_prev, log_p - log_q
+
+
+def accumulated_statistics(particles: FlightParticles) -> ComponentStatistics:
+    """``S_c(0:t)`` per particle: frozen plus lag statistics."""
+    return jax.tree.map(lambda f, s: f + jnp.sum(s, axis=1), particles.frozen_stats, particles.lag_stats)
+
+
+def run_flight_filter(key: PRNGKey, config: FlightFilterConfig, frames: Array, num_particles: int,
+                      progress=None) -> tuple[FlightFilterState, list[FrameInfo]]:
+    """Filter a whole sequence (frames ``(T, H, W[, Ch])``) with per-frame keys ``fold_in(key, t)``.
+
+    ``progress(t, info)`` is called after each frame (a progress bar); returns the final state and
+    the per-frame infos (host-side NumPy)."""
+    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]))
+    infos = [jax.device_get(info)]
+    if progress is not None:
+        progress(0, infos[-1])
+    for t in range(1, len(frames)):
+        state, info = flight_filter_step(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
+        infos.append(jax.device_get(info))
+        if progress is not None:
+            progress(t, infos[-1])
+    return state, infos
