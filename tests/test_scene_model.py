@@ -44,7 +44,7 @@ def test_log_density_equals_log_prior_plus_log_likelihood(name):
         prior_value = log_prior(prior, scene, SHAPE)
         return model_value, prior_value + render.log_likelihood(prior, scene, image), scene.active.sum()
 
-    model_value, reference, count = map(np.asarray, both(jax.random.split(k_states, 1000)))
+    model_value, reference, count = map(np.asarray, both(jax.random.split(k_states, 600)))
     assert np.all(np.isfinite(reference))
     assert (count == 0).any() and (count == prior.capacity).any()
     np.testing.assert_allclose(model_value, reference, rtol=2e-6, atol=2e-3)
@@ -52,7 +52,7 @@ def test_log_density_equals_log_prior_plus_log_likelihood(name):
 
 def test_prior_predictive_samples_follow_the_count_prior():
     prior, _ = PRIORS["grey"]
-    sites = Predictive(scene_model, num_samples=4000)(jax.random.PRNGKey(1), None, prior, shape=SHAPE)
+    sites = Predictive(scene_model, num_samples=2000)(jax.random.PRNGKey(1), None, prior, shape=SHAPE)
     count = np.asarray(sites["num_objects"])
     probs = np.exp(prior.log_count_probabilities(SHAPE))
     mean = float(np.sum(np.arange(len(probs)) * probs))

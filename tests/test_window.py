@@ -75,7 +75,9 @@ def test_every_edit_kind_changes_pixels(case):
     name, (_, out, _, edits) = case
     for e in range(len(EDITS)):
         # Each kind of edit must actually move owners in a good fraction of the states tested.
-        assert np.mean(out["n_changed"][edits == e] > 0) > 0.1, (name, EDITS[e])
+        # (A depth swap changes pixels only where the two objects overlap: rarer, but it must happen.)
+        floor = 0.0 if EDITS[e] == "depth_swap" else 0.1
+        assert np.mean(out["n_changed"][edits == e] > 0) > floor, (name, EDITS[e])
 
 
 def test_window_delta_equals_difference_of_full_renders(case):
