@@ -62,9 +62,16 @@ def scan_sampler(kernel: SceneRJMCMC, num: int):
 
 def timed(fn, *args) -> tuple[object, float]:
     """``(fn(*args), seconds)``, waiting for the result."""
-    start = time.perf_counter()
+    out, seconds, _ = timed_cpu(fn, *args)
+    return out, seconds
+
+
+def timed_cpu(fn, *args) -> tuple[object, float, float]:
+    """``(fn(*args), wall seconds, process CPU seconds)``; with XLA on one thread the CPU time is what
+    one core spends, whatever else shares the machine."""
+    start, cpu = time.perf_counter(), time.process_time()
     out = jax.block_until_ready(fn(*args))
-    return out, time.perf_counter() - start
+    return out, time.perf_counter() - start, time.process_time() - cpu
 
 
 def kernel_figures(prior, image, iterations: int, burn_in: int, seed: int) -> dict:
@@ -76,11 +83,12 @@ def kernel_figures(prior, image, iterations: int, burn_in: int, seed: int) -> di
     start = time.perf_counter()
     compiled = run.lower(state).compile()
     compile_seconds = time.perf_counter() - start
-    final, seconds = timed(compiled, state)
+    final, seconds, cpu_seconds = timed_cpu(compiled, state)
     proposed = np.asarray(final.num_proposed - state.num_proposed)
     accepted = np.asarray(final.num_accepted - state.num_accepted)
     acceptance = {m: (float(a / p) if p else float("nan")) for m, a, p in zip(kernel.move_names, accepted, proposed)}
     return {"iterations_per_s": iterations / seconds, "compile_seconds": compile_seconds, "acceptance": acceptance,
+            "iterations_per_cpu_s": iterations / max(cpu_seconds, 1e-9),
             "num_objects": int(final.z.scene.active.sum()), "state": final}
 
 
@@ -113,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"SceneRJMCMC on a {SHAPE[0]}x{SHAPE[1]} Figure-4-like scene (7 objects, noise sd 0.05), one chain, one core")
     print(f"  iterations/s      {figures['iterations_per_s']:10.0f}")
+    print(f"  iterations/CPU-s  {figures['iterations_per_cpu_s']:10.0f}   (per second of this process's CPU time)")
     print(f"  compile seconds   {figures['compile_seconds']:10.2f}")
     print(f"  objects at end    {figures['num_objects']:10d}")
     for move, rate in figures["acceptance"].items():

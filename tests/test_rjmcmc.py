@@ -29,7 +29,7 @@ def image_and_prior(seed=0):
 def posterior_run():
     """Three vectorised chains on a tiny image (one compile, shared by the tests below)."""
     image, prior = image_and_prior()
-    kernel = SceneRJMCMC(None, moves=MOVE_SET, init="saturated")
+    kernel = SceneRJMCMC(None, moves=MOVE_SET, init="saturated", resync_every=50)
     mcmc = numpyro.infer.MCMC(kernel, num_warmup=100, num_samples=100, num_chains=3, chain_method="vectorized",
                               progress_bar=False)
     mcmc.run(jax.random.PRNGKey(1), image, prior)
@@ -68,6 +68,13 @@ def test_samples_are_consistent_with_the_model_density(posterior_run):
                                                                                  site)[0]))(
         {k: sites[k] for k in model_sites})
     np.testing.assert_allclose(s["log_joint"][idx], numpyro_lj, rtol=1e-4, atol=1e-2)
+
+
+def test_resync_renders_the_cache_afresh(posterior_run):
+    mcmc, image, prior = posterior_run  # 200 iterations, resync every 50: the last step re-rendered
+    last = mcmc.last_state.z
+    fresh = jax.vmap(lambda sc: log_likelihood(prior, sc, image))(last.scene)
+    np.testing.assert_allclose(np.asarray(last.log_likelihood), np.asarray(fresh), rtol=0, atol=1e-6)
 
 
 def test_warmup_adapts_then_freezes_the_scales(posterior_run):
