@@ -29,8 +29,11 @@ import numpy as np
 from experiments.cli_support import UserError, add_common_options, positive_float, positive_int, write_json
 
 MIN_COUNT, MAX_COUNT = 3, 10
-MOVES = ("birth_death", "birth_death_data", "location", "resize", "rotate", "split_merge", "morph", "depth_swap")
-WEIGHTS = (2.0, 2.0, 3.0, 2.0, 1.0, 1.0, 1.0, 0.5)
+# Within-model moves get most of the weight, slice moves among them (the report found them better at
+# finding objects): every newborn object must be fitted before more births pile pieces onto one object.
+MOVES = ("birth_death", "birth_death_data", "split_merge", "morph", "location", "slice_location", "slice_size",
+         "resize", "rotate", "depth_swap")
+WEIGHTS = (1.0, 1.5, 0.5, 0.5, 2.0, 2.0, 2.0, 1.0, 1.0, 0.3)
 
 
 def study_prior(size: int, noise_sd: float):
@@ -122,6 +125,8 @@ def run(args: argparse.Namespace) -> int:
                      "p_true_count": float(res["count_probabilities"][count]), "correct": res["mode"] == count,
                      "rhat_count": res["rhat_count"], "rhat_log_lik": res["rhat_log_lik"],
                      "wall_seconds": res["wall_seconds"]})
+        tqdm.write(f"scene {i}: true K {count}, posterior mode {res['mode']}, "
+                   f"R-hat K {res['rhat_count']:.3f}, {res['wall_seconds']:.0f} s", file=sys.stderr)
     summary = {
         "num_scenes": len(rows), "num_correct": int(sum(r["correct"] for r in rows)),
         "chains": args.chains, "iterations_per_chain": args.warmup + args.samples, "size": args.size,
