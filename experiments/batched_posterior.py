@@ -28,14 +28,15 @@ from kernels.move_registry import MOVES, build_move
 from kernels.rjmcmc import RJMCMCState, build_step, scene_sites
 from kernels.scene_state import MoveContext, init_state
 from model.prior import ScenePrior
-from model.scene import empty_scene
+from model.scene import Scene, empty_scene
 from model.types import PRNGKey
 
 TARGET_ACCEPT = 0.3
 
 
 def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Mapping[str, float], *, chains: int,
-                 warmup: int, draws: int, thin: int = 1, chunk: int = 250, progress: bool = False) -> dict[str, np.ndarray]:
+                 warmup: int, draws: int, thin: int = 1, chunk: int = 250, initial: Scene | None = None,
+                 progress: bool = False) -> dict[str, np.ndarray]:
     """Posterior draws for every image: sites of shape ``(B, chains, draws, ...)``.
 
     Parameters
@@ -47,6 +48,8 @@ def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Map
     chains, warmup, draws, thin : chains per image; warm-up iterations (scales adapted, nothing kept);
         kept draws per chain, one every ``thin`` iterations.
     chunk : iterations per compiled call (rounded to a multiple of ``thin``).
+    initial : per-image starting scenes (fields of shape ``(B, capacity)``), every chain of an image
+        starting there; default empty.
     """
     images = jnp.asarray(images, jnp.float32)
     num_images = images.shape[0]
@@ -62,11 +65,15 @@ def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Map
         built = [build_move(m, ctx) for m in names]
         return ctx, build_step(built, log_weights, adapt, int(warmup), TARGET_ACCEPT)
 
-    def init_image(image, keys):
+    if initial is None:
+        empty = empty_scene(prior.capacity)
+        initial = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (num_images,) + a.shape), empty)
+
+    def init_image(image, keys, scene):
         ctx, _ = step_for(image)
 
         def init_chain(k):
-            chain = init_state(ctx, empty_scene(prior.capacity))
+            chain = init_state(ctx, scene)
             m = len(names)
             return RJMCMCState(
                 z=chain, move_id=jnp.int32(-1), accepted=jnp.bool_(False), log_accept_ratio=jnp.float32(0.0),
@@ -78,7 +85,7 @@ def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Map
 
     k_init, k_select = jax.random.split(key)
     chain_keys = jax.random.split(k_init, num_images * chains).reshape((num_images, chains) + k_init.shape)
-    states = jax.jit(jax.vmap(init_image))(images, chain_keys)
+    states = jax.jit(jax.vmap(init_image))(images, chain_keys, initial)
 
     @jax.jit
     def run_chunk(states, images, t0):

@@ -51,7 +51,9 @@ object (on a 64x64 test scene, slice and grid-search moves brought the chains' l
 nats of the truth's in 8000 iterations, where the kernel's default mixture stayed ~100 nats below). The
 grid-search move is left out: it scores up to 32 x 32 cells with one window evaluation each, which on a
 300 x 400 photograph made an iteration ~100 times dearer than the other moves."""
-KERNEL_INIT = "empty"
+KERNEL_INIT = "segmentation"
+"""Chains start from ``experiments.segmentation_start`` (one object per blob); "empty" and "saturated"
+are the kernel's own starts."""
 
 
 class DetectionResult(NamedTuple):
@@ -182,14 +184,25 @@ def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None
 
 
 # -- sampling and summaries ----------------------------------------------------------------------------
-def build_kernel(seed: int = 0, moves: Mapping[str, float] | None = None):
+def initial_scene(image: np.ndarray, prior, init: str = KERNEL_INIT):
+    """The chains' start: the segmentation scene of ``image`` for ``"segmentation"``, else ``init`` itself
+    (``"empty"`` / ``"saturated"``)."""
+    if init != "segmentation":
+        return init
+    from experiments.default_prior import noise_sd
+    from experiments.segmentation_start import segmentation_scene
+
+    return segmentation_scene(image, prior, noise_sd(image))
+
+
+def build_kernel(seed: int = 0, moves: Mapping[str, float] | None = None, init="empty"):
     """The detector's ``SceneRJMCMC``: ``moves`` (default ``KERNEL_MOVES``) with their weights, started
-    from ``KERNEL_INIT``."""
+    from ``init`` (a ``Scene``, "empty" or "saturated")."""
     from kernels.rjmcmc import SceneRJMCMC
     from model.scene_model import scene_model
 
     moves = KERNEL_MOVES if moves is None else moves
-    return SceneRJMCMC(scene_model, moves=tuple(moves), weights=dict(moves), init=KERNEL_INIT, seed=seed)
+    return SceneRJMCMC(scene_model, moves=tuple(moves), weights=dict(moves), init=init, seed=seed)
 
 
 def sample(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
@@ -199,7 +212,8 @@ def sample(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     import jax
     import numpyro
 
-    mcmc = numpyro.infer.MCMC(build_kernel(seed, moves), num_warmup=warmup, num_samples=draws, num_chains=chains,
+    kernel = build_kernel(seed, moves, initial_scene(image, prior))
+    mcmc = numpyro.infer.MCMC(kernel, num_warmup=warmup, num_samples=draws, num_chains=chains,
                               chain_method="vectorized", progress_bar=progress)
     mcmc.run(jax.random.PRNGKey(seed), np.asarray(image, np.float32), prior, extra_fields=("move_id", "accepted", "log_accept_ratio"))
     return mcmc

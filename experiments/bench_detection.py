@@ -1,0 +1,217 @@
+"""Detection benchmark: skyscene against the Hough transform and LoG blobs on simulated scenes.
+
+``python -m experiments.bench_detection [--json] [--scenes N]`` draws ``N`` scenes (default 40, split evenly
+over the noise levels 0.02, 0.05, 0.1 and 0.2) from a simulation prior with circles (radius 4-12) and
+squares (half side 4-10) on a 128 x 128 image (``model.simulate.simulate_scene``: flat colours, depth-ordered
+occlusion, Gaussian noise). The scene density gives ~6 objects per image, so overlapping (occluded) objects
+are common; their number is reported.
+
+skyscene runs as ``skyscene detect`` does -- background flattening, the default prior for the image size
+(it does not know the simulation prior), the segmentation start, the detector's move mixture, chains,
+warm-up and draws -- through
+``experiments.batched_posterior`` so that all scenes share one compilation. Its detections are the
+posterior summary's clusters with their existence probabilities. The classical detectors
+(``experiments.classical_detectors``) get the true radius range (4-12 px, squares included) and are
+type-blind: they are scored on detection only.
+
+Scores (``experiments.detection_metrics``), per noise level: precision, recall and F1 at IoU >= 0.5 for
+detections with probability >= 0.5, skyscene's type accuracy over matched objects, mean absolute count
+error, and seconds per image (skyscene: wall time of the whole batch, compilation included, divided by the
+number of scenes). The calibration table bins all of skyscene's detections by probability and gives the
+fraction that match a true object; its largest gap to the diagonal is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import warnings as py_warnings
+
+import numpy as np
+
+NOISE_LEVELS = (0.02, 0.05, 0.1, 0.2)
+SHAPE = (128, 128)
+RADIUS = (4.0, 12.0)
+HALF_SIDE = (4.0, 10.0)
+RATE = 2e-4
+"""Per type, objects per pixel^2: ~6.6 objects expected in a 128 x 128 image."""
+
+
+def simulation_prior():
+    """The prior the scenes are drawn from (not the detector's prior)."""
+    from model.prior import ScenePrior
+    from model.shapes import circle, square
+
+    return ScenePrior(types=(circle(rate=RATE, radius=RADIUS), square(rate=RATE, half_side=HALF_SIDE)), capacity=24)
+
+
+def simulate_scenes(seed: int, num_scenes: int) -> list[dict]:
+    """``num_scenes`` scenes cycling through ``NOISE_LEVELS``: image, true objects, noise, occluded count."""
+    import jax
+
+    from model.render import owner_map
+    from model.scene import compact
+    from model.simulate import simulate_scene
+
+    prior = simulation_prior()
+    names = [t.name for t in prior.types]
+    scenes = []
+    for i in range(num_scenes):
+        noise = NOISE_LEVELS[i % len(NOISE_LEVELS)]
+        image, scene = simulate_scene(jax.random.fold_in(jax.random.PRNGKey(seed), i), prior, SHAPE, noise_sd=noise)
+        scene = compact(scene)
+        k = int(scene.active.sum())
+        owner = np.asarray(owner_map(prior, scene, SHAPE))
+        truth, occluded = [], 0
+        for j in range(k):
+            obj = {"type": names[int(scene.kind[j])], "x": float(scene.x[j]), "y": float(scene.y[j]),
+                   "size": float(scene.size[j]), "angle": float(scene.angle[j])}
+            truth.append(obj)
+            visible = int((owner == j).sum())
+            area = math.pi * obj["size"] ** 2 if obj["type"] == "circle" else 4 * obj["size"] ** 2
+            occluded += visible < 0.95 * area * _inside_fraction(obj)
+        scenes.append({"image": np.asarray(image, np.float32), "truth": truth, "noise": noise, "occluded": occluded})
+    return scenes
+
+
+def _inside_fraction(obj: dict) -> float:
+    """Rough fraction of an object's area inside the image (objects near the border are cut, not occluded)."""
+    r = obj["size"] * (1.0 if obj["type"] == "circle" else math.sqrt(2.0))
+    fx = min(1.0, max(0.0, (min(obj["x"], SHAPE[1] - obj["x"]) + r) / (2 * r)))
+    fy = min(1.0, max(0.0, (min(obj["y"], SHAPE[0] - obj["y"]) + r) / (2 * r)))
+    return fx * fy
+
+
+def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, draws: int, thin: int,
+                 progress: bool) -> tuple[list[list[dict]], float]:
+    """Detections of every scene (all scenes in one compiled batch) and the wall time per image."""
+    import jax
+
+    from experiments import detect
+    from experiments.batched_posterior import sample_batch
+    from kernels.detection_summary import detection_record, summarise_scene_posterior
+
+    start = time.perf_counter()
+    prepared = [detect.prepare(s["image"]) for s in scenes]
+    prior = prepared[0][1]  # the default prior depends on the image shape only: the same for every scene
+    images = np.stack([p[0] for p in prepared])
+    starts = [detect.initial_scene(image, prior) for image in images]
+    initial = jax.tree_util.tree_map(lambda *fields: np.stack(fields), *starts)
+    samples = sample_batch(jax.random.PRNGKey(seed), images, prior, detect.KERNEL_MOVES, chains=chains,
+                           warmup=warmup, draws=draws, thin=thin, initial=initial, progress=progress)
+    detections = []
+    for b in range(len(scenes)):
+        summary = summarise_scene_posterior({k: v[b] for k, v in samples.items()}, prior,
+                                            min_probability=detect.MIN_REPORTED_PROBABILITY)
+        detections.append([detection_record(d) for d in summary.detections])
+    return detections, (time.perf_counter() - start) / len(scenes)
+
+
+def run_classical(scenes: list[dict]) -> dict[str, tuple[list[list[dict]], float]]:
+    """Hough circles and LoG blobs on every scene, and their seconds per image."""
+    from experiments.classical_detectors import hough_circles, log_blobs
+
+    radius = (RADIUS[0], max(RADIUS[1], HALF_SIDE[1]))
+    out = {}
+    for name, fn in (("hough", hough_circles), ("log", log_blobs)):
+        start = time.perf_counter()
+        found = [fn(s["image"], radius) for s in scenes]
+        out[name] = (found, (time.perf_counter() - start) / len(scenes))
+    return out
+
+
+def score(scenes: list[dict], detections: list[list[dict]], seconds: float, typed: bool) -> dict:
+    """Scores per noise level (and over all scenes) of one detector."""
+    from experiments.detection_metrics import aggregate, evaluate_image
+
+    matches = [evaluate_image(d, s["truth"]) for s, d in zip(scenes, detections)]
+    table = {}
+    for level in (*NOISE_LEVELS, "all"):
+        chosen = [m for m, s in zip(matches, scenes) if level == "all" or s["noise"] == level]
+        scores = aggregate(chosen)
+        table[str(level)] = {"precision": scores.precision, "recall": scores.recall, "f1": scores.f1,
+                             "type_accuracy": scores.type_accuracy if typed else None,
+                             "count_error": scores.mean_abs_count_error, "tp": scores.tp, "fp": scores.fp,
+                             "fn": scores.fn, "scenes": scores.num_images}
+    return {"by_noise": table, "seconds_per_image": seconds, "matches": matches}
+
+
+def calibration(matches) -> tuple[list[dict], float]:
+    """skyscene's calibration table over all scenes and its largest gap to the diagonal."""
+    from experiments.detection_metrics import calibration_error, calibration_table
+
+    probabilities = np.concatenate([m.probabilities for m in matches]) if matches else np.zeros(0)
+    real = np.concatenate([m.real for m in matches]) if matches else np.zeros(0, bool)
+    table = calibration_table(probabilities, real, num_bins=10)
+    return table, calibration_error(table)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print (or dump as JSON) its tables."""
+    from experiments import detect
+
+    parser = argparse.ArgumentParser(prog="python -m experiments.bench_detection", description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=40, help="number of scenes (default 40, >= 4)")
+    parser.add_argument("--chains", type=int, default=detect.DEFAULT_CHAINS)
+    parser.add_argument("--warmup", type=int, default=detect.DEFAULT_WARMUP)
+    parser.add_argument("--draws", type=int, default=detect.DEFAULT_DRAWS)
+    parser.add_argument("--thin", type=int, default=2, help="keep every n-th draw (memory), default 2")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    args = parser.parse_args(argv)
+    if args.scenes < len(NOISE_LEVELS):
+        parser.error(f"--scenes must be >= {len(NOISE_LEVELS)}")
+
+    scenes = simulate_scenes(args.seed, args.scenes)
+    classical = run_classical(scenes)
+    with py_warnings.catch_warnings():
+        py_warnings.simplefilter("ignore")
+        sky_detections, sky_seconds = run_skyscene(scenes, seed=args.seed, chains=args.chains, warmup=args.warmup,
+                                                   draws=args.draws // args.thin, thin=args.thin,
+                                                   progress=not args.json)
+    results = {"skyscene": score(scenes, sky_detections, sky_seconds, typed=True)}
+    for name, (found, seconds) in classical.items():
+        results[name] = score(scenes, found, seconds, typed=False)
+    table, gap = calibration(results["skyscene"]["matches"])
+    report = {
+        "scenes": args.scenes, "shape": list(SHAPE), "objects": sum(len(s["truth"]) for s in scenes),
+        "occluded_objects": sum(s["occluded"] for s in scenes),
+        "settings": {"chains": args.chains, "warmup": args.warmup, "draws": args.draws, "thin": args.thin,
+                     "seed": args.seed},
+        "detectors": {k: {kk: vv for kk, vv in v.items() if kk != "matches"} for k, v in results.items()},
+        "calibration": table, "calibration_max_gap": gap,
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(format_report(report))
+    return 0
+
+
+def format_report(report: dict) -> str:
+    """The benchmark as text tables."""
+    def f(value, digits=3):
+        return "   -" if value is None else f"{value:.{digits}f}"
+
+    lines = [f"{report['scenes']} scenes {report['shape'][0]}x{report['shape'][1]}, {report['objects']} objects "
+             f"({report['occluded_objects']} partly occluded); skyscene: {report['settings']}",
+             "",
+             f"{'detector':<9} {'noise':>5} {'prec':>6} {'recall':>6} {'F1':>6} {'type':>6} {'|dK|':>6} {'s/img':>7}"]
+    for name, res in report["detectors"].items():
+        for level, row in res["by_noise"].items():
+            lines.append(f"{name:<9} {level:>5} {f(row['precision']):>6} {f(row['recall']):>6} {f(row['f1']):>6} "
+                         f"{f(row['type_accuracy']):>6} {f(row['count_error'], 2):>6} "
+                         f"{res['seconds_per_image']:>7.2f}")
+    lines += ["", "calibration (skyscene, all detections): bin, count, mean probability, fraction real"]
+    for row in report["calibration"]:
+        lines.append(f"  [{row['bin_lo']:.1f}, {row['bin_hi']:.1f})  {row['count']:>4}  "
+                     f"{f(row['mean_probability'])}  {f(row['fraction_real'])}")
+    lines.append(f"largest gap to the diagonal: {report['calibration_max_gap']:.3f}")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
