@@ -112,8 +112,8 @@ from model.types import Array, Image, PRNGKey
 from model.window import component_log_likelihood_change, window_shape
 
 # Exploration move schedule (indices into the switch in ``_explore_step``).
-BIRTH, DEATH, LOCATION, SIZE, ANGLE = range(5)
-EXPLORE_LOG_WEIGHTS = (math.log(0.25), math.log(0.25), math.log(0.3), math.log(0.12), math.log(0.08))
+BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH = range(7)
+EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08))
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,7 +136,9 @@ class FlightFilterConfig:
     move_pose : ``False`` switches pose rejuvenation off (the SIR baseline).
     scheme : resampling scheme name (``kernels.resampling.get_scheme``).
     birth_uniform_fraction : share of births with a centre uniform over the dilated frame (else
-        data-driven: a pixel drawn by contrast with the frame's median, plus a uniform offset).
+        data-driven: blob candidates, or a pixel drawn by contrast with the frame's median plus an offset).
+    first_shift_proposal : propose frame 1's position around the phase-correlation shift (importance
+        corrected); ``False`` keeps the motion prior (the SIR baseline).
     """
 
     prior: ScenePrior
@@ -157,6 +159,7 @@ class FlightFilterConfig:
     move_pose: bool = True
     scheme: str = "systematic"
     birth_uniform_fraction: float = 0.1
+    first_shift_proposal: bool = True
 
     def __post_init__(self) -> None:
         if self.prior.intensity is not None:
@@ -482,7 +485,7 @@ def blob_candidates(config: FlightFilterConfig, contrast: Array, emphasis: Array
         responses.append(-sigma * sigma * lap)
     resp = jnp.stack(responses)
     peak = lax.reduce_window(resp, -jnp.inf, lax.max, (3, 3, 3), (1, 1, 1), "SAME")
-    score = jnp.where((resp >= peak) & (resp > 0.2 * jnp.max(resp)), resp, -jnp.inf)
+    score = jnp.where((resp >= peak) & (resp > 0.05 * jnp.max(resp)), resp, -jnp.inf)
     top, idx = lax.top_k(score.reshape(-1), NUM_CANDIDATES)
     h, w = config.shape
     si, rest = idx // (h * w), idx % (h * w)
@@ -582,9 +585,9 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     log_rate = math.log(prior.total_rate)
     h, w = config.shape
 
-    def birth():
-        slot = jnp.argmin(world.active.astype(jnp.int32))
-        has_free = ~world.active[slot]
+    def propose_centre_size(kind):
+        """A centre (frame coordinates) and first size from the birth proposal (its density is
+        ``_log_birth_density``)."""
         which = jax.random.uniform(ks[0])
         use_uniform = which < config.birth_uniform_fraction
         use_cand = which >= 1.0 - CANDIDATE_FRACTION
@@ -596,16 +599,22 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         off = jax.random.uniform(ks[4], (2,), minval=-k, maxval=k)
         dx = (pix % w).astype(jnp.float32) + 0.5 + off[0]
         dy = (pix // w).astype(jnp.float32) + 0.5 + off[1]
-        kind = jax.random.categorical(ks[5], jnp.log(jnp.asarray(prior.type_probabilities, jnp.float32))).astype(jnp.int32)
         j = jax.random.categorical(jax.random.fold_in(ks[3], 1), proposal.log_cand)
         kc = jax.random.split(ks[4], 2)
         cxy = proposal.centres[j] + CANDIDATE_CENTRE_SD * jax.random.normal(kc[0], (2,))
         csize = proposal.radii[j] * _equal_area_factors(config)[kind] + CANDIDATE_SIZE_SD * jax.random.normal(kc[1])
         fx = jnp.where(use_uniform, ux, jnp.where(use_cand, cxy[0], dx))
         fy = jnp.where(use_uniform, uy, jnp.where(use_cand, cxy[1], dy))
-        wx, wy = frame_to_world(pose_t, (h, w), fx, fy)
         size = jnp.where(use_cand, csize,
                          jax.random.uniform(ks[6], minval=tab["size_lo"][kind], maxval=tab["size_hi"][kind]))
+        return fx, fy, size
+
+    def birth():
+        slot = jnp.argmin(world.active.astype(jnp.int32))
+        has_free = ~world.active[slot]
+        kind = jax.random.categorical(ks[5], jnp.log(jnp.asarray(prior.type_probabilities, jnp.float32))).astype(jnp.int32)
+        fx, fy, size = propose_centre_size(kind)
+        wx, wy = frame_to_world(pose_t, (h, w), fx, fy)
         size2 = jnp.where(tab["has_size2"][kind],
                           jax.random.uniform(ks[7], minval=tab["size2_lo"][kind], maxval=tab["size2_hi"][kind]), size)
         angle = jax.random.uniform(ks[8]) * tab["angle_period"][kind]
@@ -618,6 +627,26 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         ok = (has_free & in_range & _recent(config, part, t, wx, wy, r_new)
               & _relevant(config, part, t, wx, wy, r_new))
         extra = log_rate - _log_birth_density(config, proposal, fx, fy, kind, size) - jnp.log(num_recent + 1.0)
+        return new_world, ok, extra
+
+    def jump():
+        """Independence MH: one recent object's centre and size redrawn from the birth proposal
+        (type, size2, angle, depth kept): ``log r = dL + log[q(old)/f(old)] - log[q(new)/f(new)]``
+        (the uniform size prior makes ``f`` cancel unless a size leaves its range: rejected)."""
+        slot = pick_recent(jax.random.fold_in(ks[9], 3))
+        kind = world.kind[slot]
+        fx, fy, size = propose_centre_size(kind)
+        wx, wy = frame_to_world(pose_t, (h, w), fx, fy)
+        size2 = jnp.where(tab["has_size2"][kind], world.size2[slot], size)
+        new_world = world._replace(x=world.x.at[slot].set(wx), y=world.y.at[slot].set(wy),
+                                   size=world.size.at[slot].set(size), size2=world.size2.at[slot].set(size2))
+        r_new = circumradius(prior, kind, size, size2)
+        ofx, ofy = world_to_frame(pose_t, (h, w), world.x[slot], world.y[slot])
+        in_range = (size >= tab["size_lo"][kind]) & (size <= tab["size_hi"][kind])
+        ok = ((num_recent > 0) & in_range & _recent(config, part, t, wx, wy, r_new)
+              & _relevant(config, part, t, wx, wy, r_new))
+        extra = (_log_birth_density(config, proposal, ofx, ofy, kind, world.size[slot])
+                 - _log_birth_density(config, proposal, fx, fy, kind, size))
         return new_world, ok, extra
 
     def pick_recent(k):
@@ -664,8 +693,33 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         new_world = world._replace(angle=world.angle.at[slot].set(a))
         return new_world, (num_recent > 0) & (period > 0), jnp.float32(0.0)
 
+    def morph():
+        """Type switch at equal area (one-size types): ``s' = s a_k'/a_k``, a fresh angle from the new
+        type's prior; ``log r = dL + log(lambda_k' f_k'(s') / (lambda_k f_k(s))) + log(a_k'/a_k)`` (the
+        angle's prior and proposal cancel; the new type is uniform among the others, a symmetric choice)."""
+        slot = pick_recent(ks[0])
+        kind = world.kind[slot]
+        m = prior.num_types
+        shift = jax.random.randint(ks[1], (), 1, max(m, 2))
+        new_kind = jnp.mod(kind + shift, m).astype(jnp.int32)
+        factors = _equal_area_factors(config)
+        ratio = factors[new_kind] / factors[kind]
+        s_new = world.size[slot] * ratio
+        angle = jax.random.uniform(ks[2]) * tab["angle_period"][new_kind]
+        new_world = world._replace(kind=world.kind.at[slot].set(new_kind), size=world.size.at[slot].set(s_new),
+                                   size2=world.size2.at[slot].set(s_new), angle=world.angle.at[slot].set(angle))
+        lo, hi = tab["size_lo"], tab["size_hi"]
+        ok = ((num_recent > 0) & (m > 1) & ~tab["has_size2"][kind] & ~tab["has_size2"][new_kind]
+              & (s_new >= lo[new_kind]) & (s_new <= hi[new_kind]))
+        r_new = circumradius(prior, new_kind, s_new, s_new)
+        x, y = world.x[slot], world.y[slot]
+        ok = ok & _recent(config, part, t, x, y, r_new) & _relevant(config, part, t, x, y, r_new)
+        extra = (tab["log_type_prob"][new_kind] - tab["log_type_prob"][kind] - jnp.log(hi[new_kind] - lo[new_kind])
+                 + jnp.log(hi[kind] - lo[kind]) + jnp.log(ratio))
+        return new_world, ok, extra
+
     move = jax.random.categorical(select_key, jnp.asarray(EXPLORE_LOG_WEIGHTS))
-    new_world, ok, extra = lax.switch(move, [birth, death, location, resize, rotate])
+    new_world, ok, extra = lax.switch(move, [birth, death, location, resize, rotate, jump, morph])
     valid = _lag_valid(config, t)
     new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
     before, now = _split_lag(part.lag_stats, part.frozen_stats)
@@ -919,7 +973,7 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
     # frame 1: the velocity is unknown to +-initial_speed_sd; propose the position from phase correlation
     k_first = jax.random.fold_in(k_move, 1)
     flight, previous, log_correction = lax.cond(
-        t == 1, lambda: _first_shift_proposal(k_first, config, flight, previous, lag_frames),
+        (t == 1) & config.first_shift_proposal, lambda: _first_shift_proposal(k_first, config, flight, previous, lag_frames),
         lambda: (flight, previous, jnp.zeros((num,), jnp.float32)))
     row = jnp.stack([flight.pose.x, flight.pose.y, flight.pose.heading], axis=-1)
     lag_poses = jnp.concatenate([parts.lag_poses[:, 1:], row[:, None]], axis=1)

@@ -1,0 +1,146 @@
+"""Benchmark: the Rao-Blackwellised flight filter against the plain SIR filter on simulated flights.
+
+    python -m experiments.bench_flight [--flights K] [--frames T] [--particles N] [--json]
+
+Each flight: 96 x 96 frames, ``T = 30``, speed ``U(1.5, 2.5)`` px/frame, turn rate ``N(0, 0.005^2)``
+rad/frame (``model.flight.simulate_flight`` with the default flight prior), noise sd 0.02. For each filter
+(``rbpf``: ``kernels.flight_filter``; ``sir``: ``kernels.bootstrap_flight``) it prints
+
+* ``pose_rmse``: RMS over frames 1..T-1 of the weighted-mean position's error (pixels);
+* ``heading_rms_deg`` / ``heading_max_deg``: heading error (degrees);
+* ``map_f1``: F1 of the map (detections with probability >= 0.5) against the true objects whose centre
+  some frame saw, predictions restricted to centres inside some true footprint (IoU >= 0.5 matches,
+  ``experiments.detection_metrics``); ``map_f1_distinct`` leaves out true objects whose colour is within
+  3 noise sd of the background (no detector can see them) and the predictions matched to them;
+* ``min_ess_frac``: the smallest ESS/N over frames 1..T-1 (per frame, the smallest over its stages);
+* ``frames_per_s`` (wall) and ``frames_per_cpu_s`` (frames per second of this process's CPU time: the
+  machine is shared, so wall time is noisy) over frames 2..T-1 (frame 1 compiles), and the frame-0 time.
+
+``--json`` prints one line ``{"flights": [...], "summary": {"rbpf": {...}, "sir": {...}}}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+
+import numpy as np
+
+
+def _footprint_contains(poses: np.ndarray, shape, x: float, y: float) -> bool:
+    h, w = shape
+    for px, py, a in poses:
+        c, s = math.cos(a), math.sin(a)
+        dx, dy = x - px, y - py
+        fx, fy = w / 2 + c * dx + s * dy, h / 2 - s * dx + c * dy
+        if 0 <= fx < w and 0 <= fy < h:
+            return True
+    return False
+
+
+def map_scores(objects: list[dict], truth_objects: list[dict], poses: np.ndarray, shape, background: float,
+               noise_sd: float) -> tuple[float, float]:
+    """``(F1 over objects seen, F1 over distinguishable objects seen)`` (module docstring)."""
+    from experiments.detection_metrics import iou_matrix, match_objects
+
+    truth = [o for o in truth_objects if o["visible_frames"]]
+    pred = [o for o in objects if o["probability"] >= 0.5 and _footprint_contains(poses, shape, o["x"], o["y"])]
+    matches = match_objects(pred, truth, iou=iou_matrix(pred, truth)) if pred and truth else []
+    tp = len(matches)
+    f1 = 2 * tp / max(2 * tp + (len(pred) - tp) + (len(truth) - tp), 1)
+    distinct = [abs(o["colour"][0] - background) >= 3 * noise_sd for o in truth]
+    tp_d = sum(distinct[t] for _, t in matches)
+    fp_d = len(pred) - tp  # unmatched predictions; those matched to faint objects count neither way
+    fn_d = sum(distinct) - tp_d
+    f1_d = 2 * tp_d / max(2 * tp_d + fp_d + fn_d, 1)
+    return f1, f1_d
+
+
+def run_filter(name: str, config, flight, truth_objects, num_particles: int, seed: int) -> dict:
+    """Filter one flight and score it."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.track import map_objects
+    from kernels.flight_filter import flight_filter_init, flight_filter_step
+
+    key = jax.random.PRNGKey(seed)
+    frames = flight.frames
+    t0, c0 = time.perf_counter(), time.process_time()
+    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]))
+    infos = [jax.device_get(info)]
+    frame0_s = time.perf_counter() - t0
+    wall, cpu = [], []
+    for t in range(1, len(frames)):
+        t0, c0 = time.perf_counter(), time.process_time()
+        state, info = flight_filter_step(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
+        infos.append(jax.device_get(info))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    est = np.array([np.asarray(i.pose_mean, np.float64) for i in infos])
+    true = flight.poses
+    err = np.hypot(est[1:, 0] - true[1:, 0], est[1:, 1] - true[1:, 1])
+    head = np.degrees(np.abs(est[1:, 2] - true[1:, 2]))
+    objects = map_objects(config.prior, state, seed)
+    f1, f1_d = map_scores(objects, truth_objects, true, config.shape,
+                          float(np.asarray(flight.appearance.background)[0]), 0.02)
+    ess = np.array([float(i.ess) for i in infos[1:]]) / num_particles
+    return {"filter": name, "pose_rmse": float(np.sqrt(np.mean(err ** 2))), "pose_max_error": float(err.max()),
+            "heading_rms_deg": float(np.sqrt(np.mean(head ** 2))), "heading_max_deg": float(head.max()),
+            "map_f1": f1, "map_f1_distinct": f1_d, "map_objects": len(objects),
+            "min_ess_frac": float(ess.min()), "mean_stages": float(np.mean([int(i.num_stages) for i in infos[1:]])),
+            "frames_per_s": float((len(wall) - 1) / max(sum(wall[1:]), 1e-9)),
+            "frames_per_cpu_s": float((len(cpu) - 1) / max(sum(cpu[1:]), 1e-9)),
+            "frame0_s": frame0_s, "log_evidence": float(sum(float(i.log_evidence_increment) for i in infos))}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--flights", type=int, default=1)
+    parser.add_argument("--frames", type=int, default=30)
+    parser.add_argument("--particles", type=int, default=128)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+
+    import jax
+
+    from experiments.simulate_flight import default_flight_prior, object_records
+    from experiments.track import filter_config
+    from kernels.bootstrap_flight import bootstrap_config
+    from model.flight import simulate_flight
+
+    prior = default_flight_prior()
+    shape = (96, 96)
+    rbpf = filter_config(prior, shape, 48)
+    sir = bootstrap_config(rbpf)
+    rows = []
+    for k in range(args.flights):
+        flight = simulate_flight(jax.random.PRNGKey(1000 + args.seed + k), prior, shape, args.frames)
+        truth_objects = object_records(prior, flight, shape)
+        for name, config in (("rbpf", rbpf), ("sir", sir)):
+            row = run_filter(name, config, flight, truth_objects, args.particles, args.seed + k)
+            row["flight"] = k
+            rows.append(row)
+            if not args.json:
+                print(json.dumps(row), flush=True)
+    keys = ["pose_rmse", "heading_rms_deg", "heading_max_deg", "map_f1", "map_f1_distinct", "min_ess_frac",
+            "mean_stages", "frames_per_s", "frames_per_cpu_s"]
+    summary = {name: {k: float(np.mean([r[k] for r in rows if r["filter"] == name])) for k in keys}
+               for name in ("rbpf", "sir")}
+    if args.json:
+        print(json.dumps({"flights": rows, "summary": summary}))
+    else:
+        print(f"\n{args.flights} flight(s), {args.frames} frames of 96x96, {args.particles} particles, "
+              f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+        print(f"{'metric':<18}{'rbpf':>12}{'sir':>12}")
+        for k in keys:
+            print(f"{k:<18}{summary['rbpf'][k]:>12.3f}{summary['sir'][k]:>12.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

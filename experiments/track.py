@@ -1,0 +1,333 @@
+"""``skyscene track``: the aircraft's pose and the world's objects over a frame sequence.
+
+    skyscene track FRAMES... [--particles N] [--seed S] [--truth truth.json] [--prior PRIOR.toml]
+                   [--checkpoint-every K] [--resume DIR] --out DIR
+
+``FRAMES`` are image files taken in name order, or one ``.npy`` of shape ``(T, H, W)``; at least two
+frames of one size. The Rao-Blackwellised flight filter (``kernels.flight_filter``) runs frame by
+frame with keys ``fold_in(PRNGKey(seed), t)``. Writes into ``DIR``:
+
+* ``track.json`` (DESIGN.md): ``{"frames": [{"index", "x", "y", "heading", "x_sd", "y_sd",
+  "heading_sd", "ess", "log_evidence_increment", "resampled"}], "log_evidence", "map": {"objects":
+  [...]}, "landing": {}}`` -- pose moments are the particles' weighted mean and sd; map objects are in
+  world coordinates with ``detections.json``'s fields (``kernels.detection_summary`` over the particles'
+  objects that own at least one pixel);
+* ``trajectory.png`` (estimated path with +-2 sd, against the truth when ``--truth`` is given),
+  ``diagnostics.png`` (ESS/N and log-evidence increments per frame), ``map.png`` (the detections in the
+  world with the frame footprints);
+* with ``--checkpoint-every K``: ``checkpoint.npz`` (the filter state and the frames' records so far,
+  written atomically every K frames). ``--resume DIR`` continues from ``DIR/checkpoint.npz`` and gives
+  the same track as an uninterrupted run with the same seed (the state is saved exactly and every
+  frame's key depends on the seed and the frame index only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail, positive_int,
+                                     save_figure, write_json)
+
+CHECKPOINT = "checkpoint.npz"
+CHECKPOINT_VERSION = 1
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``skyscene track``."""
+    parser.add_argument("frames", nargs="+", metavar="FRAMES", help="frame images (name order) or one (T, H, W) .npy")
+    parser.add_argument("--particles", type=positive_int, default=128, help="number of particles (default 128)")
+    parser.add_argument("--truth", metavar="JSON", help="truth.json of a simulated flight (for the plots)")
+    parser.add_argument("--prior", metavar="TOML", help="scene prior file (default: the simulated flights' prior)")
+    parser.add_argument("--capacity", type=positive_int, default=48, help="world object slots per particle (default 48)")
+    parser.add_argument("--checkpoint-every", type=positive_int, metavar="K", help="save the filter state every K frames")
+    parser.add_argument("--resume", metavar="DIR", help="continue from DIR/checkpoint.npz")
+    add_common_options(parser, default_out="track")
+
+
+# ------------------------------------------------------------------------------------------------
+# inputs
+# ------------------------------------------------------------------------------------------------
+def read_frames(paths: list[str]) -> np.ndarray:
+    """``(T, H, W[, 3])`` float32 frames in [0, 1] from image files (sorted by name) or one ``.npy``."""
+    from experiments.image_io import read_image, validate_image, _read_npy
+
+    if len(paths) == 1 and paths[0].lower().endswith(".npy"):
+        path = Path(paths[0])
+        if not path.exists():
+            raise UserError(f"frames file {paths[0]!r} does not exist")
+        array = _read_npy(path)
+        if array.ndim not in (3, 4):
+            raise UserError(f"frames file {paths[0]!r} must hold an array of shape (T, H, W), got {array.shape}")
+        frames = [validate_image(array[t], source=f"{paths[0]}[{t}]") for t in range(array.shape[0])]
+    else:
+        frames = [read_image(p) for p in sorted(paths, key=lambda p: Path(p).name)]
+    if len(frames) < 2:
+        raise UserError(f"need at least two frames to track, got {len(frames)}")
+    shapes = {f.shape for f in frames}
+    if len(shapes) > 1:
+        raise UserError(f"frames have different sizes: {sorted(shapes)}")
+    if frames[0].shape[0] < 16 or frames[0].shape[1] < 16:
+        raise UserError(f"frames must be at least 16 x 16 pixels, got {frames[0].shape[0]} x {frames[0].shape[1]}")
+    return np.stack(frames).astype(np.float32)
+
+
+def read_truth(path: str, num_frames: int) -> dict:
+    """A simulated flight's truth.json (poses, objects), checked against the number of frames."""
+    try:
+        truth = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise UserError(f"truth file {path!r} does not exist") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise UserError(f"truth file {path!r} cannot be read: {getattr(err, 'strerror', None) or err}") from None
+    except json.JSONDecodeError as err:
+        raise UserError(f"truth file {path!r} is not valid JSON: {err.msg} (line {err.lineno})") from None
+    poses = truth.get("poses") if isinstance(truth, dict) else None
+    if not isinstance(poses, list) or not all(isinstance(p, dict) and {"x", "y", "heading"} <= set(p) for p in poses):
+        raise UserError(f"truth file {path!r} needs a 'poses' list of {{x, y, heading}}")
+    if len(poses) < num_frames:
+        raise UserError(f"truth file {path!r} has {len(poses)} poses for {num_frames} frames")
+    return truth
+
+
+@lru_cache(maxsize=8)
+def filter_config(prior, shape: tuple[int, int], capacity: int):
+    """The flight filter's configuration used by ``track`` (and the benchmark); one shared instance per
+    choice, so jitted code compiled for it is reused within a process."""
+    from kernels.flight_filter import FlightFilterConfig
+
+    return FlightFilterConfig(prior=prior, shape=tuple(shape), capacity=capacity)
+
+
+# ------------------------------------------------------------------------------------------------
+# checkpoints
+# ------------------------------------------------------------------------------------------------
+def save_checkpoint(path: Path, state, records: list[dict], meta: dict) -> None:
+    """The filter state's leaves, the frame records and ``meta``, atomically (write, then rename)."""
+    import jax
+
+    leaves = jax.tree_util.tree_leaves(state)
+    arrays = {f"leaf_{i:03d}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
+    arrays["records"] = np.frombuffer(json.dumps(records).encode(), np.uint8)
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+
+
+def load_checkpoint(path: Path, template) -> tuple[object, list[dict], dict]:
+    """Inverse of ``save_checkpoint``; ``template`` is a state of the right structure."""
+    import jax
+    import jax.numpy as jnp
+
+    if not path.exists():
+        raise UserError(f"no checkpoint to resume: {str(path)!r} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(bytes(data["meta"]).decode())
+            records = json.loads(bytes(data["records"]).decode())
+            leaves, treedef = jax.tree_util.tree_flatten(template)
+            loaded = [data[f"leaf_{i:03d}"] for i in range(len(leaves))]
+    except (OSError, ValueError, KeyError) as err:
+        raise UserError(f"checkpoint {str(path)!r} cannot be read: {err}") from None
+    for a, b in zip(loaded, leaves):
+        if a.shape != b.shape:
+            raise UserError(f"checkpoint {str(path)!r} does not match these frames/options (array shape {a.shape} "
+                            f"vs {b.shape})")
+    state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a, b.dtype) for a, b in zip(loaded, leaves)])
+    return state, records, meta
+
+
+# ------------------------------------------------------------------------------------------------
+# outputs
+# ------------------------------------------------------------------------------------------------
+def frame_record(t: int, info) -> dict:
+    """One ``track.json`` frame entry from a ``FrameInfo``."""
+    mean, sd = np.asarray(info.pose_mean, np.float64), np.asarray(info.pose_sd, np.float64)
+    return {"index": int(t), "x": float(mean[0]), "y": float(mean[1]), "heading": float(mean[2]),
+            "x_sd": float(sd[0]), "y_sd": float(sd[1]), "heading_sd": float(sd[2]), "ess": float(info.ess),
+            "log_evidence_increment": float(info.log_evidence_increment), "resampled": bool(info.resampled)}
+
+
+def particle_map_samples(state, seed: int) -> dict[str, np.ndarray]:
+    """Per particle (resampled by weight), the world objects that own at least one pixel, compacted
+    (``kernels.detection_summary`` samples)."""
+    import jax
+    import jax.numpy as jnp
+
+    from kernels.flight_filter import accumulated_statistics
+    from kernels.resampling import systematic
+
+    num = state.log_weights.shape[0]
+    idx = np.asarray(systematic(jax.random.PRNGKey(seed), jnp.exp(state.log_weights), num))
+    world = jax.tree.map(lambda a: np.asarray(a)[idx], state.particles.world)
+    seen = np.asarray(accumulated_statistics(state.particles).n)[idx, :-1] > 0
+    active = np.asarray(world.active) & seen
+    order = np.argsort(~active, axis=1, kind="stable")
+    take = lambda a: np.take_along_axis(np.asarray(a), order, axis=1)  # noqa: E731
+    return {"num_objects": active.sum(axis=1), "kind": take(world.kind), "x": take(world.x), "y": take(world.y),
+            "size": take(world.size), "size2": take(world.size2), "angle": take(world.angle)}
+
+
+def map_objects(prior, state, seed: int) -> list[dict]:
+    """The map's detections (probability >= 0.05) in world coordinates, ``detections.json`` fields."""
+    from kernels.detection_summary import detection_record, summarise_scene_posterior
+
+    summary = summarise_scene_posterior(particle_map_samples(state, seed), prior, min_probability=0.05)
+    return [detection_record(d) for d in summary.detections]
+
+
+def _footprint(pose, shape):
+    h, w = shape
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h], [0, 0]], np.float64) - [w / 2, h / 2]
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return pose[0] + c * corners[:, 0] - s * corners[:, 1], pose[1] + s * corners[:, 0] + c * corners[:, 1]
+
+
+def write_figures(out: Path, records: list[dict], objects: list[dict], shape, truth: dict | None, num: int) -> None:
+    """``trajectory.png``, ``diagnostics.png`` and ``map.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from experiments.overlay_plot import outline
+
+    est = np.array([[r["x"], r["y"], r["heading"]] for r in records])
+    sd = np.array([[r["x_sd"], r["y_sd"], r["heading_sd"]] for r in records])
+    t = np.arange(len(records))
+    true = None
+    if truth is not None:
+        true = np.array([[p["x"], p["y"], p["heading"]] for p in truth["poses"][:len(records)]])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    ax = axes[0]
+    ax.plot(est[:, 0], est[:, 1], "-o", ms=2, color="tab:blue", label="estimated")
+    if true is not None:
+        ax.plot(true[:, 0], true[:, 1], "-", color="tab:red", lw=1, label="true")
+    ax.invert_yaxis()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("world x (pixels)")
+    ax.set_ylabel("world y (pixels)")
+    ax.legend(fontsize=8)
+    ax.set_title("trajectory")
+    ax = axes[1]
+    if true is not None:
+        err = np.hypot(est[:, 0] - true[:, 0], est[:, 1] - true[:, 1])
+        ax.plot(t, err, color="tab:blue", label="position error (px)")
+        ax.plot(t, np.degrees(np.abs(est[:, 2] - true[:, 2])), color="tab:green", label="heading error (deg)")
+    ax.plot(t, 2 * np.hypot(sd[:, 0], sd[:, 1]), "--", color="tab:gray", label="2 sd (px)")
+    ax.set_xlabel("frame")
+    ax.legend(fontsize=8)
+    ax.set_title("errors and posterior spread" if true is not None else "posterior spread")
+    save_figure(fig, out / "trajectory.png", dpi=110, bbox_inches="tight")
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    axes[0].plot(t, [r["ess"] / num for r in records], "-o", ms=3)
+    axes[0].axhline(0.2, color="tab:red", lw=0.8, ls=":")
+    axes[0].set_ylim(0, 1.05)
+    axes[0].set_xlabel("frame")
+    axes[0].set_title("ESS / N (smallest over the frame's stages)")
+    axes[1].plot(t, np.cumsum([r["log_evidence_increment"] for r in records]), "-o", ms=3)
+    axes[1].set_xlabel("frame")
+    axes[1].set_title("log evidence log p(y_0:t)")
+    save_figure(fig, out / "diagnostics.png", dpi=110, bbox_inches="tight")
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for r in records:
+        fx, fy = _footprint((r["x"], r["y"], r["heading"]), shape)
+        ax.plot(fx, fy, color="tab:blue", lw=0.4, alpha=0.3)
+    if truth is not None:
+        for o in truth.get("objects", []):
+            pts = outline(o)
+            ax.plot(pts[:, 0], pts[:, 1], color="tab:red", lw=0.8, ls="--")
+    for o in objects:
+        pts = outline(o)
+        ax.plot(pts[:, 0], pts[:, 1], color="black", lw=1.2, alpha=max(0.15, o["probability"]))
+    ax.plot(est[:, 0], est[:, 1], "-", color="tab:blue", lw=1)
+    ax.invert_yaxis()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("world map: detections (black, opacity = probability)" + (", truth dashed" if truth else ""))
+    save_figure(fig, out / "map.png", dpi=110, bbox_inches="tight")
+
+
+# ------------------------------------------------------------------------------------------------
+# the command
+# ------------------------------------------------------------------------------------------------
+def run(args: argparse.Namespace) -> int:
+    """Track the frames (module docstring)."""
+    frames = read_frames(args.frames)
+    num_frames, shape = frames.shape[0], frames.shape[1:3]
+    truth = read_truth(args.truth, num_frames) if args.truth else None
+    if args.prior:
+        prior = load_prior_or_fail(args.prior)
+        if prior.intensity is not None:
+            raise UserError("the prior must not have an intensity map: a flight's world is larger than a frame")
+    else:
+        from experiments.simulate_flight import default_flight_prior
+
+        prior = default_flight_prior()
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {str(out)!r} exists and is not a directory")
+    resume = Path(args.resume) / CHECKPOINT if args.resume else None
+    if resume is not None and not resume.exists():
+        raise UserError(f"no checkpoint to resume: {str(resume)!r} does not exist")
+
+    import jax
+    import jax.numpy as jnp
+    from tqdm import tqdm
+
+    from kernels.flight_filter import flight_filter_init, flight_filter_step
+
+    config = filter_config(prior, tuple(int(v) for v in shape), args.capacity)
+    key = jax.random.PRNGKey(args.seed)
+    meta = {"version": CHECKPOINT_VERSION, "seed": args.seed, "particles": args.particles,
+            "shape": list(shape), "capacity": args.capacity}
+    bar = tqdm(total=num_frames, desc="frames", unit="frame")
+    if resume is not None:
+        template = jax.eval_shape(lambda f: flight_filter_init(key, config, args.particles, f)[0], jnp.asarray(frames[0]))
+        state, records, saved = load_checkpoint(resume, template)
+        for name in ("seed", "particles", "shape", "capacity"):
+            if saved.get(name) != meta[name]:
+                raise UserError(f"checkpoint {str(resume)!r} was made with {name} = {saved.get(name)}, not {meta[name]}")
+        start = len(records)
+        if start > num_frames:
+            raise UserError(f"checkpoint {str(resume)!r} covers {start} frames but only {num_frames} were given")
+        bar.update(start)
+    else:
+        state, info = flight_filter_init(jax.random.fold_in(key, 0), config, args.particles, jnp.asarray(frames[0]))
+        records = [frame_record(0, jax.device_get(info))]
+        start = 1
+        bar.update(1)
+    overflow = False
+    for t in range(start, num_frames):
+        state, info = flight_filter_step(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
+        info = jax.device_get(info)
+        overflow |= bool(info.overflow)
+        records.append(frame_record(t, info))
+        bar.update(1)
+        bar.set_postfix(ess=f"{float(info.ess) / args.particles:.2f}")
+        if args.checkpoint_every and (t + 1) % args.checkpoint_every == 0 and t + 1 < num_frames:
+            save_checkpoint(out / CHECKPOINT, state, records, meta)
+    bar.close()
+    if args.checkpoint_every:
+        save_checkpoint(out / CHECKPOINT, state, records, meta)
+    objects = map_objects(prior, state, args.seed)
+    num_world = int(np.asarray(state.particles.world.active).sum(axis=1).max())
+    if num_world >= args.capacity:
+        print(f"warning: some particle filled all {args.capacity} world slots; raise --capacity", flush=True)
+    if overflow:
+        print(f"warning: some frame showed more than {config.max_visible} objects to a particle", flush=True)
+    document = {"frames": records, "log_evidence": float(sum(r["log_evidence_increment"] for r in records)),
+                "map": {"objects": objects}, "landing": {}}
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "track.json", document)
+    write_figures(out, records, objects, shape, truth, args.particles)
+    print(f"tracked {num_frames} frames with {args.particles} particles; {len(objects)} map objects; "
+          f"wrote track.json, trajectory.png, diagnostics.png, map.png to {out}")
+    return 0
