@@ -71,10 +71,13 @@ def test_samples_are_consistent_with_the_model_density(posterior_run):
 
 
 def test_resync_renders_the_cache_afresh(posterior_run):
+    from kernels.scene_state import init_state
+
     mcmc, image, prior = posterior_run  # 200 iterations, resync every 50: the last step re-rendered
     last = mcmc.last_state.z
-    fresh = jax.vmap(lambda sc: log_likelihood(prior, sc, image))(last.scene)
-    np.testing.assert_allclose(np.asarray(last.log_likelihood), np.asarray(fresh), rtol=0, atol=1e-6)
+    fresh = jax.vmap(lambda sc: init_state(mcmc.sampler.context, sc))(last.scene)
+    np.testing.assert_allclose(np.asarray(last.log_likelihood), np.asarray(fresh.log_likelihood), rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(last.cache.owner), np.asarray(fresh.cache.owner))
 
 
 def test_warmup_adapts_then_freezes_the_scales(posterior_run):
