@@ -19,8 +19,13 @@ from model.types import Array
 
 def normalise_log_weights(log_weights: Array) -> tuple[Array, Array]:
     """``(log W, logsumexp(l))``: normalised log weights and the log of the total weight."""
-    total = jax.nn.logsumexp(log_weights)
-    return log_weights - total, total
+    # Shift by the maximum first: ``l - logsumexp(l)`` would subtract two numbers in the thousands and
+    # lose digits in float32 (spacing 6e-5 at 1000 nats); ``l - max`` is exact and the rest is small.
+    top = jnp.max(log_weights)
+    top = jnp.where(jnp.isfinite(top), top, 0.0)
+    shifted = log_weights - top
+    log_sum = jnp.log(jnp.sum(jnp.exp(shifted)))
+    return shifted - log_sum, top + log_sum
 
 
 def ess_from_log_weights(log_weights: Array) -> Array:

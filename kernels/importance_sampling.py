@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 from numpyro.handlers import seed, trace
 
+from kernels.ess import ess_from_normalised, normalise_log_weights
+from kernels.smc import weighted_mean
 from model.types import Array, PRNGKey
 
 
@@ -32,27 +34,6 @@ class ImportanceResult(NamedTuple):
     ess: Array  #: effective sample size ``1 / sum W_i^2``
     log_evidence: Array  #: ``log (1/N) sum_i w_i``, an unbiased-in-``p`` estimate of ``log p(y)``
     means: dict  #: latent site name -> weighted posterior mean
-
-
-def normalise_log_weights(log_weights: Array) -> tuple[Array, Array]:
-    """``(W, log mean w)``: normalised weights ``W_i = exp(lw_i - logsumexp(lw))`` and the log evidence estimate."""
-    # Shift by the maximum before exponentiating and normalise by division: subtracting a large
-    # logsumexp in float32 would lose digits (the spacing at 1000 nats is 6e-5), the shift does not.
-    top = jnp.max(log_weights)
-    unnormalised = jnp.exp(log_weights - top)
-    total = jnp.sum(unnormalised)
-    return unnormalised / total, top + jnp.log(total) - jnp.log(log_weights.shape[0])
-
-
-def effective_sample_size(weights: Array) -> Array:
-    """Kong's ESS ``1 / sum_i W_i^2`` of normalised weights."""
-    return 1.0 / jnp.sum(weights * weights)
-
-
-def weighted_mean(values: Array, weights: Array) -> Array:
-    """``sum_i W_i values_i`` over the leading axis."""
-    w = weights.reshape(weights.shape + (1,) * (values.ndim - 1))
-    return jnp.sum(w * values, axis=0)
 
 
 def _prior_draw_and_log_likelihood(key: PRNGKey, model: Callable, model_args: tuple,
@@ -83,6 +64,7 @@ def prior_importance_sampling(key: PRNGKey, model: Callable, num_particles: int,
         lambda k: _prior_draw_and_log_likelihood(k, model, model_args, model_kwargs))(keys)
     # A particle whose likelihood is NaN (numerically impossible) gets zero weight, not a NaN ensemble.
     log_weights = jnp.where(jnp.isnan(log_weights), -jnp.inf, log_weights)
-    weights, log_evidence = normalise_log_weights(log_weights)
-    means = {name: weighted_mean(v, weights) for name, v in particles.items()}
-    return ImportanceResult(particles, log_weights, weights, effective_sample_size(weights), log_evidence, means)
+    log_normalised, log_total = normalise_log_weights(log_weights)
+    log_evidence = log_total - jnp.log(num_particles)
+    return ImportanceResult(particles, log_weights, jnp.exp(log_normalised), ess_from_normalised(log_normalised),
+                            log_evidence, weighted_mean(log_normalised, particles))

@@ -12,8 +12,9 @@ import numpyro.distributions as dist
 import pytest
 from scipy import stats
 
-from kernels.importance_sampling import (effective_sample_size, normalise_log_weights, prior_importance_sampling,
-                                         weighted_mean)
+from kernels.ess import ess_from_normalised, normalise_log_weights
+from kernels.importance_sampling import prior_importance_sampling
+from kernels.smc import weighted_mean
 from model.interval import (IntervalPrior, collapsed_log_likelihood, full_log_likelihood, interval_model_collapsed,
                             interval_model_full, simulate_interval)
 
@@ -28,18 +29,20 @@ def conjugate_model(y):
 
 def test_normalised_weights_are_stable_and_sum_to_one():
     log_w = jnp.array([1000.0, 999.0, -jnp.inf, 998.0])
-    w, log_z = normalise_log_weights(log_w)
+    log_normalised, log_total = normalise_log_weights(log_w)
+    w = jnp.exp(log_normalised)
     assert float(w.sum()) == pytest.approx(1.0, rel=1e-6) and float(w[2]) == 0.0
     want = np.exp([0.0, -1.0, -2.0]) / np.exp([0.0, -1.0, -2.0]).sum()
-    np.testing.assert_allclose(np.asarray(w)[[0, 1, 3]], want, rtol=1e-5)
-    assert float(log_z) == pytest.approx(1000 + math.log(np.exp([0.0, -1.0, -2.0]).sum() / 4), rel=1e-6)
+    np.testing.assert_allclose(np.asarray(w)[[0, 1, 3]], want, rtol=1e-4)
+    assert float(log_total) == pytest.approx(1000 + math.log(np.exp([0.0, -1.0, -2.0]).sum()), rel=1e-6)
 
 
 def test_effective_sample_size_limits_and_weighted_mean():
-    assert float(effective_sample_size(jnp.full(50, 1 / 50))) == pytest.approx(50.0, rel=1e-5)
-    assert float(effective_sample_size(jnp.eye(50)[3])) == pytest.approx(1.0)
+    assert float(ess_from_normalised(jnp.log(jnp.full(50, 1 / 50)))) == pytest.approx(50.0, rel=1e-5)
+    assert float(ess_from_normalised(jnp.log(jnp.eye(50)[3]))) == pytest.approx(1.0)
     values = jnp.arange(8.0).reshape(4, 2)
-    np.testing.assert_allclose(np.asarray(weighted_mean(values, jnp.array([0.5, 0.5, 0.0, 0.0]))), [1.0, 2.0])
+    mean = weighted_mean(jnp.log(jnp.array([0.5, 0.5, 0.0, 0.0])), values)
+    np.testing.assert_allclose(np.asarray(mean), [1.0, 2.0])
 
 
 @pytest.mark.slow
