@@ -1,0 +1,117 @@
+"""The flight filter: its windowed renderer against the full render, its collapsed increments against a
+float64 reference, the phase-correlation shift, and one short run of the whole filter."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.special import gammaln
+
+from kernels.flight_filter import (FlightFilterConfig, flight_filter_init, flight_filter_step, log_marginal_change,
+                                   pad_frame, phase_correlation_shift, render_frame_statistics)
+from model.flight import Pose, frame_owner_map, simulate_flight
+from model.render import component_statistics
+from model.scene import Scene
+from model.shapes import circle, square
+from model.prior import ScenePrior
+
+PRIOR = ScenePrior(types=(circle(rate=4e-4, radius=(3.0, 8.0)), square(rate=2.5e-4, half_side=(3.0, 6.0))), capacity=16)
+SHAPE = (40, 48)
+
+
+def _random_world(rng, n=10, cap=16):
+    kind = rng.integers(0, 2, cap)
+    size = np.where(kind == 0, rng.uniform(3, 8, cap), rng.uniform(3, 6, cap))
+    return Scene(kind=jnp.asarray(kind, jnp.int32), x=jnp.asarray(rng.uniform(-10, 60, cap), jnp.float32),
+                 y=jnp.asarray(rng.uniform(-10, 50, cap), jnp.float32), size=jnp.asarray(size, jnp.float32),
+                 size2=jnp.asarray(size, jnp.float32), angle=jnp.asarray(rng.uniform(0, math.pi / 2, cap), jnp.float32),
+                 depth=jnp.asarray(rng.random(cap), jnp.float32), active=jnp.asarray(np.arange(cap) < n))
+
+
+def test_windowed_render_equals_full_render():
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16)
+    rng = np.random.default_rng(0)
+    image = jnp.asarray(rng.random(SHAPE), jnp.float32)
+    padded = pad_frame(config, image)
+    render = jax.jit(lambda w, p: render_frame_statistics(config, w, p, padded))
+    for trial in range(4):
+        world = _random_world(rng)
+        pose = Pose(*(jnp.float32(v) for v in (24 + rng.normal(0, 3), 20 + rng.normal(0, 3), rng.normal(0, 0.5))))
+        stats, overflow = render(world, pose)
+        ref = component_statistics(frame_owner_map(PRIOR, world, pose, SHAPE), image, 17, PRIOR.centre)
+        assert not bool(overflow)
+        np.testing.assert_array_equal(np.asarray(stats.n), np.asarray(ref.n))
+        np.testing.assert_allclose(np.asarray(stats.s1), np.asarray(ref.s1), atol=2e-4)
+        np.testing.assert_allclose(np.asarray(stats.s2), np.asarray(ref.s2), atol=2e-4)
+
+
+def _log_m64(n, s1, s2, nig, centre):
+    d = centre - nig.mean
+    t1, t2 = s1 + n * d, s2 + 2 * d * s1 + n * d * d
+    kn, an = nig.kappa + n, nig.alpha + n / 2
+    bn = nig.beta + 0.5 * (t2 - t1 * t1 / kn)
+    return (gammaln(an) - gammaln(nig.alpha) + nig.alpha * np.log(nig.beta) - an * np.log(bn)
+            + 0.5 * (np.log(nig.kappa) - np.log(kn)) - 0.5 * n * np.log(2 * np.pi))
+
+
+def test_increment_matches_float64_accumulated_marginals():
+    """``log G_t = sum_c log m(S + s) - log m(S)`` for statistics accumulated over many frames."""
+    from model.render import ComponentStatistics
+
+    rng = np.random.default_rng(1)
+    cap = 5
+    means = rng.uniform(0.1, 0.9, cap + 1)
+    frames = [rng.normal(means[:, None], 0.02, (cap + 1, 300)) for _ in range(30)]
+    stats = [(np.full(cap + 1, 300.0), (f - 0.5).sum(1), ((f - 0.5) ** 2).sum(1)) for f in frames]
+    before = [sum(s[i] for s in stats[:-1]) for i in range(3)]
+    now = stats[-1]
+    ref = sum(_log_m64(before[0][c] + now[0][c], before[1][c] + now[1][c], before[2][c] + now[2][c], PRIOR.appearance, 0.5)
+              - _log_m64(before[0][c], before[1][c], before[2][c], PRIOR.appearance, 0.5) for c in range(cap + 1))
+    as32 = lambda t: ComponentStatistics(jnp.asarray(t[0], jnp.float32), jnp.asarray(t[1][:, None], jnp.float32),  # noqa: E731
+                                         jnp.asarray(t[2][:, None], jnp.float32))
+    got = float(log_marginal_change(PRIOR, as32(before), as32(now)))
+    assert abs(got - ref) < 0.05 * max(1.0, 1e-4 * abs(ref))
+
+
+def test_phase_correlation_recovers_the_shift():
+    config = FlightFilterConfig(prior=PRIOR, shape=(48, 48), capacity=16)
+    rng = np.random.default_rng(2)
+    big = np.kron(rng.random((16, 16)), np.ones((6, 6))).astype(np.float32)  # blocky texture
+    a, b = big[10:58, 10:58], big[13:61, 8:56]  # b(p) = a(p + (dx, dy)) with (dx, dy) = (-2, 3)
+    d = np.asarray(phase_correlation_shift(config, pad_frame(config, a), pad_frame(config, b)))
+    np.testing.assert_allclose(d, [-2.0, 3.0], atol=0.3)
+
+
+def test_short_flight_tracks_with_healthy_weights():
+    """Four frames of a simulated flight: the pose is not lost, weights stay healthy, the
+    evidence is finite, and the same key gives the same result."""
+    from experiments.simulate_flight import default_flight_prior
+    from experiments.track import filter_config
+
+    prior = default_flight_prior()
+    config = filter_config(prior, (48, 48), 48)  # the track command's configuration (shared compile)
+    flight = simulate_flight(jax.random.PRNGKey(2), prior, (48, 48), 4)
+    key = jax.random.PRNGKey(11)
+    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, 8, jnp.asarray(flight.frames[0]))
+    infos = [info]
+    for t in range(1, 4):
+        state, info = flight_filter_step(jax.random.fold_in(key, t), config, state, jnp.asarray(flight.frames[t]))
+        infos.append(info)
+    for t, info in enumerate(infos):
+        assert 1.0 <= float(info.ess) <= 8.0 + 1e-4
+        assert np.isfinite(float(info.log_evidence_increment))
+        if t > 1 and int(info.num_stages) < config.max_stages:
+            # tempering keeps every stage's ESS at target_ess * N (up to the bisection's resolution)
+            assert float(info.ess) >= config.target_ess * 8 - 0.5
+        err = np.hypot(*(np.asarray(info.pose_mean)[:2] - flight.poses[t][:2]))
+        # 8 particles on a 48 x 48 frame: a smoke test against losing the track (frames move 1.5-2.5 px);
+        # accuracy is what bench_flight measures (and falls short of 0.5 px, see the report)
+        assert err < 5.0, (t, err)
+    np.testing.assert_allclose(float(state.log_evidence), sum(float(i.log_evidence_increment) for i in infos),
+                               rtol=1e-5)
+    again, _ = flight_filter_init(jax.random.fold_in(key, 0), config, 8, jnp.asarray(flight.frames[0]))
+    assert float(again.log_evidence) == float(infos[0].log_evidence_increment)

@@ -1,0 +1,106 @@
+"""``skyscene track``: contract fields, determinism, checkpoint/resume, bad inputs.
+
+One tiny simulated flight (4 frames of 48 x 48) and 8 particles; every run happens in this process, so
+the filter compiles once (``experiments.track.filter_config`` shares its configuration object).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from experiments.cli import main
+
+PARTICLES = "8"
+FRAME_KEYS = {"index", "x", "y", "heading", "x_sd", "y_sd", "heading_sd", "ess", "log_evidence_increment", "resampled"}
+OBJECT_KEYS = {"type", "x", "y", "size", "angle", "probability", "type_probabilities", "x_sd", "y_sd", "size_sd"}
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    d = tmp_path_factory.mktemp("flight")
+    assert main(["simulate", "flight", "--frames", "4", "--height", "48", "--width", "48", "--seed", "2",
+                 "--out", str(d)]) == 0
+    return d
+
+
+@pytest.fixture(scope="module")
+def first_run(flight, tmp_path_factory):
+    out = tmp_path_factory.mktemp("track") / "a"
+    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--seed", "5",
+                 "--truth", str(flight / "truth.json"), "--out", str(out)]) == 0
+    return json.loads((out / "track.json").read_text()), out
+
+
+def test_track_contract_fields(first_run):
+    doc, out = first_run
+    assert set(doc) == {"frames", "log_evidence", "map", "landing"}
+    assert [f["index"] for f in doc["frames"]] == [0, 1, 2, 3]
+    for f in doc["frames"]:
+        assert set(f) == FRAME_KEYS
+        assert 1.0 <= f["ess"] <= int(PARTICLES) + 1e-3
+        assert isinstance(f["resampled"], bool)
+    assert doc["frames"][0]["x"] == pytest.approx(24.0) and doc["frames"][0]["heading"] == pytest.approx(0.0)
+    assert np.isfinite(doc["log_evidence"])
+    assert doc["log_evidence"] == pytest.approx(sum(f["log_evidence_increment"] for f in doc["frames"]))
+    assert set(doc["map"]) == {"objects"} and doc["landing"] == {}
+    for o in doc["map"]["objects"]:
+        assert set(o) == OBJECT_KEYS and 0.0 < o["probability"] <= 1.0
+    for name in ("trajectory.png", "diagnostics.png", "map.png"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_same_seed_same_track_and_png_frames(first_run, flight, tmp_path):
+    pngs = sorted(str(p) for p in flight.glob("frame_*.png"))
+    out = tmp_path / "b"
+    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--seed", "5", "--out", str(out)]) == 0
+    assert json.loads((out / "track.json").read_text()) == first_run[0]
+    # the PNG frames (8-bit) take the same path
+    assert main(["track", *reversed(pngs), "--particles", PARTICLES, "--seed", "5", "--out", str(tmp_path / "c")]) == 0
+    png_doc = json.loads((tmp_path / "c" / "track.json").read_text())
+    assert [f["index"] for f in png_doc["frames"]] == [0, 1, 2, 3]
+
+
+def test_resume_equals_uninterrupted(first_run, flight, tmp_path):
+    frames = np.load(flight / "frames.npy")
+    np.save(tmp_path / "first3.npy", frames[:3])
+    crashed = tmp_path / "crashed"
+    assert main(["track", str(tmp_path / "first3.npy"), "--particles", PARTICLES, "--seed", "5",
+                 "--checkpoint-every", "2", "--out", str(crashed)]) == 0
+    assert (crashed / "checkpoint.npz").exists()
+    resumed = tmp_path / "resumed"
+    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--seed", "5",
+                 "--resume", str(crashed), "--out", str(resumed)]) == 0
+    assert json.loads((resumed / "track.json").read_text()) == first_run[0]
+    # a checkpoint from other options is refused with one line
+    assert main(["track", str(flight / "frames.npy"), "--particles", "9", "--seed", "5",
+                 "--resume", str(crashed), "--out", str(tmp_path / "x")]) == 2
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    err = [line for line in err if "frames:" not in line]
+    assert len(err) == 1 and "error" in err[0]
+    return err[0]
+
+
+def test_bad_inputs(tmp_path, capsys):
+    Image.fromarray(np.zeros((20, 20), np.uint8)).save(tmp_path / "a.png")
+    Image.fromarray(np.zeros((24, 24), np.uint8)).save(tmp_path / "b.png")
+    (tmp_path / "c.png").write_bytes(b"not an image")
+    out = tmp_path / "out"
+    assert main(["track", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--out", str(out)]) == 2
+    assert "different sizes" in _one_error_line(capsys)
+    assert main(["track", str(tmp_path / "a.png"), "--out", str(out)]) == 2
+    assert "two frames" in _one_error_line(capsys)
+    assert main(["track", str(tmp_path / "a.png"), str(tmp_path / "c.png"), "--out", str(out)]) == 2
+    _one_error_line(capsys)
+    np.save(tmp_path / "one.npy", np.zeros((1, 20, 20), np.float32))
+    assert main(["track", str(tmp_path / "one.npy"), "--out", str(out)]) == 2
+    assert "two frames" in _one_error_line(capsys)
+    assert main(["track", str(tmp_path / "missing.npy"), "--out", str(out)]) == 2
+    _one_error_line(capsys)
+    assert not out.exists()
