@@ -1017,13 +1017,13 @@ def phase_correlation_shift(config: FlightFilterConfig, previous: Array, current
     return jnp.stack([dx, dy])
 
 
-FIRST_SHIFT_SD = 1.0
-FIRST_SHIFT_DEFENSIVE = 0.3
+FIRST_SHIFT_SD = 0.5
+FIRST_SHIFT_DEFENSIVE = 0.1
 
 
 def _first_shift_proposal(key: PRNGKey, config: FlightFilterConfig, flight: FlightState, previous: FlightState,
                           lag_frames: Array) -> tuple[FlightState, FlightState, Array]:
-    """Frame 1's position from ``q = 0.7 N(x_0 + d, I) + 0.3 p(x_1 | x_0)`` (``d`` the phase
+    """Frame 1's position from ``q = 0.9 N(x_0 + d, 0.5^2 I) + 0.1 p(x_1 | x_0)`` (``d`` the phase
     correlation shift, turned into world axes by the particle's heading), then the velocities from
     their exact conditional given it. Returns the new states and ``log p(x_1 | x_0) - log q(x_1)``.
 
