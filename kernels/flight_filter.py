@@ -47,9 +47,10 @@ The algorithm per frame (annealed resample-move)
    ``pi_{t,b} propto pi_{t-1} p(x_t | x_{t-1}) exp(b l_t)``: random-walk Metropolis on the current pose
    (with or without the velocity shifted along, so both the position residual and the velocity
    increment can change), steps scaled to the particle cloud's spread; at ``b = 1`` also the
-   reversible-jump *exploration* of newly visible pixels: births, deaths, and local moves (location,
-   size, angle) of *recent* objects -- those whose centre lies outside the dilated footprint of frame
-   ``t - L``, so their pixels are all in the lag frames, which are re-rendered (windowed renderer
+   reversible-jump *exploration* of newly visible pixels: births (data-driven: blob-detector
+   candidates, contrast-weighted pixels, uniform), deaths, local moves (location, size, angle), an
+   independence "jump" of one object to a fresh proposal, and an equal-area type morph, all on *recent*
+   objects -- those whose bounding disc misses frame ``t - L``, so their pixels are all in the lag frames, which are re-rendered (windowed renderer
    below, in frame coordinates: object at ``c + R(-heading)(w - (x, y))``, angle ``- heading``) to get
    the exact change of ``sum_c log m``. Older objects are frozen: moving them would need frames no
    longer held.
@@ -78,8 +79,8 @@ Options weighed
 
 Approximations, stated
 ----------------------
-* ``D_{t-1}`` near the current frame is taken to be the dilated footprint of frame ``t - L`` together
-  with the lag frames (exact for straight flight: footprints are convex, so one lying between two
+* ``D_t`` is the set of objects whose bounding disc meets some frame; an object whose disc misses
+  frame ``t - L`` is taken to miss every earlier frame too (exact for straight flight: footprints are convex, so one lying between two
   others contains their intersection; a turn of a few milliradians per frame changes nothing visible).
 * The void probability ``exp(-Lambda |D_t|)`` depends on the current pose through ``|D_t|``; pose moves
   ignore it (a 0.05 px move changes it by ``~Lambda * 0.05 * 2 (W + H) ~ 1e-2`` nats, against likelihood
@@ -367,7 +368,7 @@ def _split_lag(stats: ComponentStatistics, frozen: ComponentStatistics) -> tuple
 
 
 # ------------------------------------------------------------------------------------------------
-# Regions: dilated footprints
+# Regions: which objects are recent (movable) and relevant (touch a lag frame)
 # ------------------------------------------------------------------------------------------------
 def disc_meets_frame(config: FlightFilterConfig, pose: Pose, wx: Array, wy: Array, radius: Array) -> Array:
     """Whether discs (world centre, radius) meet the frame rectangle ``[0, W] x [0, H]`` at ``pose``."""
@@ -564,8 +565,11 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     recent objects, ``Lambda`` the total rate and ``q`` the birth centre density (frame coordinates;
     the rigid map to the world has unit Jacobian) and marks drawn from their prior (so they cancel),
 
-        birth:  log r = dL + log Lambda - log q(c) - log(K_R + 1),
-        death:  log r = dL - log Lambda + log q(c) + log K_R          (a uniformly chosen recent object),
+        birth:  log r = dL + log Lambda - log[q(c, s) / f(s)] - log(K_R + 1),
+        death:  log r = dL - log Lambda + log[q(c, s) / f(s)] + log K_R   (a uniformly chosen recent object),
+
+    where ``q(c, s)`` is the density of the proposed centre and first size and ``f(s)`` the size prior
+    (type, second size, angle and depth are drawn from their prior and cancel),
 
     the Geyer-Moller ratios for a Poisson process restricted to the recent region (birth and death are
     chosen equally often; a birth with no free slot or outside the recent region is rejected).
