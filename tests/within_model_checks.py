@@ -30,6 +30,7 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy import stats
 
 from kernels.move_mixture import mixture_step
@@ -39,6 +40,7 @@ from model.prior import KnownGaussian, ScenePrior, log_prior, type_table
 from model.render import log_likelihood, owner_map
 from model.scene import Scene
 from model.shapes import circle, square
+from rjmcmc_checks import use_full_render_engine
 
 P_MIN = 1e-3
 SHAPE = (16, 16)
@@ -227,7 +229,15 @@ def image_runner(builders: tuple, scales: tuple | None = None, num_chains: int =
                             jnp.max(jnp.abs(fresh_ll - final.log_likelihood) / (1.0 + jnp.abs(fresh_ll))))
         return final.scene, jnp.mean(info.accepted), path, error
 
-    return run
+    def run_full_render(scenes, images, key):
+        # The moves' ratios need only the exact density: trace them over the full-render reference
+        # engine (the window engine compiles a large program per move; its own tests compare it with
+        # full renders). The patch lives only while this runner traces and runs.
+        with pytest.MonkeyPatch.context() as mp:
+            use_full_render_engine(mp)
+            return run(scenes, images, key)
+
+    return run_full_render
 
 
 def geweke(builders, k: int = 2, rounds: int = 2, seed=0, scales=None,
