@@ -12,6 +12,7 @@ from kernels.arviz_conversion import move_acceptance, occupancy_map, to_inferenc
 from kernels.rjmcmc import SceneRJMCMC
 from model.render import owner_map
 from model.scene import sites_to_scene
+from rjmcmc_checks import use_full_render_engine
 from within_model_checks import SHAPE, fixed_k_scenes, simulate_images, tiny_prior
 
 matplotlib.use("Agg")
@@ -25,7 +26,11 @@ def run():
     image = simulate_images(rng, prior, fixed_k_scenes(rng, prior, SHAPE, 2, 1), SHAPE)[0]
     mcmc = numpyro.infer.MCMC(SceneRJMCMC(None, moves=MOVES), num_warmup=50, num_samples=40, num_chains=2,
                               chain_method="vectorized", progress_bar=False)
-    mcmc.run(jax.random.PRNGKey(0), image, prior)
+    # the conversion needs draws, not the production likelihood engine: the full-render reference
+    # compiles in a fraction of the window engine's time (test_rjmcmc runs the window engine)
+    with pytest.MonkeyPatch.context() as mp:
+        use_full_render_engine(mp)
+        mcmc.run(jax.random.PRNGKey(0), image, prior)
     return mcmc, to_inference_data(mcmc), prior, image
 
 
