@@ -8,7 +8,7 @@ from model.scene import scene_from_lists
 from within_model_checks import assert_pvalues, geweke, prior_recovery, rank_pvalue, sbc_ranks, tiny_prior
 
 BUILDERS = ((build_grid_search_move, 1.0),)
-CHAINS = 300  # every grid move scores all 16 cells
+CHAINS = 1000  # every grid move scores all 16 cells (fewer chains than the default: each costs 16 renders)
 
 
 def test_grid_covers_the_image_with_the_smallest_cells():

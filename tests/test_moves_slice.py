@@ -11,7 +11,7 @@ from within_model_checks import assert_pvalues, geweke, prior_recovery, rank_pva
 # smaller loop caps: under vmap every chain waits for the slowest one's stepping out and shrinkage
 BUILDERS = tuple((functools.partial(build, max_steps_out=6, max_shrink=16), 1.0)
                  for build in (build_slice_location_move, build_slice_size_move, build_slice_angle_move))
-CHAINS = 200
+CHAINS = 200  # under vmap every chain runs all three slice loops: the costliest step here
 
 
 @pytest.mark.slow

@@ -53,6 +53,19 @@ def tiny_prior(capacity: int = 4) -> ScenePrior:
                       capacity=capacity)
 
 
+@functools.lru_cache(maxsize=None)
+def weak_prior() -> ScenePrior:
+    """``tiny_prior``'s types with low-contrast, noisy appearances (the image-conditioned checks' prior).
+
+    With the default appearance a 16x16 image pins the objects down, most proposals are rejected and a
+    short Geweke run barely moves, so it has no power against a wrong acceptance ratio (a factor 2 in
+    resize's ratio passed 4000 chains x 12 rounds). Here ``mu ~ N(0.5, s2)``, noise sd ``s ~ 0.2``: the
+    posterior is broad, the moves accept often and a factor-2 error fails within 2000 chains x 6 rounds.
+    """
+    nig = NormalInverseGamma(mean=0.5, kappa=1.0, alpha=2.0, beta=0.05)
+    return ScenePrior(types=tiny_prior().types, capacity=tiny_prior().capacity, appearance=nig, background=nig)
+
+
 def fixed_k_scenes(rng: np.random.Generator, prior: ScenePrior, shape, k: int, n: int) -> Scene:
     """``n`` scenes of ``k`` objects drawn iid from ``f`` (a batch, leading axis ``n``; NumPy draws, so
     no random-number kernels to compile)."""
@@ -205,7 +218,8 @@ def batched_owner_map(prior: ScenePrior, shape):
     return _OWNER_MAPS[key][1]
 
 
-NUM_CHAINS = 500  # chains of every image-conditioned run (Geweke and SBC share one compiled function)
+NUM_CHAINS = 2000  # chains of every image-conditioned run (Geweke and SBC share one compiled function)
+ROUNDS = 6  # Geweke rounds (fresh image, RUN_LENGTH steps); the full-render runs are cheap, compiling is not
 RUN_LENGTH = 10  # kernel steps per run
 
 
@@ -214,7 +228,7 @@ def image_runner(builders: tuple, scales: tuple | None = None, num_chains: int =
     """Compiled ``run(scenes, images, key) -> (final scenes, acceptance rate, path, state error)``:
     ``RUN_LENGTH`` steps of ``num_chains`` independent chains (each its own move choice) on their own
     images; ``path`` records slot 0's fields per step."""
-    prior, shape = tiny_prior(), SHAPE
+    prior, shape = weak_prior(), SHAPE
     step = make_chain_step(prior, shape, builders, scales)
     record = lambda st: {f: getattr(st.scene, f)[:, 0] for f in ("x", "y", "size", "angle", "depth")}  # noqa: E731
 
@@ -240,11 +254,11 @@ def image_runner(builders: tuple, scales: tuple | None = None, num_chains: int =
     return run_full_render
 
 
-def geweke(builders, k: int = 2, rounds: int = 2, seed=0, scales=None,
+def geweke(builders, k: int = 2, rounds: int = ROUNDS, seed=0, scales=None,
            fields=("x", "y", "size", "angle", "depth"), num_chains: int = NUM_CHAINS) -> tuple[dict, float]:
     """Successive-conditional Geweke test on a tiny image: p-values of the final objects against ``f``
     and of the covered-pixel count against fresh prior draws (two-sample KS); the acceptance rate."""
-    prior, shape = tiny_prior(), SHAPE
+    prior, shape = weak_prior(), SHAPE
     rng = np.random.default_rng(seed)
     run = image_runner(tuple(builders), scales, num_chains)
     scenes = fixed_k_scenes(rng, prior, shape, k, num_chains)
@@ -266,7 +280,7 @@ def sbc_ranks(builders, fields=("x", "size"), seed=0, scales=None, k: int = 1,
     """SBC ranks (0..RUN_LENGTH) of slot 0's true parameters in ``k``-object posteriors (one-object by
     default), by the forward/backward construction: ``num_chains`` replicates, each with one forward
     and one independent backward chain (two runs of the compiled function)."""
-    prior, shape = tiny_prior(), SHAPE
+    prior, shape = weak_prior(), SHAPE
     rng = np.random.default_rng(seed)
     run = image_runner(tuple(builders), scales, num_chains)
     n, length = num_chains, RUN_LENGTH
