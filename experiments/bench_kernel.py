@@ -26,7 +26,6 @@ if "jax" not in sys.modules:  # one core, as the targets are stated per core
                                + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1").strip()
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from kernels.rjmcmc import RJMCMCState, SceneRJMCMC  # noqa: E402

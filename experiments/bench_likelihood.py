@@ -26,7 +26,7 @@ if "jax" not in sys.modules:  # one core, as the targets are stated per core
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from model import render, window  # noqa: E402
+from model import window  # noqa: E402
 from model.prior import ScenePrior, type_table  # noqa: E402
 from model.scene import Scene  # noqa: E402
 from model.shapes import circle, square  # noqa: E402

@@ -21,39 +21,11 @@ from __future__ import annotations
 import warnings
 
 import arviz as az
-import jax
-import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from model.prior import ScenePrior
-from model.render import coverage, pixel_centres
-from model.scene import SLOT_FIELDS, sites_to_scene
-from model.types import Array
-
-
-def occupancy_map(prior: ScenePrior, shape: tuple[int, int], sites: dict[str, Array], chunk: int = 16) -> np.ndarray:
-    """``(H, W)`` fraction of the draws (leading axis of every site) whose objects cover each pixel."""
-    px, py = pixel_centres(shape)
-    num = int(np.asarray(sites["num_objects"]).shape[0])
-    pad = (-num) % chunk
-    fields = {k: jnp.asarray(np.concatenate([np.asarray(sites[k]), np.repeat(np.asarray(sites[k])[-1:], pad, 0)]))
-              for k in (*SLOT_FIELDS, "num_objects")}
-    weight = jnp.asarray(np.arange(num + pad) < num, jnp.float32)
-
-    @jax.jit
-    def covered(batch):
-        def one(draw):
-            return jnp.any(coverage(prior, sites_to_scene(draw), px, py), axis=0)
-
-        def block(args):
-            draws, w = args
-            return jnp.tensordot(w, jax.vmap(one)(draws).astype(jnp.float32), axes=1)
-
-        blocks = jax.tree_util.tree_map(lambda a: a.reshape((-1, chunk) + a.shape[1:]), batch)
-        return jnp.sum(jax.lax.map(block, (blocks, weight.reshape(-1, chunk))), axis=0)
-
-    return np.asarray(covered(fields)) / num
+from kernels.occupancy import occupancy_map
+from model.scene import SLOT_FIELDS
 
 
 def to_inference_data(mcmc, occupancy: bool = True) -> az.InferenceData:
@@ -103,7 +75,7 @@ def to_inference_data(mcmc, occupancy: bool = True) -> az.InferenceData:
     pixel_coords = {"row": np.arange(h), "col": np.arange(w)}
     if occupancy:
         flat = {k: v.reshape((num_chains * num_draws,) + v.shape[2:]) for k, v in samples.items()}
-        occ = occupancy_map(prior, ctx.shape, flat)
+        occ = occupancy_map(prior, flat, ctx.shape)
         groups["occupancy"] = xr.Dataset({"occupancy": xr.DataArray(occ, dims=("row", "col"))}, coords=pixel_coords)
     if ctx.image is not None:
         image = np.asarray(ctx.image)

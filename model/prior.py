@@ -31,7 +31,6 @@ from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import gammaln
 
 from model.appearance import NormalInverseGamma
 from model.scene import Scene, num_objects

@@ -8,7 +8,8 @@ import numpy as np
 import numpyro
 import pytest
 
-from kernels.arviz_conversion import move_acceptance, occupancy_map, to_inference_data
+from kernels.arviz_conversion import move_acceptance, to_inference_data
+from kernels.occupancy import occupancy_map
 from kernels.rjmcmc import SceneRJMCMC
 from model.render import owner_map
 from model.scene import sites_to_scene
@@ -68,8 +69,7 @@ def test_occupancy_is_the_posterior_coverage_frequency(run):
     owners = jax.vmap(lambda s: owner_map(prior, sites_to_scene(s), SHAPE))(
         {k: jnp.asarray(v) for k, v in samples.items()})
     np.testing.assert_allclose(occ, np.mean(np.asarray(owners) < prior.capacity, axis=0), atol=1e-6)
-    # the chunked computation pads with copies of the last draw, which must carry no weight
-    np.testing.assert_allclose(occupancy_map(prior, SHAPE, {k: v[:7] for k, v in samples.items()}, chunk=4),
+    np.testing.assert_allclose(occupancy_map(prior, {k: v[:7] for k, v in samples.items()}, SHAPE),
                                np.mean(np.asarray(owners[:7]) < prior.capacity, axis=0), atol=1e-6)
 
 

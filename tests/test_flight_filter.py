@@ -8,7 +8,6 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from scipy.special import gammaln
 
 from kernels.flight_filter import (FlightFilterConfig, flight_filter_init, flight_filter_step, log_marginal_change,

@@ -1,6 +1,5 @@
 """Depth-swap move: overlap sets, prior recovery of the occlusion order, Geweke, SBC (two objects)."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

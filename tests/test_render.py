@@ -5,7 +5,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from model.appearance import NormalInverseGamma
 from model.prior import ScenePrior
 from model.render import component_statistics, log_likelihood, owner_map
 from model.scene import scene_from_lists
