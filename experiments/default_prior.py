@@ -226,8 +226,8 @@ def _mesh_grid(grey: np.ndarray, masked: np.ndarray, row_edges: np.ndarray, col_
     return grid
 
 
-def _clipped_sd(values: np.ndarray) -> float:
-    """sd of ``values`` after iterative 3-sd clipping around the median."""
+def _sigma_clipped(values: np.ndarray) -> np.ndarray:
+    """``values`` (flattened) after iterative ``CLIP_SIGMA``-sd clipping around the median."""
     v = values.reshape(-1)
     for _ in range(CLIP_ITERATIONS):
         med, sd = np.median(v), v.std()
@@ -235,7 +235,12 @@ def _clipped_sd(values: np.ndarray) -> float:
         if kept.size == v.size or kept.size < 3:
             break
         v = kept
-    return float(max(v.std(), MIN_NOISE_SD))
+    return v
+
+
+def _clipped_sd(values: np.ndarray) -> float:
+    """sd of ``values`` after iterative 3-sd clipping around the median."""
+    return float(max(_sigma_clipped(values).std(), MIN_NOISE_SD))
 
 
 def flatten_background(image: np.ndarray, estimate: BackgroundEstimate | None = None
@@ -250,13 +255,7 @@ def flatten_background(image: np.ndarray, estimate: BackgroundEstimate | None = 
 
 def _clipped_mode(values: np.ndarray) -> float:
     """SExtractor's mesh background: iterative 3-sd clipping around the median, then the mode estimate."""
-    v = values.reshape(-1)
-    for _ in range(CLIP_ITERATIONS):
-        med, sd = np.median(v), v.std()
-        kept = v[np.abs(v - med) <= CLIP_SIGMA * sd]
-        if kept.size == v.size or kept.size < 3:
-            break
-        v = kept
+    v = _sigma_clipped(values)
     med, mean, sd = float(np.median(v)), float(v.mean()), float(v.std())
     if sd == 0 or abs(mean - med) < 0.3 * sd:
         return 2.5 * med - 1.5 * mean

@@ -28,6 +28,7 @@ import numpy as np
 
 from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail, positive_float,
                                      positive_int, save_figure, write_json)
+from experiments.truth_io import object_order, truth_objects
 
 MIN_SIDE = 16
 MAX_FRAMES = 10_000
@@ -75,21 +76,11 @@ def object_records(prior, flight, shape) -> list[dict]:
     from model.flight import Pose, world_visibility
 
     world = flight.world
-    active = np.asarray(world.active)
     poses = Pose(*(jnp.asarray(flight.poses[:, i], jnp.float32) for i in range(3)))
     seen = np.asarray(jax.jit(world_visibility, static_argnums=1)(poses, tuple(shape), world.x, world.y))  # (T, C)
-    colours = np.asarray(flight.appearance.colours)
-    records = []
-    for i in np.flatnonzero(active):
-        kind = prior.types[int(world.kind[i])]
-        rec = {"type": kind.name, "x": float(world.x[i]), "y": float(world.y[i]), "size": float(world.size[i]),
-               "angle": float(world.angle[i])}
-        if kind.has_size2:
-            rec["size2"] = float(world.size2[i])
-        rec["depth"] = float(world.depth[i])
-        rec["colour"] = [float(c) for c in colours[i]]
+    records = truth_objects(prior, world, np.asarray(flight.appearance.colours))
+    for rec, i in zip(records, object_order(world)):
         rec["visible_frames"] = [int(t) for t in np.flatnonzero(seen[:, i])]
-        records.append(rec)
     return records
 
 

@@ -18,12 +18,16 @@ from model.prior import ScenePrior
 from model.scene import Scene
 
 
+def object_order(scene: Scene) -> np.ndarray:
+    """Slot indices of the active objects, front to back (the order of ``truth_objects``)."""
+    active = np.flatnonzero(np.asarray(scene.active))
+    return active[np.argsort(np.asarray(scene.depth)[active], kind="stable")]
+
+
 def truth_objects(prior: ScenePrior, scene: Scene, colours: np.ndarray | None = None) -> list[dict]:
     """The active objects of ``scene`` as records, front to back."""
-    active = np.flatnonzero(np.asarray(scene.active))
-    order = active[np.argsort(np.asarray(scene.depth)[active], kind="stable")]
     records = []
-    for i in order:
+    for i in object_order(scene):
         kind = prior.types[int(scene.kind[i])]
         rec = {"type": kind.name, "x": float(scene.x[i]), "y": float(scene.y[i]), "size": float(scene.size[i]),
                "angle": float(scene.angle[i])}
