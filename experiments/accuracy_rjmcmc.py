@@ -22,11 +22,11 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-from experiments.cli_support import UserError, add_common_options, positive_float, positive_int, write_json
+from experiments.cli_support import (UserError, add_common_options, output_folder, positive_float, positive_int,
+                                     write_json)
 
 MIN_COUNT, MAX_COUNT = 3, 10
 # Within-model moves get most of the weight, slice moves among them (the report found them better at
@@ -111,9 +111,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--size must be at least 32, got {args.size}")
     if args.chains < 2:
         raise UserError("--chains must be at least 2 (R-hat needs several chains)")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {str(out)!r} exists and is not a folder")
+    out = output_folder(args.out)
     from tqdm import tqdm
 
     prior = study_prior(args.size, args.noise_sd)

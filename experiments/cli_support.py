@@ -97,3 +97,11 @@ def load_prior_or_fail(path: str | Path):
         return ScenePrior.from_toml(path)
     except ValueError as err:
         raise UserError(str(err)) from None
+
+
+def output_folder(text: str | Path) -> Path:
+    """``--out`` as a ``Path``; a ``UserError`` if it exists and is not a directory (created later, on write)."""
+    out = Path(text)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {str(out)!r} exists and is not a directory")
+    return out

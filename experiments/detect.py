@@ -32,7 +32,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 
 from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail,
-                                     non_negative_int, positive_int, save_figure, write_json)
+                                     non_negative_int, output_folder, positive_int, save_figure, write_json)
 
 DEFAULT_CHAINS = 4
 DEFAULT_WARMUP = 1500
@@ -113,9 +113,7 @@ def run(args: argparse.Namespace) -> int:
     types = parse_types(args.types) if args.types is not None else None
     moves = parse_moves(args.moves) if args.moves is not None else KERNEL_MOVES
     user_prior = load_prior_or_fail(args.prior) if args.prior is not None else None
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {str(out)!r} exists and is not a folder")
+    out = output_folder(args.out)
     prepared, prior = prepare(image, types=types, prior=user_prior, flatten=args.background == "flatten")
 
     result = detect(prepared, prior, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws,

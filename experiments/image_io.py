@@ -44,7 +44,7 @@ def read_image(path: str | Path) -> np.ndarray:
     if path.is_dir():
         raise UserError(f"image file {name!r} is a directory, not a file")
     if path.suffix.lower() in NPY_SUFFIXES:
-        array = _read_npy(path)
+        array = read_npy(path)
     else:
         array = _read_with_pillow(path)
     return validate_image(array, source=name)
@@ -104,7 +104,8 @@ def _to_unit_float(array: np.ndarray, source: str) -> np.ndarray:
     return array.astype(np.float32)
 
 
-def _read_npy(path: Path) -> np.ndarray:
+def read_npy(path: Path) -> np.ndarray:
+    """The array in a ``.npy`` file (no pickles), or a ``UserError`` naming what is wrong with the file."""
     try:
         with open(path, "rb") as handle:
             magic = handle.read(6)

@@ -25,14 +25,13 @@ import argparse
 import math
 import sys
 import time
-from pathlib import Path
 from typing import Any, Callable
 
 import jax
 import numpy as np
 
-from experiments.cli_support import (UserError, add_common_options, non_negative_int, positive_int, save_figure,
-                                     write_json)
+from experiments.cli_support import (add_common_options, non_negative_int, output_folder, positive_int,
+                                     save_figure, write_json)
 from kernels.importance_sampling import ImportanceResult, prior_importance_sampling
 from kernels.slice_sampler import SliceSampler
 from model.interval import (IntervalPrior, IntervalTruth, interval_model_collapsed, interval_model_full,
@@ -243,9 +242,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the study and write ``interval.json``, ``figure2.png`` and ``figure3.png`` into ``args.out``."""
     from tqdm import tqdm
 
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} exists and is not a folder")
+    out = output_folder(args.out)
     prior, truth = IntervalPrior(), IntervalTruth()
     key = jax.random.PRNGKey(args.seed)
     k_data, k_pf, k_mcmc, k_time, k_fig = jax.random.split(key, 5)

@@ -22,12 +22,11 @@ from __future__ import annotations
 
 import argparse
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
-from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail, positive_float,
-                                     positive_int, save_figure, write_json)
+from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail, output_folder,
+                                     positive_float, positive_int, save_figure, write_json)
 from experiments.truth_io import object_order, truth_objects
 
 MIN_SIDE = 16
@@ -62,9 +61,7 @@ def _validate(args: argparse.Namespace):
     prior = load_prior_or_fail(args.prior) if args.prior else default_flight_prior()
     if prior.intensity is not None:
         raise UserError("the prior must not have an intensity map: a flight's world is larger than a frame")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {str(out)!r} exists and is not a directory")
+    out = output_folder(args.out)
     return prior, out
 
 

@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import argparse
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
-from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail, positive_float,
-                                     positive_int, save_figure, write_json)
+from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail, output_folder,
+                                     positive_float, positive_int, save_figure, write_json)
 
 MIN_SIZE = 16
 MAX_SIZE = 4096
@@ -56,9 +55,7 @@ def _validate(args: argparse.Namespace):
         prior.check_shape((args.size, args.size))
     except ValueError as err:
         raise UserError(str(err)) from None
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {str(out)!r} exists and is not a directory")
+    out = output_folder(args.out)
     return prior, out
 
 

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail, positive_int,
-                                     save_figure, write_json)
+from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail, output_folder,
+                                     positive_int, save_figure, write_json)
 
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
@@ -55,13 +55,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # ------------------------------------------------------------------------------------------------
 def read_frames(paths: list[str]) -> np.ndarray:
     """``(T, H, W[, 3])`` float32 frames in [0, 1] from image files (sorted by name) or one ``.npy``."""
-    from experiments.image_io import read_image, validate_image, _read_npy
+    from experiments.image_io import read_image, read_npy, validate_image
 
     if len(paths) == 1 and paths[0].lower().endswith(".npy"):
         path = Path(paths[0])
         if not path.exists():
             raise UserError(f"frames file {paths[0]!r} does not exist")
-        array = _read_npy(path)
+        array = read_npy(path)
         if array.ndim not in (3, 4):
             raise UserError(f"frames file {paths[0]!r} must hold an array of shape (T, H, W), got {array.shape}")
         frames = [validate_image(array[t], source=f"{paths[0]}[{t}]") for t in range(array.shape[0])]
@@ -271,9 +271,7 @@ def run(args: argparse.Namespace) -> int:
         from experiments.simulate_flight import default_flight_prior
 
         prior = default_flight_prior()
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {str(out)!r} exists and is not a directory")
+    out = output_folder(args.out)
     resume = Path(args.resume) / CHECKPOINT if args.resume else None
     if resume is not None and not resume.exists():
         raise UserError(f"no checkpoint to resume: {str(resume)!r} does not exist")

@@ -131,7 +131,7 @@ def test_out_must_be_a_folder(tmp_path, capsys):
     taken = tmp_path / "taken"
     taken.write_text("a file")
     assert main(["detect", str(image), "--out", str(taken)]) == 2
-    assert "not a folder" in capsys.readouterr().err
+    assert "not a directory" in capsys.readouterr().err
     assert taken.read_text() == "a file"
 
 

@@ -30,7 +30,7 @@ def test_out_that_is_a_file_is_a_user_error(tmp_path, capsys):
     target.write_text("not a folder")
     assert main(["interval", "--out", str(target)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "is not a folder" in err
+    assert err.count("\n") == 1 and "is not a directory" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]  # nothing else written
 
 
