@@ -162,7 +162,7 @@ class ScenePrior:
         """Build from a parsed TOML/JSON mapping (see ``from_toml`` for the format)."""
         if not isinstance(spec, dict):
             raise ValueError("prior: expected a table of settings")
-        known = {"types", "appearance", "background", "capacity", "intensity", "centre", "costs"}
+        known = {"types", "appearance", "background", "capacity", "intensity", "centre", "costs", "landing"}
         unknown = set(spec) - known
         if unknown:
             raise ValueError(f"prior: unknown field(s) {sorted(unknown)}")
@@ -221,6 +221,9 @@ class ScenePrior:
             model = "known"          # or "nig" (then NormalInverseGamma fields)
             mean = 0.2
             sd = 0.05
+
+        A ``[landing]`` table (crash-landing costs) may sit in the same file; it is read by
+        ``model.landing_costs.LandingCosts.from_toml``, not here.
         """
         path = Path(path)
         try:
