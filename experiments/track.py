@@ -1,7 +1,7 @@
 """``skyscene track``: the aircraft's pose and the world's objects over a frame sequence.
 
     skyscene track FRAMES... [--particles N] [--seed S] [--truth truth.json] [--prior PRIOR.toml]
-                   [--checkpoint-every K] [--resume DIR] --out DIR
+                   [--checkpoint-every K] [--resume DIR] [--devices K] --out DIR
 
 ``FRAMES`` are image files taken in name order, or one ``.npy`` of shape ``(T, H, W)``; at least two
 frames of one size. The Rao-Blackwellised flight filter (``kernels.flight_filter``) runs frame by
@@ -19,6 +19,10 @@ frame with keys ``fold_in(PRNGKey(seed), t)``. Writes into ``DIR``:
   written atomically every K frames). ``--resume DIR`` continues from ``DIR/checkpoint.npz`` and gives
   the same track as an uninterrupted run with the same seed (the state is saved exactly and every
   frame's key depends on the seed and the frame index only).
+
+``--devices K`` lays the particles over a mesh of ``K`` local devices (``kernels.sharding``: ``N / K``
+particles per device, resampling across devices by XLA's collectives; ``N`` must be a multiple of ``K``).
+On a CPU host, ``XLA_FLAGS=--xla_force_host_platform_device_count=K`` splits it into ``K`` devices.
 """
 
 from __future__ import annotations
@@ -47,6 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--capacity", type=positive_int, default=48, help="world object slots per particle (default 48)")
     parser.add_argument("--checkpoint-every", type=positive_int, metavar="K", help="save the filter state every K frames")
     parser.add_argument("--resume", metavar="DIR", help="continue from DIR/checkpoint.npz")
+    parser.add_argument("--devices", type=positive_int, default=1, metavar="K",
+                        help="lay the particles over K local devices (default 1; N must be a multiple of K)")
     add_common_options(parser, default_out="track")
 
 
@@ -102,6 +108,29 @@ def filter_config(prior, shape: tuple[int, int], capacity: int):
     from kernels.flight_filter import FlightFilterConfig
 
     return FlightFilterConfig(prior=prior, shape=tuple(shape), capacity=capacity)
+
+
+def particle_layout(num_particles: int, num_devices: int):
+    """``(init, step, place)`` for ``num_devices``: the flight filter's ``flight_filter_init`` /
+    ``flight_filter_step`` on one device, else their ``kernels.sharding`` versions over a mesh of that
+    many devices (``place`` lays a loaded state over it). ``UserError`` if there are fewer devices or
+    they do not divide the particles."""
+    from kernels.flight_filter import flight_filter_init, flight_filter_step
+
+    if num_devices == 1:
+        return flight_filter_init, flight_filter_step, lambda state: state
+    from functools import partial
+
+    from kernels.sharding import (check_layout, device_mesh, shard_flight_state, sharded_flight_filter_init,
+                                  sharded_flight_filter_step)
+
+    try:
+        check_layout(num_particles, num_devices)
+    except ValueError as err:
+        raise UserError(f"--devices: {err}") from None
+    mesh = device_mesh(num_devices)
+    return (partial(sharded_flight_filter_init, mesh=mesh), partial(sharded_flight_filter_step, mesh=mesh),
+            partial(shard_flight_state, mesh=mesh))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -280,8 +309,9 @@ def run(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    from kernels.flight_filter import flight_filter_init, flight_filter_step
+    from kernels.flight_filter import flight_filter_init
 
+    init_fn, step_fn, place = particle_layout(args.particles, args.devices)
     config = filter_config(prior, tuple(int(v) for v in shape), args.capacity)
     key = jax.random.PRNGKey(args.seed)
     meta = {"version": CHECKPOINT_VERSION, "seed": args.seed, "particles": args.particles,
@@ -290,6 +320,7 @@ def run(args: argparse.Namespace) -> int:
     if resume is not None:
         template = jax.eval_shape(lambda f: flight_filter_init(key, config, args.particles, f)[0], jnp.asarray(frames[0]))
         state, records, saved = load_checkpoint(resume, template)
+        state = place(state)
         for name in ("seed", "particles", "shape", "capacity"):
             if saved.get(name) != meta[name]:
                 raise UserError(f"checkpoint {str(resume)!r} was made with {name} = {saved.get(name)}, not {meta[name]}")
@@ -298,13 +329,13 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"checkpoint {str(resume)!r} covers {start} frames but only {num_frames} were given")
         bar.update(start)
     else:
-        state, info = flight_filter_init(jax.random.fold_in(key, 0), config, args.particles, jnp.asarray(frames[0]))
+        state, info = init_fn(jax.random.fold_in(key, 0), config, args.particles, jnp.asarray(frames[0]))
         records = [frame_record(0, jax.device_get(info))]
         start = 1
         bar.update(1)
     overflow = False
     for t in range(start, num_frames):
-        state, info = flight_filter_step(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
+        state, info = step_fn(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
         info = jax.device_get(info)
         overflow |= bool(info.overflow)
         records.append(frame_record(t, info))
