@@ -1,7 +1,8 @@
 """``skyscene track``: the aircraft's pose and the world's objects over a frame sequence.
 
     skyscene track FRAMES... [--particles N] [--seed S] [--truth truth.json] [--prior PRIOR.toml]
-                   [--checkpoint-every K] [--resume DIR] [--devices K] --out DIR
+                   [--checkpoint-every K] [--resume DIR] [--devices K] [--landing-radius R]
+                   [--landing-margin M] --out DIR
 
 ``FRAMES`` are image files taken in name order, or one ``.npy`` of shape ``(T, H, W)``; at least two
 frames of one size. The Rao-Blackwellised flight filter (``kernels.flight_filter``) runs frame by
@@ -9,12 +10,20 @@ frame with keys ``fold_in(PRNGKey(seed), t)``. Writes into ``DIR``:
 
 * ``track.json`` (DESIGN.md): ``{"frames": [{"index", "x", "y", "heading", "x_sd", "y_sd",
   "heading_sd", "ess", "log_evidence_increment", "resampled"}], "log_evidence", "map": {"objects":
-  [...]}, "landing": {}}`` -- pose moments are the particles' weighted mean and sd; map objects are in
+  [...]}, "landing": {...}}`` -- pose moments are the particles' weighted mean and sd; map objects are in
   world coordinates with ``detections.json``'s fields (``kernels.detection_summary`` over the particles'
-  objects that own at least one pixel);
+  objects that own at least one pixel); ``landing`` is the crash-landing decision at the last frame
+  (``kernels.landing``, ``landing_record``): the disc of radius ``--landing-radius`` minimising the
+  posterior expected cost, ``{"frame", "x", "y", "frame_x", "frame_y", "radius", "margin",
+  "expected_cost", "obstacle_probability", "cvar", "cvar_alpha", "aggregate", "risk_averse": {"x", "y",
+  "frame_x", "frame_y", "expected_cost", "obstacle_probability", "cvar"}, "costs": {...}}`` with ``x, y``
+  in world coordinates (through the weighted mean pose), ``frame_x, frame_y`` in the last frame's pixel
+  coordinates, and ``risk_averse`` the disc minimising CVaR at ``cvar_alpha``; the costs come from the
+  ``[landing]`` table of ``--prior`` (``model.landing_costs``) or ``default_landing_costs()``;
 * ``trajectory.png`` (estimated path with +-2 sd, against the truth when ``--truth`` is given),
   ``diagnostics.png`` (ESS/N and log-evidence increments per frame), ``map.png`` (the detections in the
-  world with the frame footprints);
+  world with the frame footprints), ``landing.png`` (the last frame, the posterior expected cost map
+  and the candidates' obstacle probability, with both chosen discs);
 * with ``--checkpoint-every K``: ``checkpoint.npz`` (the filter state and the frames' records so far,
   written atomically every K frames). ``--resume DIR`` continues from ``DIR/checkpoint.npz`` and gives
   the same track as an uninterrupted run with the same seed (the state is saved exactly and every
@@ -35,11 +44,20 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail, output_folder,
-                                     positive_int, save_figure, write_json)
+from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail, non_negative_int,
+                                     output_folder, positive_float, positive_int, save_figure, write_json)
 
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
+LANDING_ALPHA = 0.9
+
+
+def default_landing_costs():
+    """Crash-landing costs for the simulated flights' prior: squares are houses (10), circles trees (3),
+    open ground 0, never-seen ground 4 (``model.landing_costs``)."""
+    from model.landing_costs import LandingCosts
+
+    return LandingCosts(types={"square": 10.0, "circle": 3.0}, obstacle=10.0, background=0.0, unknown=4.0)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,6 +71,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", metavar="DIR", help="continue from DIR/checkpoint.npz")
     parser.add_argument("--devices", type=positive_int, default=1, metavar="K",
                         help="lay the particles over K local devices (default 1; N must be a multiple of K)")
+    parser.add_argument("--landing-radius", type=positive_float, default=6.0, metavar="R",
+                        help="radius in pixels of the crash-landing disc (default 6)")
+    parser.add_argument("--landing-margin", type=non_negative_int, default=0, metavar="M",
+                        help="also consider landing up to M pixels beyond the last frame's edges (default 0)")
     add_common_options(parser, default_out="track")
 
 
@@ -285,10 +307,120 @@ def write_figures(out: Path, records: list[dict], objects: list[dict], shape, tr
 
 
 # ------------------------------------------------------------------------------------------------
+# the crash-landing decision
+# ------------------------------------------------------------------------------------------------
+def landing_costs_for(prior_path: str | None, prior):
+    """``(LandingCosts, (M + 2,) levels)``: the ``[landing]`` table of the prior file, else the defaults;
+    a bad table is a ``UserError``."""
+    from model.landing_costs import LandingCosts
+
+    try:
+        costs = LandingCosts.from_toml(prior_path) if prior_path else default_landing_costs()
+        return costs, costs.level_table(prior)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+
+
+def check_landing_region(shape, radius: float, margin: int) -> None:
+    """``UserError`` unless a disc of ``radius`` fits in the frame widened by ``margin``."""
+    side = min(shape) + 2 * margin
+    if 2 * math.floor(radius) + 1 > side:
+        raise UserError(f"--landing-radius {radius:g} does not fit in a {shape[0]} x {shape[1]} frame "
+                        f"widened by {margin} (largest radius {(side - 1) / 2:g})")
+
+
+def landing_decision_now(prior, levels, state, history: np.ndarray, valid: np.ndarray, shape, radius: float,
+                         margin: int):
+    """``kernels.landing.decide_landing`` over the current view from the filter state; ``history`` is
+    the ``(T, 3)`` estimated poses buffer, ``valid`` its filled rows (fixed shapes: one compile)."""
+    import jax.numpy as jnp
+
+    from kernels.landing import decide_landing
+
+    p = state.particles
+    return decide_landing(prior, jnp.asarray(levels), p.world, p.flight.pose, state.log_weights,
+                          tuple(int(v) for v in shape), float(radius), int(margin), jnp.asarray(history, jnp.float32),
+                          jnp.asarray(valid), alpha=LANDING_ALPHA)
+
+
+def _choice_record(choice, pose, shape, margin: int) -> dict:
+    fx, fy = float(choice.x) - margin, float(choice.y) - margin
+    h, w = shape
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return {"x": pose[0] + c * (fx - w / 2) - s * (fy - h / 2), "y": pose[1] + s * (fx - w / 2) + c * (fy - h / 2),
+            "frame_x": fx, "frame_y": fy, "expected_cost": float(choice.expected_cost),
+            "obstacle_probability": float(choice.obstacle_probability), "cvar": float(choice.cvar)}
+
+
+def landing_record(decision, record: dict, shape, radius: float, margin: int, costs) -> dict:
+    """``track.json``'s ``landing`` entry (module docstring) from a ``LandingDecision`` at the frame of
+    ``record`` (its weighted mean pose takes the choice to world coordinates)."""
+    pose = (record["x"], record["y"], record["heading"])
+    best = _choice_record(decision.best, pose, shape, margin)
+    return {"frame": int(record["index"]), **best, "radius": float(radius), "margin": int(margin),
+            "cvar_alpha": LANDING_ALPHA, "aggregate": "max",
+            "risk_averse": _choice_record(decision.risk_averse, pose, shape, margin),
+            "costs": {"types": dict(costs.types), "obstacle": costs.obstacle, "background": costs.background,
+                      "unknown": costs.unknown}}
+
+
+def draw_landing_choice(ax, landing: dict, frame_coordinates: bool = True, **kwargs) -> None:
+    """The Bayes disc (solid green) and the risk-averse one (dashed orange) on a matplotlib axis, in the
+    frame's or (``frame_coordinates=False``) the world's coordinates."""
+    from matplotlib import patheffects
+    from matplotlib.patches import Circle
+
+    keys = ("frame_x", "frame_y") if frame_coordinates else ("x", "y")
+    r = landing["radius"]
+    # A dark outline keeps the discs visible on light and dark backgrounds alike.
+    outline = [patheffects.withStroke(linewidth=4, foreground="black")]
+    for choice, colour, style in ((landing["risk_averse"], "tab:orange", "--"), (landing, "lime", "-")):
+        ax.add_patch(Circle((choice[keys[0]], choice[keys[1]]), r, fill=False, ec=colour, ls=style, lw=2,
+                            path_effects=outline, **kwargs))
+        ax.plot(choice[keys[0]], choice[keys[1]], "+", color=colour, ms=8, mew=2, path_effects=outline)
+
+
+def write_landing_figure(out: Path, frame: np.ndarray, decision, landing: dict) -> None:
+    """``landing.png``: the frame, the posterior expected cost map, the candidates' obstacle probability,
+    with the chosen discs (frame coordinates)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m, (h, w) = landing["margin"], frame.shape[:2]
+    region = (-m, w + m, h + m, -m)
+    prob = np.asarray(decision.obstacle_probability)
+    off = int(math.floor(landing["radius"])) - m
+    candidates = (off, off + prob.shape[1], off + prob.shape[0], off)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5), layout="constrained")
+    axes[0].imshow(frame, cmap="gray", vmin=0, vmax=1, extent=(0, w, h, 0), interpolation="nearest")
+    axes[0].set_title(f"frame {landing['frame']}")
+    im = axes[1].imshow(np.asarray(decision.cost_map), cmap="YlOrRd", extent=region, interpolation="nearest",
+                        vmin=0, vmax=max(landing["costs"]["obstacle"], *landing["costs"]["types"].values(),
+                                         landing["costs"]["unknown"], 1e-6))
+    fig.colorbar(im, ax=axes[1], shrink=0.8, label="E[cost] per pixel")
+    axes[1].set_title("posterior expected cost")
+    im = axes[2].imshow(prob, cmap="Blues", vmin=0, vmax=1, extent=candidates, interpolation="nearest")
+    fig.colorbar(im, ax=axes[2], shrink=0.8, label="P(disc touches an object)")
+    axes[2].set_title("obstacle probability of a disc centred here")
+    for ax in axes:
+        draw_landing_choice(ax, landing)
+        ax.set_xlim(region[0], region[1])
+        ax.set_ylim(region[2], region[3])
+        ax.set_xlabel("frame x (pixels)")
+    fig.suptitle(f"landing disc r = {landing['radius']:g}: E[cost] {landing['expected_cost']:.2f}, "
+                 f"P(obstacle) {landing['obstacle_probability']:.2f} (green);  risk-averse CVaR"
+                 f"{int(100 * landing['cvar_alpha'])} {landing['risk_averse']['cvar']:.2f} (orange, dashed)", fontsize=10)
+    save_figure(fig, out / "landing.png", dpi=100)
+
+
+# ------------------------------------------------------------------------------------------------
 # the command
 # ------------------------------------------------------------------------------------------------
-def run(args: argparse.Namespace) -> int:
-    """Track the frames (module docstring)."""
+def run(args: argparse.Namespace, on_frame=None) -> int:
+    """Track the frames (module docstring). ``on_frame(t, state, info, records)``, if given, is called
+    after every frame this run assimilates (the demo's animation listens there)."""
     frames = read_frames(args.frames)
     num_frames, shape = frames.shape[0], frames.shape[1:3]
     truth = read_truth(args.truth, num_frames) if args.truth else None
@@ -300,6 +432,8 @@ def run(args: argparse.Namespace) -> int:
         from experiments.simulate_flight import default_flight_prior
 
         prior = default_flight_prior()
+    costs, levels = landing_costs_for(args.prior, prior)
+    check_landing_region(shape, args.landing_radius, args.landing_margin)
     out = output_folder(args.out)
     resume = Path(args.resume) / CHECKPOINT if args.resume else None
     if resume is not None and not resume.exists():
@@ -333,6 +467,8 @@ def run(args: argparse.Namespace) -> int:
         records = [frame_record(0, jax.device_get(info))]
         start = 1
         bar.update(1)
+        if on_frame is not None:
+            on_frame(0, state, info, records)
     overflow = False
     for t in range(start, num_frames):
         state, info = step_fn(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
@@ -341,6 +477,8 @@ def run(args: argparse.Namespace) -> int:
         records.append(frame_record(t, info))
         bar.update(1)
         bar.set_postfix(ess=f"{float(info.ess) / args.particles:.2f}")
+        if on_frame is not None:
+            on_frame(t, state, info, records)
         if args.checkpoint_every and (t + 1) % args.checkpoint_every == 0 and t + 1 < num_frames:
             save_checkpoint(out / CHECKPOINT, state, records, meta)
     bar.close()
@@ -352,11 +490,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"warning: some particle filled all {args.capacity} world slots; raise --capacity", flush=True)
     if overflow:
         print(f"warning: some frame showed more than {config.max_visible} objects to a particle", flush=True)
+    history = np.array([[r["x"], r["y"], r["heading"]] for r in records], np.float32)
+    decision = landing_decision_now(prior, levels, state, history, np.ones(len(records), bool), shape,
+                                    args.landing_radius, args.landing_margin)
+    landing = landing_record(decision, records[-1], shape, args.landing_radius, args.landing_margin, costs)
     document = {"frames": records, "log_evidence": float(sum(r["log_evidence_increment"] for r in records)),
-                "map": {"objects": objects}, "landing": {}}
+                "map": {"objects": objects}, "landing": landing}
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "track.json", document)
     write_figures(out, records, objects, shape, truth, args.particles)
-    print(f"tracked {num_frames} frames with {args.particles} particles; {len(objects)} map objects; "
-          f"wrote track.json, trajectory.png, diagnostics.png, map.png to {out}")
+    write_landing_figure(out, frames[-1], decision, landing)
+    print(f"tracked {num_frames} frames with {args.particles} particles; {len(objects)} map objects; landing at "
+          f"({landing['x']:.1f}, {landing['y']:.1f}), E[cost] {landing['expected_cost']:.2f}, P(obstacle) "
+          f"{landing['obstacle_probability']:.2f}; wrote track.json, trajectory.png, diagnostics.png, map.png, "
+          f"landing.png to {out}")
     return 0

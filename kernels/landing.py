@@ -146,23 +146,27 @@ def particle_pixel_classes(prior: ScenePrior, worlds: Scene, poses: Pose, shape:
                            batch_size: int = 16) -> Array:
     """``(N, H + 2m, W + 2m)`` pixel classes of the region seen by every particle (own pose, own world).
 
-    ``history`` is ``(T, 3)`` poses of the frames seen so far (a world point is *observed* when one of
-    them shows it; ``history_valid`` (``(T,)`` bool) masks padding rows, so a fixed-length buffer
-    serves a growing flight without recompiling); ``None`` counts every region point as observed (right
-    for ``margin = 0``: the current frame shows the whole view). Particles go through ``lax.map`` in batches of ``batch_size``
+    The current view is observed; outside it (``margin > 0``) a world point is *observed* when one of
+    the frames seen so far shows it, ``history`` holding their ``(T, 3)`` poses (``history_valid``,
+    ``(T,)`` bool, masks padding rows, so a fixed-length buffer serves a growing flight without
+    recompiling); with ``history = None`` only the current view is observed. Particles go through
+    ``lax.map`` in batches of ``batch_size``
     (a full ``vmap`` would hold ``N x C x H x W`` coverage at once)."""
 
     def one(args):
         world, pose = args
         wx, wy = region_world_points(pose, shape, margin)
-        if history is None:
-            observed = jnp.ones(wx.shape, bool)
-        else:
+        h, w = shape
+        rows = jnp.arange(h + 2 * margin)[:, None] - margin
+        cols = jnp.arange(w + 2 * margin)[None, :] - margin
+        # The current view is observed by definition (under the particle's own pose).
+        observed = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+        if history is not None:
             past = Pose(history[:, 0], history[:, 1], history[:, 2])
             seen = world_visibility(past, shape, wx, wy)
             if history_valid is not None:
                 seen = seen & history_valid[:, None, None]
-            observed = jnp.any(seen, axis=0)
+            observed = observed | jnp.any(seen, axis=0)
         return pixel_classes(prior, world, wx, wy, observed)
 
     return lax.map(one, (worlds, poses), batch_size=min(batch_size, poses.x.shape[0]))

@@ -7,6 +7,7 @@ the filter compiles once (``experiments.track.filter_config`` shares its configu
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -16,6 +17,9 @@ from experiments.cli import main
 
 PARTICLES = "8"
 FRAME_KEYS = {"index", "x", "y", "heading", "x_sd", "y_sd", "heading_sd", "ess", "log_evidence_increment", "resampled"}
+LANDING_KEYS = {"frame", "x", "y", "frame_x", "frame_y", "radius", "margin", "expected_cost", "obstacle_probability",
+                "cvar", "cvar_alpha", "aggregate", "risk_averse", "costs"}
+CHOICE_KEYS = {"x", "y", "frame_x", "frame_y", "expected_cost", "obstacle_probability", "cvar"}
 OBJECT_KEYS = {"type", "x", "y", "size", "angle", "probability", "type_probabilities", "x_sd", "y_sd", "size_sd"}
 
 
@@ -46,10 +50,22 @@ def test_track_contract_fields(first_run):
     assert doc["frames"][0]["x"] == pytest.approx(24.0) and doc["frames"][0]["heading"] == pytest.approx(0.0)
     assert np.isfinite(doc["log_evidence"])
     assert doc["log_evidence"] == pytest.approx(sum(f["log_evidence_increment"] for f in doc["frames"]))
-    assert set(doc["map"]) == {"objects"} and doc["landing"] == {}
+    assert set(doc["map"]) == {"objects"}
     for o in doc["map"]["objects"]:
         assert set(o) == OBJECT_KEYS and 0.0 < o["probability"] <= 1.0
-    for name in ("trajectory.png", "diagnostics.png", "map.png"):
+    landing = doc["landing"]
+    assert set(landing) >= LANDING_KEYS and set(landing["risk_averse"]) >= CHOICE_KEYS
+    assert landing["frame"] == 3 and landing["radius"] == 6.0 and landing["cvar_alpha"] == 0.9
+    for choice in (landing, landing["risk_averse"]):
+        # the disc fits in the frame, and the criteria are ordered E[D] <= CVaR, probabilities in [0, 1]
+        assert 6.0 <= choice["frame_x"] <= 42.0 and 6.0 <= choice["frame_y"] <= 42.0
+        assert 0.0 <= choice["obstacle_probability"] <= 1.0
+        assert 0.0 <= choice["expected_cost"] <= choice["cvar"] + 1e-5
+    assert landing["risk_averse"]["cvar"] <= landing["cvar"] + 1e-5
+    last = doc["frames"][-1]  # world coordinates go through the last frame's mean pose
+    assert math.hypot(landing["x"] - last["x"], landing["y"] - last["y"]) == pytest.approx(
+        math.hypot(landing["frame_x"] - 24.0, landing["frame_y"] - 24.0), abs=1e-4)
+    for name in ("trajectory.png", "diagnostics.png", "map.png", "landing.png"):
         assert (out / name).stat().st_size > 0
 
 
@@ -103,4 +119,11 @@ def test_bad_inputs(tmp_path, capsys):
     assert "two frames" in _one_error_line(capsys)
     assert main(["track", str(tmp_path / "missing.npy"), "--out", str(out)]) == 2
     _one_error_line(capsys)
+    np.save(tmp_path / "two.npy", np.zeros((2, 20, 20), np.float32))
+    assert main(["track", str(tmp_path / "two.npy"), "--landing-radius", "10", "--out", str(out)]) == 2
+    assert "--landing-radius 10 does not fit" in _one_error_line(capsys)
+    prior = tmp_path / "prior.toml"
+    prior.write_text('[[types]]\nkind = "circle"\nrate = 1e-4\nradius = [3, 8]\n[landing]\nbackground = -1\n')
+    assert main(["track", str(tmp_path / "two.npy"), "--prior", str(prior), "--out", str(out)]) == 2
+    assert "landing.background must be a finite cost >= 0" in _one_error_line(capsys)
     assert not out.exists()
