@@ -94,6 +94,7 @@ stages a bounded ``lax.while_loop``, and move types are drawn from keys shared b
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from functools import partial
@@ -104,11 +105,13 @@ import jax.numpy as jnp
 from jax import lax
 
 from kernels.ess import ess_from_log_weights, normalise_log_weights
+from kernels.initial_scene import draw_objects
 from kernels.resampling import get_scheme
-from model.flight import FlightDynamics, FlightState, Pose, frame_to_world, log_motion_density, step_flight, world_to_frame
+from model.flight import (FlightDynamics, FlightState, Pose, frame_to_world, initial_pose, log_motion_density, step_flight,
+                          world_to_frame)
 from model.prior import ScenePrior, circumradius, inside, type_table
 from model.render import ComponentStatistics, as_channels
-from model.scene import Scene, empty_scene
+from model.scene import Scene
 from model.types import Array, Image, PRNGKey
 from model.window import component_log_likelihood_change, window_shape
 
@@ -133,6 +136,9 @@ class FlightFilterConfig:
     max_stages : bound on tempering stages per frame (the last one jumps to b = 1).
     pose_steps : pose Metropolis steps after every stage.
     explore_steps : reversible-jump steps at ``b = 1`` per frame (``initial_explore_steps`` at frame 0).
+    stage_explore_steps : reversible-jump steps after every intermediate stage (``initial_stage_explore_steps``
+        at frame 0, where the world starts from its prior and every stage must move it).
+    initial_max_stages : bound on frame 0's tempering stages.
     temper : ``False`` gives one reweighting per frame (the SIR baseline).
     move_pose : ``False`` switches pose rejuvenation off (the SIR baseline).
     scheme : resampling scheme name (``kernels.resampling.get_scheme``).
@@ -155,7 +161,10 @@ class FlightFilterConfig:
     max_stages: int = 24
     pose_steps: int = 2
     explore_steps: int = 12
-    initial_explore_steps: int = 300
+    initial_explore_steps: int = 100
+    initial_stage_explore_steps: int = 10
+    initial_max_stages: int = 96
+    stage_explore_steps: int = 0
     temper: bool = True
     move_pose: bool = True
     scheme: str = "systematic"
@@ -220,7 +229,11 @@ class FrameInfo(NamedTuple):
     """Diagnostics of one frame.
 
     pose_mean, pose_sd : (3,) weighted mean and sd of ``(x, y, heading)`` before any final resampling.
-    ess : smallest ESS over the frame's tempering stages (after reweighting, before resampling).
+    ess : ESS of the weights of the last stage (``b = 1``: the particle approximation of ``pi_t``),
+        after reweighting, before any resampling; the tempering keeps it >= ``target_ess * N`` unless
+        the stage bound forced the last step.
+    ess_min_stage : smallest ESS over the frame's stages (the first stage of frame 1 starts below
+        target: its proposal's particles are not equally weighted for the bridge's first step).
     ess_one_step : ESS a single full reweighting would have given (what SIR sees).
     log_evidence_increment : ``log p(y_t | y_{0:t-1})`` estimate.
     resampled : whether any stage resampled.
@@ -233,6 +246,7 @@ class FrameInfo(NamedTuple):
     pose_mean: Array
     pose_sd: Array
     ess: Array
+    ess_min_stage: Array
     ess_one_step: Array
     log_evidence_increment: Array
     resampled: Array
@@ -244,12 +258,14 @@ class FrameInfo(NamedTuple):
 
 
 class _Work(NamedTuple):
-    """Per-particle within-frame carry: the particle, its previous motion state, ``l_t``, overflow."""
+    """Per-particle within-frame carry: the particle, its previous motion state, ``l_t``, overflow, and
+    ``c = log q(x_t) - log p(x_t | x_{t-1})`` of a data-driven pose proposal (0 under the motion prior)."""
 
     particle: FlightParticles
     previous: FlightState
     increment: Array
     overflow: Array
+    log_bridge: Array
 
 
 # ------------------------------------------------------------------------------------------------
@@ -403,9 +419,11 @@ def _radius(config: FlightFilterConfig, world: Scene) -> Array:
 # Pose Metropolis (tempered)
 # ------------------------------------------------------------------------------------------------
 def _pose_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, beta: Array, scales: Array,
-               with_velocity: Array, lag_frames: Array) -> tuple[_Work, Array]:
+               with_velocity: Array, lag_frames: Array, bridge: tuple[Array, Array] | None) -> tuple[_Work, Array]:
     """Random-walk MH on ``(x, y, heading)`` of the current frame (velocity shifted along when
-    ``with_velocity``): symmetric proposal, target ``log p(x_t | x_{t-1}) + b l_t``."""
+    ``with_velocity``): symmetric proposal, target ``log p(x_t | x_{t-1}) + (1 - b) c + b l_t`` (``c`` the
+    proposal bridge of frame 1, ``_first_pose_log_ratio`` around ``bridge = (centre, on)`` where
+    ``on``; 0 otherwise)."""
     k_step, k_acc = jax.random.split(key)
     part = work.particle
     d = scales * jax.random.normal(k_step, (3,))
@@ -417,8 +435,14 @@ def _pose_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, 
     stats_t, overflow = render_frame_statistics(config, part.world, new_flight.pose, lag_frames[-1])
     new_increment = log_marginal_change(config.prior, before, stats_t)
     dyn = config.dynamics
+    if bridge is None:
+        new_bridge = work.log_bridge
+    else:
+        centre, on = bridge
+        row = jnp.stack([new_flight.pose.x, new_flight.pose.y, new_flight.pose.heading])
+        new_bridge = jnp.where(on, _first_pose_log_ratio(config, row, work.previous, centre), 0.0)
     log_ratio = (log_motion_density(dyn, work.previous, new_flight) - log_motion_density(dyn, work.previous, f)
-                 + beta * (new_increment - work.increment))
+                 + beta * (new_increment - work.increment) + (1.0 - beta) * (new_bridge - work.log_bridge))
     new_row = jnp.stack([new_flight.pose.x, new_flight.pose.y, new_flight.pose.heading])
     moved = part._replace(lag_poses=part.lag_poses.at[-1].set(new_row))
     world = part.world
@@ -432,7 +456,7 @@ def _pose_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, 
                                   lag_stats=jax.tree.map(lambda s, x: s.at[-1].set(x), part.lag_stats, stats_t))
     pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
     out = _Work(jax.tree.map(pick, new_particle, part), work.previous, pick(new_increment, work.increment),
-                work.overflow | (accept & overflow))
+                work.overflow | (accept & overflow), pick(new_bridge, work.log_bridge))
     return out, accept
 
 
@@ -457,7 +481,8 @@ class BirthProposal(NamedTuple):
 
 
 NUM_CANDIDATES = 24
-INITIAL_ANNEAL = 0.05
+POSE_SCALE_FLOOR = (0.004, 0.004, 1e-4)
+POSE_SCALE_FACTORS = (0.25, 1.0, 4.0)
 CANDIDATE_FRACTION = 0.6
 CANDIDATE_CENTRE_SD = 0.6
 CANDIDATE_SIZE_SD = 0.6
@@ -579,7 +604,6 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     prior = config.prior
     part = work.particle
     world = part.world
-    cap = world.active.shape[0]
     tab = {name: jnp.asarray(v) for name, v in type_table(prior).items()}
     pose_t = _pose_of(part.lag_poses[-1])
     ks = jax.random.split(key, 10)
@@ -740,7 +764,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     new_increment = log_marginal_change(prior, new_before, new_now)
     pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
     return _Work(jax.tree.map(pick, new_particle, part), work.previous, pick(new_increment, work.increment),
-                 work.overflow | (accept & overflow)), accept
+                 work.overflow | (accept & overflow), work.log_bridge), accept
 
 
 # ------------------------------------------------------------------------------------------------
@@ -774,59 +798,69 @@ def _choose_increment(log_weights: Array, increment: Array, room: Array, target:
 
 
 def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weights: Array, t: Array,
-                lag_frames: Array, explore_steps: int, new_pixels: Array, pose_moves: bool, rendered: int,
-                anneal: bool = False) -> tuple[_Work, Array, FrameInfo]:
-    """Tempered reweighting, resampling and MCMC for frame ``t`` (module docstring, steps 3-5)."""
+                lag_frames: Array, new_pixels: Array, pose_moves: bool, rendered: int, stage_explore_steps: int,
+                final_explore_steps: int, max_stages: int, bridge: tuple[Array, Array] | None = None
+                ) -> tuple[_Work, Array, FrameInfo]:
+    """Tempered reweighting, resampling and MCMC for frame ``t`` (module docstring, steps 3-5).
+
+    The tempered quantity is ``l_t - c`` (``c = work.log_bridge``, 0 except on frame 1's proposal
+    bridge), so stage ``b`` targets ``pi_{t-1} p(x_t | x_{t-1}) exp((1 - b) c + b l_t)``. Exploration
+    runs ``stage_explore_steps`` reversible-jump steps after every intermediate stage and
+    ``final_explore_steps`` at ``b = 1``; at most ``max_stages`` stages (the last jumps to ``b = 1``)."""
     num = log_weights.shape[0]
     scheme = get_scheme(config.scheme)
-    one_step_ess = ess_from_log_weights(log_weights + work.increment - jnp.max(work.increment))
     target = config.target_ess * num
     proposal = birth_proposal(config, lag_frames[-1], new_pixels)
-    pose_stepper = jax.vmap(lambda k, w, b, s, v: _pose_step(k, config, w, t, b, s, v, lag_frames),
+    pose_stepper = jax.vmap(lambda k, w, b, s, v: _pose_step(k, config, w, t, b, s, v, lag_frames, bridge),
                             in_axes=(0, 0, None, None, None))
     explore_stepper = jax.vmap(lambda ks, k, w, b: _explore_step(ks, k, config, w, t, b, lag_frames, proposal, rendered),
                                in_axes=(None, 0, 0, None))
 
+    def tempered(w):
+        return w.increment - w.log_bridge
+
+    one_step_ess = ess_from_log_weights(log_weights + tempered(work) - jnp.max(tempered(work)))
+
+    def explore(k, w, beta, steps):
+        if steps == 0:
+            return w, jnp.float32(0.0)
+
+        def body(w, kk):
+            k_sel, k_run = jax.random.split(kk)
+            w, acc = explore_stepper(k_sel, jax.random.split(k_run, num), w, beta)
+            return w, jnp.mean(acc)
+
+        w, accs = lax.scan(body, w, jax.random.split(k, steps))
+        return w, jnp.mean(accs)
+
     def mcmc(k, work, beta, log_weights, final):
         mean, sd = _weighted_pose_moments(log_weights, work.particle.lag_poses)
-        scales = jnp.maximum(2.38 / math.sqrt(3.0) * sd, jnp.array([1e-3, 1e-3, 1e-5]))
+        # Random-walk scales follow the cloud's spread, floored at the pose posterior's typical width
+        # (a collapsed cloud must still move), and each step picks one of POSE_SCALE_FACTORS with a key
+        # shared by all particles: a mixture of symmetric kernels, each invariant, that keeps working
+        # when the spread misjudges the target's width (too wide early in a frame, too narrow after a
+        # resampling).
+        scales = jnp.maximum(2.38 / math.sqrt(3.0) * sd, jnp.asarray(POSE_SCALE_FLOOR, jnp.float32))
         k_pose, k_explore = jax.random.split(k)
         pose_acc = jnp.float32(0.0)
         if pose_moves and config.move_pose and config.pose_steps > 0:
             def pose_body(w, kk):
-                k_sel, k_run = jax.random.split(kk)
+                k_sel, k_run, k_fac = jax.random.split(kk, 3)
                 with_velocity = jax.random.bernoulli(k_sel)
-                w, acc = pose_stepper(jax.random.split(k_run, num), w, beta, scales, with_velocity)
+                factor = jnp.asarray(POSE_SCALE_FACTORS, jnp.float32)[
+                    jax.random.randint(k_fac, (), 0, len(POSE_SCALE_FACTORS))]
+                w, acc = pose_stepper(jax.random.split(k_run, num), w, beta, scales * factor, with_velocity)
                 return w, jnp.mean(acc)
 
             moved, accs = lax.scan(pose_body, work, jax.random.split(k_pose, config.pose_steps))
             pose_acc = jnp.mean(accs)
         else:
             moved = work
-
-        # Frame 0 starts from an empty map, not from pi_0, so its exploration is an MCMC initialisation
-        # (report §3.2) whose first 60% of steps anneal the likelihood up from INITIAL_ANNEAL: a flatter
-        # target lets births and deaths undo the early, wrongly shaped objects. Later frames run at b.
-        if anneal:
-            ramp = INITIAL_ANNEAL + (1.0 - INITIAL_ANNEAL) * jnp.arange(explore_steps) / (0.6 * explore_steps)
-            betas = jnp.minimum(ramp, 1.0) * beta
+        if stage_explore_steps == final_explore_steps:
+            moved, explore_acc = explore(k_explore, moved, beta, final_explore_steps)
         else:
-            betas = jnp.full((explore_steps,), 1.0) * beta
-
-        def explore(w):
-            def body(w, inputs):
-                kk, b = inputs
-                k_sel, k_run = jax.random.split(kk)
-                w, acc = explore_stepper(k_sel, jax.random.split(k_run, num), w, b)
-                return w, jnp.mean(acc)
-
-            w, accs = lax.scan(body, w, (jax.random.split(k_explore, explore_steps), betas))
-            return w, jnp.mean(accs)
-
-        if explore_steps > 0:
-            moved, explore_acc = lax.cond(final, explore, lambda w: (w, jnp.float32(0.0)), moved)
-        else:
-            explore_acc = jnp.float32(0.0)
+            moved, explore_acc = lax.cond(final, lambda w: explore(k_explore, w, beta, final_explore_steps),
+                                          lambda w: explore(k_explore, w, beta, stage_explore_steps), moved)
         return moved, pose_acc, explore_acc
 
     class Carry(NamedTuple):
@@ -836,6 +870,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         beta: Array
         stage: Array
         min_ess: Array
+        final_ess: Array
         log_increment: Array
         resampled: Array
         pose_mean: Array
@@ -849,14 +884,14 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
     def body(c):
         k_next, k_res, k_mcmc = jax.random.split(c.key, 3)
         room = 1.0 - c.beta
-        last = c.stage >= config.max_stages - 1
+        last = c.stage >= max_stages - 1
+        inc = tempered(c.work)
         if config.temper:
-            delta = jnp.where(last, room, _choose_increment(c.log_weights, c.work.increment, room, target))
+            delta = jnp.where(last, room, _choose_increment(c.log_weights, inc, room, target))
         else:
             delta = room
         beta = jnp.where(delta >= room, 1.0, c.beta + delta)
         # centre the increments (they are ~1e4 at frame 0: float32 weights would lose 1e-3 in the sum)
-        inc = c.work.increment
         top = jnp.max(jnp.where(jnp.isfinite(inc), inc, -jnp.inf))
         unnorm = c.log_weights + delta * jnp.where(jnp.isfinite(inc), inc - top, -jnp.inf)
         log_w, total = normalise_log_weights(unnorm)
@@ -874,18 +909,18 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         work, log_w = lax.cond(do_resample, resample, lambda a: a, (c.work, log_w))
         work, pose_acc, explore_acc = mcmc(k_mcmc, work, beta, log_w, final)
         n_st = c.stage + 1
-        return Carry(k_next, work, log_w, beta, n_st, jnp.minimum(c.min_ess, ess), c.log_increment + total,
+        return Carry(k_next, work, log_w, beta, n_st, jnp.minimum(c.min_ess, ess), ess, c.log_increment + total,
                      c.resampled | do_resample, mean, sd, c.pose_acc + (pose_acc - c.pose_acc) / n_st,
                      jnp.where(final, explore_acc, c.explore_acc))
 
-    init = Carry(key, work, log_weights, jnp.float32(0.0), jnp.int32(0), jnp.float32(num), jnp.float32(0.0),
-                 jnp.bool_(False), jnp.zeros(3), jnp.zeros(3), jnp.float32(0.0), jnp.float32(0.0))
+    init = Carry(key, work, log_weights, jnp.float32(0.0), jnp.int32(0), jnp.float32(num), jnp.float32(num),
+                 jnp.float32(0.0), jnp.bool_(False), jnp.zeros(3), jnp.zeros(3), jnp.float32(0.0), jnp.float32(0.0))
     out = lax.while_loop(cond, body, init)
     count = jnp.sum(jnp.exp(out.log_weights) * jnp.sum(out.work.particle.world.active, axis=-1))
-    info = FrameInfo(pose_mean=out.pose_mean, pose_sd=out.pose_sd, ess=out.min_ess, ess_one_step=one_step_ess,
-                     log_evidence_increment=out.log_increment, resampled=out.resampled, num_stages=out.stage,
-                     pose_acceptance=out.pose_acc, explore_acceptance=out.explore_acc, num_objects_mean=count,
-                     overflow=jnp.any(out.work.overflow))
+    info = FrameInfo(pose_mean=out.pose_mean, pose_sd=out.pose_sd, ess=out.final_ess, ess_min_stage=out.min_ess,
+                     ess_one_step=one_step_ess, log_evidence_increment=out.log_increment, resampled=out.resampled,
+                     num_stages=out.stage, pose_acceptance=out.pose_acc, explore_acceptance=out.explore_acc,
+                     num_objects_mean=count, overflow=jnp.any(out.work.overflow))
     return out.work, out.log_weights, info
 
 
@@ -904,6 +939,23 @@ def _new_pixels(config: FlightFilterConfig, particles: FlightParticles, log_weig
 # ------------------------------------------------------------------------------------------------
 # Public API
 # ------------------------------------------------------------------------------------------------
+def _prior_world(key: PRNGKey, config: FlightFilterConfig) -> Scene:
+    """A draw of ``X cap D_0`` from the world prior: a Poisson count over the frame dilated by ``R``
+    (marks iid from the prior, ``kernels.initial_scene.draw_objects``), thinned to the discs that meet
+    frame 0 (a thinned Poisson process is the process restricted to ``D_0``), truncated at ``C``."""
+    h, w = config.shape
+    r = config.dilation
+    box = (int(math.ceil(h + 2 * r)), int(math.ceil(w + 2 * r)))
+    prior = dataclasses.replace(config.prior, capacity=config.capacity)
+    k_n, k_o = jax.random.split(key)
+    count = jnp.minimum(jax.random.poisson(k_n, prior.expected_count(box)), config.capacity)
+    world = draw_objects(k_o, prior, box, count)
+    off_x, off_y = (box[1] - w) / 2, (box[0] - h) / 2
+    world = world._replace(x=world.x - off_x, y=world.y - off_y)
+    meets = disc_meets_frame(config, initial_pose(config.shape), world.x, world.y, _radius(config, world))
+    return world._replace(active=world.active & meets)
+
+
 def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: int, channels: int) -> FlightParticles:
     h, w = config.shape
     k_v, k_o = jax.random.split(key)
@@ -913,7 +965,7 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     y = jnp.full((num_particles,), h / 2, jnp.float32)
     zero = jnp.zeros((num_particles,), jnp.float32)
     flight = FlightState(Pose(x, y, zero), vel[:, 0], vel[:, 1], omega)
-    world = jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, (num_particles,) + leaf.shape), empty_scene(config.capacity))
+    world = jax.vmap(lambda k: _prior_world(k, config))(jax.random.split(jax.random.fold_in(key, 2), num_particles))
     row = jnp.array([w / 2, h / 2, 0.0], jnp.float32)
     lag_poses = jnp.broadcast_to(row, (num_particles, config.lag + 1, 3))
     cap = config.capacity + 1
@@ -925,7 +977,8 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
 @partial(jax.jit, static_argnums=(1, 2))
 def flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: int, frame: Image
                        ) -> tuple[FlightFilterState, FrameInfo]:
-    """Assimilate frame 0: pose ``(W/2, H/2, 0)``, velocity from its prior, objects explored from none."""
+    """Assimilate frame 0: pose ``(W/2, H/2, 0)``, velocity and world from their prior (``D_0``), the
+    likelihood tempered in with reversible-jump exploration at every stage (an SMC sampler from the prior)."""
     k_init, k_run = jax.random.split(key)
     frame = as_channels(frame)
     particles = _initial_particles(k_init, config, num_particles, frame.shape[-1])
@@ -935,8 +988,9 @@ def flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     work = _start_frame(config, particles, t, lag_frames)
     log_w = jnp.full((num_particles,), -math.log(num_particles), jnp.float32)
     fresh = jnp.ones(config.shape, bool)
-    work, log_w, info = _assimilate(k_run, config, work, log_w, t, lag_frames, config.initial_explore_steps, fresh, False, 1,
-                                    anneal=True)
+    work, log_w, info = _assimilate(k_run, config, work, log_w, t, lag_frames, fresh, False, 1,
+                                    config.initial_stage_explore_steps, config.initial_explore_steps,
+                                    config.initial_max_stages)
     state = FlightFilterState(work.particle, log_w, info.log_evidence_increment, t, lag_frames)
     return state, info
 
@@ -953,7 +1007,7 @@ def _start_frame(config: FlightFilterConfig, particles: FlightParticles, t: Arra
 
     parts, increment, overflow = jax.vmap(one)(particles)
     previous = particles.flight if previous is None else previous
-    return _Work(parts, previous, increment, overflow)
+    return _Work(parts, previous, increment, overflow, jnp.zeros_like(increment))
 
 
 @partial(jax.jit, static_argnums=(1,))
@@ -974,32 +1028,47 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
     flight = jax.vmap(lambda k, f: step_flight(k, config.dynamics, f))(jax.random.split(k_move, num), previous)
     row = jnp.stack([flight.pose.x, flight.pose.y, flight.pose.heading], axis=-1)
     lag_poses = jnp.concatenate([parts.lag_poses[:, 1:], row[:, None]], axis=1)
-    # frame 1: the velocity is unknown to +-initial_speed_sd; propose the position from phase correlation
+    # frame 1: the velocity is unknown to +-initial_speed_sd; propose the pose from the registration of
+    # frame 1 on frame 0 and temper from that proposal (``_first_shift_proposal``)
     k_first = jax.random.fold_in(k_move, 1)
-    flight, previous, log_correction = lax.cond(
-        (t == 1) & config.first_shift_proposal, lambda: _first_shift_proposal(k_first, config, flight, previous, lag_frames),
-        lambda: (flight, previous, jnp.zeros((num,), jnp.float32)))
+    on = (t == 1) & config.first_shift_proposal
+    flight, previous, log_bridge, centre = lax.cond(
+        on, lambda: _first_shift_proposal(k_first, config, flight, previous, lag_frames),
+        lambda: (flight, previous, jnp.zeros((num,), jnp.float32), jnp.zeros((3,), jnp.float32)))
     row = jnp.stack([flight.pose.x, flight.pose.y, flight.pose.heading], axis=-1)
     lag_poses = jnp.concatenate([parts.lag_poses[:, 1:], row[:, None]], axis=1)
     moved = FlightParticles(flight, parts.world, lag_poses, lag_stats, frozen)
-    work = _start_frame(config, moved, t, lag_frames, previous)
-    # the proposal's importance correction joins the weights before tempering (it is not tempered)
-    log_weights, log_norm = normalise_log_weights(state.log_weights + log_correction)
+    work = _start_frame(config, moved, t, lag_frames, previous)._replace(log_bridge=log_bridge)
+    log_weights = state.log_weights
     fresh = _new_pixels(config, moved, log_weights, t)
-    work, log_w, info = _assimilate(k_run, config, work, log_weights, t, lag_frames, config.explore_steps, fresh, True,
-                                    config.lag)
-    info = info._replace(log_evidence_increment=info.log_evidence_increment + log_norm)
+    bridge = (centre, on) if config.first_shift_proposal else None
+    work, log_w, info = _assimilate(k_run, config, work, log_weights, t, lag_frames, fresh, True, config.lag,
+                                    config.stage_explore_steps, config.explore_steps, config.max_stages, bridge)
     new_state = FlightFilterState(work.particle, log_w, state.log_evidence + info.log_evidence_increment, t, lag_frames)
     return new_state, info
 
 
-def phase_correlation_shift(config: FlightFilterConfig, previous: Array, current: Array) -> Array:
-    """``(dx, dy)`` with ``current(p) ~ previous(p + d)``: the peak of the phase correlation (sub-pixel
-    by a parabola through the peak and its neighbours). Frames are padded centred images."""
+FIRST_SHIFT_SD = 0.2
+FIRST_HEADING_SD = 0.004
+FIRST_SHIFT_DEFENSIVE = 0.05
+HEADING_CANDIDATES = 13
+HEADING_SPAN_SDS = 3.0
+
+
+def _rotate_about_centre(config: FlightFilterConfig, image: Array, angle: Array) -> Array:
+    """``g(q) = image(c + R(-angle)(q - c))`` (bilinear; pixel ``(i, j)`` has its centre at ``(j + 1/2, i + 1/2)``)."""
     h, w = config.shape
-    p = config.window
-    a = jnp.mean(previous[p:p + h, p:p + w], axis=-1)
-    b = jnp.mean(current[p:p + h, p:p + w], axis=-1)
+    qy, qx = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32) + 0.5, jnp.arange(w, dtype=jnp.float32) + 0.5, indexing="ij")
+    ca, sa = jnp.cos(angle), jnp.sin(angle)
+    dx, dy = qx - w / 2, qy - h / 2
+    px, py = w / 2 + ca * dx + sa * dy, h / 2 - sa * dx + ca * dy
+    return jax.scipy.ndimage.map_coordinates(image, [py - 0.5, px - 0.5], order=1, mode="nearest")
+
+
+def _phase_peak(a: Array, b: Array) -> tuple[Array, Array]:
+    """``(d, height)``: the phase-correlation shift with ``b(p) ~ a(p + d)`` (sub-pixel by a parabola
+    through the peak and its neighbours) and the peak's height (1 for a pure translation)."""
+    h, w = a.shape
     fa, fb = jnp.fft.fft2(a - jnp.mean(a)), jnp.fft.fft2(b - jnp.mean(b))
     cross = fa * jnp.conj(fb)
     corr = jnp.real(jnp.fft.ifft2(cross / (jnp.abs(cross) + 1e-6)))
@@ -1018,55 +1087,107 @@ def phase_correlation_shift(config: FlightFilterConfig, previous: Array, current
     dx = c + refine(lambda j: corr[r, j], z0, c, w)
     dy = jnp.where(dy > h / 2, dy - h, dy)
     dx = jnp.where(dx > w / 2, dx - w, dx)
-    return jnp.stack([dx, dy])
+    return jnp.stack([dx, dy]), z0
 
 
-FIRST_SHIFT_SD = 0.5
-FIRST_SHIFT_DEFENSIVE = 0.1
+def phase_correlation_shift(config: FlightFilterConfig, previous: Array, current: Array) -> Array:
+    """``(dx, dy)`` with ``current(p) ~ previous(p + d)``: the peak of the phase correlation (sub-pixel
+    by a parabola through the peak and its neighbours). Frames are padded centred images."""
+    h, w = config.shape
+    p = config.window
+    a = jnp.mean(previous[p:p + h, p:p + w], axis=-1)
+    b = jnp.mean(current[p:p + h, p:p + w], axis=-1)
+    return _phase_peak(a, b)[0]
+
+
+def first_pose_registration(config: FlightFilterConfig, previous: Array, current: Array) -> Array:
+    """``(dx, dy, dheading)`` of frame 1 against frame 0 (pose ``(W/2, H/2, 0)``): for candidate headings
+    ``a`` (``HEADING_CANDIDATES`` over +-``HEADING_SPAN_SDS`` prior sd), frame 1 turned back,
+    ``g(q) = y_1(c + R(-a)(q - c))``, is a pure translation of frame 0 by the world displacement, so the
+    phase-correlation peak is highest near the true heading; a parabola through the best candidate and
+    its neighbours refines it, and the shift is re-read at the refined heading. A function of the two
+    images only (a valid proposal centre)."""
+    h, w = config.shape
+    p = config.window
+    a = jnp.mean(previous[p:p + h, p:p + w], axis=-1)
+    b = jnp.mean(current[p:p + h, p:p + w], axis=-1)
+    dyn = config.dynamics
+    sd = math.sqrt(config.initial_turn_sd ** 2 + dyn.turn_sd ** 2 + dyn.heading_sd ** 2)
+    grid = jnp.linspace(-HEADING_SPAN_SDS * sd, HEADING_SPAN_SDS * sd, HEADING_CANDIDATES)
+    heights = jax.vmap(lambda ang: _phase_peak(a, _rotate_about_centre(config, b, ang))[1])(grid)
+    k = jnp.clip(jnp.argmax(heights), 1, HEADING_CANDIDATES - 2)
+    zm, z0, zp = heights[k - 1], heights[k], heights[k + 1]
+    denom = zm - 2 * z0 + zp
+    off = jnp.where(denom < -1e-9, jnp.clip(0.5 * (zm - zp) / denom, -1.0, 1.0), 0.0)
+    heading = grid[k] + off * (grid[1] - grid[0])
+    d, _ = _phase_peak(a, _rotate_about_centre(config, b, heading))
+    return jnp.concatenate([d, heading[None]])
+
+
+def _first_pose_axes(config: FlightFilterConfig) -> tuple[Array, Array]:
+    """Per pose axis ``(x, y, heading)``: the prior marginal sd of ``x_1 - x_0`` and the proposal sd."""
+    dyn = config.dynamics
+    marg = [math.sqrt(config.initial_speed_sd ** 2 + dyn.velocity_sd ** 2 + dyn.position_sd ** 2)] * 2 + [
+        math.sqrt(config.initial_turn_sd ** 2 + dyn.turn_sd ** 2 + dyn.heading_sd ** 2)]
+    return jnp.asarray(marg, jnp.float32), jnp.asarray([FIRST_SHIFT_SD, FIRST_SHIFT_SD, FIRST_HEADING_SD], jnp.float32)
+
+
+def _log_normal(z: Array, sd: Array) -> Array:
+    return jnp.sum(-0.5 * (z / sd) ** 2 - jnp.log(sd * math.sqrt(2 * math.pi)), axis=-1)
+
+
+def _first_pose_log_ratio(config: FlightFilterConfig, pose: Array, previous: FlightState, centre: Array) -> Array:
+    """``c = log q(x_1) - log p(x_1 | x_0)`` for poses ``(..., 3)`` (``p`` the prior's pose marginal,
+    ``q`` the proposal of ``_first_shift_proposal`` around ``centre``)."""
+    marg_sd, prop_sd = _first_pose_axes(config)
+    before = jnp.stack([previous.pose.x, previous.pose.y, previous.pose.heading], axis=-1)
+    log_p = _log_normal(pose - before, marg_sd)
+    log_q = jnp.logaddexp(math.log(1 - FIRST_SHIFT_DEFENSIVE) + _log_normal(pose - centre, prop_sd),
+                          math.log(FIRST_SHIFT_DEFENSIVE) + log_p)
+    return log_q - log_p
 
 
 def _first_shift_proposal(key: PRNGKey, config: FlightFilterConfig, flight: FlightState, previous: FlightState,
-                          lag_frames: Array) -> tuple[FlightState, FlightState, Array]:
-    """Frame 1's position from ``q = 0.9 N(x_0 + d, 0.5^2 I) + 0.1 p(x_1 | x_0)`` (``d`` the phase
-    correlation shift, turned into world axes by the particle's heading), then the velocities from
-    their exact conditional given it. Returns the new states and ``log p(x_1 | x_0) - log q(x_1)``.
+                          lag_frames: Array) -> tuple[FlightState, FlightState, Array, Array]:
+    """Frame 1's pose from ``q = 0.95 N(x_0 + r, diag(0.2^2, 0.2^2, 0.004^2)) + 0.05 p(x_1 | x_0)``
+    (``r`` the registration ``first_pose_registration``; the prior share keeps the frame safe if it
+    fails), then velocity and turn rate from their exact prior conditionals given it. Returns the new
+    states, ``c = log q(x_1) - log p(x_1 | x_0)`` (``p`` the prior's pose marginal) and the centre.
 
-    With ``v_0 ~ N(0, s0^2)``, ``v_1 = v_0 + N(0, sv^2)``, ``x_1 = x_0 + v_1 + N(0, sp^2)`` per axis,
-    ``x_1 - x_0 ~ N(0, A + sp^2)`` (``A = s0^2 + sv^2``); ``v_1 | x_1 ~ N(A D / (A + sp^2),
-    A sp^2 / (A + sp^2))`` and ``v_0 | v_1 ~ N(s0^2 v_1 / A, s0^2 sv^2 / A)``.
+    Per position axis, with ``v_0 ~ N(0, s0^2)``, ``v_1 = v_0 + N(0, sv^2)``, ``x_1 = x_0 + v_1 + N(0,
+    sp^2)``: ``x_1 - x_0 ~ N(0, A + sp^2)`` (``A = s0^2 + sv^2``); ``v_1 | x_1 ~ N(A D / (A + sp^2),
+    A sp^2 / (A + sp^2))`` and ``v_0 | v_1 ~ N(s0^2 v_1 / A, s0^2 sv^2 / A)``. The heading, turn rate
+    and their noises (``initial_turn_sd``, ``turn_sd``, ``heading_sd``) have the same structure, and
+    position and heading are independent a priori. So the joint proposal density over the pose and
+    the rates is ``q(x_1)`` times the prior's conditional of the rates, and its ratio to the prior is
+    ``exp(-c)``: frame 1 is tempered along ``q^(1-b) (p G)^b`` (``_assimilate``), not reweighted by
+    ``exp(-c)`` up front -- before the likelihood acts, that weight would hand the whole population to
+    the few particles of the wide prior share.
     """
     dyn = config.dynamics
     num = flight.vx.shape[0]
-    d = phase_correlation_shift(config, lag_frames[-2], lag_frames[-1])
+    reg = first_pose_registration(config, lag_frames[-2], lag_frames[-1])
     ks = jax.random.split(key, 4)
-    ch, sh = jnp.cos(flight.pose.heading), jnp.sin(flight.pose.heading)
-    # the frame shift d is along the frame axes: world displacement R(heading) d
-    mx = previous.pose.x + ch * d[0] - sh * d[1]
-    my = previous.pose.y + sh * d[0] + ch * d[1]
-    s0, sv, sp = config.initial_speed_sd, dyn.velocity_sd, dyn.position_sd
-    a = s0 * s0 + sv * sv
-    marg_sd = math.sqrt(a + sp * sp)
-    use_prior = jax.random.uniform(ks[0], (num,)) < FIRST_SHIFT_DEFENSIVE
-    eps = jax.random.normal(ks[1], (2, num))
-    x = jnp.where(use_prior, previous.pose.x + marg_sd * eps[0], mx + FIRST_SHIFT_SD * eps[0])
-    y = jnp.where(use_prior, previous.pose.y + marg_sd * eps[1], my + FIRST_SHIFT_SD * eps[1])
-
-    def log_normal(z, sd):
-        return -0.5 * (z / sd) ** 2 - math.log(sd * math.sqrt(2 * math.pi))
-
-    dx_, dy_ = x - previous.pose.x, y - previous.pose.y
-    log_p = log_normal(dx_, marg_sd) + log_normal(dy_, marg_sd)
-    log_q = jnp.logaddexp(math.log(1 - FIRST_SHIFT_DEFENSIVE) + log_normal(x - mx, FIRST_SHIFT_SD)
-                          + log_normal(y - my, FIRST_SHIFT_SD), math.log(FIRST_SHIFT_DEFENSIVE) + log_p)
-    gain = a / (a + sp * sp)
-    v_sd = math.sqrt(a * sp * sp / (a + sp * sp))
-    ev = jax.random.normal(ks[2], (2, num))
-    vx1, vy1 = gain * dx_ + v_sd * ev[0], gain * dy_ + v_sd * ev[1]
-    g0, v0_sd = s0 * s0 / a, math.sqrt(s0 * s0 * sv * sv / a)
-    e0 = jax.random.normal(ks[3], (2, num))
-    new_prev = previous._replace(vx=g0 * vx1 + v0_sd * e0[0], vy=g0 * vy1 + v0_sd * e0[1])
-    new = FlightState(Pose(x, y, flight.pose.heading), vx1, vy1, flight.omega)
-    return new, new_prev, log_p - log_q
+    before = jnp.stack([previous.pose.x, previous.pose.y, previous.pose.heading], axis=-1)  # (N, 3)
+    centre = before[0] + reg  # frame 0's pose is the same in every particle
+    marg_sd, prop_sd = _first_pose_axes(config)
+    use_prior = jax.random.uniform(ks[0], (num, 1)) < FIRST_SHIFT_DEFENSIVE
+    eps = jax.random.normal(ks[1], (num, 3))
+    pose = jnp.where(use_prior, before + marg_sd * eps, centre + prop_sd * eps)
+    step = pose - before
+    rate1, rate0 = [], []
+    e1, e0 = jax.random.normal(ks[2], (3, num)), jax.random.normal(ks[3], (3, num))
+    axes = [(config.initial_speed_sd, dyn.velocity_sd, dyn.position_sd)] * 2 + [
+        (config.initial_turn_sd, dyn.turn_sd, dyn.heading_sd)]
+    for i, (s0, sv, sp) in enumerate(axes):
+        a = s0 * s0 + sv * sv
+        gain, sd1 = a / (a + sp * sp), math.sqrt(a * sp * sp / (a + sp * sp))
+        r1 = gain * step[:, i] + sd1 * e1[i]
+        rate1.append(r1)
+        rate0.append(s0 * s0 / a * r1 + math.sqrt(s0 * s0 * sv * sv / a) * e0[i])
+    new_prev = previous._replace(vx=rate0[0], vy=rate0[1], omega=rate0[2])
+    new = FlightState(Pose(pose[:, 0], pose[:, 1], pose[:, 2]), rate1[0], rate1[1], rate1[2])
+    return new, new_prev, _first_pose_log_ratio(config, pose, previous, centre), centre
 
 
 def accumulated_statistics(particles: FlightParticles) -> ComponentStatistics:
