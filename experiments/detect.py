@@ -11,7 +11,10 @@ Pipeline
    slowly varying background in a photograph is not explained by spurious objects.
 3. **Sampling.** ``numpyro.infer.MCMC(SceneRJMCMC(scene_model, ...), chain_method="vectorized")``: all
    chains advance together in one compiled step, with one tqdm progress bar on stderr. The move mixture
-   and its weights are ``KERNEL_MOVES``; chains start from ``KERNEL_INIT``.
+   and its weights are ``KERNEL_MOVES``; chains start from ``KERNEL_INIT``. With ``--devices K`` the chain
+   axis is laid over a mesh of ``K`` local devices (``kernels.sharding``): the per-chain keys numpyro would
+   split itself are placed ``chains / K`` per device and the compiled sampler is partitioned along them,
+   so each device advances its own chains (the same draws as on one device).
 4. **Summaries.** Label-invariant detections (``kernels.detection_summary``: Hungarian clustering of the
    object samples across draws and chains), the occupancy map (``kernels.occupancy``), ArviZ
    ``InferenceData`` and its R-hat/ESS of the object count and the log likelihood.
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple, Sequence
@@ -100,6 +104,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: the detector's tuned mixture)")
     parser.add_argument("--background", choices=("flatten", "raw"), default="flatten",
                         help="subtract a smooth sigma-clipped mesh background first (default) or not")
+    parser.add_argument("--devices", type=positive_int, default=1, metavar="K",
+                        help="lay the chains over K local devices (default 1; --chains must be a multiple of K)")
     add_common_options(parser, default_out="detect_out")
 
 
@@ -114,10 +120,11 @@ def run(args: argparse.Namespace) -> int:
     moves = parse_moves(args.moves) if args.moves is not None else KERNEL_MOVES
     user_prior = load_prior_or_fail(args.prior) if args.prior is not None else None
     out = output_folder(args.out)
+    check_devices(args.chains, args.devices)
     prepared, prior = prepare(image, types=types, prior=user_prior, flatten=args.background == "flatten")
 
     result = detect(prepared, prior, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws,
-                    moves=moves, progress=True)
+                    moves=moves, progress=True, devices=args.devices)
     write_outputs(out, image, result, source=str(args.image))
     count = sum(1 for o in result.document["objects"] if o["probability"] >= 0.5)
     print(f"{count} objects with probability >= 0.5 (posterior mean count {result.document['count_mean']:.2f}); "
@@ -125,6 +132,18 @@ def run(args: argparse.Namespace) -> int:
     for line in warning_lines(result.diagnostics):
         print(line)
     return 0
+
+
+def check_devices(chains: int, devices: int) -> None:
+    """``UserError`` unless ``devices`` local devices exist and divide ``chains``."""
+    if devices == 1:
+        return
+    from kernels.sharding import check_layout
+
+    try:
+        check_layout(chains, devices, what="chains")
+    except ValueError as err:
+        raise UserError(f"--devices: {err}") from None
 
 
 def parse_types(text: str) -> tuple[str, ...]:
@@ -204,22 +223,36 @@ def build_kernel(seed: int = 0, moves: Mapping[str, float] | None = None, init="
 
 
 def sample(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
-           draws: int = DEFAULT_DRAWS, moves: Mapping[str, float] | None = None, progress: bool = False):
+           draws: int = DEFAULT_DRAWS, moves: Mapping[str, float] | None = None, progress: bool = False,
+           devices: int = 1):
     """Run the kernel: a ``numpyro.infer.MCMC`` after ``run`` (chains vectorised, move ids and acceptances
-    collected as extra fields)."""
+    collected as extra fields); with ``devices > 1`` the chains are laid over that many devices."""
     import jax
     import numpyro
 
     kernel = build_kernel(seed, moves, initial_scene(image, prior))
+    key = jax.random.PRNGKey(seed)
+    if devices > 1:
+        from kernels.sharding import device_mesh, shard_leading_axis
+
+        # the per-chain keys numpyro splits from one key, laid over the mesh: the vectorised sampler is
+        # then partitioned along the chains. NumPyro's progress bar dispatches one compiled step per
+        # iteration; on forced host devices that stream of multi-device launches stalled a collective
+        # (an XLA CPU rendezvous timeout), so the bar is off and the whole run is one compiled loop.
+        key = shard_leading_axis(jax.random.split(key, chains), device_mesh(devices))
+        if progress:
+            print(f"sampling {chains} chains on {devices} devices ({warmup} warm-up + {draws} draws each)",
+                  file=sys.stderr, flush=True)
+        progress = False
     mcmc = numpyro.infer.MCMC(kernel, num_warmup=warmup, num_samples=draws, num_chains=chains,
                               chain_method="vectorized", progress_bar=progress)
-    mcmc.run(jax.random.PRNGKey(seed), np.asarray(image, np.float32), prior, extra_fields=("move_id", "accepted", "log_accept_ratio"))
+    mcmc.run(key, np.asarray(image, np.float32), prior, extra_fields=("move_id", "accepted", "log_accept_ratio"))
     return mcmc
 
 
 def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
            draws: int = DEFAULT_DRAWS, moves: Mapping[str, float] | None = None,
-           progress: bool = False) -> DetectionResult:
+           progress: bool = False, devices: int = 1) -> DetectionResult:
     """Sample the posterior of ``image`` under ``prior`` and summarise it (module docstring, steps 3-4)."""
     from kernels.arviz_conversion import to_inference_data
     from kernels.detection_summary import detections_document, summarise_scene_posterior
@@ -227,7 +260,7 @@ def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
 
     start = time.perf_counter()
     mcmc = sample(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
-                  progress=progress)
+                  progress=progress, devices=devices)
     samples = {name: np.asarray(value) for name, value in mcmc.get_samples(group_by_chain=True).items()}
     extra = {name: np.asarray(value) for name, value in mcmc.get_extra_fields(group_by_chain=True).items()}
     move_names = mcmc.sampler.move_names
