@@ -1,10 +1,11 @@
 """Benchmark: the Rao-Blackwellised flight filter against the plain SIR filter on simulated flights.
 
-    python -m experiments.bench_flight [--flights K] [--frames T] [--particles N] [--json]
+    python -m experiments.bench_flight [--flights K] [--frames T] [--particles N] [--filters F,..] [--json]
 
 Each flight: 96 x 96 frames, ``T = 30``, speed ``U(1.5, 2.5)`` px/frame, turn rate ``N(0, 0.005^2)``
 rad/frame (``model.flight.simulate_flight`` with the default flight prior), noise sd 0.02. For each filter
-(``rbpf``: ``kernels.flight_filter``; ``sir``: ``kernels.bootstrap_flight``) it prints
+(``rbpf``: ``kernels.flight_filter``; ``rbpf_local``: the same with local resampling of retired map
+blocks, ``kernels.local_resampling``; ``sir``: ``kernels.bootstrap_flight``) it prints
 
 * ``pose_rmse``: RMS over frames 1..T-1 of the weighted-mean position's error (pixels);
 * ``heading_rms_deg`` / ``heading_max_deg``: heading error (degrees);
@@ -12,16 +13,23 @@ rad/frame (``model.flight.simulate_flight`` with the default flight prior), nois
   some frame saw, predictions restricted to centres inside some true footprint (IoU >= 0.5 matches,
   ``experiments.detection_metrics``); ``map_f1_distinct`` leaves out true objects whose colour is within
   3 noise sd of the background (no detector can see them) and the predictions matched to them;
-* ``min_ess_frac``: the smallest ESS/N over frames 1..T-1 (per frame, the smallest over its stages);
+* ``min_ess_frac``: the smallest ESS/N over frames 1..T-1 (per frame, the ESS of its last stage's
+  weights, ``b = 1``, before resampling: track.json's ``ess``); ``min_stage_ess_frac``: the smallest
+  over all stages;
+* ``map_distinct``: how many distinct maps (sets of seen objects, centres rounded to 0.1 px) the final
+  particles hold -- what local resampling keeps that copying whole particles loses; ``blocks_exchanged``:
+  retired blocks exchanged per frame (local resampling);
 * ``frames_per_s`` (wall) and ``frames_per_cpu_s`` (frames per second of this process's CPU time: the
-  machine is shared, so wall time is noisy) over frames 2..T-1 (frame 1 compiles), and the frame-0 time.
+  machine is shared, so wall time is noisy) over frames 2..T-1 (frame 1 compiles), and the frame-0 and
+  frame-1 times (``frame0_s``, ``frame1_s``: each includes its compilation when not cached).
 
-``--json`` prints one line ``{"flights": [...], "summary": {"rbpf": {...}, "sir": {...}}}``.
+``--json`` prints one line ``{"flights": [...], "summary": {"rbpf": {...}, "rbpf_local": {...}, "sir": {...}}}``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -59,6 +67,16 @@ def map_scores(objects: list[dict], truth_objects: list[dict], poses: np.ndarray
     return f1, f1_d
 
 
+def distinct_maps(state) -> int:
+    """Distinct maps among the particles: sets of seen objects' centres rounded to 0.1 px."""
+    from kernels.flight_filter import accumulated_statistics
+
+    world = state.particles.world
+    seen = np.asarray(world.active) & (np.asarray(accumulated_statistics(state.particles).n)[:, :-1] > 0)
+    x, y = np.round(np.asarray(world.x) * 10).astype(int), np.round(np.asarray(world.y) * 10).astype(int)
+    return len({tuple(sorted(zip(x[i][seen[i]], y[i][seen[i]]))) for i in range(seen.shape[0])})
+
+
 def run_filter(name: str, config, flight, truth_objects, num_particles: int, seed: int) -> dict:
     """Filter one flight and score it."""
     import jax
@@ -88,13 +106,17 @@ def run_filter(name: str, config, flight, truth_objects, num_particles: int, see
     f1, f1_d = map_scores(objects, truth_objects, true, config.shape,
                           float(np.asarray(flight.appearance.background)[0]), 0.02)
     ess = np.array([float(i.ess) for i in infos[1:]]) / num_particles
+    stage_ess = np.array([float(i.ess_min_stage) for i in infos[1:]]) / num_particles
     return {"filter": name, "pose_rmse": float(np.sqrt(np.mean(err ** 2))), "pose_max_error": float(err.max()),
             "heading_rms_deg": float(np.sqrt(np.mean(head ** 2))), "heading_max_deg": float(head.max()),
             "map_f1": f1, "map_f1_distinct": f1_d, "map_objects": len(objects),
-            "min_ess_frac": float(ess.min()), "mean_stages": float(np.mean([int(i.num_stages) for i in infos[1:]])),
+            "min_ess_frac": float(ess.min()), "min_stage_ess_frac": float(stage_ess.min()),
+            "mean_stages": float(np.mean([int(i.num_stages) for i in infos[1:]])),
+            "map_distinct": distinct_maps(state),
+            "blocks_exchanged": float(np.mean([int(i.blocks_exchanged) for i in infos[1:]])),
             "frames_per_s": float((len(wall) - 1) / max(sum(wall[1:]), 1e-9)),
             "frames_per_cpu_s": float((len(cpu) - 1) / max(sum(cpu[1:]), 1e-9)),
-            "frame0_s": frame0_s, "log_evidence": float(sum(float(i.log_evidence_increment) for i in infos))}
+            "frame0_s": frame0_s, "frame1_s": wall[0], "log_evidence": float(sum(float(i.log_evidence_increment) for i in infos))}
 
 
 def main(argv=None) -> int:
@@ -103,6 +125,7 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--particles", type=int, default=128)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--filters", default="rbpf,rbpf_local,sir", help="comma-separated subset of rbpf,rbpf_local,sir")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
 
@@ -117,28 +140,32 @@ def main(argv=None) -> int:
     shape = (96, 96)
     rbpf = filter_config(prior, shape, 48)
     sir = bootstrap_config(rbpf)
+    local = dataclasses.replace(rbpf, local_resampling=True)
+    chosen = args.filters.split(",")
+    filters = [(name, c) for name, c in (("rbpf", rbpf), ("rbpf_local", local), ("sir", sir)) if name in chosen]
     rows = []
     for k in range(args.flights):
         flight = simulate_flight(jax.random.PRNGKey(1000 + args.seed + k), prior, shape, args.frames)
         truth_objects = object_records(prior, flight, shape)
-        for name, config in (("rbpf", rbpf), ("sir", sir)):
+        for name, config in filters:
             row = run_filter(name, config, flight, truth_objects, args.particles, args.seed + k)
             row["flight"] = k
             rows.append(row)
             if not args.json:
                 print(json.dumps(row), flush=True)
-    keys = ["pose_rmse", "heading_rms_deg", "heading_max_deg", "map_f1", "map_f1_distinct", "min_ess_frac",
-            "mean_stages", "frames_per_s", "frames_per_cpu_s"]
-    summary = {name: {k: float(np.mean([r[k] for r in rows if r["filter"] == name])) for k in keys}
-               for name in ("rbpf", "sir")}
+    keys = ["pose_rmse", "heading_rms_deg", "heading_max_deg", "map_f1", "map_f1_distinct", "map_distinct",
+            "min_ess_frac", "min_stage_ess_frac", "mean_stages", "blocks_exchanged", "frames_per_s",
+            "frames_per_cpu_s", "frame0_s", "frame1_s"]
+    names = [name for name, _ in filters]
+    summary = {name: {k: float(np.mean([r[k] for r in rows if r["filter"] == name])) for k in keys} for name in names}
     if args.json:
         print(json.dumps({"flights": rows, "summary": summary}))
     else:
         print(f"\n{args.flights} flight(s), {args.frames} frames of 96x96, {args.particles} particles, "
               f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
-        print(f"{'metric':<18}{'rbpf':>12}{'sir':>12}")
+        print(f"{'metric':<20}" + "".join(f"{name:>12}" for name in names))
         for k in keys:
-            print(f"{k:<18}{summary['rbpf'][k]:>12.3f}{summary['sir'][k]:>12.3f}")
+            print(f"{k:<20}" + "".join(f"{summary[name][k]:>12.3f}" for name in names))
     return 0
 
 

@@ -29,12 +29,28 @@ independence). The target at frame ``t`` is
 Frame 0's pose is ``(W/2, H/2, 0)`` by definition of world coordinates; its velocity and turn rate get
 the prior ``N(0, initial_speed_sd^2)`` per axis and ``N(0, initial_turn_sd^2)``.
 
+Frame 0 (an SMC sampler from the prior)
+---------------------------------------
+Every particle's world is a draw of ``X cap D_0`` from the prior (``_prior_world``), so the particles
+exactly target ``pi_{0,0}`` = the prior; the frame's likelihood is then tempered in as in step 3 below
+(``initial_max_stages`` stages at most), with ``initial_stage_explore_steps`` reversible-jump steps
+after every stage and ``initial_explore_steps`` at ``b = 1``. The report's "MCMC to initialise the
+filter" (§3.2) becomes the move step of this sampler, and the resampling between stages sends the
+particles whose maps explain the image onward instead of leaving each chain to its own luck.
+
 The algorithm per frame (annealed resample-move)
 ------------------------------------------------
 1. *Shift the lag*: the oldest lag frame's statistics join ``frozen_stats``.
 2. *Propagate*: ``x_t ~ p(x_t | x_{t-1})`` (constant velocity, ``model.flight.step_flight``); objects in
    the new part of ``D_t`` start absent (they are added by births below; absent = the prior's draw
    conditioned on no object, corrected exactly by the MCMC that follows, which targets ``pi_t``).
+   Frame 1 is different: the velocity is known only to ``+-initial_speed_sd``, so the pose comes from
+   ``q``, a Gaussian around the registration of frame 1 on frame 0 (phase correlation over a grid of
+   headings, ``first_pose_registration``) mixed with 5% of the prior, and the rates from their exact
+   prior conditionals given it (``_first_shift_proposal``); with ``c = log q - log p`` the frame is
+   tempered along ``pi_{1,b} propto q^(1-b) (p G_1)^b`` (``c`` joins the tempered increment,
+   ``l - c``, and the pose moves' target, ``_pose_step``), a bridge from the proposal (``b = 0``:
+   exact draws) to ``pi_1`` (``b = 1``).
 3. *Weight, tempered*: ``l^i = log G_t`` is often hundreds of nats apart between particles (a pose off
    by 0.02 px moves edge pixels between objects), so one reweighting would leave ESS ~ 1 (the SIR
    baseline shows it). Instead the likelihood is brought in through ``0 = b_0 < b_1 < ... < b_K = 1``
@@ -46,20 +62,33 @@ The algorithm per frame (annealed resample-move)
 4. *Rejuvenate (move)* after each stage with MCMC kernels invariant for the tempered target
    ``pi_{t,b} propto pi_{t-1} p(x_t | x_{t-1}) exp(b l_t)``: random-walk Metropolis on the current pose
    (with or without the velocity shifted along, so both the position residual and the velocity
-   increment can change), steps scaled to the particle cloud's spread; at ``b = 1`` also the
+   increment can change), steps scaled to the particle cloud's spread (a mixture of three scales,
+   floored); at ``b = 1`` (and at every stage where ``stage_explore_steps > 0``) also the
    reversible-jump *exploration* of newly visible pixels: births (data-driven: blob-detector
    candidates, contrast-weighted pixels, uniform), deaths, local moves (location, size, angle), an
-   independence "jump" of one object to a fresh proposal, and an equal-area type morph, all on *recent*
-   objects -- those whose bounding disc misses frame ``t - L``, so their pixels are all in the lag frames, which are re-rendered (windowed renderer
+   independence "jump" of one object to a fresh proposal, and an equal-area type morph, all on *movable*
+   objects -- those whose bounding disc meets a lag frame but misses frame ``t - L``, so their pixels
+   are all in the lag frames, which are re-rendered (windowed renderer
    below, in frame coordinates: object at ``c + R(-heading)(w - (x, y))``, angle ``- heading``) to get
    the exact change of ``sum_c log m``. Older objects are frozen: moving them would need frames no
    longer held.
-5. ESS, the evidence increment and the weighted pose moments are reported.
+5. ESS (of the last stage's weights: the particle approximation of ``pi_t``), the evidence increment
+   and the weighted pose moments are reported.
+6. *Optional local resampling* (``local_resampling``, off by default): on an equally weighted
+   population, the objects of *retired* map blocks (no lag frame of any particle meets them) are
+   exchanged between particles block by block with their local weights
+   (``kernels.local_resampling``), instead of following whole-particle ancestry. This is the block
+   particle filter's approximation (Rebeschini & van Handel 2015): it trades a small bias (blocks are
+   treated as independent given the data; each block's weight is its accumulated evidence) for
+   diversity of the old map. With it on, the argument below holds for the pose and the lag region
+   only; with it off (the default), for everything.
 
 Why it targets the filtering distribution: steps 2-3 are sequential importance sampling from
 ``pi_{t-1} x p(x_t | x_{t-1})`` (an exact draw when the particles target ``pi_{t-1}``) to ``pi_t``
 through the tempered bridge, each stage an exact importance reweighting from ``pi_{t,b_k}`` to
-``pi_{t,b_{k+1}}``; resampling is unbiased; every MCMC kernel leaves the stage's target invariant, so
+``pi_{t,b_{k+1}}`` (frame 1: from ``q x`` the rates' prior conditional, along its bridge; frame 0: from
+the prior); resampling is unbiased; every MCMC kernel leaves the stage's target invariant (each pose or
+local move picks its scale from a key independent of the state, a mixture of invariant kernels), so
 a particle system targeting ``pi_{t,b_k}`` still targets it after the move (Gilks & Berzuini 2001;
 Del Moral, Doucet & Jasra 2006 for adaptive tempering). The product of the stage normalisers is an
 unbiased estimate of ``p(y_t | y_{0:t-1})`` up to the adaptivity of the ``b``'s.
@@ -106,6 +135,7 @@ from jax import lax
 
 from kernels.ess import ess_from_log_weights, normalise_log_weights
 from kernels.initial_scene import draw_objects
+from kernels.local_resampling import BlockGrid, default_grid, local_resample
 from kernels.resampling import get_scheme
 from model.flight import (FlightDynamics, FlightState, Pose, frame_to_world, initial_pose, log_motion_density, step_flight,
                           world_to_frame)
@@ -146,6 +176,9 @@ class FlightFilterConfig:
         data-driven: blob candidates, or a pixel drawn by contrast with the frame's median plus an offset).
     first_shift_proposal : propose frame 1's position around the phase-correlation shift (importance
         corrected); ``False`` keeps the motion prior (the SIR baseline).
+    local_resampling : after each frame whose population is equally weighted, exchange the objects of
+        retired blocks between particles (``kernels.local_resampling``; the block filter's
+        approximation, off by default); ``block_side`` / ``block_count`` give its grid.
     """
 
     prior: ScenePrior
@@ -170,6 +203,9 @@ class FlightFilterConfig:
     scheme: str = "systematic"
     birth_uniform_fraction: float = 0.1
     first_shift_proposal: bool = True
+    local_resampling: bool = False
+    block_side: float = 32.0
+    block_count: int = 16
 
     def __post_init__(self) -> None:
         if self.prior.intensity is not None:
@@ -241,6 +277,7 @@ class FrameInfo(NamedTuple):
     pose_acceptance, explore_acceptance : mean acceptance rates of the pose and exploration moves.
     num_objects_mean : weighted mean number of world objects.
     overflow : some particle showed more than ``max_visible`` objects in a frame.
+    blocks_exchanged : retired blocks whose objects local resampling exchanged (0 when it is off).
     """
 
     pose_mean: Array
@@ -255,6 +292,7 @@ class FrameInfo(NamedTuple):
     explore_acceptance: Array
     num_objects_mean: Array
     overflow: Array
+    blocks_exchanged: Array
 
 
 class _Work(NamedTuple):
@@ -397,8 +435,9 @@ def disc_meets_frame(config: FlightFilterConfig, pose: Pose, wx: Array, wy: Arra
 
 def _recent(config: FlightFilterConfig, particle: FlightParticles, t: Array, wx: Array, wy: Array,
             radius: Array) -> Array:
-    """Movable: the object's disc misses frame ``t - L`` (so, by convexity of the swept footprints, every
-    earlier frame too: its pixels all lie in the lag frames). Everything is movable before frame L."""
+    """The object's disc misses frame ``t - L``. With ``_relevant`` (it meets a lag frame) this makes
+    it movable: by convexity of the swept footprints it then misses every earlier frame too, so its
+    pixels all lie in the lag frames. Everything is recent before frame L."""
     old = disc_meets_frame(config, _pose_of(particle.lag_poses[0]), wx, wy, radius)
     return ~old | (t - config.lag < 0)
 
@@ -409,6 +448,14 @@ def _relevant(config: FlightFilterConfig, particle: FlightParticles, t: Array, w
     valid = _lag_valid(config, t)
     meets = jax.vmap(lambda pose: disc_meets_frame(config, _pose_of(pose), wx, wy, radius))(particle.lag_poses[1:])
     return jnp.any(meets & valid.reshape((-1,) + (1,) * (meets.ndim - 1)), axis=0)
+
+
+def _movable(config: FlightFilterConfig, particle: FlightParticles, t: Array, wx: Array, wy: Array,
+             radius: Array) -> Array:
+    """Recent and relevant: the objects the exploration may move. An object left behind (seen in old
+    frames only) misses frame ``t - L`` too, but its pixels are all frozen: moving it would change no
+    lag statistic, so the moves would see only its prior (a rotation would always be accepted)."""
+    return _recent(config, particle, t, wx, wy, radius) & _relevant(config, particle, t, wx, wy, radius)
 
 
 def _radius(config: FlightFilterConfig, world: Scene) -> Array:
@@ -447,9 +494,10 @@ def _pose_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, 
     moved = part._replace(lag_poses=part.lag_poses.at[-1].set(new_row))
     world = part.world
     radius = _radius(config, world)
-    recent = _recent(config, part, t, world.x, world.y, radius)
+    # a pose move must not push a movable object out of every lag frame (its pixels would be lost)
+    movable = _movable(config, part, t, world.x, world.y, radius)
     stay = _relevant(config, moved, t, world.x, world.y, radius)
-    valid = jnp.all(~(world.active & recent) | stay)
+    valid = jnp.all(~(world.active & movable) | stay)
     log_ratio = jnp.where(valid & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
     accept = jnp.log(jax.random.uniform(k_acc)) < log_ratio
     new_particle = moved._replace(flight=new_flight,
@@ -483,6 +531,7 @@ class BirthProposal(NamedTuple):
 NUM_CANDIDATES = 24
 POSE_SCALE_FLOOR = (0.004, 0.004, 1e-4)
 POSE_SCALE_FACTORS = (0.25, 1.0, 4.0)
+LOCAL_SCALE_FACTORS = (1.0, 0.2, 0.04)
 CANDIDATE_FRACTION = 0.6
 CANDIDATE_CENTRE_SD = 0.6
 CANDIDATE_SIZE_SD = 0.6
@@ -598,7 +647,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
 
     the Geyer-Moller ratios for a Poisson process restricted to the recent region (birth and death are
     chosen equally often; a birth with no free slot or outside the recent region is rejected).
-    Location / size / angle moves are symmetric random walks on one uniformly chosen recent object:
+    Location / size / angle moves are symmetric random walks (scale ``0.7 / 0.4 / 0.15`` times one of
+    ``LOCAL_SCALE_FACTORS``) on one uniformly chosen recent object:
     ``log r = dL`` when the result stays in the prior's support and the recent region.
     """
     prior = config.prior
@@ -608,10 +658,15 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     pose_t = _pose_of(part.lag_poses[-1])
     ks = jax.random.split(key, 10)
     radius = _radius(config, world)
-    recent = world.active & _recent(config, part, t, world.x, world.y, radius)
+    recent = world.active & _movable(config, part, t, world.x, world.y, radius)
     num_recent = jnp.sum(recent)
     log_rate = math.log(prior.total_rate)
     h, w = config.shape
+    # random-walk scale: one of LOCAL_SCALE_FACTORS, from the shared key (a state-independent mixture
+    # of symmetric kernels): the coarse one finds, the fine ones refine at b ~ 1, where one pixel
+    # changing owner costs ~ (contrast / noise)^2 / 2 ~ 100 nats
+    scale = jnp.asarray(LOCAL_SCALE_FACTORS, jnp.float32)[
+        jax.random.randint(jax.random.fold_in(select_key, 1), (), 0, len(LOCAL_SCALE_FACTORS))]
 
     def propose_centre_size(kind):
         """A centre (frame coordinates) and first size from the birth proposal (its density is
@@ -692,7 +747,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
 
     def location():
         slot = pick_recent(ks[0])
-        d = 0.7 * jax.random.normal(ks[1], (2,))
+        d = 0.7 * scale * jax.random.normal(ks[1], (2,))
         nx, ny = world.x[slot] + d[0], world.y[slot] + d[1]
         new_world = world._replace(x=world.x.at[slot].set(nx), y=world.y.at[slot].set(ny))
         r = radius[slot]
@@ -702,7 +757,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     def resize():
         slot = pick_recent(ks[0])
         kind = world.kind[slot]
-        ds = 0.4 * jax.random.normal(ks[1], (2,))
+        ds = 0.4 * scale * jax.random.normal(ks[1], (2,))
         s = world.size[slot] + ds[0]
         s2 = jnp.where(tab["has_size2"][kind], world.size2[slot] + ds[1], s)
         new_world = world._replace(size=world.size.at[slot].set(s), size2=world.size2.at[slot].set(s2))
@@ -716,7 +771,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     def rotate():
         slot = pick_recent(ks[0])
         period = tab["angle_period"][world.kind[slot]]
-        a = jnp.where(period > 0, jnp.mod(world.angle[slot] + 0.15 * jax.random.normal(ks[1]),
+        a = jnp.where(period > 0, jnp.mod(world.angle[slot] + 0.15 * scale * jax.random.normal(ks[1]),
                                           jnp.where(period > 0, period, 1.0)), 0.0)
         new_world = world._replace(angle=world.angle.at[slot].set(a))
         return new_world, (num_recent > 0) & (period > 0), jnp.float32(0.0)
@@ -920,7 +975,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
     info = FrameInfo(pose_mean=out.pose_mean, pose_sd=out.pose_sd, ess=out.final_ess, ess_min_stage=out.min_ess,
                      ess_one_step=one_step_ess, log_evidence_increment=out.log_increment, resampled=out.resampled,
                      num_stages=out.stage, pose_acceptance=out.pose_acc, explore_acceptance=out.explore_acc,
-                     num_objects_mean=count, overflow=jnp.any(out.work.overflow))
+                     num_objects_mean=count, overflow=jnp.any(out.work.overflow), blocks_exchanged=jnp.int32(0))
     return out.work, out.log_weights, info
 
 
@@ -1044,8 +1099,63 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
     bridge = (centre, on) if config.first_shift_proposal else None
     work, log_w, info = _assimilate(k_run, config, work, log_weights, t, lag_frames, fresh, True, config.lag,
                                     config.stage_explore_steps, config.explore_steps, config.max_stages, bridge)
-    new_state = FlightFilterState(work.particle, log_w, state.log_evidence + info.log_evidence_increment, t, lag_frames)
+    particles = work.particle
+    if config.local_resampling:
+        # only on an equally weighted population (the last stage resampled): the exchange replaces the
+        # copying of whole particles for the retired blocks
+        uniform = jnp.max(log_w) - jnp.min(log_w) < 1e-5
+        particles, exchanged = lax.cond(uniform, lambda p: exchange_retired_blocks(jax.random.fold_in(key, 5), config, p, t),
+                                        lambda p: (p, jnp.int32(0)), particles)
+        info = info._replace(blocks_exchanged=exchanged)
+    new_state = FlightFilterState(particles, log_w, state.log_evidence + info.log_evidence_increment, t, lag_frames)
     return new_state, info
+
+
+def block_grid(config: FlightFilterConfig) -> BlockGrid:
+    """The local resampling's block grid (``kernels.local_resampling.default_grid``)."""
+    return default_grid(config.shape, config.block_side, config.block_count)
+
+
+def retired_blocks(config: FlightFilterConfig, grid: BlockGrid, lag_poses: Array, t: Array) -> Array:
+    """(G*G,) blocks that no lag frame (``t - L + 1 .. t``) of any particle meets: the bounding box, in
+    frame coordinates, of each block's corners misses the frame (a superset of the block's image, so
+    retired is conservative). ``lag_poses`` is (N, L + 1, 3)."""
+    h, w = config.shape
+    x0, y0 = grid.origin
+    g, b = grid.count, grid.side
+    bx, by = jnp.meshgrid(jnp.arange(g, dtype=jnp.float32), jnp.arange(g, dtype=jnp.float32))
+    cx = x0 + b * (bx.reshape(-1)[:, None] + jnp.array([0.0, 1.0, 0.0, 1.0]))  # (G*G, 4) corners
+    cy = y0 + b * (by.reshape(-1)[:, None] + jnp.array([0.0, 0.0, 1.0, 1.0]))
+    valid = _lag_valid(config, t)
+
+    def meets(row):
+        fx, fy = world_to_frame(_pose_of(row), (h, w), cx, cy)
+        return ((jnp.max(fx, axis=1) >= 0) & (jnp.min(fx, axis=1) <= w) & (jnp.max(fy, axis=1) >= 0)
+                & (jnp.min(fy, axis=1) <= h))
+
+    hit = jax.vmap(jax.vmap(meets))(lag_poses[:, 1:])  # (N, L, G*G)
+    return ~jnp.any(hit & valid[None, :, None], axis=(0, 1))
+
+
+def exchange_retired_blocks(key: PRNGKey, config: FlightFilterConfig, particles: FlightParticles, t: Array
+                            ) -> tuple[FlightParticles, Array]:
+    """Local resampling of the retired blocks' objects (``kernels.local_resampling.local_resample`` on
+    the frozen statistics; their lag statistics are zero, each particle keeps its own background lag
+    statistics). Returns the particles and how many blocks took part."""
+    grid = block_grid(config)
+    retired = retired_blocks(config, grid, particles.lag_poses, t)
+    prior = dataclasses.replace(config.prior, capacity=config.capacity)
+    world, frozen, source, info = local_resample(key, grid, prior, particles.world, particles.frozen_stats, retired)
+    src_k, src_j = jnp.maximum(source[..., 0], 0), jnp.maximum(source[..., 1], 0)  # (N, C)
+    ok = source[..., 0] >= 0
+
+    def gather(leaf):  # (N, L, C + 1, ...): slots from their sources, the background from the particle
+        moved = jnp.moveaxis(leaf[:, :, :-1], 2, 1)[src_k, src_j]  # (N, C, L, ...)
+        moved = jnp.where(ok.reshape(ok.shape + (1,) * (moved.ndim - 2)), moved, 0.0)
+        return jnp.concatenate([jnp.moveaxis(moved, 1, 2), leaf[:, :, -1:]], axis=2)
+
+    lag_stats = jax.tree.map(gather, particles.lag_stats)
+    return particles._replace(world=world, frozen_stats=frozen, lag_stats=lag_stats), jnp.sum(info.exchanged).astype(jnp.int32)
 
 
 FIRST_SHIFT_SD = 0.2

@@ -103,9 +103,11 @@ def test_short_flight_tracks_with_healthy_weights():
     for t, info in enumerate(infos):
         assert 1.0 <= float(info.ess) <= 8.0 + 1e-4
         assert np.isfinite(float(info.log_evidence_increment))
-        if t > 1 and int(info.num_stages) < config.max_stages:
-            # tempering keeps every stage's ESS at target_ess * N (up to the bisection's resolution)
-            assert float(info.ess) >= config.target_ess * 8 - 0.5
+        bound = config.initial_max_stages if t == 0 else config.max_stages
+        if int(info.num_stages) < bound:
+            # tempering keeps the last stage's ESS (the frame's) at >= target_ess * N, frame 1's bridge
+            # from its registration proposal included (up to the bisection's resolution)
+            assert float(info.ess) >= config.target_ess * 8 - 0.5, (t, float(info.ess))
         err = np.hypot(*(np.asarray(info.pose_mean)[:2] - flight.poses[t][:2]))
         # 8 particles on a 48 x 48 frame: a smoke test against losing the track (frames move 1.5-2.5 px);
         # accuracy is what bench_flight measures (and falls short of 0.5 px, see the report)

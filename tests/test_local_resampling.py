@@ -144,3 +144,51 @@ def test_local_beats_plain_resampling(setup):
     assert block_ess.min() > 4.0  # about N P(true kept, no spurious) = N / 2.7 particles are right per block
     assert f1_local > 0.95 > f1_plain
     assert div_local > div_plain
+
+
+def _particles(setup, lag_x: float):
+    """The fixture's population as flight-filter particles whose lag frames sit at ``x = lag_x``."""
+    from kernels.flight_filter import FlightParticles
+    from model.flight import FlightState
+    from model.render import ComponentStatistics
+
+    stats = setup["stats"]
+    zero = jnp.zeros((N,), jnp.float32)
+    flight = FlightState(Pose(zero + lag_x, zero + 48.0, zero), zero, zero, zero)
+    lag_poses = jnp.broadcast_to(jnp.array([lag_x, 48.0, 0.0], jnp.float32), (N, 4, 3))
+    # lag statistics: zero for every object (none is seen by a lag frame), a per-particle background
+    rng = np.random.default_rng(5)
+    lag = ComponentStatistics(jnp.zeros((N, 3, CAP + 1)).at[:, :, -1].set(jnp.asarray(rng.uniform(1, 9, (N, 3)))),
+                              jnp.zeros((N, 3, CAP + 1, 1)).at[:, :, -1].set(1.5), jnp.zeros((N, 3, CAP + 1, 1)))
+    return FlightParticles(flight, setup["world"], lag_poses, lag, stats)
+
+
+def test_filter_exchanges_only_retired_blocks(setup):
+    """``flight_filter.exchange_retired_blocks``: with every lag frame far away all nine blocks are
+    retired and the exchange is ``local_resample``'s, lag statistics following their slots (each particle
+    keeping its own background's); with the lag frames over the world no block is retired and nothing
+    moves."""
+    from kernels.flight_filter import FlightFilterConfig, block_grid, exchange_retired_blocks, retired_blocks
+
+    config = FlightFilterConfig(prior=setup["prior"], shape=(96, 96), capacity=CAP, max_visible=CAP,
+                                block_side=32.0, block_count=3)
+    assert block_grid(config) == setup["grid"]
+    t = jnp.int32(10)
+    far = _particles(setup, 400.0)
+    assert bool(jnp.all(retired_blocks(config, block_grid(config), far.lag_poses, t)))
+    key = jax.random.PRNGKey(3)
+    moved, count = exchange_retired_blocks(key, config, far, t)
+    world, stats, _, _ = local_resample(key, setup["grid"], setup["prior"], setup["world"], setup["stats"],
+                                        jnp.ones(9, bool))
+    assert int(count) == 9
+    for a, b in zip(jax.tree.leaves((moved.world, moved.frozen_stats)), jax.tree.leaves((world, stats))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(moved.lag_stats.n[:, :, -1]), np.asarray(far.lag_stats.n[:, :, -1]))
+    assert float(jnp.abs(moved.lag_stats.n[:, :, :-1]).sum()) == 0.0
+    near = _particles(setup, 60.0)  # lag frames over the middle of the world: every block meets one
+    assert not bool(jnp.any(retired_blocks(config, block_grid(config), near.lag_poses, t)))
+    same, count = exchange_retired_blocks(key, config, near, t)
+    assert int(count) == 0
+    act = np.asarray(near.world.active)
+    np.testing.assert_array_equal(np.asarray(same.world.active), act)
+    np.testing.assert_array_equal(np.asarray(same.world.x)[act], np.asarray(near.world.x)[act])
