@@ -418,9 +418,10 @@ def write_landing_figure(out: Path, frame: np.ndarray, decision, landing: dict) 
 # ------------------------------------------------------------------------------------------------
 # the command
 # ------------------------------------------------------------------------------------------------
-def run(args: argparse.Namespace, on_frame=None) -> int:
+def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
     """Track the frames (module docstring). ``on_frame(t, state, info, records)``, if given, is called
-    after every frame this run assimilates (the demo's animation listens there)."""
+    after every frame this run assimilates (the demo's animation listens there); ``layout`` replaces
+    ``particle_layout``'s ``(init, step, place)`` (the demo passes executables compiled ahead of time)."""
     frames = read_frames(args.frames)
     num_frames, shape = frames.shape[0], frames.shape[1:3]
     truth = read_truth(args.truth, num_frames) if args.truth else None
@@ -445,7 +446,7 @@ def run(args: argparse.Namespace, on_frame=None) -> int:
 
     from kernels.flight_filter import flight_filter_init
 
-    init_fn, step_fn, place = particle_layout(args.particles, args.devices)
+    init_fn, step_fn, place = layout or particle_layout(args.particles, args.devices)
     config = filter_config(prior, tuple(int(v) for v in shape), args.capacity)
     key = jax.random.PRNGKey(args.seed)
     meta = {"version": CHECKPOINT_VERSION, "seed": args.seed, "particles": args.particles,
