@@ -169,7 +169,8 @@ class FlightFilterConfig:
     stage_explore_steps : reversible-jump steps after every intermediate stage (``initial_stage_explore_steps``
         at frame 0, where the world starts from its prior and every stage must move it).
     initial_max_stages : bound on frame 0's tempering stages.
-    temper : ``False`` gives one reweighting per frame (the SIR baseline).
+    temper : ``False`` gives one reweighting per frame from frame 1 on (the SIR baseline; frame 0 is always
+        the tempered SMC sampler from the prior, so both filters start from the same kind of map).
     move_pose : ``False`` switches pose rejuvenation off (the SIR baseline).
     scheme : resampling scheme name (``kernels.resampling.get_scheme``).
     birth_uniform_fraction : share of births with a centre uniform over the dilated frame (else
@@ -189,11 +190,11 @@ class FlightFilterConfig:
     initial_turn_sd: float = 0.01
     lag: int = 3
     max_visible: int = 16
-    target_ess: float = 0.5
+    target_ess: float = 0.3
     resample_threshold: float = 0.5
     max_stages: int = 24
     pose_steps: int = 2
-    explore_steps: int = 12
+    explore_steps: int = 16
     initial_explore_steps: int = 100
     initial_stage_explore_steps: int = 10
     initial_max_stages: int = 96
@@ -854,8 +855,8 @@ def _choose_increment(log_weights: Array, increment: Array, room: Array, target:
 
 def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weights: Array, t: Array,
                 lag_frames: Array, new_pixels: Array, pose_moves: bool, rendered: int, stage_explore_steps: int,
-                final_explore_steps: int, max_stages: int, bridge: tuple[Array, Array] | None = None
-                ) -> tuple[_Work, Array, FrameInfo]:
+                final_explore_steps: int, max_stages: int, bridge: tuple[Array, Array] | None = None,
+                frame_zero: bool = False) -> tuple[_Work, Array, FrameInfo]:
     """Tempered reweighting, resampling and MCMC for frame ``t`` (module docstring, steps 3-5).
 
     The tempered quantity is ``l_t - c`` (``c = work.log_bridge``, 0 except on frame 1's proposal
@@ -877,16 +878,17 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
     one_step_ess = ess_from_log_weights(log_weights + tempered(work) - jnp.max(tempered(work)))
 
     def explore(k, w, beta, steps):
-        if steps == 0:
-            return w, jnp.float32(0.0)
+        """``steps`` (traced) reversible-jump steps: one loop body whatever the count, so frame 0's
+        stage and final counts compile it once."""
 
-        def body(w, kk):
-            k_sel, k_run = jax.random.split(kk)
-            w, acc = explore_stepper(k_sel, jax.random.split(k_run, num), w, beta)
-            return w, jnp.mean(acc)
+        def body(i, carry):
+            w, acc = carry
+            k_sel, k_run = jax.random.split(jax.random.fold_in(k, i))
+            w, a = explore_stepper(k_sel, jax.random.split(k_run, num), w, beta)
+            return w, acc + jnp.mean(a)
 
-        w, accs = lax.scan(body, w, jax.random.split(k, steps))
-        return w, jnp.mean(accs)
+        w, acc = lax.fori_loop(0, steps, body, (w, jnp.float32(0.0)))
+        return w, acc / jnp.maximum(steps, 1)
 
     def mcmc(k, work, beta, log_weights, final):
         mean, sd = _weighted_pose_moments(log_weights, work.particle.lag_poses)
@@ -911,11 +913,11 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
             pose_acc = jnp.mean(accs)
         else:
             moved = work
-        if stage_explore_steps == final_explore_steps:
-            moved, explore_acc = explore(k_explore, moved, beta, final_explore_steps)
+        if stage_explore_steps == 0 and final_explore_steps == 0:
+            explore_acc = jnp.float32(0.0)
         else:
-            moved, explore_acc = lax.cond(final, lambda w: explore(k_explore, w, beta, final_explore_steps),
-                                          lambda w: explore(k_explore, w, beta, stage_explore_steps), moved)
+            steps = jnp.where(final, final_explore_steps, stage_explore_steps).astype(jnp.int32)
+            moved, explore_acc = explore(k_explore, moved, beta, steps)
         return moved, pose_acc, explore_acc
 
     class Carry(NamedTuple):
@@ -941,7 +943,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         room = 1.0 - c.beta
         last = c.stage >= max_stages - 1
         inc = tempered(c.work)
-        if config.temper:
+        if config.temper or frame_zero:
             delta = jnp.where(last, room, _choose_increment(c.log_weights, inc, room, target))
         else:
             delta = room
@@ -1045,7 +1047,7 @@ def flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     fresh = jnp.ones(config.shape, bool)
     work, log_w, info = _assimilate(k_run, config, work, log_w, t, lag_frames, fresh, False, 1,
                                     config.initial_stage_explore_steps, config.initial_explore_steps,
-                                    config.initial_max_stages)
+                                    config.initial_max_stages, frame_zero=True)
     state = FlightFilterState(work.particle, log_w, info.log_evidence_increment, t, lag_frames)
     return state, info
 
