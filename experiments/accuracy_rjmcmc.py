@@ -11,7 +11,9 @@ plus ``N(0, noise_sd^2)`` noise, ``model.simulate``), run ``SceneRJMCMC`` from a
 * the posterior mode of the object count against the truth (the target: right in at least 9 of 10),
 * the posterior probability of the true count,
 * R-hat of the count and of the log likelihood (ArviZ, rank-normalised split R-hat),
-* the wall time of the run (compile included; it is also reported separately for the first scene).
+* the wall time: all scenes run as one compiled batch (``experiments.batched_posterior``, the images
+  traced arguments of the kernel, ``--chains`` chains per scene vectorised), so the total includes one
+  compilation and the per-scene figure is the total over the number of scenes.
 
 Prints a table (or one JSON line with ``--json``) and writes ``accuracy.json`` into ``--out``.
 """
@@ -31,9 +33,9 @@ from experiments.cli_support import (UserError, add_common_options, output_folde
 MIN_COUNT, MAX_COUNT = 3, 10
 # Within-model moves get most of the weight, slice moves among them (the report found them better at
 # finding objects): every newborn object must be fitted before more births pile pieces onto one object.
-MOVES = ("birth_death", "birth_death_data", "split_merge", "morph", "location", "slice_location", "slice_size",
+MOVES = ("birth_death_fit", "replace", "birth_death_data", "split_merge", "morph", "location", "slice_location", "slice_size",
          "resize", "rotate", "depth_swap")
-WEIGHTS = (1.0, 1.5, 0.5, 0.5, 2.0, 2.0, 2.0, 1.0, 1.0, 0.3)
+WEIGHTS = (2.0, 1.5, 0.5, 0.5, 0.5, 2.0, 2.0, 2.0, 1.0, 1.0, 0.3)
 
 
 def study_prior(size: int, noise_sd: float):
@@ -69,28 +71,25 @@ def simulate(seed: int, prior, size: int, noise_sd: float, count: int):
     return paint(k_noise, prior, scene, appearance, (size, size), noise_sd), scene
 
 
-def run_scene(seed: int, image, prior, chains: int, warmup: int, samples: int) -> dict:
-    """One empty-start ``SceneRJMCMC`` run: count posterior, R-hats, wall time."""
+def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, samples: int) -> list[dict]:
+    """Empty-start runs of every scene in one compiled batch (``experiments.batched_posterior``: the images
+    are traced arguments of one compilation): per scene the count posterior and R-hats."""
     import arviz as az
     import jax
-    import numpyro
 
-    from kernels.arviz_conversion import to_inference_data
-    from kernels.rjmcmc import SceneRJMCMC
-    from model.scene_model import scene_model
+    from experiments.batched_posterior import sample_batch
 
-    kernel = SceneRJMCMC(scene_model, moves=MOVES, weights=WEIGHTS, init="empty")
-    mcmc = numpyro.infer.MCMC(kernel, num_warmup=warmup, num_samples=samples, num_chains=chains,
-                              chain_method="vectorized", progress_bar=False)
-    start = time.perf_counter()
-    mcmc.run(jax.random.PRNGKey(seed), image, prior)
-    counts = np.asarray(mcmc.get_samples(group_by_chain=True)["num_objects"])
-    wall = time.perf_counter() - start
-    idata = to_inference_data(mcmc, occupancy=False)
-    rhat = az.rhat(idata, var_names=["num_objects", "log_likelihood"])
-    freq = np.bincount(counts.reshape(-1), minlength=prior.capacity + 1) / counts.size
-    return {"mode": int(np.argmax(freq)), "count_probabilities": freq, "wall_seconds": wall,
-            "rhat_count": float(rhat["num_objects"]), "rhat_log_lik": float(rhat["log_likelihood"])}
+    draws = sample_batch(jax.random.PRNGKey(seed), images, prior, dict(zip(MOVES, WEIGHTS)), chains=chains,
+                         warmup=warmup, draws=samples, progress=True)
+    out = []
+    for b in range(images.shape[0]):
+        counts = np.asarray(draws["num_objects"][b])
+        rhat = az.rhat(az.convert_to_dataset({"num_objects": counts,
+                                              "log_likelihood": np.asarray(draws["log_likelihood"][b])}))
+        freq = np.bincount(counts.reshape(-1), minlength=prior.capacity + 1) / counts.size
+        out.append({"mode": int(np.argmax(freq)), "count_probabilities": freq,
+                    "rhat_count": float(rhat["num_objects"]), "rhat_log_lik": float(rhat["log_likelihood"])})
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,23 +111,24 @@ def run(args: argparse.Namespace) -> int:
     if args.chains < 2:
         raise UserError("--chains must be at least 2 (R-hat needs several chains)")
     out = output_folder(args.out)
-    from tqdm import tqdm
 
     prior = study_prior(args.size, args.noise_sd)
+    counts = true_counts(args.scenes)
+    images = np.stack([np.asarray(simulate(args.seed * 1000 + i, prior, args.size, args.noise_sd, count)[0])
+                       for i, count in enumerate(counts)])
+    start = time.perf_counter()
+    results = run_scenes(args.seed * 1000 + 500, images, prior, args.chains, args.warmup, args.samples)
+    wall = time.perf_counter() - start
     rows = []
-    for i, count in enumerate(tqdm(true_counts(args.scenes), desc="scenes", file=sys.stderr)):
-        image, _ = simulate(args.seed * 1000 + i, prior, args.size, args.noise_sd, count)
-        res = run_scene(args.seed * 1000 + 500 + i, image, prior, args.chains, args.warmup, args.samples)
+    for i, (count, res) in enumerate(zip(counts, results)):
         rows.append({"scene": i, "true_count": count, "posterior_mode": res["mode"],
                      "p_true_count": float(res["count_probabilities"][count]), "correct": res["mode"] == count,
                      "rhat_count": res["rhat_count"], "rhat_log_lik": res["rhat_log_lik"],
-                     "wall_seconds": res["wall_seconds"]})
-        tqdm.write(f"scene {i}: true K {count}, posterior mode {res['mode']}, "
-                   f"R-hat K {res['rhat_count']:.3f}, {res['wall_seconds']:.0f} s", file=sys.stderr)
+                     "wall_seconds": wall / len(counts)})
     summary = {
         "num_scenes": len(rows), "num_correct": int(sum(r["correct"] for r in rows)),
         "chains": args.chains, "iterations_per_chain": args.warmup + args.samples, "size": args.size,
-        "noise_sd": args.noise_sd, "total_wall_seconds": float(sum(r["wall_seconds"] for r in rows)),
+        "noise_sd": args.noise_sd, "total_wall_seconds": wall,
         "max_rhat_count": float(np.nanmax([r["rhat_count"] for r in rows])),
         "max_rhat_log_lik": float(np.nanmax([r["rhat_log_lik"] for r in rows])),
         "scenes": rows,

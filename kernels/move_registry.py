@@ -39,6 +39,9 @@ MOVES: dict[str, MoveSpec] = {
     "depth_swap": MoveSpec("depth_swap", "build_depth_swap_move", False),
     "birth_death": MoveSpec("birth_death", "build_birth_death_move", False),
     "birth_death_data": MoveSpec("birth_death", "build_data_driven_birth_death_move", False),
+    "birth_death_fit": MoveSpec("fitted_objects", "build_fitted_birth_death_move", False),
+    "replace": MoveSpec("fitted_objects", "build_replace_move", False),
+    "split_merge_fit": MoveSpec("fitted_objects", "build_fitted_split_merge_move", False),
     "split_merge": MoveSpec("split_merge", "build_split_merge_move", False),
     "morph": MoveSpec("morph", "build_morph_move", False),
 }

@@ -20,6 +20,15 @@ too; that stays correct but makes the switch run every move. A scene's sample si
 ``log_joint = log_prior + log_likelihood``, and the compacted slot arrays of
 ``model.scene.scene_to_sites``) are computed from the chain state only for collected draws
 (``postprocess_fn``).
+
+One compilation for many images. Nothing about the image is baked into the compiled step: ``sample``
+builds the moves at trace time from ``model_args``' image (a traced array under
+``MCMC(..., jit_model_args=True)``) and from image-derived tables that ``init`` computes once per run
+and keeps in the state (``ImageTables``: the fitted object proposal of ``kernels.moves.object_proposal``
+and the data-driven birth map's surprise scores); the warm-up length is a state field too. So
+``MCMC(SceneRJMCMC(...), jit_model_args=True)`` compiles on the first ``run`` and reuses the program for
+every later image of the same shape (``ScenePrior`` is registered as a static pytree node for this: it is
+hashable by identity, and the same prior object hits the cache).
 """
 
 from __future__ import annotations
@@ -35,15 +44,39 @@ from numpyro.util import is_prng_key
 from kernels.initial_scene import draw_objects, saturated_count
 from kernels.move_mixture import mixture_step
 from kernels.move_registry import MOVES, build_move
+from kernels.moves.birth_death import surprise_map
+from kernels.moves.object_proposal import (ObjectProposal, default_num_candidates, fit_object_proposal,
+                                           prior_only_proposal)
 from kernels.scene_state import MoveContext, SceneState, init_state
 from model.prior import ScenePrior
 from model.scene import Scene, counts_by_type, empty_scene, scene_to_sites, sites_to_scene
 from model.types import Array, PRNGKey
 
+# the prior travels through MCMC(jit_model_args=True)'s traced arguments as static structure (no leaves)
+if not getattr(ScenePrior, "_skyscene_static_pytree", False):
+    jax.tree_util.register_static(ScenePrior)
+    ScenePrior._skyscene_static_pytree = True
+
+FITTED_MOVES = ("birth_death_fit", "replace", "split_merge_fit")
+"""Moves that use the fitted object proposal (``ImageTables.proposal``)."""
+
 DEFAULT_WEIGHTS: dict[str, float] = {
     "birth_death": 3.0, "location": 3.0, "resize": 2.0, "rotate": 1.0, "split_merge": 1.0, "morph": 1.0,
     "depth_swap": 0.5,
 }
+
+
+class ImageTables(NamedTuple):
+    """What ``init`` derives from the image once per run (module docstring).
+
+    proposal : the fitted object proposal (``q = f`` when no move uses it or there is no image).
+    birth_scores : (H, W) surprise scores of the data-driven birth map (zeros without an image).
+    num_warmup : int32, the warm-up length (scale adaptation stops there).
+    """
+
+    proposal: ObjectProposal
+    birth_scores: Array
+    num_warmup: Array
 
 
 class RJMCMCState(NamedTuple):
@@ -59,6 +92,7 @@ class RJMCMCState(NamedTuple):
     num_accepted : ``(M,)`` how often each move was accepted.
     rng_key : this chain's key (NumPyro's ``sample`` receives none).
     select_key : seed of the move schedule, shared by all chains of a vectorised run.
+    tables : the run's ``ImageTables`` (the same in every chain).
     """
 
     z: SceneState
@@ -71,9 +105,10 @@ class RJMCMCState(NamedTuple):
     num_accepted: Array
     rng_key: PRNGKey
     select_key: PRNGKey
+    tables: ImageTables
 
 
-def build_step(moves: Sequence[Callable], log_weights: Array, adapt: Array, num_warmup: int,
+def build_step(moves: Sequence[Callable], log_weights: Array, adapt: Array, num_warmup: int | Array,
                target_accept: float) -> Callable[[PRNGKey, RJMCMCState], RJMCMCState]:
     """The pure kernel ``step(select_key, state) -> state``; ``select_key`` picks the move."""
 
@@ -89,7 +124,7 @@ def build_step(moves: Sequence[Callable], log_weights: Array, adapt: Array, num_
             z=chain, move_id=m, accepted=info.accepted, log_accept_ratio=info.log_accept_ratio,
             iteration=state.iteration + 1, log_scales=jnp.clip(log_scales, -6.0, 6.0),
             num_proposed=state.num_proposed.at[m].add(1), num_accepted=state.num_accepted.at[m].add(info.accepted),
-            rng_key=rng_key, select_key=state.select_key,
+            rng_key=rng_key, select_key=state.select_key, tables=state.tables,
         )
 
     return step
@@ -119,6 +154,8 @@ class SceneRJMCMC(MCMCKernel):
     target_accept : the acceptance rate adaptation aims at.
     move_options : ``{name: {option: value}}`` static options for the builders.
     seed : extra seed of the move schedule (mixed with the run's key).
+    proposal : the fitted object proposal of the ``FITTED_MOVES`` (default: fitted to each run's image by
+        ``kernels.moves.object_proposal.fit_object_proposal``).
     resync_every : every so many iterations the likelihood cache and both densities are recomputed
         from the scene by a full render, so float32 rounding in the incremental updates cannot
         accumulate (the scene, hence the chain, is unchanged by it); 0 turns it off.
@@ -133,7 +170,7 @@ class SceneRJMCMC(MCMCKernel):
                  weights: Sequence[float] | Mapping[str, float] | None = None, init: str | Scene = "empty",
                  adapt_scales: bool = True, target_accept: float = 0.3,
                  move_options: Mapping[str, Mapping[str, Any]] | None = None, seed: int = 0,
-                 resync_every: int = 1000):
+                 resync_every: int = 1000, proposal: ObjectProposal | None = None):
         self._model = scene_model
         self._moves = tuple(moves) if moves is not None else tuple(DEFAULT_WEIGHTS)
         if not self._moves:
@@ -163,8 +200,8 @@ class SceneRJMCMC(MCMCKernel):
         if int(resync_every) < 0:
             raise ValueError(f"resync_every must be >= 0, got {resync_every!r}")
         self._resync_every = int(resync_every)
+        self._proposal = proposal
         self._ctx: MoveContext | None = None
-        self._step = None
         self._vectorized = False
         self._sample_fn = None
 
@@ -200,15 +237,11 @@ class SceneRJMCMC(MCMCKernel):
              model_kwargs: Mapping[str, Any]) -> RJMCMCState:
         """Build the moves for ``(image, prior)`` in ``model_args`` and the initial state(s)."""
         ctx = self._context(model_args, model_kwargs or {})
-        self._ctx = ctx
-        moves = [build_move(m, ctx, **self._move_options.get(m, {})) for m in self._moves]
-        adapt = jnp.asarray([self._adapt_scales and MOVES[m].adapts_scale for m in self._moves])
-        with np.errstate(divide="ignore"):
-            log_weights = jnp.asarray(np.log(self._weights), jnp.float32)
-        self._step = build_step(moves, log_weights, adapt, int(num_warmup), self._target_accept)
+        tables = self._tables(ctx, num_warmup)
+        self._ctx = MoveContext(ctx.prior, ctx.image, ctx.shape, tables.proposal)
         self._vectorized = not is_prng_key(rng_key)
         shared = jax.random.fold_in(rng_key[0] if self._vectorized else rng_key, self._seed)
-        init_one = lambda key, params: self._init_one(ctx, key, shared, params)
+        init_one = lambda key, params: self._init_one(self._ctx, key, shared, params, tables)
         if self._vectorized:
             state = jax.vmap(init_one)(rng_key, init_params)
         else:
@@ -218,23 +251,53 @@ class SceneRJMCMC(MCMCKernel):
 
     def sample(self, state: RJMCMCState, model_args: tuple, model_kwargs: Mapping[str, Any]) -> RJMCMCState:
         """One iteration (of every chain, when vectorised)."""
+        # chains share the schedule and the tables: take chain 0's copies, outside the vmap (unbatched)
+        first = (lambda a: a[0]) if self._vectorized else (lambda a: a)
+        tables = jax.tree_util.tree_map(first, state.tables)
+        # no arguments (a caller driving the kernel itself after init): the context init built
+        ctx = self._context(model_args, model_kwargs or {}) if (model_args or model_kwargs) else self.context
+        ctx, step = self.step_for(ctx, tables)
+        iteration = first(state.iteration)
+        select_key = jax.random.fold_in(first(state.select_key), iteration)
+        resync = lambda s: s._replace(z=init_state(ctx, s.z.scene))
         if self._vectorized:
-            # chains share the schedule: take chain 0's (identical) counter and seed, outside the vmap
-            iteration = state.iteration[0]
-            select_key = jax.random.fold_in(state.select_key[0], iteration)
-            state = jax.vmap(self._step, in_axes=(None, 0))(select_key, state)
-            resync = jax.vmap(self._resync)
+            state = jax.vmap(step, in_axes=(None, 0))(select_key, state)
+            resync = jax.vmap(resync)
         else:
-            iteration = state.iteration
-            state = self._step(jax.random.fold_in(state.select_key, iteration), state)
-            resync = self._resync
-        if self._resync_every and self._ctx.has_likelihood:
+            state = step(select_key, state)
+        if self._resync_every and ctx.has_likelihood:
             # an unbatched predicate (the shared counter): only every resync_every-th step renders
             state = jax.lax.cond((iteration + 1) % self._resync_every == 0, resync, lambda s: s, state)
         return state
 
-    def _resync(self, state: RJMCMCState) -> RJMCMCState:
-        return state._replace(z=init_state(self._ctx, state.z.scene))
+    def step_for(self, ctx: MoveContext, tables: ImageTables) -> tuple[MoveContext, Callable]:
+        """The move context and the pure ``step(select_key, state)`` for ``ctx``'s (possibly traced) image
+        and a run's ``tables``; every array they close over comes from the arguments."""
+        ctx = MoveContext(ctx.prior, ctx.image, ctx.shape, tables.proposal)
+        moves = []
+        for m in self._moves:
+            options = dict(self._move_options.get(m, {}))
+            if m == "birth_death_data" and "proposal_map" not in options:
+                options["proposal_map"] = tables.birth_scores
+            moves.append(build_move(m, ctx, **options))
+        adapt = jnp.asarray([self._adapt_scales and MOVES[m].adapts_scale for m in self._moves])
+        with np.errstate(divide="ignore"):
+            log_weights = jnp.asarray(np.log(self._weights), jnp.float32)
+        return ctx, build_step(moves, log_weights, adapt, tables.num_warmup, self._target_accept)
+
+    def _tables(self, ctx: MoveContext, num_warmup: int) -> ImageTables:
+        """The run's ``ImageTables`` from a concrete image (or none)."""
+        h, w = ctx.shape
+        rows = default_num_candidates(ctx.prior)
+        if self._proposal is not None:
+            proposal = self._proposal
+        elif ctx.has_likelihood and any(m in FITTED_MOVES for m in self._moves):
+            proposal = fit_object_proposal(np.asarray(ctx.image), ctx.prior, num_candidates=rows)
+        else:
+            proposal = prior_only_proposal(rows)
+        scores = surprise_map(ctx.image) if ctx.has_likelihood else jnp.zeros((h, w), jnp.float32)
+        return ImageTables(ObjectProposal(*(jnp.asarray(a) for a in proposal)), jnp.asarray(scores, jnp.float32),
+                           jnp.int32(num_warmup))
 
     def postprocess_fn(self, model_args: tuple, model_kwargs: Mapping[str, Any]) -> Callable:
         """Map a chain's ``SceneState`` to its sample sites (``scene_sites``)."""
@@ -271,7 +334,8 @@ class SceneRJMCMC(MCMCKernel):
         prior.check_shape(shape)
         return MoveContext(prior=prior, image=image, shape=shape)
 
-    def _init_one(self, ctx: MoveContext, key: PRNGKey, shared: PRNGKey, init_params: Any) -> RJMCMCState:
+    def _init_one(self, ctx: MoveContext, key: PRNGKey, shared: PRNGKey, init_params: Any,
+                  tables: ImageTables) -> RJMCMCState:
         k_scene, k_chain = jax.random.split(key)
         if init_params is not None:
             scene = sites_to_scene(init_params)
@@ -289,5 +353,5 @@ class SceneRJMCMC(MCMCKernel):
             z=chain, move_id=jnp.int32(-1), accepted=jnp.bool_(False), log_accept_ratio=jnp.float32(0.0),
             iteration=jnp.int32(0), log_scales=jnp.zeros((m,), jnp.float32),
             num_proposed=jnp.zeros((m,), jnp.int32), num_accepted=jnp.zeros((m,), jnp.int32),
-            rng_key=k_chain, select_key=shared,
+            rng_key=k_chain, select_key=shared, tables=tables,
         )

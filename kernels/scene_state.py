@@ -53,11 +53,15 @@ class MoveInfo(NamedTuple):
 
 @dataclass(frozen=True, eq=False)
 class MoveContext:
-    """Static inputs every move closes over: the prior, the image (or ``None``), the image shape."""
+    """Inputs every move closes over: the prior, the image (or ``None``), the image shape, and the fitted
+    object proposal (``kernels.moves.object_proposal.ObjectProposal``; ``None``: fitted from the image by
+    the moves that use it). The image and the proposal may be traced arrays: one compiled kernel then
+    serves every image of the shape."""
 
     prior: ScenePrior
     image: Image | None
     shape: tuple[int, int]
+    proposal: Any = None
 
     @property
     def has_likelihood(self) -> bool:

@@ -38,6 +38,7 @@ from model.scene import Scene, counts_by_type, num_objects
 from model.shapes import circle, rectangle, square
 from model.simulate import sample_scene
 from rjmcmc_checks import use_full_render_engine
+from test_moves_object_proposal import synthetic_proposal
 
 SHAPE = (16, 16)
 NUM_CHAINS, NUM_OUTER, STEPS_PER_IMAGE = 64, 50, 3
@@ -91,8 +92,12 @@ def _successive_conditional(prior: ScenePrior, names: list[str], seed: int):
     log_w = jnp.zeros((len(names),), jnp.float32)
     scales = jnp.ones((len(names),), jnp.float32)
 
+    # the fitted-proposal moves get a fixed peaked candidate table (an image-independent q is a valid
+    # special case of an image-fitted one, and NumPy fitting cannot run on the traced image)
+    proposal = synthetic_proposal(prior, SHAPE, seed=11, rows=8, used=6)
+
     def chain_block(scene, image, sel_keys, keys):
-        ctx = MoveContext(prior, image, SHAPE)
+        ctx = MoveContext(prior, image, SHAPE, proposal)
         # builders precompute static tables from the prior (Python floats): evaluate those eagerly even
         # though this runs under jit; what depends on the traced image stays traced
         with jax.ensure_compile_time_eval():

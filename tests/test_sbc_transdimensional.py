@@ -28,11 +28,12 @@ from model.shapes import circle, square
 from model.simulate import sample_scene
 from rjmcmc_checks import P_MIN, use_full_render_engine
 from test_geweke import simulate_image
+from test_moves_object_proposal import synthetic_proposal
 
 SHAPE = (16, 16)
 NUM_REPS, NUM_DRAWS, THIN, BURN = 400, 9, 100, 500
-MOVES = ("birth_death", "birth_death_data", "morph", "location", "resize")
-WEIGHTS = (2.0, 2.0, 1.0, 2.0, 2.0)
+MOVES = ("birth_death", "birth_death_data", "birth_death_fit", "replace", "morph", "location", "resize")
+WEIGHTS = (2.0, 2.0, 1.0, 1.0, 1.0, 2.0, 2.0)
 # A pixelated object's likelihood is flat while its coverage pattern stays the same and drops at the
 # pattern's edges, so its posterior in x/size is a plateau well under a pixel wide: small local steps mix
 # it (the default 2-pixel box rarely lands on it, and SBC would flag the stuck chains, not a wrong ratio).
@@ -44,6 +45,10 @@ def _prior() -> ScenePrior:
     nig = NormalInverseGamma(mean=0.5, kappa=1.0, alpha=3.0, beta=0.08)
     return ScenePrior(types=(circle(rate=0.7 / area, radius=(2, 4)), square(rate=0.5 / area, half_side=(1.5, 3.5))),
                       appearance=nig, background=nig, capacity=1)
+
+
+PROPOSAL = synthetic_proposal(_prior(), SHAPE, seed=12, rows=6, used=4)
+"""A fixed peaked table for the fitted-proposal moves (NumPy fitting cannot run on the traced image)."""
 
 
 def _statistics(scene) -> jnp.ndarray:
@@ -63,7 +68,7 @@ def test_one_object_posteriors_are_calibrated(monkeypatch):
         k_scene, k_image, k_run = jax.random.split(key, 3)
         truth = sample_scene(k_scene, prior, SHAPE)
         image = simulate_image(k_image, prior, truth)
-        ctx = MoveContext(prior, image, SHAPE)
+        ctx = MoveContext(prior, image, SHAPE, PROPOSAL)
         with jax.ensure_compile_time_eval():
             moves = [build_move(name, ctx, **OPTIONS.get(name, {})) for name in MOVES]
 

@@ -1,0 +1,283 @@
+"""A data-driven proposal density for ONE whole object, fitted to the image once (births and replace moves).
+
+Uniform births (``birth_death``) build an object out of several rough pieces that the chain then rarely
+merges: started empty on 128 x 128 scenes, chains stayed hundreds of nats below the true scene with each
+object covered by 3-5 fragments. This module instead proposes objects that already fit: the image is cut
+into regions of nearly constant colour and every region of an object's size becomes a *candidate* (one per
+region and type), with a centre, sizes and angle estimated from the region. The proposal is the mixture
+
+    q(nu) = p_prior f(nu) + (1 - p_prior) sum_c w_c g_c(nu),                    sum_c w_c = 1,
+
+``f`` the prior object density (``model.prior.log_object_density``: keeps ``q > 0`` wherever ``f > 0``, so
+every object the prior allows can still be born and can die) and ``g_c`` a product of independent pieces
+around candidate ``c`` (type ``k_c``):
+
+    g_c(nu) = [kind = k_c] N(x; x_c, sd_loc_c^2) N(y; y_c, sd_loc_c^2) N(size; s_c, sd_size_c^2)
+              * [N(size2; s2_c, sd_size_c^2) if the type has a second size]
+              * [WN_P(angle; a_c, sd_angle^2) if the type has an angle period P > 0]  * 1[0 <= depth < 1],
+
+with ``WN_P`` the normal wrapped onto ``[0, P)`` (the density of ``(a_c + sd z) mod P``: the sum over
+``k`` of ``N(angle + k P)``, taken over ``|k| <= 3``, which misses < 1e-30 of the mass at ``sd <= P/8``).
+Depth is drawn ``U(0, 1)`` as in the prior. ``g_c`` and ``f`` are densities on the same space (per type:
+centre, sizes, angle when the type has one, depth), so ``q`` is a proper mixture density and
+``log_density`` evaluates it exactly for any object, which is what the reverse of a birth (a death) or of a
+replacement needs. Draws outside the prior's support (a size past its range, a centre off the image) have
+``f = 0`` and are rejected by the Metropolis-Hastings step.
+
+The candidates depend on the image only, never on the chain's state, so the same ``q`` serves the
+forward and the reverse move (no re-fit after an acceptance). They are fitted in NumPy before sampling
+(``fit_object_proposal``) and travel as arrays (``ObjectProposal``), so a compiled sampler takes them as
+traced arguments like the image.
+
+Fitting (``fit_object_proposal``): flat regions are the connected components (4-neighbour) of the pixels
+whose Gaussian-gradient magnitude (sd ``s`` = 1 and 2 px, each giving its own candidates) is below ``3 x`` its pure-noise sd ``noise_sd / (sqrt(8 pi) s^2)``;
+each flat component of at least 3 pixels seeds a watershed (``scipy.ndimage.watershed_ift`` on the
+gradient) that gives the edge pixels to their nearest region. A region whose area is within
+``[0.4, 1.6]`` times a type's allowed areas gives that type's candidate: the centroid, the size with the
+region's area (``area(s, s) = A``, solved on a grid), the angle from the phase of the region's
+``n``-th harmonic moment ``sum (dx + i dy)^n`` (``n = 2 pi / P``) against the same type drawn at angle 0.
+Candidate weights ``w_c`` are proportional to ``IoU_c^4``, the overlap of the region with the candidate's
+shape, so a round region proposes mostly circles and a square one squares.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from model.prior import ScenePrior, log_object_density, type_table
+from model.scene import Scene
+from model.types import Array, PRNGKey
+
+NUM_WRAPS = 3
+"""Wrapped-normal terms each side of the central one."""
+ANGLE_SD = 0.12
+"""Angle sd (rad) of a candidate; below ``P/8`` for a square's ``P = pi/2``."""
+GRADIENT_SCALES = (1.0, 2.0)
+"""Gradient scales (px): the finer one separates small objects, the coarser one finds faint ones."""
+GRADIENT_SIGMA = 3.0
+"""Flat pixels: gradient magnitude below this many pure-noise sds."""
+
+
+class ObjectProposal(NamedTuple):
+    """The candidate table of ``q`` (module docstring); ``N`` rows, unused rows have weight 0.
+
+    kind : (N,) int32 type index. x, y, size, size2, angle : (N,) float32 centres, sizes, angle.
+    sd_loc, sd_size : (N,) float32 widths. log_weight : (N,) ``log w_c`` (``-inf`` for unused rows).
+    log_p_prior : scalar ``log p_prior`` (0 when there is no candidate: then ``q = f``).
+    """
+
+    kind: Array
+    x: Array
+    y: Array
+    size: Array
+    size2: Array
+    angle: Array
+    sd_loc: Array
+    sd_size: Array
+    log_weight: Array
+    log_p_prior: Array
+
+
+def as_arrays(prop: ObjectProposal) -> ObjectProposal:
+    """The table as JAX arrays (it may arrive as NumPy arrays)."""
+    return ObjectProposal(*(jnp.asarray(a) for a in prop))
+
+
+def prior_only_proposal(num_candidates: int) -> ObjectProposal:
+    """``q = f``: no candidates (for prior sampling, or an image with no object-sized region)."""
+    z = np.zeros((num_candidates,), np.float32)
+    return ObjectProposal(kind=np.zeros((num_candidates,), np.int32), x=z, y=z, size=z + 1, size2=z + 1, angle=z,
+                          sd_loc=z + 1, sd_size=z + 1, log_weight=np.full((num_candidates,), -np.inf, np.float32),
+                          log_p_prior=np.float32(0.0))
+
+
+def default_num_candidates(prior: ScenePrior) -> int:
+    """Rows of the candidate table: two per slot and type (regions beyond that are dropped, smallest first)."""
+    return 2 * prior.capacity * prior.num_types
+
+
+def _type_log_terms(prior: ScenePrior, prop: ObjectProposal, kind: Array, x: Array, y: Array, size: Array,
+                    size2: Array, angle: Array) -> Array:
+    """``(N,)`` ``log g_c(nu)`` for one object ``nu`` (depth's factor is 1 inside [0, 1))."""
+    prop = as_arrays(prop)
+    tab = type_table(prior)
+    has2 = jnp.asarray(tab["has_size2"])[kind]
+    period = jnp.asarray(tab["angle_period"])[kind]
+
+    def log_normal(v, m, s):
+        return -0.5 * ((v - m) / s) ** 2 - jnp.log(s) - 0.5 * math.log(2.0 * math.pi)
+
+    lg = log_normal(x, prop.x, prop.sd_loc) + log_normal(y, prop.y, prop.sd_loc) + log_normal(size, prop.size, prop.sd_size)
+    lg = lg + jnp.where(has2, log_normal(size2, prop.size2, prop.sd_size), 0.0)
+    safe_p = jnp.where(period > 0, period, 1.0)
+    wraps = jnp.arange(-NUM_WRAPS, NUM_WRAPS + 1, dtype=jnp.float32) * safe_p
+    la = jax.nn.logsumexp(log_normal(angle + wraps[:, None], prop.angle[None, :], ANGLE_SD), axis=0)
+    in_range = (angle >= 0) & (angle < safe_p)
+    lg = lg + jnp.where(period > 0, jnp.where(in_range, la, -jnp.inf), 0.0)
+    return jnp.where(prop.kind == kind, lg, -jnp.inf) + prop.log_weight
+
+
+def log_density(prior: ScenePrior, prop: ObjectProposal, scene: Scene, slot: Array, shape: tuple[int, int]) -> Array:
+    """``log q(nu)`` of the object in ``slot`` of ``scene`` (treated as active)."""
+    obj = scene._replace(active=jnp.ones_like(scene.active))
+    log_f = log_object_density(prior, obj, shape)[slot]
+    log_g = jax.nn.logsumexp(_type_log_terms(prior, prop, scene.kind[slot], scene.x[slot], scene.y[slot],
+                                             scene.size[slot], scene.size2[slot], scene.angle[slot]))
+    log_p = jnp.asarray(prop.log_p_prior)
+    log_1mp = jnp.log1p(-jnp.minimum(jnp.exp(log_p), 1.0))
+    return jnp.logaddexp(log_p + log_f, log_1mp + log_g)
+
+
+def draw(key: PRNGKey, prior: ScenePrior, prop: ObjectProposal, shape: tuple[int, int]) -> dict[str, Array]:
+    """One object ``nu ~ q``: ``{kind, x, y, size, size2, angle, depth}``."""
+    from kernels.moves.prior_draws import draw_object_parameters, draw_uniform_location
+
+    prop = as_arrays(prop)
+    k_mix, k_prior, k_loc, k_c, k_noise, k_depth = jax.random.split(key, 6)
+    tab = type_table(prior)
+    # from f (uniform location: prior intensity maps are not used by the studies that use this proposal)
+    from_prior = draw_object_parameters(k_prior, prior)
+    if prior.intensity is None:
+        px, py = draw_uniform_location(k_loc, shape)
+    else:
+        from kernels.moves.prior_draws import draw_location_from_map
+        with np.errstate(divide="ignore"):
+            log_w = jnp.asarray(np.log(prior.intensity / prior.intensity.sum()), jnp.float32)
+        px, py = draw_location_from_map(k_loc, log_w)
+    # from a candidate
+    c = jax.random.categorical(k_c, jnp.where(jnp.isfinite(prop.log_weight), prop.log_weight, -1e30))
+    z = jax.random.normal(k_noise, (5,))
+    kind = prop.kind[c]
+    period = jnp.asarray(tab["angle_period"])[kind]
+    size = prop.size[c] + prop.sd_size[c] * z[2]
+    size2 = jnp.where(jnp.asarray(tab["has_size2"])[kind], prop.size2[c] + prop.sd_size[c] * z[3], size)
+    safe_p = jnp.where(period > 0, period, 1.0)
+    angle = jnp.mod(prop.angle[c] + ANGLE_SD * z[4], safe_p)
+    angle = jnp.where((period > 0) & (angle < safe_p), angle, 0.0)
+    cand = {"kind": kind, "x": prop.x[c] + prop.sd_loc[c] * z[0], "y": prop.y[c] + prop.sd_loc[c] * z[1],
+            "size": size, "size2": size2, "angle": angle, "depth": jax.random.uniform(k_depth)}
+    pick_prior = jax.random.uniform(k_mix) < jnp.exp(prop.log_p_prior)
+    prior_obj = dict(from_prior, x=px, y=py)
+    return {name: jnp.where(pick_prior, prior_obj[name], cand[name]) for name in cand}
+
+
+# -- fitting (NumPy, before sampling) -------------------------------------------------------------------
+def estimate_noise_sd(grey: np.ndarray) -> float:
+    """Pixel-noise sd from horizontal neighbour differences: ``1.4826 MAD(diff) / sqrt(2)`` (edges are rare)."""
+    d = np.diff(grey, axis=1).reshape(-1)
+    mad = float(np.median(np.abs(d - np.median(d))))
+    return max(1.4826 * mad / math.sqrt(2.0), 1e-3)
+
+
+def _regions(grey: np.ndarray, noise_sd: float, scale: float) -> np.ndarray:
+    """Watershed labels (1..n) of the flat regions of ``grey`` at gradient scale ``scale`` px (module docstring)."""
+    from scipy import ndimage
+
+    grad = ndimage.gaussian_gradient_magnitude(grey, scale)
+    flat = grad < GRADIENT_SIGMA * noise_sd / (math.sqrt(8.0 * math.pi) * scale * scale)
+    labels, n = ndimage.label(flat)
+    if n == 0:
+        return np.zeros(grey.shape, np.int32)
+    sizes = ndimage.sum_labels(np.ones_like(grey), labels, np.arange(1, n + 1))
+    keep = np.concatenate([[0], np.cumsum(sizes >= 3)]) * np.concatenate([[0], sizes >= 3])
+    markers = keep[labels].astype(np.int32)
+    level = np.clip(grad / max(float(grad.max()), 1e-12) * 65535.0, 0, 65535).astype(np.uint16)
+    return ndimage.watershed_ift(level, markers).astype(np.int32)
+
+
+def _shape_mask(obj_type, size: float, angle: float, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    ca, sa = math.cos(angle), math.sin(angle)
+    u, v = ca * dx + sa * dy, -sa * dx + ca * dy
+    return np.asarray(obj_type.inside(u, v, size, size), bool)
+
+
+def _reference_phase(obj_type, harmonic: int) -> float:
+    """Phase of the ``harmonic``-th moment of the type drawn at angle 0 (mid-range size)."""
+    size = float(np.mean(obj_type.size_range))
+    r = int(math.ceil(obj_type.max_circumradius())) + 2
+    g = np.arange(-r, r + 1, dtype=np.float64) + 0.25  # off-centre so the pixel grid does not alias
+    dx, dy = np.meshgrid(g, g)
+    m = _shape_mask(obj_type, size, 0.0, dx, dy)
+    return float(np.angle(np.sum((dx[m] + 1j * dy[m]) ** harmonic)))
+
+
+def _size_for_area(obj_type, area: float) -> float:
+    lo, hi = obj_type.size_range
+    grid = np.linspace(0.5 * lo, 1.5 * hi, 512)
+    areas = np.array([float(obj_type.area(s, s)) for s in grid])
+    return float(np.clip(grid[np.argmin(np.abs(areas - area))], lo, hi))
+
+
+def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | None = None,
+                        p_prior: float = 0.2, num_candidates: int | None = None) -> ObjectProposal:
+    """The candidate table of ``image`` (module docstring): NumPy arrays, ``num_candidates`` rows."""
+    grey = np.asarray(image, np.float64)
+    if grey.ndim == 3:
+        grey = grey.mean(axis=-1)
+    n_rows = default_num_candidates(prior) if num_candidates is None else int(num_candidates)
+    noise = estimate_noise_sd(grey) if noise_sd is None else float(noise_sd)
+    rows = []
+    for scale in GRADIENT_SCALES:
+        rows.extend(_candidates(grey, prior, _regions(grey, noise, scale)))
+    if not rows:
+        return prior_only_proposal(n_rows)
+    rows.sort(key=lambda r: -r[1])  # largest regions first; the smallest are dropped past n_rows
+    rows = rows[:n_rows]
+    k = len(rows)
+    weight = np.array([r[0] for r in rows])
+    out = prior_only_proposal(n_rows)._asdict()
+    size = np.array([r[5] for r in rows])
+    fill = lambda base, vals, dtype=np.float32: np.concatenate([np.asarray(vals, dtype), np.asarray(base[k:], dtype)])
+    out.update(kind=fill(out["kind"], [r[2] for r in rows], np.int32), x=fill(out["x"], [r[3] for r in rows]),
+               y=fill(out["y"], [r[4] for r in rows]), size=fill(out["size"], size), size2=fill(out["size2"], size),
+               angle=fill(out["angle"], [r[6] for r in rows]), sd_loc=fill(out["sd_loc"], 0.5 + 0.1 * size),
+               sd_size=fill(out["sd_size"], 0.5 + 0.08 * size),
+               log_weight=fill(out["log_weight"], np.log(weight / weight.sum())),
+               log_p_prior=np.float32(math.log(p_prior)))
+    return ObjectProposal(**out)
+
+
+def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray) -> list[tuple]:
+    """``(weight, area, kind, x, y, size, angle)`` of every object-sized region of ``labels``."""
+    num = int(labels.max())
+    rows = []
+    if num > 0:
+        from scipy import ndimage
+
+        index = np.arange(1, num + 1)
+        areas = ndimage.sum_labels(np.ones_like(grey), labels, index)
+        objects = ndimage.find_objects(labels)
+        for m, t in enumerate(prior.types):
+            if prior.rates[m] <= 0:
+                continue
+            lo, hi = t.size_range
+            a_lo, a_hi = float(t.area(lo, lo)), float(t.area(hi, hi))
+            harmonic = int(round(2.0 * math.pi / t.angle_period)) if t.angle_period > 0 else 0
+            ref = _reference_phase(t, harmonic) if harmonic else 0.0
+            for lab, area, sl in zip(index, areas, objects):
+                if sl is None or not (0.4 * a_lo <= area <= 1.6 * a_hi):
+                    continue
+                rr, cc = np.nonzero(labels[sl] == lab)
+                ys, xs = rr + sl[0].start + 0.5, cc + sl[1].start + 0.5
+                cx, cy = float(xs.mean()), float(ys.mean())
+                size = _size_for_area(t, float(area))
+                angle = 0.0
+                if harmonic:
+                    phase = float(np.angle(np.sum((xs - cx + 1j * (ys - cy)) ** harmonic)))
+                    angle = float(np.mod((phase - ref) / harmonic, t.angle_period))
+                    angle = 0.0 if angle >= t.angle_period else angle
+                # IoU of the region with the candidate's shape, on the region's box widened by the size
+                pad = int(math.ceil(t.max_circumradius())) + 1
+                r0, r1 = max(sl[0].start - pad, 0), min(sl[0].stop + pad, grey.shape[0])
+                c0, c1 = max(sl[1].start - pad, 0), min(sl[1].stop + pad, grey.shape[1])
+                gy, gx = np.mgrid[r0:r1, c0:c1]
+                shape_mask = _shape_mask(t, size, angle, gx + 0.5 - cx, gy + 0.5 - cy)
+                region = labels[r0:r1, c0:c1] == lab
+                iou = float(np.sum(shape_mask & region) / max(np.sum(shape_mask | region), 1))
+                rows.append((max(iou, 0.05) ** 4, float(area), m, cx, cy, size, angle))
+    return rows

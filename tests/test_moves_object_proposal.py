@@ -1,0 +1,79 @@
+"""The fitted object proposal: its density is the density of its sampler, and fitting finds the objects."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kernels.moves.object_proposal import (ObjectProposal, draw, fit_object_proposal, log_density,
+                                           prior_only_proposal)
+from model.prior import ScenePrior, log_object_density
+from model.scene import empty_scene, scene_from_lists
+from model.shapes import circle, rectangle, square
+from model.simulate import paint, sample_appearance
+
+SHAPE = (24, 32)
+
+
+def synthetic_proposal(prior: ScenePrior, shape: tuple[int, int], seed: int, rows: int = 12,
+                       used: int = 8, p_prior: float = 0.3) -> ObjectProposal:
+    """A peaked candidate table with random rows (the tests' stand-in for a fitted one)."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    base = prior_only_proposal(rows)._asdict()
+    kind = rng.integers(0, prior.num_types, rows).astype(np.int32)
+    lo = np.array([t.size_range[0] for t in prior.types])[kind]
+    hi = np.array([t.size_range[1] for t in prior.types])[kind]
+    size = rng.uniform(lo, hi).astype(np.float32)
+    period = np.array([t.angle_period for t in prior.types])[kind]
+    weight = np.where(np.arange(rows) < used, rng.uniform(0.2, 1.0, rows), 0.0)
+    with np.errstate(divide="ignore"):
+        log_w = np.log(weight / weight.sum()).astype(np.float32)
+    base.update(kind=kind, x=rng.uniform(0, w, rows).astype(np.float32), y=rng.uniform(0, h, rows).astype(np.float32),
+                size=size, size2=size, angle=(rng.uniform(0, 1, rows) * period).astype(np.float32),
+                sd_loc=np.full(rows, 1.0, np.float32), sd_size=np.full(rows, 0.4, np.float32), log_weight=log_w,
+                log_p_prior=np.float32(np.log(p_prior)))
+    return ObjectProposal(**base)
+
+
+def _prior() -> ScenePrior:
+    area = SHAPE[0] * SHAPE[1]
+    return ScenePrior(types=(circle(rate=2.0 / area, radius=(2, 5)), square(rate=1.6 / area, half_side=(1.5, 4)),
+                             rectangle(rate=1.0 / area, half_width=(1, 3), half_height=(2, 6))), capacity=4)
+
+
+def test_density_is_the_samplers_density():
+    # importance identity E_q[f / q] = 1 (f a normalised density, q > 0 where f > 0): a wrong normalisation
+    # of any mixture part, wrapped angle or size2 term shifts it
+    prior = _prior()
+    prop = synthetic_proposal(prior, SHAPE, seed=0)
+    blank = empty_scene(1)
+
+    def ratio(key):
+        obj = draw(key, prior, prop, SHAPE)
+        scene = blank._replace(**{k: v[None] for k, v in obj.items()}, active=jnp.ones((1,), bool))
+        return jnp.exp(log_object_density(prior, scene, SHAPE)[0] - log_density(prior, prop, scene, 0, SHAPE))
+
+    r = np.asarray(jax.jit(jax.vmap(ratio))(jax.random.split(jax.random.PRNGKey(1), 200_000)))
+    assert np.all(np.isfinite(r)) and np.all(r <= 1 / 0.3 * (1 + 1e-4))
+    assert abs(r.mean() - 1.0) < 4 * r.std() / np.sqrt(len(r)), (r.mean(), r.std())
+
+
+def test_fit_finds_the_objects_of_a_simulated_image():
+    prior = ScenePrior(types=(circle(rate=1e-3, radius=(3, 8)), square(rate=1e-3, half_side=(3, 7))), capacity=8)
+    scene = scene_from_lists(8, kind=[0, 1, 0], x=[12.0, 40.0, 48.0], y=[14.0, 30.0, 12.0], size=[6.0, 5.0, 4.0],
+                             angle=[0.0, 0.4, 0.0])
+    appearance = sample_appearance(jax.random.PRNGKey(2), 8)._replace(
+        colours=jnp.asarray([[0.9], [0.2], [0.7]] + [[0.5]] * 5), background=jnp.asarray([0.45]))
+    image = np.asarray(paint(jax.random.PRNGKey(3), prior, scene, appearance, (48, 64), 0.03))
+    prop = fit_object_proposal(image, prior)
+    used = np.isfinite(prop.log_weight)
+    np.testing.assert_allclose(np.exp(prop.log_weight[used]).sum(), 1.0, rtol=1e-5)
+    for kind, x, y, size in [(0, 12.0, 14.0, 6.0), (1, 40.0, 30.0, 5.0), (0, 48.0, 12.0, 4.0)]:
+        near = used & (prop.kind == kind) & (np.hypot(prop.x - x, prop.y - y) < 1.5) & (np.abs(prop.size - size) < 1.5)
+        assert near.any(), (kind, x, y, size)
+    square_rows = used & (prop.kind == 1) & (np.hypot(prop.x - 40.0, prop.y - 30.0) < 1.5)
+    assert np.min(np.abs(prop.angle[square_rows] - 0.4)) < 0.15
+    # no image: q = f
+    assert float(prior_only_proposal(4).log_p_prior) == 0.0
