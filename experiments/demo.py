@@ -18,8 +18,8 @@
 
 The whole run, JAX compilation included, is sized to finish within a minute on a 2-core CPU: the
 flight filter's two big programs (frame 0 and the step) and the landing decision are compiled ahead of
-time on two threads while the flight is simulated (XLA compiles outside Python's GIL), and the run
-uses those executables.
+time on worker threads while the flight is simulated (XLA compiles outside Python's GIL), and the
+run uses those executables, each as soon as it is ready.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from experiments import simulate_flight, track
 from experiments.cli_support import add_common_options, atomic_path, output_folder
 
 SHAPE = (64, 64)
-NUM_FRAMES = 20
+NUM_FRAMES = 16
 NUM_PARTICLES = 64
 CAPACITY = 48
 LANDING_RADIUS = 6.0
@@ -74,10 +74,11 @@ def _start_compiling(pool: ThreadPoolExecutor, config, prior, levels) -> list:
 
 
 def _compiled_layout(init, step):
-    """``track.run``'s ``(init, step, place)`` from the ahead-of-time executables (their static
-    arguments, the configuration and the particle count, are baked in)."""
-    return (lambda key, config, num, frame: init(key, frame), lambda key, config, state, frame: step(key, state, frame),
-            lambda state: state)
+    """``track.run``'s ``(init, step, place)`` from the futures of the ahead-of-time executables (their
+    static arguments, the configuration and the particle count, are baked in). Each waits for its own
+    compilation only when first called, so frame 0 runs while the step still compiles."""
+    return (lambda key, config, num, frame: init.result()(key, frame),
+            lambda key, config, state, frame: step.result()(key, state, frame), lambda state: state)
 
 
 class _Recorder:
@@ -141,9 +142,9 @@ def true_disc_check(prior, flight_truth: dict, landing: dict) -> dict:
 
     names = [t.name for t in prior.types]
     objs = flight_truth["objects"]
-    world = scene_from_lists(max(len(objs), 1), [names.index(o["type"]) for o in objs], [o["x"] for o in objs],
-                             [o["y"] for o in objs], [o["size"] for o in objs], [o.get("size2", o["size"]) for o in objs],
-                             [o["angle"] for o in objs], [o["depth"] for o in objs])
+    field = lambda name: [o.get(name, o["size"]) if name == "size2" else o[name] for o in objs]  # noqa: E731
+    world = scene_from_lists(max(len(objs), 1), [names.index(o["type"]) for o in objs], field("x"), field("y"),
+                             field("size"), field("size2"), field("angle"), field("depth"))
     r = landing["radius"]
     reach = int(math.floor(r))
     d = np.arange(-reach, reach + 1, dtype=np.float32)
@@ -211,12 +212,12 @@ def run(args: argparse.Namespace) -> int:
     prior = simulate_flight.default_flight_prior()
     config = track.filter_config(prior, SHAPE, CAPACITY)
     costs, levels = track.landing_costs_for(None, prior)
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        compiling = _start_compiling(pool, config, prior, levels)
-        sim_args = argparse.Namespace(frames=NUM_FRAMES, height=SHAPE[0], width=SHAPE[1], noise_sd=0.02, prior=None,
-                                      seed=args.seed, out=str(out / "flight"))
-        simulate_flight.run(sim_args)
-        layout = _compiled_layout(*(future.result() for future in compiling))
+    pool = ThreadPoolExecutor(max_workers=3)
+    layout = _compiled_layout(*_start_compiling(pool, config, prior, levels))
+    pool.shutdown(wait=False)  # the compilations go on; the layout waits for each when it is first used
+    sim_args = argparse.Namespace(frames=NUM_FRAMES, height=SHAPE[0], width=SHAPE[1], noise_sd=0.02, prior=None,
+                                  seed=args.seed, out=str(out / "flight"))
+    simulate_flight.run(sim_args)
     recorder = _Recorder(prior, levels, costs)
     track_args = argparse.Namespace(frames=[str(out / "flight" / "frames.npy")], particles=NUM_PARTICLES,
                                     truth=str(out / "flight" / "truth.json"), prior=None, capacity=CAPACITY,

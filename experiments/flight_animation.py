@@ -75,7 +75,7 @@ def animation_images(frames: np.ndarray, map_classes: np.ndarray, world_box: Seq
     colours = class_colours(num_types)
     h, w = frames.shape[1:3]
     x0, y0, x1, y1 = world_box
-    fig, (ax_map, ax_cam) = plt.subplots(1, 2, figsize=(9.6, 4.8), dpi=80, layout="constrained")
+    fig, (ax_map, ax_cam) = plt.subplots(1, 2, figsize=(10.4, 4.8), dpi=80, layout="constrained")
     map_im = ax_map.imshow(colours[map_classes[0]], extent=(x0, x1, y1, y0), interpolation="nearest")
     if truth is not None:
         for o in truth.get("objects", []):
@@ -91,12 +91,14 @@ def animation_images(frames: np.ndarray, map_classes: np.ndarray, world_box: Seq
     ax_map.set_xticks([])
     ax_map.set_yticks([])
     handles = [Patch(color=colours[m], label=n) for m, n in enumerate(type_names)]
-    handles += [Patch(color=colours[num_types], label="open ground"), Patch(color=colours[num_types + 1], label="unseen")]
+    handles += [Patch(color=colours[num_types], label="open ground"),
+                Patch(color=colours[num_types + 1], label="unseen")]
     ax_map.legend(handles=handles + [est_line, cloud], loc="lower left", fontsize=7, framealpha=0.8, ncol=2)
     cam_im = ax_cam.imshow(frames[0], cmap="gray", vmin=0, vmax=1, extent=(0, w, h, 0), interpolation="nearest")
     m = snapshots[0]["landing"]["margin"]
     cost_im = ax_cam.imshow(snapshots[0]["cost_map"], cmap="YlOrRd", vmin=0, vmax=max_cost, alpha=0.45,
                             extent=(-m, w + m, h + m, -m), interpolation="nearest")
+    fig.colorbar(cost_im, ax=ax_cam, shrink=0.75, label="posterior expected landing cost")
     ax_cam.set_xlim(-m, w + m)
     ax_cam.set_ylim(h + m, -m)
     ax_cam.set_xticks([])

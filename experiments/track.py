@@ -22,8 +22,8 @@ frame with keys ``fold_in(PRNGKey(seed), t)``. Writes into ``DIR``:
   ``[landing]`` table of ``--prior`` (``model.landing_costs``) or ``default_landing_costs()``;
 * ``trajectory.png`` (estimated path with +-2 sd, against the truth when ``--truth`` is given),
   ``diagnostics.png`` (ESS/N and log-evidence increments per frame), ``map.png`` (the detections in the
-  world with the frame footprints), ``landing.png`` (the last frame, the posterior expected cost map
-  and the candidates' obstacle probability, with both chosen discs);
+  world with the frame footprints and the landing discs), ``landing.png`` (the last frame, the
+  posterior expected cost map and the candidates' obstacle probability, with both chosen discs);
 * with ``--checkpoint-every K``: ``checkpoint.npz`` (the filter state and the frames' records so far,
   written atomically every K frames). ``--resume DIR`` continues from ``DIR/checkpoint.npz`` and gives
   the same track as an uninterrupted run with the same seed (the state is saved exactly and every
@@ -240,8 +240,13 @@ def _footprint(pose, shape):
     return pose[0] + c * corners[:, 0] - s * corners[:, 1], pose[1] + s * corners[:, 0] + c * corners[:, 1]
 
 
-def write_figures(out: Path, records: list[dict], objects: list[dict], shape, truth: dict | None, num: int) -> None:
-    """``trajectory.png``, ``diagnostics.png`` and ``map.png``."""
+def _closed(points: np.ndarray) -> np.ndarray:
+    return np.vstack([points, points[:1]])
+
+
+def write_figures(out: Path, records: list[dict], objects: list[dict], shape, truth: dict | None, num: int,
+                  landing: dict | None = None) -> None:
+    """``trajectory.png``, ``diagnostics.png`` and ``map.png`` (with the landing discs when given)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -294,15 +299,18 @@ def write_figures(out: Path, records: list[dict], objects: list[dict], shape, tr
         ax.plot(fx, fy, color="tab:blue", lw=0.4, alpha=0.3)
     if truth is not None:
         for o in truth.get("objects", []):
-            pts = outline(o)
+            pts = _closed(outline(o))
             ax.plot(pts[:, 0], pts[:, 1], color="tab:red", lw=0.8, ls="--")
     for o in objects:
-        pts = outline(o)
+        pts = _closed(outline(o))
         ax.plot(pts[:, 0], pts[:, 1], color="black", lw=1.2, alpha=max(0.15, o["probability"]))
+    if landing:
+        draw_landing_choice(ax, landing, frame_coordinates=False)
     ax.plot(est[:, 0], est[:, 1], "-", color="tab:blue", lw=1)
     ax.invert_yaxis()
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title("world map: detections (black, opacity = probability)" + (", truth dashed" if truth else ""))
+    ax.set_title("world map: detections (black, opacity = probability)" + (", truth dashed" if truth else "")
+                 + (", landing disc green" if landing else ""), fontsize=10)
     save_figure(fig, out / "map.png", dpi=110, bbox_inches="tight")
 
 
@@ -411,7 +419,8 @@ def write_landing_figure(out: Path, frame: np.ndarray, decision, landing: dict) 
         ax.set_xlabel("frame x (pixels)")
     fig.suptitle(f"landing disc r = {landing['radius']:g}: E[cost] {landing['expected_cost']:.2f}, "
                  f"P(obstacle) {landing['obstacle_probability']:.2f} (green);  risk-averse CVaR"
-                 f"{int(100 * landing['cvar_alpha'])} {landing['risk_averse']['cvar']:.2f} (orange, dashed)", fontsize=10)
+                 f"{int(100 * landing['cvar_alpha'])} {landing['risk_averse']['cvar']:.2f} (orange, dashed)",
+                 fontsize=10)
     save_figure(fig, out / "landing.png", dpi=100)
 
 
@@ -499,7 +508,7 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
                 "map": {"objects": objects}, "landing": landing}
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "track.json", document)
-    write_figures(out, records, objects, shape, truth, args.particles)
+    write_figures(out, records, objects, shape, truth, args.particles, landing)
     write_landing_figure(out, frames[-1], decision, landing)
     print(f"tracked {num_frames} frames with {args.particles} particles; {len(objects)} map objects; landing at "
           f"({landing['x']:.1f}, {landing['y']:.1f}), E[cost] {landing['expected_cost']:.2f}, P(obstacle) "

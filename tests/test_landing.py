@@ -28,7 +28,8 @@ def brute_force(classes, weights, levels, radius, alpha):
     reach = int(np.floor(radius))
     num_types = len(levels) - 2
     out = {k: np.zeros((h - 2 * reach, w - 2 * reach)) for k in ("max", "mean", "obstacle", "cvar_max")}
-    offsets = [(a, b) for a in range(-reach, reach + 1) for b in range(-reach, reach + 1) if a * a + b * b <= radius ** 2]
+    span = range(-reach, reach + 1)
+    offsets = [(a, b) for a in span for b in span if a * a + b * b <= radius ** 2]
     for i in range(reach, h - reach):
         for j in range(reach, w - reach):
             disc = np.array([[classes[p, i + a, j + b] for a, b in offsets] for p in range(n)])  # (N, |B|)
@@ -72,7 +73,8 @@ def test_disc_chords_are_the_pixel_disc():
     for radius in (1.0, 2.2, 5.0, 6.7):
         dy, half = disc_chords(radius)
         reach = int(radius)
-        pixels = {(a, b) for a in range(-reach, reach + 1) for b in range(-reach - 1, reach + 2) if a * a + b * b <= radius ** 2}
+        rows, cols = range(-reach, reach + 1), range(-reach - 1, reach + 2)
+        pixels = {(a, b) for a in rows for b in cols if a * a + b * b <= radius ** 2}
         assert pixels == {(a, b) for a, h in zip(dy, half) for b in range(-h, h + 1)}
     with pytest.raises(ValueError, match="does not fit"):
         disc_sums(jnp.zeros((6, 20)), 3.0)
@@ -98,9 +100,11 @@ def tiled_world(removed: set[tuple[int, int]], extra: list[tuple[int, float, flo
     for a in range(SHAPE[0] // 8):
         for b in range(SHAPE[1] // 8):
             if (a, b) not in removed:
-                kind.append(SQUARE), xs.append(8 * b + 4.0), ys.append(8 * a + 4.0), sizes.append(4.0), depth.append(0.9)
+                for column, value in zip((kind, xs, ys, sizes, depth), (SQUARE, 8 * b + 4.0, 8 * a + 4.0, 4.0, 0.9)):
+                    column.append(value)
     for k, x, y, s in extra:
-        kind.append(k), xs.append(x), ys.append(y), sizes.append(s), depth.append(0.1)
+        for column, value in zip((kind, xs, ys, sizes, depth), (k, x, y, s, 0.1)):
+            column.append(value)
     return scene_from_lists(PRIOR.capacity, kind, xs, ys, sizes, depth=depth)
 
 
