@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import resource
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -158,7 +159,8 @@ def true_disc_check(prior, flight_truth: dict, landing: dict) -> dict:
     return {"touched": touched, "cost": float(levels[cls].max())}
 
 
-def summary_text(args, truth: dict, doc: dict, check: dict, risk_check: dict, seconds: float, out: Path) -> str:
+def summary_text(args, truth: dict, doc: dict, check: dict, risk_check: dict, seconds: float, cpu_seconds: float,
+                 out: Path) -> str:
     """The one-screen summary."""
     frames, landing = doc["frames"], doc["landing"]
     est = np.array([[f["x"], f["y"], f["heading"]] for f in frames])
@@ -187,17 +189,19 @@ def summary_text(args, truth: dict, doc: dict, check: dict, risk_check: dict, se
         f"  filter     min ESS/N {min(f['ess'] for f in frames) / NUM_PARTICLES:.2f}, "
         f"resampled at {sum(f['resampled'] for f in frames)} frames, log evidence {doc['log_evidence']:.1f}",
         f"  map        {len(doc['map']['objects'])} detections, {sure} with probability >= 0.5",
-        f"  landing    frame {landing['frame']}, disc r = {landing['radius']:g} px; costs: {cost_line}, "
-        f"open ground {costs['background']:g}, unseen {costs['unknown']:g}",
-        f"    Bayes (min E[cost])  at world ({landing['x']:.1f}, {landing['y']:.1f}): E[cost] "
+        f"  landing    frame {landing['frame']}, disc r = {landing['radius']:g} px (costs: {cost_line}, "
+        f"open ground {costs['background']:g}, unseen {costs['unknown']:g})",
+        f"    Bayes (min E[cost])    at world ({landing['x']:.1f}, {landing['y']:.1f}): E[cost] "
         f"{landing['expected_cost']:.2f}, P(obstacle) {landing['obstacle_probability']:.2f}, CVaR{alpha} "
-        f"{landing['cvar']:.2f}; true world: {touched(check)} (cost {check['cost']:g})",
+        f"{landing['cvar']:.2f}",
+        f"      on the true world: {touched(check)} (cost {check['cost']:g})",
         f"    risk-averse (CVaR{alpha}) at world ({ra['x']:.1f}, {ra['y']:.1f}): E[cost] {ra['expected_cost']:.2f}, "
-        f"P(obstacle) {ra['obstacle_probability']:.2f}, CVaR{alpha} {ra['cvar']:.2f}; true world: "
-        f"{touched(risk_check)} (cost {risk_check['cost']:g})",
-        f"  time       {seconds:.1f} s wall, JAX compilation included",
-        f"files in {out}: flight.gif, landing.png, map.png, trajectory.png, diagnostics.png, track.json, "
-        "flight/ (frames, truth.json, world.png)",
+        f"P(obstacle) {ra['obstacle_probability']:.2f}, CVaR{alpha} {ra['cvar']:.2f}",
+        f"      on the true world: {touched(risk_check)} (cost {risk_check['cost']:g})",
+        f"  time       {seconds:.1f} s wall, {cpu_seconds:.1f} s CPU (all threads), JAX compilation included",
+        f"files in {out}:",
+        "  flight.gif (animation), landing.png, map.png, trajectory.png, diagnostics.png, track.json,",
+        "  flight/ (the simulated frames, truth.json, world.png)",
     ]
     return "\n".join(lines) + "\n"
 
@@ -235,7 +239,9 @@ def run(args: argparse.Namespace) -> int:
     write_gif(out / "flight.gif", images)
     check = true_disc_check(prior, truth, doc["landing"])
     risk_check = true_disc_check(prior, truth, {**doc["landing"], **doc["landing"]["risk_averse"]})
-    summary = summary_text(args, truth, doc, check, risk_check, time.perf_counter() - start, out)
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    summary = summary_text(args, truth, doc, check, risk_check, time.perf_counter() - start,
+                           usage.ru_utime + usage.ru_stime, out)
     with atomic_path(out / "summary.txt") as tmp:
         tmp.write_text(summary)
     print(summary, end="")

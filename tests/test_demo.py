@@ -53,11 +53,11 @@ def test_demo_flies_maps_lands_and_animates(small_demo, tmp_path, monkeypatch, c
     summary = (out / "summary.txt").read_text()
     printed = capsys.readouterr().out
     assert summary in printed
-    assert len(summary.splitlines()) <= 24 and max(len(line) for line in summary.splitlines()) <= 160
+    assert len(summary.splitlines()) <= 24 and max(len(line) for line in summary.splitlines()) <= 110
     assert "4-frame flight" in summary and "8 particles" in summary
     assert f"({landing['x']:.1f}, {landing['y']:.1f})" in summary
     assert f"E[cost] {landing['expected_cost']:.2f}" in summary and "CVaR90" in summary
-    assert "true world:" in summary and "JAX compilation included" in summary
+    assert summary.count("on the true world:") == 2 and "JAX compilation included" in summary
 
 
 def test_demo_refuses_a_file_as_out(tmp_path, capsys):
