@@ -5,8 +5,9 @@ Each animation frame has two panels:
 
 * left, the world (world coordinates, DESIGN.md): the map as the heaviest particle holds it so far --
   its objects coloured by type on open ground, ground no frame has shown yet in grey -- with the true
-  objects' outlines (dashed), the true trajectory, the estimated one, every particle's position (the
-  cloud), the current frame's footprint and the landing discs;
+  objects' outlines (dotted), the true trajectory, the estimated one, every particle's position (the
+  cloud; an inset magnifies it around the weighted mean, with the true position), the current frame's
+  footprint and the landing discs;
 * right, the current camera frame with the posterior expected landing cost laid over it and the two
   chosen discs (Bayes: solid green; CVaR, risk-averse: dashed orange).
 
@@ -94,6 +95,19 @@ def animation_images(frames: np.ndarray, map_classes: np.ndarray, world_box: Seq
     handles += [Patch(color=colours[num_types], label="open ground"),
                 Patch(color=colours[num_types + 1], label="unseen")]
     ax_map.legend(handles=handles + [est_line, cloud], loc="lower left", fontsize=7, framealpha=0.8, ncol=2)
+    # The pose posterior is a fraction of a pixel wide: an inset shows the cloud around its mean.
+    ax_cloud = ax_map.inset_axes((0.70, 0.70, 0.28, 0.28))
+    zoom_cloud = ax_cloud.scatter([], [], s=5, color="navy", alpha=0.5)
+    (zoom_true,) = ax_cloud.plot([], [], "x", color="tab:red", ms=7, mew=2)
+    ax_cloud.axhline(0, color="gray", lw=0.5)
+    ax_cloud.axvline(0, color="gray", lw=0.5)
+    ax_cloud.set_xlim(-1.5, 1.5)
+    ax_cloud.set_ylim(1.5, -1.5)
+    ax_cloud.set_xticks([-1, 0, 1])
+    ax_cloud.set_yticks([-1, 0, 1])
+    ax_cloud.tick_params(labelsize=6, pad=1)
+    ax_cloud.set_title("particles - mean (px); x = truth", fontsize=6, pad=2)
+    true_poses = None if truth is None else np.array([[p["x"], p["y"]] for p in truth["poses"]])
     cam_im = ax_cam.imshow(frames[0], cmap="gray", vmin=0, vmax=1, extent=(0, w, h, 0), interpolation="nearest")
     m = snapshots[0]["landing"]["margin"]
     cost_im = ax_cam.imshow(snapshots[0]["cost_map"], cmap="YlOrRd", vmin=0, vmax=max_cost, alpha=0.45,
@@ -112,6 +126,9 @@ def animation_images(frames: np.ndarray, map_classes: np.ndarray, world_box: Seq
         est = np.array(path)
         est_line.set_data(est[:, 0], est[:, 1])
         cloud.set_offsets(snap["particles"])
+        zoom_cloud.set_offsets(snap["particles"] - snap["pose"][:2])
+        if true_poses is not None:
+            zoom_true.set_data([true_poses[t, 0] - snap["pose"][0]], [true_poses[t, 1] - snap["pose"][1]])
         foot.set_data(*_footprint(snap["pose"], (h, w)))
         cam_im.set_data(frames[t])
         cost_im.set_data(snap["cost_map"])
