@@ -19,6 +19,8 @@ resident memory its own. Printed per configuration:
   threads: the machine is shared, so wall time is noisy);
 * ``us_per_particle_frame``: wall time per frame / N; constant or falling in ``N`` means time per frame
   grows at most linearly; the fitted exponent ``b`` of ``time ~ N^b`` over the sweep is reported;
+* ``stages_per_frame`` (the adaptive tempering's stages, each a reweighting, a resampling and MCMC
+  moves: the work per frame is ~ stages x N) and ``us_per_particle_stage``, wall time / (stages x N);
 * ``bytes_per_particle``: the particle state pytree's bytes / N (every leaf of ``FlightParticles`` plus
   the log weight), and ``peak_rss_mb``, the worker's peak resident set size (JAX runtime and compiled
   code included; its slope over ``N`` is the marginal memory per particle);
@@ -48,7 +50,8 @@ DEFAULT_PARTICLES = (32, 64, 128, 256, 512, 1024)
 DEFAULT_DEVICES = (1, 2, 4)
 COLUMNS = (("particles", "N", "d"), ("devices", "K", "d"), ("frames_per_s", "frames/s", ".2f"),
            ("ms_per_frame", "ms/frame", ".0f"), ("us_per_particle_frame", "us/(N frame)", ".0f"),
-           ("frames_per_cpu_s", "frames/cpu-s", ".2f"), ("bytes_per_particle", "B/particle", ".0f"),
+           ("frames_per_cpu_s", "frames/cpu-s", ".2f"), ("stages_per_frame", "stages/frame", ".1f"),
+           ("us_per_particle_stage", "us/(N stage)", ".0f"), ("bytes_per_particle", "B/particle", ".0f"),
            ("peak_rss_mb", "peak RSS MB", ".0f"), ("init_s", "frame0 s", ".1f"), ("first_step_s", "frame1 s", ".1f"))
 
 
@@ -91,13 +94,14 @@ def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity:
     state, info = init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]))
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t0
-    wall, cpu = [], []
+    wall, cpu, stages = [], [], []
     for t in range(1, len(frames)):
         t0, c0 = time.perf_counter(), time.process_time()
         state, info = step(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
         jax.block_until_ready((state, info))
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
+        stages.append(int(info.num_stages))
     timed_wall, timed_cpu = sum(wall[1:]), sum(cpu[1:])
     frames_timed = len(wall) - 1
     rows = sorted({s.data.shape[0] for s in state.log_weights.addressable_shards})
@@ -108,6 +112,8 @@ def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity:
         "frames_per_s": frames_timed / max(timed_wall, 1e-9), "ms_per_frame": 1e3 * timed_wall / frames_timed,
         "us_per_particle_frame": 1e6 * timed_wall / frames_timed / num_particles,
         "frames_per_cpu_s": frames_timed / max(timed_cpu, 1e-9),
+        "stages_per_frame": float(np.mean(stages[1:])),
+        "us_per_particle_stage": 1e6 * timed_wall / sum(stages[1:]) / num_particles,
         "state_bytes": state_bytes, "bytes_per_particle": state_bytes / num_particles,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "init_s": init_s, "first_step_s": wall[0], "min_ess_frac": float(info.ess) / num_particles,

@@ -24,12 +24,16 @@ Equality with one device
 Random draws do not depend on the layout (``jax.random`` with the partitionable Threefry that JAX uses
 by default), so a sharded run makes the same draws as an unsharded one. Results are nevertheless equal
 only up to float32 rounding: a sum over particles is computed as ``K`` partial sums plus an
-``all-reduce``, a different order of additions than one device's. The tempering bisection and the
-resampling thresholds then see values one ulp apart; that moves a stage's temperature increment by an
-ulp and the log weights by ``~ulp x |log G|`` (1e-3 nats for ``|log G| ~ 1e4``), and changes an ancestor
-only when a cumulative weight lands within rounding of a resampling point, which a fixed seed makes
-a deterministic, rare event. ``tests/test_sharding.py`` checks identical particles (hence identical
-ancestors) and pose means within 1e-4 px over a few frames.
+``all-reduce``, a different order of additions than one device's. Most of the filter passes that on
+smoothly, but a decision taken on such a sum is discontinuous: the tempering bisection's comparison
+``ESS(mid) >= target`` flipped by an ulp moves the stage's temperature by ``room / 2^k`` (with
+``|log G| ~ 1e4`` nats, log weights then move by ~0.1-1 nat), and a resampling point or a Metropolis
+test sitting within rounding of its threshold changes an ancestor or an acceptance. From that frame on
+the two runs follow different, equally valid paths of the same algorithm: the same distribution, not
+the same draws. (Measured: 8 particles on 4 devices, 48 x 48 frames, the track configuration: frames 0-1
+identical particles, frame 2 pose means 1e-3 px apart, frame 0 log evidence 0.015 nats of 3525.) Without the
+bisection (one reweighting per frame after frame 0), the particles stay identical frame after frame;
+``tests/test_sharding.py`` checks that, and N / K particles per device.
 
 Multi-host
 ----------
@@ -37,8 +41,9 @@ The same code runs over several hosts: call ``initialize_distributed()`` (``jax.
 in every process before any other JAX call, then ``device_mesh()`` spans ``jax.devices()``, the
 *global* device list, and every process runs the same program (single-program, multi-data). Inputs that
 all processes share (keys, frames) are replicated; ``host_copy`` gathers a sharded result to every
-host (``multihost_utils.process_allgather``) before it is written out. On CPU, cross-process
-collectives need ``jax.config.update("jax_cpu_collectives_implementation", "gloo")``. The coordinator's
+host (``multihost_utils.process_allgather``) before it is written out, by process 0 only. On CPU,
+cross-process collectives use Gloo over TCP (JAX's default ``jax_cpu_collectives_implementation``). Every
+process builds the same mesh (over the global device count) and uses the same seed. The coordinator's
 address, the process count and the process index come from the arguments, else from
 ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID``, else from a cluster manager
 JAX detects (SLURM, Open MPI, Kubernetes, Cloud TPU).
