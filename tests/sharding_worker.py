@@ -82,15 +82,15 @@ def flight() -> None:
         mesh = device_mesh(ARGS.devices)
         init = lambda k, c, n, f: sharded_flight_filter_init(k, c, n, f, mesh)  # noqa: E731
         step = lambda k, c, s, f: sharded_flight_filter_step(k, c, s, f, mesh)  # noqa: E731
-    out: dict[str, list] = {name: [] for name in ("pose_mean", "pose_sd", "ess", "num_stages", "resampled", "log_evidence",
-                                                  "lag_poses", "log_weights", "active", "x")}
+    out: dict[str, list] = {name: [] for name in ("pose_mean", "pose_sd", "ess", "num_stages", "resampled",
+                                                  "log_evidence", "lag_poses", "log_weights", "active", "x")}
     state = None
     for t in range(NUM_FRAMES):
         k = jax.random.fold_in(key, t)
         state, info = (init(k, config, NUM_PARTICLES, jnp.asarray(frames[0])) if t == 0
                        else step(k, config, state, jnp.asarray(frames[t])))
-        for name, value in (("pose_mean", info.pose_mean), ("pose_sd", info.pose_sd), ("ess", info.ess), ("num_stages", info.num_stages),
-                            ("resampled", info.resampled), ("log_evidence", state.log_evidence),
+        for name, value in (("pose_mean", info.pose_mean), ("pose_sd", info.pose_sd), ("ess", info.ess),
+                            ("num_stages", info.num_stages), ("resampled", info.resampled), ("log_evidence", state.log_evidence),
                             ("lag_poses", state.particles.lag_poses), ("log_weights", state.log_weights),
                             ("active", state.particles.world.active), ("x", state.particles.world.x)):
             out[name].append(np.asarray(value))
