@@ -33,9 +33,9 @@ from experiments.cli_support import (UserError, add_common_options, output_folde
 MIN_COUNT, MAX_COUNT = 3, 10
 # Within-model moves get most of the weight, slice moves among them (the report found them better at
 # finding objects): every newborn object must be fitted before more births pile pieces onto one object.
-MOVES = ("birth_death_fit", "replace", "birth_death_data", "split_merge", "morph", "location", "slice_location", "slice_size",
-         "resize", "rotate", "depth_swap")
-WEIGHTS = (2.0, 1.5, 0.5, 0.5, 0.5, 2.0, 2.0, 2.0, 1.0, 1.0, 0.3)
+MOVES = ("birth_death_fit", "replace", "split_merge_fit", "birth_death_data", "split_merge", "morph", "location",
+         "slice_location", "slice_size", "resize", "rotate", "depth_swap")
+WEIGHTS = (2.0, 1.5, 1.5, 0.5, 0.5, 0.5, 2.0, 2.0, 2.0, 1.0, 1.0, 0.5)
 
 
 def study_prior(size: int, noise_sd: float):
