@@ -8,9 +8,9 @@ statistics integrated out across frames), but the textbook algorithm of the repo
 2. reweight once by the frame's collapsed likelihood increment ``G_t`` (no tempering);
 3. resample when ``ESS < N/2``;
 
-and no pose rejuvenation. Frame 0 is the same tempered SMC sampler from the world prior as the
-Rao-Blackwellised filter's (its pose is known, so it has no pose to track), so both filters start from
-the same kind of map and the comparison is about tracking. The reversible-jump exploration of newly visible objects is kept (at
+and no pose rejuvenation. Frame 0 is initialised as in the Rao-Blackwellised filter (its pose is
+known, so there is nothing to track; ``initial_smc`` chooses the same sampler for both), so both
+filters start from the same kind of map and the comparison is about tracking. The reversible-jump exploration of newly visible objects is kept (at
 ``b = 1``), since without it the map would stay empty and the comparison would say nothing; it moves
 objects only, so pose diversity still comes from the prior alone. With a frame likelihood whose log
 differs by hundreds of nats between poses 0.05 px apart, one reweighting leaves ESS ~ 1: that collapse

@@ -29,14 +29,20 @@ independence). The target at frame ``t`` is
 Frame 0's pose is ``(W/2, H/2, 0)`` by definition of world coordinates; its velocity and turn rate get
 the prior ``N(0, initial_speed_sd^2)`` per axis and ``N(0, initial_turn_sd^2)``.
 
-Frame 0 (an SMC sampler from the prior)
----------------------------------------
-Every particle's world is a draw of ``X cap D_0`` from the prior (``_prior_world``), so the particles
-exactly target ``pi_{0,0}`` = the prior; the frame's likelihood is then tempered in as in step 3 below
-(``initial_max_stages`` stages at most), with ``initial_stage_explore_steps`` reversible-jump steps
-after every stage and ``initial_explore_steps`` at ``b = 1``. The report's "MCMC to initialise the
-filter" (§3.2) becomes the move step of this sampler, and the resampling between stages sends the
-particles whose maps explain the image onward instead of leaving each chain to its own luck.
+Frame 0
+-------
+Two options (``initial_smc``). By default (``False``) every particle is an independent reversible-jump
+chain from an empty world, ``initial_explore_steps`` steps with the likelihood annealed up from
+``INITIAL_ANNEAL`` over the first 60% (the report's "MCMC to initialise the particle filter", §3.2):
+equally weighted, so frame 0 is an MCMC *initialisation*, not an exact draw of ``pi_0``, but the
+particles' map errors are independent and later frames' weights choose between them. With ``True``,
+the exact alternative: every world is a draw of ``X cap D_0`` from the prior (``_prior_world``), the
+frame's likelihood is tempered in as in step 3 below (``initial_max_stages`` stages at most) with
+``initial_stage_explore_steps`` reversible-jump steps after every stage and ``initial_explore_steps``
+at ``b = 1``: an SMC sampler that targets ``pi_0`` exactly, whose resampling however collapses the
+population onto one map lineage within the frame (measured: on the benchmark's default flight the
+chains gave pose RMSE ~1 px, the sampler 3.5 px, from a worse shared map). Everything below holds from
+frame 1 on, given particles targeting ``pi_0``.
 
 The algorithm per frame (annealed resample-move)
 ------------------------------------------------
@@ -141,7 +147,7 @@ from model.flight import (FlightDynamics, FlightState, Pose, frame_to_world, ini
                           world_to_frame)
 from model.prior import ScenePrior, circumradius, inside, type_table
 from model.render import ComponentStatistics, as_channels
-from model.scene import Scene
+from model.scene import Scene, empty_scene
 from model.types import Array, Image, PRNGKey
 from model.window import component_log_likelihood_change, window_shape
 
@@ -169,8 +175,12 @@ class FlightFilterConfig:
     stage_explore_steps : reversible-jump steps after every intermediate stage (``initial_stage_explore_steps``
         at frame 0, where the world starts from its prior and every stage must move it).
     initial_max_stages : bound on frame 0's tempering stages.
-    temper : ``False`` gives one reweighting per frame from frame 1 on (the SIR baseline; frame 0 is always
-        the tempered SMC sampler from the prior, so both filters start from the same kind of map).
+    initial_smc : frame 0 as the tempered SMC sampler from the world prior; ``False``: the particles are
+        independent reversible-jump chains from an empty world, ``initial_explore_steps`` steps each with
+        the likelihood annealed up from ``INITIAL_ANNEAL`` over the first 60% (an MCMC initialisation,
+        report §3.2: equally weighted, not exactly ``pi_0``, but the maps' errors are independent).
+    temper : ``False`` gives one reweighting per frame from frame 1 on (the SIR baseline; frame 0 follows
+        ``initial_smc`` either way, so both filters start from the same kind of map).
     move_pose : ``False`` switches pose rejuvenation off (the SIR baseline).
     scheme : resampling scheme name (``kernels.resampling.get_scheme``).
     birth_uniform_fraction : share of births with a centre uniform over the dilated frame (else
@@ -195,10 +205,11 @@ class FlightFilterConfig:
     max_stages: int = 24
     pose_steps: int = 2
     explore_steps: int = 16
-    initial_explore_steps: int = 100
+    initial_explore_steps: int = 300
     initial_stage_explore_steps: int = 10
     initial_max_stages: int = 96
     stage_explore_steps: int = 0
+    initial_smc: bool = False
     temper: bool = True
     move_pose: bool = True
     scheme: str = "systematic"
@@ -530,6 +541,7 @@ class BirthProposal(NamedTuple):
 
 
 NUM_CANDIDATES = 24
+INITIAL_ANNEAL = 0.05
 POSE_SCALE_FLOOR = (0.004, 0.004, 1e-4)
 POSE_SCALE_FACTORS = (0.25, 1.0, 4.0)
 LOCAL_SCALE_FACTORS = (1.0, 0.2, 0.04)
@@ -856,7 +868,7 @@ def _choose_increment(log_weights: Array, increment: Array, room: Array, target:
 def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weights: Array, t: Array,
                 lag_frames: Array, new_pixels: Array, pose_moves: bool, rendered: int, stage_explore_steps: int,
                 final_explore_steps: int, max_stages: int, bridge: tuple[Array, Array] | None = None,
-                frame_zero: bool = False) -> tuple[_Work, Array, FrameInfo]:
+                frame_zero: bool = False, ramp: bool = False) -> tuple[_Work, Array, FrameInfo]:
     """Tempered reweighting, resampling and MCMC for frame ``t`` (module docstring, steps 3-5).
 
     The tempered quantity is ``l_t - c`` (``c = work.log_bridge``, 0 except on frame 1's proposal
@@ -884,7 +896,10 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         def body(i, carry):
             w, acc = carry
             k_sel, k_run = jax.random.split(jax.random.fold_in(k, i))
-            w, a = explore_stepper(k_sel, jax.random.split(k_run, num), w, beta)
+            b = beta
+            if ramp:  # frame 0 as independent chains: the likelihood annealed up over 60% of the steps
+                b = beta * jnp.minimum(INITIAL_ANNEAL + (1.0 - INITIAL_ANNEAL) * i / (0.6 * steps), 1.0)
+            w, a = explore_stepper(k_sel, jax.random.split(k_run, num), w, b)
             return w, acc + jnp.mean(a)
 
         w, acc = lax.fori_loop(0, steps, body, (w, jnp.float32(0.0)))
@@ -943,7 +958,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         room = 1.0 - c.beta
         last = c.stage >= max_stages - 1
         inc = tempered(c.work)
-        if config.temper or frame_zero:
+        if config.temper or (frame_zero and config.initial_smc):
             delta = jnp.where(last, room, _choose_increment(c.log_weights, inc, room, target))
         else:
             delta = room
@@ -1022,7 +1037,11 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     y = jnp.full((num_particles,), h / 2, jnp.float32)
     zero = jnp.zeros((num_particles,), jnp.float32)
     flight = FlightState(Pose(x, y, zero), vel[:, 0], vel[:, 1], omega)
-    world = jax.vmap(lambda k: _prior_world(k, config))(jax.random.split(jax.random.fold_in(key, 2), num_particles))
+    if config.initial_smc:
+        world = jax.vmap(lambda k: _prior_world(k, config))(jax.random.split(jax.random.fold_in(key, 2), num_particles))
+    else:
+        world = jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, (num_particles,) + leaf.shape),
+                             empty_scene(config.capacity))
     row = jnp.array([w / 2, h / 2, 0.0], jnp.float32)
     lag_poses = jnp.broadcast_to(row, (num_particles, config.lag + 1, 3))
     cap = config.capacity + 1
@@ -1034,8 +1053,9 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
 @partial(jax.jit, static_argnums=(1, 2))
 def flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: int, frame: Image
                        ) -> tuple[FlightFilterState, FrameInfo]:
-    """Assimilate frame 0: pose ``(W/2, H/2, 0)``, velocity and world from their prior (``D_0``), the
-    likelihood tempered in with reversible-jump exploration at every stage (an SMC sampler from the prior)."""
+    """Assimilate frame 0: pose ``(W/2, H/2, 0)``, velocity from its prior, the world explored by
+    independent annealed reversible-jump chains from empty, or (``config.initial_smc``) by the tempered
+    SMC sampler from the world prior (module docstring, "Frame 0")."""
     k_init, k_run = jax.random.split(key)
     frame = as_channels(frame)
     particles = _initial_particles(k_init, config, num_particles, frame.shape[-1])
@@ -1047,7 +1067,7 @@ def flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     fresh = jnp.ones(config.shape, bool)
     work, log_w, info = _assimilate(k_run, config, work, log_w, t, lag_frames, fresh, False, 1,
                                     config.initial_stage_explore_steps, config.initial_explore_steps,
-                                    config.initial_max_stages, frame_zero=True)
+                                    config.initial_max_stages, frame_zero=True, ramp=not config.initial_smc)
     state = FlightFilterState(work.particle, log_w, info.log_evidence_increment, t, lag_frames)
     return state, info
 
