@@ -35,7 +35,8 @@ from model.shapes import circle, square  # noqa: E402
 from model.simulate import paint, sample_appearance  # noqa: E402
 
 SHAPE = (128, 128)
-MOVE_COSTS = ("location", "slice_location", "resize", "slice_size", "rotate", "slice_angle", "grid", "depth_swap")
+MOVE_COSTS = ("location", "slice_location", "resize", "slice_size", "rotate", "slice_angle", "grid", "depth_swap",
+              "birth_death", "birth_death_fit", "replace", "split_merge_fit")
 
 
 def figure4_scene(key: jax.Array):

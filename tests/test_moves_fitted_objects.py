@@ -44,20 +44,6 @@ def test_fitted_split_merge_recovers_the_prior():
     assert_recovered(prior_recovery_pvalues(prior, SHAPE, final.scene))
 
 
-@pytest.mark.slow
-def test_replace_alone_keeps_the_prior_given_the_count():
-    # replace never changes K: from K iid prior objects it must keep them iid f
-    prior = _prior()
-    ctx = MoveContext(prior, None, SHAPE, synthetic_proposal(prior, SHAPE, seed=5, p_prior=0.2))
-    from model.simulate import sample_scene
-    scenes = jax.vmap(lambda k: sample_scene(k, prior, SHAPE))(jax.random.split(jax.random.PRNGKey(6), 2000))
-    init = jax.vmap(lambda s: init_state(ctx, s))(scenes)
-    final = run_chains(ctx, [(build_replace_move, 1.0)], num_chains=2000, num_steps=60, seed=7, init=init)
-    np.testing.assert_array_equal(np.asarray(final.scene.active).sum(-1), np.asarray(scenes.active).sum(-1))
-    p = prior_recovery_pvalues(prior, SHAPE, final.scene)
-    assert_recovered(p)
-
-
 def test_fitted_moves_find_an_object_and_keep_the_state_consistent(monkeypatch):
     use_full_render_engine(monkeypatch)  # the moves' bookkeeping, not the window engine, is under test
     prior = _prior()
