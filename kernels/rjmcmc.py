@@ -52,11 +52,6 @@ from model.prior import ScenePrior
 from model.scene import Scene, counts_by_type, empty_scene, scene_to_sites, sites_to_scene
 from model.types import Array, PRNGKey
 
-# the prior travels through MCMC(jit_model_args=True)'s traced arguments as static structure (no leaves)
-if not getattr(ScenePrior, "_skyscene_static_pytree", False):
-    jax.tree_util.register_static(ScenePrior)
-    ScenePrior._skyscene_static_pytree = True
-
 FITTED_MOVES = ("birth_death_fit", "replace", "split_merge_fit")
 """Moves that use the fitted object proposal (``ImageTables.proposal``)."""
 

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -55,6 +56,9 @@ class KnownGaussian:
 BackgroundModel = NormalInverseGamma | KnownGaussian
 
 
+# A prior is static structure (no leaves): it may travel through traced arguments, e.g. numpyro's
+# MCMC(jit_model_args=True), and is hashed by identity (eq=False).
+@jax.tree_util.register_static
 @dataclass(frozen=True, eq=False)
 class ScenePrior:
     """Everything the model assumes about a scene before seeing it.
