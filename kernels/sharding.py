@@ -30,7 +30,7 @@ smoothly, but a decision taken on such a sum is discontinuous: the tempering bis
 ``|log G| ~ 1e4`` nats, log weights then move by ~0.1-1 nat), and a resampling point or a Metropolis
 test sitting within rounding of its threshold changes an ancestor or an acceptance. From that frame on
 the two runs follow different, equally valid paths of the same algorithm: the same distribution, not
-the same draws. (Measured: 8 particles on 4 devices, 48 x 48 frames, the track configuration: frames 0-1
+the same draws. (Measured: 8 particles on 4 devices, 48 x 48 frames, frame 0 by the tempered SMC: frames 0-1
 identical particles, frame 2 pose means 1e-3 px apart, frame 0 log evidence 0.015 nats of 3525.) Without the
 bisection (one reweighting per frame after frame 0), the particles stay identical frame after frame;
 ``tests/test_sharding.py`` checks that, and N / K particles per device.

@@ -71,9 +71,10 @@ def flight() -> None:
     # adaptive tempering's bisection is discontinuous in the ESS it compares (a comparison flipped by
     # float32 rounding moves the temperature by room / 2^k), so with it the two layouts' paths drift
     # apart after a few frames (the same distribution, not the same draws; kernels.sharding docstring).
-    # Frame 0 still tempers. Resampling, the MCMC moves and every reduction are exercised either way.
+    # Frame 0 runs the tempered SMC sampler (initial_smc), resampling at every stage at ESS ~ N/2, so
+    # ancestors are drawn across shards. Resampling, the MCMC moves and every reduction are exercised.
     config = FlightFilterConfig(prior=prior, shape=SHAPE, capacity=16, initial_explore_steps=40, explore_steps=6,
-                                max_stages=8, temper=False, resample_threshold=1.0)
+                                max_stages=8, temper=False, resample_threshold=1.0, initial_smc=True)
     frames = crop_flight(3)
     key = jax.random.PRNGKey(5)
     if ARGS.devices == 1:

@@ -55,7 +55,7 @@ def runs(tmp_path_factory) -> dict[int, dict]:
 def test_sharded_filter_matches_unsharded(runs):
     a, b = runs[1], runs[4]
     assert int(a["devices"]) == 1 and int(b["devices"]) == 4
-    # frame 0 tempers in stages, resampling at each (ESS ~ N/2: ancestors drawn across the shards);
+    # frame 0 (initial_smc) tempers in stages, resampling at each (ESS ~ N/2: ancestors drawn across shards);
     # later frames resample every frame (the worker's configuration)
     assert int(a["num_stages"][0]) > 2 and a["resampled"].all()
     np.testing.assert_array_equal(a["num_stages"], b["num_stages"])
