@@ -551,12 +551,19 @@ CANDIDATE_SIZE_SD = 0.6
 
 
 def _gaussian_blur(image: Array, sigma: float) -> Array:
+    """Separable Gaussian blur with zero fill outside the image (``convolve2d(mode="same")``'s result),
+    written as zero padding plus a 'valid' 1-D convolution per row and column, so any image size works
+    (``jax.scipy.signal.convolve2d`` refuses a kernel longer than the image in some dimension)."""
     half = int(math.ceil(3 * sigma))
     x = jnp.arange(-half, half + 1, dtype=jnp.float32)
     g = jnp.exp(-0.5 * (x / sigma) ** 2)
     g = g / jnp.sum(g)
-    out = jax.scipy.signal.convolve2d(image, g[None, :], mode="same")
-    return jax.scipy.signal.convolve2d(out, g[:, None], mode="same")
+
+    def blur_rows(a: Array) -> Array:
+        padded = jnp.pad(a, ((0, 0), (half, half)))
+        return jax.vmap(lambda row: jnp.convolve(row, g, mode="valid"))(padded)
+
+    return blur_rows(blur_rows(image).T).T
 
 
 def blob_candidates(config: FlightFilterConfig, contrast: Array, emphasis: Array) -> tuple[Array, Array, Array]:

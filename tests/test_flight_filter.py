@@ -116,3 +116,20 @@ def test_short_flight_tracks_with_healthy_weights():
                                rtol=1e-5)
     again, _ = flight_filter_init(jax.random.fold_in(key, 0), config, 8, jnp.asarray(flight.frames[0]))
     assert float(again.log_evidence) == float(infos[0].log_evidence_increment)
+
+
+def test_blob_blur_matches_scipy_on_images_smaller_than_its_kernel():
+    """The birth proposal's Gaussian blur is scipy's zero-filled 'same' convolution, whatever the image
+    size (a 32 x 32 frame once failed: jax's convolve2d refused a kernel longer than the image)."""
+    from scipy.signal import convolve2d
+
+    from kernels.flight_filter import _gaussian_blur
+
+    sigma = 2.0
+    half = math.ceil(3 * sigma)
+    g = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+    g /= g.sum()
+    for shape in [(40, 50), (9, 12), (5, 30)]:
+        image = np.random.default_rng(0).random(shape).astype(np.float32)
+        expected = convolve2d(convolve2d(image, g[None, :], mode="same"), g[:, None], mode="same")
+        np.testing.assert_allclose(np.asarray(_gaussian_blur(jnp.asarray(image), sigma)), expected, atol=1e-6)
