@@ -17,13 +17,13 @@ draw.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
 from experiments.cli_support import atomic_path
+from model.flight import frame_outline
 
 # Class colours of the map: object types (in the prior's order; more types cycle), open ground, unseen.
 TYPE_COLOURS = ("#2e7d32", "#b23a2e", "#6a3d9a", "#1f78b4")
@@ -37,13 +37,6 @@ def class_colours(num_types: int) -> np.ndarray:
 
     names = [TYPE_COLOURS[m % len(TYPE_COLOURS)] for m in range(num_types)] + [GROUND_COLOUR, UNSEEN_COLOUR]
     return np.array([to_rgb(c) for c in names])
-
-
-def _footprint(pose, shape) -> tuple[np.ndarray, np.ndarray]:
-    h, w = shape
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h], [0, 0]], np.float64) - [w / 2, h / 2]
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return pose[0] + c * corners[:, 0] - s * corners[:, 1], pose[1] + s * corners[:, 0] + c * corners[:, 1]
 
 
 def animation_images(frames: np.ndarray, map_classes: np.ndarray, world_box: Sequence[float], type_names: Sequence[str],
@@ -129,7 +122,7 @@ def animation_images(frames: np.ndarray, map_classes: np.ndarray, world_box: Seq
         zoom_cloud.set_offsets(snap["particles"] - snap["pose"][:2])
         if true_poses is not None:
             zoom_true.set_data([true_poses[t, 0] - snap["pose"][0]], [true_poses[t, 1] - snap["pose"][1]])
-        foot.set_data(*_footprint(snap["pose"], (h, w)))
+        foot.set_data(*frame_outline(snap["pose"], (h, w)))
         cam_im.set_data(frames[t])
         cost_im.set_data(snap["cost_map"])
         added = len(ax_map.patches), len(ax_cam.patches), len(ax_map.lines), len(ax_cam.lines)

@@ -233,13 +233,6 @@ def map_objects(prior, state, seed: int) -> list[dict]:
     return [detection_record(d) for d in summary.detections]
 
 
-def _footprint(pose, shape):
-    h, w = shape
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h], [0, 0]], np.float64) - [w / 2, h / 2]
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return pose[0] + c * corners[:, 0] - s * corners[:, 1], pose[1] + s * corners[:, 0] + c * corners[:, 1]
-
-
 def _closed(points: np.ndarray) -> np.ndarray:
     return np.vstack([points, points[:1]])
 
@@ -248,6 +241,8 @@ def write_figures(out: Path, records: list[dict], objects: list[dict], shape, tr
                   landing: dict | None = None) -> None:
     """``trajectory.png``, ``diagnostics.png`` and ``map.png`` (with the landing discs when given)."""
     import matplotlib
+
+    from model.flight import frame_outline
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -295,7 +290,7 @@ def write_figures(out: Path, records: list[dict], objects: list[dict], shape, tr
 
     fig, ax = plt.subplots(figsize=(7, 7))
     for r in records:
-        fx, fy = _footprint((r["x"], r["y"], r["heading"]), shape)
+        fx, fy = frame_outline((r["x"], r["y"], r["heading"]), shape)
         ax.plot(fx, fy, color="tab:blue", lw=0.4, alpha=0.3)
     if truth is not None:
         for o in truth.get("objects", []):
@@ -352,11 +347,11 @@ def landing_decision_now(prior, levels, state, history: np.ndarray, valid: np.nd
 
 
 def _choice_record(choice, pose, shape, margin: int) -> dict:
+    from model.flight import Pose, frame_to_world
+
     fx, fy = float(choice.x) - margin, float(choice.y) - margin
-    h, w = shape
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return {"x": pose[0] + c * (fx - w / 2) - s * (fy - h / 2), "y": pose[1] + s * (fx - w / 2) + c * (fy - h / 2),
-            "frame_x": fx, "frame_y": fy, "expected_cost": float(choice.expected_cost),
+    wx, wy = frame_to_world(Pose(*(float(v) for v in pose)), shape, fx, fy)
+    return {"x": float(wx), "y": float(wy), "frame_x": fx, "frame_y": fy, "expected_cost": float(choice.expected_cost),
             "obstacle_probability": float(choice.obstacle_probability), "cvar": float(choice.cvar)}
 
 

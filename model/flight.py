@@ -127,6 +127,16 @@ def frame_to_world(pose: Pose, shape: tuple[int, int], px: Array, py: Array) -> 
     return pose.x + ch * dx - sh * dy, pose.y + sh * dx + ch * dy
 
 
+def frame_outline(pose: tuple[float, float, float], shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's border in world coordinates for plotting: its corners ``(0,0), (W,0), (W,H), (0,H)``
+    mapped by ``frame_to_world``, closed (5 points), as NumPy arrays."""
+    h, w = shape
+    px = np.array([0.0, w, w, 0.0, 0.0])
+    py = np.array([0.0, 0.0, h, h, 0.0])
+    wx, wy = frame_to_world(Pose(*(float(v) for v in pose)), shape, px, py)
+    return np.asarray(wx, np.float64), np.asarray(wy, np.float64)
+
+
 def world_to_frame(pose: Pose, shape: tuple[int, int], wx: Array, wy: Array) -> tuple[Array, Array]:
     """Frame points ``c + R(-heading)(w - (x, y))`` of world points ``(wx, wy)`` (inverse of
     ``frame_to_world``)."""
