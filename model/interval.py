@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
@@ -180,3 +182,42 @@ def interval_model_collapsed(image: Array, prior: IntervalPrior = IntervalPrior(
     log_lik = collapsed_log_likelihood(image, center, radius, prior)
     numpyro.deterministic("log_lik", log_lik)
     numpyro.factor("log_likelihood", log_lik)
+
+
+@partial(jax.jit, static_argnums=3)
+def _grid_log_likelihood(image: Array, centers: Array, radii: Array, prior: IntervalPrior) -> Array:
+    """``(C, R)`` collapsed log likelihood on the grid ``centers x radii``."""
+    return jax.vmap(lambda c: collapsed_log_likelihood(image, c, radii, prior))(centers)
+
+
+class GridPosterior(NamedTuple):
+    """The collapsed 2-D posterior of ``(center, radius)`` evaluated on a regular grid (float64 weights)."""
+
+    centers: np.ndarray  #: (C,) grid centres (cell midpoints)
+    radii: np.ndarray  #: (R,) grid radii (cell midpoints)
+    weights: np.ndarray  #: (C, R) normalised posterior weights
+    mean: dict  #: site name -> posterior mean
+    sd: dict  #: site name -> posterior sd
+    ess_fraction: float  #: ``(E_prior w)^2 / E_prior w^2``: prior importance sampling's ESS / N as N grows
+
+
+def grid_posterior(image: Array, prior: IntervalPrior = IntervalPrior(), spacing: float = 0.02) -> GridPosterior:
+    """Brute-force posterior of the collapsed 2-D target on a grid of ``spacing`` (exact up to the grid).
+
+    The uniform prior makes the posterior weight of a cell ``w = p(y | c, r) / sum p(y | c', r')``. The same
+    grid gives the large-``N`` effective sample size of importance sampling from the prior (method 2):
+    Kong's ``ESS = 1 / sum W_i^2`` tends to ``N (E w)^2 / E w^2`` with expectations over the prior, the grid's
+    ``(mean w)^2 / mean w^2``.
+    """
+    centers = np.arange(prior.center[0] + spacing / 2, prior.center[1], spacing, dtype=np.float32)
+    radii = np.arange(prior.radius[0] + spacing / 2, prior.radius[1], spacing, dtype=np.float32)
+    log_lik = np.asarray(_grid_log_likelihood(image, jnp.asarray(centers), jnp.asarray(radii), prior),
+                         dtype=np.float64)  # (centres, radii)
+    w = np.exp(log_lik - log_lik.max())
+    ess_fraction = float(w.mean() ** 2 / np.mean(w * w))
+    w /= w.sum()
+    mean, sd = {}, {}
+    for name, values, marginal in (("center", centers, w.sum(1)), ("radius", radii, w.sum(0))):
+        mean[name] = float((marginal * values).sum())
+        sd[name] = float(np.sqrt((marginal * (values - mean[name]) ** 2).sum()))
+    return GridPosterior(centers, radii, w, mean, sd, ess_fraction)

@@ -15,8 +15,8 @@ from scipy import stats
 from kernels.ess import ess_from_normalised, normalise_log_weights
 from kernels.importance_sampling import prior_importance_sampling
 from kernels.smc import weighted_mean
-from model.interval import (IntervalPrior, collapsed_log_likelihood, full_log_likelihood, interval_model_collapsed,
-                            interval_model_full, simulate_interval)
+from model.interval import (IntervalPrior, collapsed_log_likelihood, full_log_likelihood, grid_posterior,
+                            interval_model_collapsed, interval_model_full, simulate_interval)
 
 Y = np.array([0.9, 1.4, 0.3, 1.1, 0.7])
 NOISE_SD, PRIOR_SD = 0.5, 1.0
@@ -92,3 +92,13 @@ def test_collapsing_keeps_more_effective_particles(interval_ensembles):
     assert float(res["full"].ess) < 10.0
     assert float(res["collapsed"].ess) > 2.0 * float(res["full"].ess)
     assert abs(float(res["collapsed"].means["center"]) - 50.0) < 2.0
+
+
+def test_collapsed_ess_matches_the_grid_expectation(interval_ensembles):
+    """Method 2's ESS over repeated runs agrees with ``N (E w)^2 / E w^2`` from the exact grid posterior."""
+    image, prior, _ = interval_ensembles
+    n, runs = 10_000, 16
+    run = jax.jit(jax.vmap(lambda k: prior_importance_sampling(k, interval_model_collapsed, n, image, prior).ess))
+    ess = np.asarray(run(jax.random.split(jax.random.PRNGKey(8), runs)), np.float64)
+    expected = n * grid_posterior(image, prior, spacing=0.05).ess_fraction
+    assert abs(ess.mean() - expected) < 4 * ess.std(ddof=1) / math.sqrt(runs), (ess, expected)

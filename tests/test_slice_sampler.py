@@ -14,7 +14,8 @@ import pytest
 from jax.scipy.special import logsumexp
 
 from kernels.slice_sampler import SliceSampler, slice_sample_1d, slice_sample_direction, slice_sweep
-from model.interval import IntervalPrior, collapsed_log_likelihood, interval_model_collapsed, simulate_interval
+from model.interval import (IntervalPrior, collapsed_log_likelihood, grid_posterior, interval_model_collapsed,
+                            simulate_interval)
 
 # A product of three known densities, one per coordinate:
 #   x0 ~ N(1, 2^2);  x1 ~ Gamma(shape 3, rate 2) on x1 > 0 (the support bound is the sampler's);
@@ -107,21 +108,6 @@ def test_direction_update_moves_along_the_line():
     np.testing.assert_allclose(np.asarray(x), [0.2 + t, 0.4 - t], rtol=1e-6)
 
 
-def grid_posterior(image, prior: IntervalPrior, spacing: float = 0.02) -> dict[str, tuple[float, float]]:
-    """Brute-force posterior mean and sd of centre and radius on a grid of the collapsed 2-D target."""
-    centres = np.arange(prior.center[0] + spacing / 2, prior.center[1], spacing, dtype=np.float32)
-    radii = np.arange(prior.radius[0] + spacing / 2, prior.radius[1], spacing, dtype=np.float32)
-    row = jax.jit(jax.vmap(lambda c: collapsed_log_likelihood(image, c, jnp.asarray(radii), prior)))
-    ll = np.asarray(row(jnp.asarray(centres)), dtype=np.float64)  # (centres, radii)
-    w = np.exp(ll - ll.max())
-    w /= w.sum()
-    out = {}
-    for name, values, marginal in (("center", centres, w.sum(1)), ("radius", radii, w.sum(0))):
-        mean = float((marginal * values).sum())
-        out[name] = (mean, float(np.sqrt((marginal * (values - mean) ** 2).sum())))
-    return out
-
-
 @pytest.mark.slow
 def test_slice_kernel_matches_grid_posterior_of_the_interval():
     prior = IntervalPrior()
@@ -131,9 +117,10 @@ def test_slice_kernel_matches_grid_posterior_of_the_interval():
                               progress_bar=False)
     mcmc.run(jax.random.PRNGKey(5), image, prior)
     idata = az.from_numpyro(mcmc)
-    truth = grid_posterior(image, prior)
+    grid = grid_posterior(image, prior)
     summary = az.summary(idata, var_names=["center", "radius"])
-    for name, (mean, sd) in truth.items():
+    for name in ("center", "radius"):
+        mean, sd = grid.mean[name], grid.sd[name]
         row = summary.loc[name]
         draws = idata.posterior[name].values
         assert abs(draws.mean() - mean) < 4 * float(az.mcse(idata, var_names=[name])[name]), (name, row, mean)
