@@ -5,7 +5,8 @@
 
 For each of ``--scenes`` simulated ``size x size`` images (circles and squares like the report's
 Figure 4, drawn from the study's prior, with the true count spread evenly over 3..10 and flat colours
-plus ``N(0, noise_sd^2)`` noise, ``model.simulate``), run ``SceneRJMCMC`` from an EMPTY scene with
+plus ``N(0, noise_sd^2)`` noise, ``model.simulate``; every object identifiable: at least half of it
+visible and its colour ``MIN_CONTRAST`` away from the background's and its neighbours', see ``simulate``), run ``SceneRJMCMC`` from an EMPTY scene with
 ``--chains`` vectorised chains of ``warmup + samples`` iterations (default 4 x 2,000), and report
 
 * the posterior mode of the object count against the truth (the target: right in at least 9 of 10),
@@ -56,18 +57,51 @@ def true_counts(num_scenes: int) -> list[int]:
     return [int(round(c)) for c in np.linspace(MIN_COUNT, MAX_COUNT, num_scenes)]
 
 
+MIN_CONTRAST = 0.15
+"""Least colour difference (3 noise sds at sd 0.05) between an object and the background or an object it
+overlaps: a fainter object is not in the data (removing it RAISES the log joint), so no sampler could
+count it and the study would test the simulator instead."""
+MIN_VISIBLE = 0.5
+"""Least visible fraction of every object's area (the rest may be hidden by objects in front)."""
+
+
 def simulate(seed: int, prior, size: int, noise_sd: float, count: int):
-    """An image whose scene is a prior draw with exactly ``count`` objects: ``(image, scene)``."""
+    """An image whose scene is a prior draw with exactly ``count`` objects: ``(image, scene)``.
+
+    Scenes are redrawn until every object shows at least ``MIN_VISIBLE`` of its area, and colours
+    (``U(0.05, 0.95)``) until each object differs by ``MIN_CONTRAST`` from the background and from the
+    objects it overlaps, so that every true object is identifiable from the image.
+    """
     import jax
     import jax.numpy as jnp
 
-    from model.simulate import paint, sample_appearance, sample_scene
+    from model.prior import circumradius, object_area
+    from model.render import owner_map
+    from model.simulate import Appearance, paint, sample_scene
 
     key = jax.random.PRNGKey(seed)
     k_scene, k_colour, k_noise = jax.random.split(key, 3)
-    scene = sample_scene(k_scene, prior, (size, size))
-    scene = scene._replace(active=jnp.arange(prior.capacity) < count)  # the objects are iid given K
-    appearance = sample_appearance(k_colour, prior.capacity)
+    for attempt in range(1000):
+        scene = sample_scene(jax.random.fold_in(k_scene, attempt), prior, (size, size))
+        scene = scene._replace(active=jnp.arange(prior.capacity) < count)  # the objects are iid given K
+        owner = np.asarray(owner_map(prior, scene, (size, size)))
+        visible = np.bincount(owner.reshape(-1), minlength=prior.capacity + 1)[:count]
+        area = np.asarray(object_area(prior, scene.kind, scene.size, scene.size2))[:count]
+        if np.all(visible >= MIN_VISIBLE * area):
+            break
+    radius = np.asarray(circumradius(prior, scene.kind, scene.size, scene.size2))
+    xy = np.stack([np.asarray(scene.x), np.asarray(scene.y)], axis=-1)
+    rng = np.random.default_rng(int(np.asarray(jax.random.randint(k_colour, (), 0, 2 ** 30))))
+    background = rng.uniform(0.05, 0.95)
+    colours = np.full(prior.capacity, 0.5)
+    for i in range(count):
+        overlaps = [j for j in range(i) if np.hypot(*(xy[i] - xy[j])) < radius[i] + radius[j]]
+        for _ in range(1000):
+            c = rng.uniform(0.05, 0.95)
+            if abs(c - background) >= MIN_CONTRAST and all(abs(c - colours[j]) >= MIN_CONTRAST for j in overlaps):
+                break
+        colours[i] = c
+    appearance = Appearance(jnp.asarray(colours[:, None], jnp.float32), jnp.asarray([background], jnp.float32))
     return paint(k_noise, prior, scene, appearance, (size, size), noise_sd), scene
 
 
@@ -80,7 +114,7 @@ def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, s
     from experiments.batched_posterior import sample_batch
 
     draws = sample_batch(jax.random.PRNGKey(seed), images, prior, dict(zip(MOVES, WEIGHTS)), chains=chains,
-                         warmup=warmup, draws=samples, progress=True)
+                         warmup=warmup, draws=samples, progress=True, sequential=True)
     out = []
     for b in range(images.shape[0]):
         counts = np.asarray(draws["num_objects"][b])

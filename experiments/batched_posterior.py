@@ -36,7 +36,8 @@ RESYNC_EVERY = 1000
 
 def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Mapping[str, float], *, chains: int,
                  warmup: int, draws: int, thin: int = 1, chunk: int = 250, initial: Scene | None = None,
-                 progress: bool = False, kernel_options: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
+                 progress: bool = False, kernel_options: Mapping[str, Any] | None = None,
+                 sequential: bool = False) -> dict[str, np.ndarray]:
     """Posterior draws for every image: sites of shape ``(B, chains, draws, ...)``.
 
     Parameters
@@ -51,6 +52,9 @@ def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Map
     initial : per-image starting scenes (fields of shape ``(B, capacity)``), every chain of an image
         starting there; default empty.
     kernel_options : further ``SceneRJMCMC`` keyword arguments (``move_options``, ...).
+    sequential : run the images and chains one after another (``lax.map``) inside each iteration instead
+        of ``vmap``-ing them (see the module docstring: under ``vmap`` the window engine's branches and
+        bounded loops run for every chain at the cost of the slowest).
     """
     images = np.asarray(images, np.float32)
     num_images = images.shape[0]
@@ -78,10 +82,17 @@ def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Map
             def image_step(image, chain_states):
                 tables = jax.tree_util.tree_map(lambda a: a[0], chain_states.tables)
                 ctx, step = kernel.step_for(MoveContext(prior, image, shape), tables)
-                new = jax.vmap(step, in_axes=(None, 0))(select_key, chain_states)
-                resync = jax.vmap(lambda s: s._replace(z=init_state(ctx, s.z.scene)))
+                resync_one = lambda s: s._replace(z=init_state(ctx, s.z.scene))  # noqa: E731
+                if sequential:
+                    new = jax.lax.map(lambda s: step(select_key, s), chain_states)
+                    resync = lambda ss: jax.lax.map(resync_one, ss)  # noqa: E731
+                else:
+                    new = jax.vmap(step, in_axes=(None, 0))(select_key, chain_states)
+                    resync = jax.vmap(resync_one)
                 return jax.lax.cond((t + 1) % RESYNC_EVERY == 0, resync, lambda s: s, new)
 
+            if sequential:
+                return jax.lax.map(lambda a: image_step(*a), (images, states)), None
             return jax.vmap(image_step)(images, states), None
 
         def kept(states, block):

@@ -61,19 +61,22 @@ def test_density_is_the_samplers_density():
 
 
 def test_fit_finds_the_objects_of_a_simulated_image():
+    # three clear objects and a faint one (contrast 0.05 at noise sd 0.03: no edge the gradient test sees);
+    # the refit puts candidates within a fraction of a pixel of the truth
     prior = ScenePrior(types=(circle(rate=1e-3, radius=(3, 8)), square(rate=1e-3, half_side=(3, 7))), capacity=8)
-    scene = scene_from_lists(8, kind=[0, 1, 0], x=[12.0, 40.0, 48.0], y=[14.0, 30.0, 12.0], size=[6.0, 5.0, 4.0],
-                             angle=[0.0, 0.4, 0.0])
+    truth = [(0, 12.0, 14.0, 6.0), (1, 40.0, 30.0, 5.0), (0, 48.0, 12.0, 4.0), (0, 16.0, 36.0, 5.5)]
+    scene = scene_from_lists(8, kind=[t[0] for t in truth], x=[t[1] for t in truth], y=[t[2] for t in truth],
+                             size=[t[3] for t in truth], angle=[0.0, 0.4, 0.0, 0.0])
     appearance = sample_appearance(jax.random.PRNGKey(2), 8)._replace(
-        colours=jnp.asarray([[0.9], [0.2], [0.7]] + [[0.5]] * 5), background=jnp.asarray([0.45]))
+        colours=jnp.asarray([[0.9], [0.2], [0.7], [0.5]] + [[0.5]] * 4), background=jnp.asarray([0.45]))
     image = np.asarray(paint(jax.random.PRNGKey(3), prior, scene, appearance, (48, 64), 0.03))
     prop = fit_object_proposal(image, prior)
     used = np.isfinite(prop.log_weight)
     np.testing.assert_allclose(np.exp(prop.log_weight[used]).sum(), 1.0, rtol=1e-5)
-    for kind, x, y, size in [(0, 12.0, 14.0, 6.0), (1, 40.0, 30.0, 5.0), (0, 48.0, 12.0, 4.0)]:
-        near = used & (prop.kind == kind) & (np.hypot(prop.x - x, prop.y - y) < 1.5) & (np.abs(prop.size - size) < 1.5)
+    for kind, x, y, size in truth:
+        near = used & (prop.kind == kind) & (np.hypot(prop.x - x, prop.y - y) < 0.6) & (np.abs(prop.size - size) < 0.6)
         assert near.any(), (kind, x, y, size)
-    square_rows = used & (prop.kind == 1) & (np.hypot(prop.x - 40.0, prop.y - 30.0) < 1.5)
-    assert np.min(np.abs(prop.angle[square_rows] - 0.4)) < 0.15
+    square_rows = used & (prop.kind == 1) & (np.hypot(prop.x - 40.0, prop.y - 30.0) < 0.6)
+    assert np.min(np.abs(prop.angle[square_rows] - 0.4)) < 0.1
     # no image: q = f
     assert float(prior_only_proposal(4).log_p_prior) == 0.0

@@ -30,14 +30,20 @@ forward and the reverse move (no re-fit after an acceptance). They are fitted in
 traced arguments like the image.
 
 Fitting (``fit_object_proposal``): flat regions are the connected components (4-neighbour) of the pixels
-whose Gaussian-gradient magnitude (sd ``s`` = 1 and 2 px, each giving its own candidates) is below ``3 x`` its pure-noise sd ``noise_sd / (sqrt(8 pi) s^2)``;
-each flat component of at least 3 pixels seeds a watershed (``scipy.ndimage.watershed_ift`` on the
-gradient) that gives the edge pixels to their nearest region. A region whose area is within
-``[0.4, 1.6]`` times a type's allowed areas gives that type's candidate: the centroid, the size with the
-region's area (``area(s, s) = A``, solved on a grid), the angle from the phase of the region's
-``n``-th harmonic moment ``sum (dx + i dy)^n`` (``n = 2 pi / P``) against the same type drawn at angle 0.
-Candidate weights ``w_c`` are proportional to ``IoU_c^4``, the overlap of the region with the candidate's
-shape, so a round region proposes mostly circles and a square one squares.
+whose Gaussian-gradient magnitude (sd ``s`` = 1 and 2 px, each giving its own candidates) is below ``3 x``
+its pure-noise sd ``noise_sd / (sqrt(8 pi) s^2)``; each flat component of at least 3 pixels seeds a
+watershed (``scipy.ndimage.watershed_ift`` on the gradient) that gives the edge pixels to their nearest
+region. A third segmentation finds objects whose contrast is too low for the gradient test: the connected
+components of the pixels whose smoothed value is far from the background level (``_foreground_regions``).
+A region whose area is within ``[0.4, 1.6]`` times a type's allowed areas gives that type's candidate: the
+centroid, the size with the region's area (``area(s, s) = A``, solved on a grid), the angle from the phase
+of the region's ``n``-th harmonic moment ``sum (dx + i dy)^n`` (``n = 2 pi / P``) against the same type
+drawn at angle 0, then refitted to the pixels by coordinate ascent (``_refine``: moments of a region
+clipped by an occluder, the image border or the watershed are off by a pixel or more, and a one-pixel
+error along an edge costs tens of nats, so only sub-pixel candidates get accepted). Every region has the
+same total weight, shared among its types' candidates in proportion to ``IoU^4``, the overlap of the region
+(with its edge pixels) and the refitted shape, so a round region proposes mostly circles and a square one
+squares. Candidate widths are ``SD_LOC`` and ``SD_SIZE``.
 """
 
 from __future__ import annotations
@@ -55,10 +61,13 @@ from model.types import Array, PRNGKey
 
 NUM_WRAPS = 3
 """Wrapped-normal terms each side of the central one."""
-ANGLE_SD = 0.12
+ANGLE_SD = 0.05
 """Angle sd (rad) of a candidate; below ``P/8`` for a square's ``P = pi/2``."""
 GRADIENT_SCALES = (1.0, 2.0)
 """Gradient scales (px): the finer one separates small objects, the coarser one finds faint ones."""
+SD_LOC, SD_SIZE = 0.15, 0.15
+"""Centre and size sd (px) of a refitted candidate: about the width of the likelihood's plateau (the
+pixels' inside-tests do not change over a fraction of a pixel)."""
 GRADIENT_SIGMA = 3.0
 """Flat pixels: gradient magnitude below this many pure-noise sds."""
 
@@ -190,6 +199,27 @@ def _regions(grey: np.ndarray, noise_sd: float, scale: float) -> np.ndarray:
     return ndimage.watershed_ift(level, markers).astype(np.int32)
 
 
+FOREGROUND_SMOOTHING, FOREGROUND_SIGMA = 1.5, 4.0
+"""Foreground regions: the image smoothed by a Gaussian of this sd (px), pixels this many smoothed-noise sds
+from the background level."""
+
+
+def _foreground_regions(grey: np.ndarray, noise_sd: float) -> np.ndarray:
+    """Connected components (labels 1..n) of the pixels that differ from the background level (the median).
+
+    An object whose colour is close to the background's (contrast of one or two noise sds) has no edge the
+    gradient test sees, so its pixels join the background region; smoothed, its contrast is many noise
+    sds, and it becomes a component of its own. (Touching objects of different colours merge here; the
+    gradient regions separate those.)
+    """
+    from scipy import ndimage
+
+    smooth = ndimage.gaussian_filter(grey, FOREGROUND_SMOOTHING)
+    sd = noise_sd / (2.0 * math.sqrt(math.pi) * FOREGROUND_SMOOTHING)
+    labels, _ = ndimage.label(np.abs(smooth - np.median(grey)) > FOREGROUND_SIGMA * sd)
+    return labels.astype(np.int32)
+
+
 def _shape_mask(obj_type, size: float, angle: float, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
     ca, sa = math.cos(angle), math.sin(angle)
     u, v = ca * dx + sa * dy, -sa * dx + ca * dy
@@ -213,6 +243,54 @@ def _size_for_area(obj_type, area: float) -> float:
     return float(np.clip(grid[np.argmin(np.abs(areas - area))], lo, hi))
 
 
+REFIT_SWEEPS = 3
+"""Coordinate-ascent sweeps of a candidate's refit (``_refine``)."""
+
+
+def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: float, cy: float, size: float,
+            angle: float, at_border: bool = False) -> tuple[float, float, float, float]:
+    """A candidate refitted to its region: coordinate ascent of ``sum_{p in shape} score_p`` over centre,
+    size and angle on sub-pixel grids, ``REFIT_SWEEPS`` coarse sweeps then a fine one (each step moves to
+    the middle of the best plateau). ``at_border``: the object may be cut by the image border, and the
+    ascent also moves the centre and the size together (one coordinate alone cannot move a clipped
+    object outwards: its inner edge would move too).
+
+    ``score`` is each pixel's log likelihood ratio of the region's colour against the background's (on the
+    region, its edge pixels and the background: regions too large for any type), slightly negative on other regions (occluders or neighbours: the shape may extend under them, which a
+    partly hidden object needs). The moments of a region clipped by an occluder or by the image border
+    are biased; this fit is what makes the candidate's centre and size accurate to a fraction of a pixel
+    (a one-pixel error on an object's edge costs tens of nats, so rougher candidates are never accepted).
+    Image-only, like the rest of the table.
+    """
+    lo, hi = obj_type.size_range
+    period = obj_type.angle_period
+    coarse, fine = np.linspace(-1.5, 1.5, 25), np.linspace(-0.12, 0.12, 13)
+    coarse_angle, fine_angle = np.linspace(-0.15, 0.15, 13), np.linspace(-0.012, 0.012, 7)
+    axes = [np.eye(4)[k] for k in range(4 if period > 0 else 3)]
+    if at_border:  # a clipped object: move the centre out while growing, the inner edge fixed
+        axes += [np.array([sx, sy, 1.0, 0.0]) for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+    params = np.array([cx, cy, size, angle], np.float64)
+    for sweep in range(REFIT_SWEEPS + 1):
+        steps, angle_steps = (coarse, coarse_angle) if sweep < REFIT_SWEEPS else (fine, fine_angle)
+        for axis in axes:
+            grid = angle_steps if axis[3] else steps
+            p = params[None, :] + grid[:, None] * axis[None, :]  # (n, 4), all grid points at once
+            col = lambda k: p[:, k, None, None]  # noqa: E731
+            ca, sa = np.cos(col(3)), np.sin(col(3))
+            dx, dy = px[None] - col(0), py[None] - col(1)
+            inside = np.asarray(obj_type.inside(ca * dx + sa * dy, -sa * dx + ca * dy, col(2), col(2)), bool)
+            values = np.where((p[:, 2] >= lo) & (p[:, 2] <= hi), np.sum(np.where(inside, score[None], 0.0), axis=(1, 2)),
+                              -np.inf)
+            best = np.flatnonzero(values >= values.max() - 1e-9)
+            t = float(np.mean(grid[best])) if best.max() - best.min() + 1 == len(best) else float(grid[best[0]])
+            params = params + t * axis
+    params = [float(v) for v in params]
+    if period > 0:
+        params[3] = float(np.mod(params[3], period))
+        params[3] = 0.0 if params[3] >= period else params[3]
+    return params[0], params[1], params[2], params[3]
+
+
 def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | None = None,
                         p_prior: float = 0.2, num_candidates: int | None = None) -> ObjectProposal:
     """The candidate table of ``image`` (module docstring): NumPy arrays, ``num_candidates`` rows."""
@@ -223,7 +301,8 @@ def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | 
     noise = estimate_noise_sd(grey) if noise_sd is None else float(noise_sd)
     rows = []
     for scale in GRADIENT_SCALES:
-        rows.extend(_candidates(grey, prior, _regions(grey, noise, scale)))
+        rows.extend(_candidates(grey, prior, _regions(grey, noise, scale), noise))
+    rows.extend(_candidates(grey, prior, _foreground_regions(grey, noise), noise))
     if not rows:
         return prior_only_proposal(n_rows)
     rows.sort(key=lambda r: -r[1])  # largest regions first; the smallest are dropped past n_rows
@@ -235,14 +314,14 @@ def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | 
     fill = lambda base, vals, dtype=np.float32: np.concatenate([np.asarray(vals, dtype), np.asarray(base[k:], dtype)])
     out.update(kind=fill(out["kind"], [r[2] for r in rows], np.int32), x=fill(out["x"], [r[3] for r in rows]),
                y=fill(out["y"], [r[4] for r in rows]), size=fill(out["size"], size), size2=fill(out["size2"], size),
-               angle=fill(out["angle"], [r[6] for r in rows]), sd_loc=fill(out["sd_loc"], 0.5 + 0.1 * size),
-               sd_size=fill(out["sd_size"], 0.5 + 0.08 * size),
+               angle=fill(out["angle"], [r[6] for r in rows]), sd_loc=fill(out["sd_loc"], np.full_like(size, SD_LOC)),
+               sd_size=fill(out["sd_size"], np.full_like(size, SD_SIZE)),
                log_weight=fill(out["log_weight"], np.log(weight / weight.sum())),
                log_p_prior=np.float32(math.log(p_prior)))
     return ObjectProposal(**out)
 
 
-def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray) -> list[tuple]:
+def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_sd: float) -> list[tuple]:
     """``(weight, area, kind, x, y, size, angle)`` of every object-sized region of ``labels``."""
     num = int(labels.max())
     rows = []
@@ -252,6 +331,13 @@ def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray) -> list
         index = np.arange(1, num + 1)
         areas = ndimage.sum_labels(np.ones_like(grey), labels, index)
         objects = ndimage.find_objects(labels)
+        # regions larger than every type are background: the refit keeps candidates off them
+        a_max = max(float(t.area(t.size_range[1], t.size_range[1])) for t in prior.types)
+        large = np.concatenate([[True], areas > 1.6 * a_max])
+        half = [int(math.ceil(t.max_circumradius())) + 4 for t in prior.types]
+        pad = max(half) + 2
+        padded_grey, padded_labels = np.pad(grey, pad), np.pad(labels, pad)
+        on_image = np.pad(np.ones(grey.shape, bool), pad)
         for m, t in enumerate(prior.types):
             if prior.rates[m] <= 0:
                 continue
@@ -271,13 +357,34 @@ def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray) -> list
                     phase = float(np.angle(np.sum((xs - cx + 1j * (ys - cy)) ** harmonic)))
                     angle = float(np.mod((phase - ref) / harmonic, t.angle_period))
                     angle = 0.0 if angle >= t.angle_period else angle
-                # IoU of the region with the candidate's shape, on the region's box widened by the size
-                pad = int(math.ceil(t.max_circumradius())) + 1
-                r0, r1 = max(sl[0].start - pad, 0), min(sl[0].stop + pad, grey.shape[0])
-                c0, c1 = max(sl[1].start - pad, 0), min(sl[1].stop + pad, grey.shape[1])
-                gy, gx = np.mgrid[r0:r1, c0:c1]
+                # a window of one size per type around the centroid (the shape helpers are JAX functions:
+                # one array shape per type compiles once), off-image pixels padded and scored 0
+                r0, c0 = int(cy) - half[m] + pad, int(cx) - half[m] + pad
+                win = (slice(r0, r0 + 2 * half[m] + 1), slice(c0, c0 + 2 * half[m] + 1))
+                gy, gx = np.mgrid[win[0], win[1]] - pad
+                on = on_image[win]
+                region = (padded_labels[win] == lab) & on
+                patch, bg = padded_grey[win], large[padded_labels[win]] & on
+                c_in = float(np.median(patch[region]))
+                c_bg = float(np.median(patch[bg])) if bg.any() else float(np.median(patch[on & ~region]))
+                # an edge pixel goes to either side in the watershed: its value decides
+                like_in = (np.abs(patch - c_in) < 2.5 * noise_sd) & (np.abs(patch - c_in) < np.abs(patch - c_bg))
+                # the log likelihood ratio "object colour vs background colour" of each pixel (clipped: a
+                # pixel of neither colour is an occluder or a neighbour, which the shape may extend under)
+                llr = np.clip(((patch - c_bg) ** 2 - (patch - c_in) ** 2) / (2.0 * noise_sd ** 2), -8.0, 8.0)
+                score = np.where(on, np.where(region | like_in | bg, llr, -0.05), 0.0)
+                reach = t.max_circumradius() + 2.0
+                at_border = min(cx, cy, grey.shape[1] - cx, grey.shape[0] - cy) < reach
+                cx, cy, size, angle = _refine(t, score, gx + 0.5, gy + 0.5, cx, cy, size, angle, at_border)
                 shape_mask = _shape_mask(t, size, angle, gx + 0.5 - cx, gy + 0.5 - cy)
-                region = labels[r0:r1, c0:c1] == lab
-                iou = float(np.sum(shape_mask & region) / max(np.sum(shape_mask | region), 1))
-                rows.append((max(iou, 0.05) ** 4, float(area), m, cx, cy, size, angle))
-    return rows
+                own = region | (like_in & bg)  # the region with its edge pixels
+                shape_mask = shape_mask & on
+                iou = float(np.sum(shape_mask & own) / max(np.sum(shape_mask | own), 1))
+                rows.append((max(iou, 0.05) ** 4, float(area), m, cx, cy, size, angle, int(lab)))
+    # every region gets the same total weight, shared among its types by IoU^4 (the type of the shape
+    # the region looks like); a partly hidden or clipped region has a low IoU with every type but its
+    # candidate is as good as any other after the refit
+    total: dict[int, float] = {}
+    for r in rows:
+        total[r[7]] = total.get(r[7], 0.0) + r[0]
+    return [(r[0] / total[r[7]],) + r[1:7] for r in rows]
