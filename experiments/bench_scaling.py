@@ -18,7 +18,8 @@ resident memory its own. Printed per configuration:
   frame 1 compiles the step), and ``frames_per_cpu_s`` (per second of the process's CPU time, all
   threads: the machine is shared, so wall time is noisy);
 * ``us_per_particle_frame``: wall time per frame / N; constant or falling in ``N`` means time per frame
-  grows at most linearly; the fitted exponent ``b`` of ``time ~ N^b`` over the sweep is reported;
+  grows at most linearly; the fitted exponent ``b`` of ``time ~ N^b`` over the sweep is reported with
+  its standard error, for wall and for CPU time;
 * ``stages_per_frame`` (the adaptive tempering's stages, each a reweighting, a resampling and MCMC
   moves: the work per frame is ~ stages x N) and ``us_per_particle_stage``, wall time / (stages x N);
 * ``bytes_per_particle``: the particle state pytree's bytes / N (every leaf of ``FlightParticles`` plus
@@ -29,7 +30,11 @@ resident memory its own. Printed per configuration:
 Forced host devices share the host's cores: with 2 cores, 4 devices cannot be faster than 1 -- the
 device sweep then measures the sharding's overhead (collectives, partitioned compile), not a speed-up.
 
-``--json`` prints one line ``{"particle_sweep": [...], "device_sweep": [...], "time_exponent", "host"}``.
+``--particle-chunk B`` overrides the filter's ``particle_chunk`` (0: ``vmap`` over all particles at
+once, the layout before chunking, whose time per particle grew with ``N``).
+
+``--json`` prints one line ``{"particle_sweep": [...], "device_sweep": [...], "time_exponent",
+"time_exponent_se", "cpu_time_exponent", "cpu_time_exponent_se", "host"}``.
 """
 
 from __future__ import annotations
@@ -76,8 +81,12 @@ def particle_state_bytes(state) -> int:
     return int(sum(leaf.size * leaf.dtype.itemsize for leaf in leaves))
 
 
-def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity: int, seed: int) -> dict:
-    """Filter the saved frames with ``num_particles`` over ``num_devices`` and time it."""
+def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity: int, seed: int,
+               particle_chunk: int | None = None) -> dict:
+    """Filter the saved frames with ``num_particles`` over ``num_devices`` and time it (``particle_chunk``
+    overrides the filter's, ``FlightFilterConfig.particle_chunk``; 0 vmaps all particles at once)."""
+    import dataclasses
+
     import resource
 
     import jax
@@ -88,6 +97,8 @@ def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity:
 
     frames = np.load(frames_path)
     config = filter_config(default_flight_prior(), tuple(int(v) for v in frames.shape[1:3]), capacity)
+    if particle_chunk is not None:
+        config = dataclasses.replace(config, particle_chunk=particle_chunk)
     init, step, _ = particle_layout(num_particles, num_devices)
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
@@ -108,6 +119,7 @@ def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity:
     state_bytes = particle_state_bytes(state)
     return {
         "particles": num_particles, "devices": num_devices, "jax_devices": len(jax.devices()),
+        "particle_chunk": config.particle_chunk,
         "particles_per_device": rows, "frames_timed": frames_timed,
         "frames_per_s": frames_timed / max(timed_wall, 1e-9), "ms_per_frame": 1e3 * timed_wall / frames_timed,
         "us_per_particle_frame": 1e6 * timed_wall / frames_timed / num_particles,
@@ -120,7 +132,8 @@ def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity:
     }
 
 
-def _spawn(frames_path: Path, num_particles: int, num_devices: int, capacity: int, seed: int) -> dict:
+def _spawn(frames_path: Path, num_particles: int, num_devices: int, capacity: int, seed: int,
+           particle_chunk: int | None) -> dict:
     env = dict(os.environ)
     flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
     if num_devices > 1:
@@ -128,6 +141,8 @@ def _spawn(frames_path: Path, num_particles: int, num_devices: int, capacity: in
     env["XLA_FLAGS"] = " ".join(flags)
     cmd = [sys.executable, "-m", "experiments.bench_scaling", "--worker", str(frames_path), "--particles",
            str(num_particles), "--devices", str(num_devices), "--capacity", str(capacity), "--seed", str(seed)]
+    if particle_chunk is not None:
+        cmd += ["--particle-chunk", str(particle_chunk)]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         raise RuntimeError(f"worker N={num_particles} K={num_devices} failed:\n{proc.stderr[-2000:]}")
@@ -137,11 +152,17 @@ def _spawn(frames_path: Path, num_particles: int, num_devices: int, capacity: in
 # ------------------------------------------------------------------------------------------------
 # the sweep
 # ------------------------------------------------------------------------------------------------
-def time_exponent(rows: list[dict]) -> float:
-    """Least-squares slope ``b`` of ``log(ms per frame)`` on ``log N`` (``b <= 1``: at most linear)."""
+def time_exponent(rows: list[dict], column: str = "ms_per_frame") -> tuple[float, float]:
+    """Least-squares slope ``b`` of ``log(column)`` on ``log N`` (``b <= 1``: at most linear) and its
+    standard error (residual scatter, ``nan`` with fewer than four rows)."""
+    if len(rows) < 2:
+        return math.nan, math.nan
     n = np.log([r["particles"] for r in rows])
-    t = np.log([r["ms_per_frame"] for r in rows])
-    return float(np.polyfit(n, t, 1)[0]) if len(rows) > 1 else math.nan
+    t = np.log([r[column] for r in rows])
+    if len(rows) < 4:
+        return float(np.polyfit(n, t, 1)[0]), math.nan
+    coef, cov = np.polyfit(n, t, 1, cov=True)
+    return float(coef[0]), float(math.sqrt(cov[0, 0]))
 
 
 def format_table(rows: list[dict]) -> str:
@@ -163,12 +184,14 @@ def main(argv=None) -> int:
     parser.add_argument("--size", type=int, default=48, help="frame side in pixels (default 48)")
     parser.add_argument("--capacity", type=int, default=48, help="world slots per particle (default 48, as track)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--particle-chunk", type=int, default=None, metavar="B",
+                        help="particles per vmapped chunk (default: the filter's; 0: all at once, the old layout)")
     parser.add_argument("--json", action="store_true", help="print one JSON line")
     parser.add_argument("--worker", metavar="FRAMES.npy", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args.worker:
-        row = run_worker(args.worker, args.particles[0], args.devices[0], args.capacity, args.seed)
+        row = run_worker(args.worker, args.particles[0], args.devices[0], args.capacity, args.seed, args.particle_chunk)
         print(json.dumps(row))
         return 0
     if args.frames < 3:
@@ -192,12 +215,14 @@ def main(argv=None) -> int:
         np.save(path, flight.frames)
         for n, k in configs:
             start = time.perf_counter()
-            results[(n, k)] = _spawn(path, n, k, args.capacity, args.seed)
+            results[(n, k)] = _spawn(path, n, k, args.capacity, args.seed, args.particle_chunk)
             print(f"N={n} K={k}: {results[(n, k)]['frames_per_s']:.2f} frames/s "
                   f"({time.perf_counter() - start:.0f} s)", file=sys.stderr, flush=True)
     particle_rows = [results[(n, 1)] for n in args.particles]
     device_rows = [results[(args.device_particles, k)] for k in args.devices]
-    exponent = time_exponent(particle_rows)
+    exponent, exponent_se = time_exponent(particle_rows)
+    cpu_exponent, cpu_exponent_se = time_exponent([dict(r, cpu_ms=1e3 / r["frames_per_cpu_s"]) for r in particle_rows],
+                                                  "cpu_ms")
     host = {"cpus": os.cpu_count(), "load_average": os.getloadavg()[0], "frame_size": args.size,
             "frames": args.frames, "capacity": args.capacity}
     if len(particle_rows) > 1:
@@ -206,14 +231,16 @@ def main(argv=None) -> int:
                                              / (last["particles"] - first["particles"]))
     if args.json:
         print(json.dumps({"particle_sweep": particle_rows, "device_sweep": device_rows, "time_exponent": exponent,
-                          "host": host}))
+                          "time_exponent_se": exponent_se, "cpu_time_exponent": cpu_exponent,
+                          "cpu_time_exponent_se": cpu_exponent_se, "host": host}))
         return 0
     print(f"flight filter, {args.frames} frames of {args.size}x{args.size}, capacity {args.capacity}; "
           f"{host['cpus']} CPUs, load average {host['load_average']:.1f}")
     print("\nparticles (one device):")
     print(format_table(particle_rows))
-    print(f"time per frame ~ N^{exponent:.2f} over N = {args.particles[0]}..{args.particles[-1]} "
-          f"({'at most' if exponent <= 1.0 else 'worse than'} linear)")
+    linear = "at most" if exponent <= 1.0 else ("linear within" if exponent - exponent_se <= 1.0 else "worse than")
+    print(f"time per frame ~ N^{exponent:.2f} +- {exponent_se:.2f} (wall; CPU time ~ N^{cpu_exponent:.2f} +- "
+          f"{cpu_exponent_se:.2f}) over N = {args.particles[0]}..{args.particles[-1]} ({linear} linear)")
     if "rss_mb_per_1000_particles" in host:
         print(f"peak RSS grows {host['rss_mb_per_1000_particles']:.1f} MB per 1000 particles")
     print(f"\ndevices ({args.device_particles} particles; forced host devices share the {host['cpus']} CPUs):")

@@ -190,6 +190,9 @@ class FlightFilterConfig:
     local_resampling : after each frame whose population is equally weighted, exchange the objects of
         retired blocks between particles (``kernels.local_resampling``; the block filter's
         approximation, off by default); ``block_side`` / ``block_count`` give its grid.
+    particle_chunk : particles rendered and moved together (``map_particles``): the per-particle work
+        runs as a loop over chunks of this many, each chunk ``vmap``-ed, so its working set stays in
+        cache and the time per particle does not grow with ``N``; 0 ``vmap``s all particles at once.
     """
 
     prior: ScenePrior
@@ -218,12 +221,15 @@ class FlightFilterConfig:
     local_resampling: bool = False
     block_side: float = 32.0
     block_count: int = 16
+    particle_chunk: int = 32
 
     def __post_init__(self) -> None:
         if self.prior.intensity is not None:
             raise ValueError("the flight filter needs a homogeneous prior (no intensity map)")
         if self.lag < 1 or self.capacity < 1 or self.max_visible < 1 or self.max_stages < 1:
             raise ValueError("lag, capacity, max_visible and max_stages must be >= 1")
+        if self.particle_chunk < 0:
+            raise ValueError("particle_chunk must be >= 0")
         if not 0 < self.target_ess < 1 or not 0 < self.resample_threshold <= 1:
             raise ValueError("target_ess must lie in (0, 1) and resample_threshold in (0, 1]")
         object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
@@ -316,6 +322,34 @@ class _Work(NamedTuple):
     increment: Array
     overflow: Array
     log_bridge: Array
+
+
+def map_particles(fn, chunk: int, *batched):
+    """``jax.vmap(fn)(*batched)`` computed ``chunk`` particles at a time (``lax.map`` over chunks).
+
+    A frame render needs ~0.3 MB of intermediates per particle (``max_visible`` windows of ``P x P``
+    coverage, ownership and pixel arrays, a padded canvas); ``vmap`` over all ``N`` particles makes
+    every fused operation stream ``0.3 N`` MB through memory, so the time per particle grows with
+    ``N`` once that leaves the cache. Chunks keep the working set at ``0.3 chunk`` MB. Chunk ``c``
+    holds particles ``c, c + N/chunk, c + 2 N/chunk, ...`` (a reshape to ``(chunk, N/chunk)``): with
+    the particle axis laid over ``K`` devices in contiguous blocks (``kernels.sharding``, ``K | chunk``)
+    every chunk spans all devices, so the loop runs on unsharded chunk indices and each device works
+    on its own ``chunk / K`` particles per iteration. The result is the same as the plain ``vmap``
+    (particles are independent); ``N <= chunk``, ``N`` not a multiple of ``chunk`` or ``chunk = 0``
+    use the plain ``vmap``."""
+    num = jax.tree_util.tree_leaves(batched)[0].shape[0]
+    if chunk <= 0 or num <= chunk or num % chunk:
+        return jax.vmap(fn)(*batched)
+    groups = num // chunk
+
+    def split(x):
+        return jnp.swapaxes(x.reshape((chunk, groups) + x.shape[1:]), 0, 1)
+
+    def merge(y):
+        return jnp.swapaxes(y, 0, 1).reshape((num,) + y.shape[2:])
+
+    out = lax.map(lambda xs: jax.vmap(fn)(*xs), jax.tree.map(split, batched))
+    return jax.tree.map(merge, out)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -886,10 +920,14 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
     scheme = get_scheme(config.scheme)
     target = config.target_ess * num
     proposal = birth_proposal(config, lag_frames[-1], new_pixels)
-    pose_stepper = jax.vmap(lambda k, w, b, s, v: _pose_step(k, config, w, t, b, s, v, lag_frames, bridge),
-                            in_axes=(0, 0, None, None, None))
-    explore_stepper = jax.vmap(lambda ks, k, w, b: _explore_step(ks, k, config, w, t, b, lag_frames, proposal, rendered),
-                               in_axes=(None, 0, 0, None))
+    chunk = config.particle_chunk
+
+    def pose_stepper(keys, w, b, s, v):
+        return map_particles(lambda k, wk: _pose_step(k, config, wk, t, b, s, v, lag_frames, bridge), chunk, keys, w)
+
+    def explore_stepper(k_sel, keys, w, b):
+        return map_particles(lambda k, wk: _explore_step(k_sel, k, config, wk, t, b, lag_frames, proposal, rendered),
+                             chunk, keys, w)
 
     def tempered(w):
         return w.increment - w.log_bridge
@@ -1089,7 +1127,7 @@ def _start_frame(config: FlightFilterConfig, particles: FlightParticles, t: Arra
         part = part._replace(lag_stats=jax.tree.map(lambda s, x: s.at[-1].set(x), part.lag_stats, stats_t))
         return part, log_marginal_change(config.prior, before, stats_t), overflow
 
-    parts, increment, overflow = jax.vmap(one)(particles)
+    parts, increment, overflow = map_particles(one, config.particle_chunk, particles)
     previous = particles.flight if previous is None else previous
     return _Work(parts, previous, increment, overflow, jnp.zeros_like(increment))
 

@@ -73,8 +73,11 @@ def flight() -> None:
     # apart after a few frames (the same distribution, not the same draws; kernels.sharding docstring).
     # Frame 0 runs the tempered SMC sampler (initial_smc), resampling at every stage at ESS ~ N/2, so
     # ancestors are drawn across shards. Resampling, the MCMC moves and every reduction are exercised.
+    # Particles are rendered and moved 4 at a time (particle_chunk): two chunks, each spanning all four
+    # devices (kernels.flight_filter.map_particles), so the chunked loop is checked under sharding too.
     config = FlightFilterConfig(prior=prior, shape=SHAPE, capacity=16, initial_explore_steps=40, explore_steps=6,
-                                max_stages=8, temper=False, resample_threshold=1.0, initial_smc=True)
+                                max_stages=8, temper=False, resample_threshold=1.0, initial_smc=True,
+                                particle_chunk=4)
     frames = crop_flight(3)
     key = jax.random.PRNGKey(5)
     if ARGS.devices == 1:

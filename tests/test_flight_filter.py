@@ -11,7 +11,7 @@ import numpy as np
 from scipy.special import gammaln
 
 from kernels.flight_filter import (FlightFilterConfig, flight_filter_init, flight_filter_step, log_marginal_change,
-                                   pad_frame, phase_correlation_shift, render_frame_statistics)
+                                   map_particles, pad_frame, phase_correlation_shift, render_frame_statistics)
 from model.flight import Pose, frame_owner_map, simulate_flight
 from model.render import component_statistics
 from model.scene import Scene
@@ -46,6 +46,23 @@ def test_windowed_render_equals_full_render():
         np.testing.assert_array_equal(np.asarray(stats.n), np.asarray(ref.n))
         np.testing.assert_allclose(np.asarray(stats.s1), np.asarray(ref.s1), atol=2e-4)
         np.testing.assert_allclose(np.asarray(stats.s2), np.asarray(ref.s2), atol=2e-4)
+
+
+def test_chunked_particle_map_equals_vmap():
+    """``map_particles`` renders chunk by chunk (particles ``c, c + N/B, ...`` together) and puts every
+    particle's result back in its place: the same statistics as one ``vmap`` over all particles."""
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16)
+    rng = np.random.default_rng(3)
+    padded = pad_frame(config, jnp.asarray(rng.random(SHAPE), jnp.float32))
+    worlds = [_random_world(rng) for _ in range(12)]
+    world = jax.tree.map(lambda *leaves: jnp.stack(leaves), *worlds)
+    poses = Pose(*(jnp.asarray(v, jnp.float32) for v in (24 + rng.normal(0, 3, 12), 20 + rng.normal(0, 3, 12),
+                                                          rng.normal(0, 0.5, 12))))
+    render = lambda wd, ps: render_frame_statistics(config, wd, ps, padded)  # noqa: E731
+    whole = jax.jit(lambda wd, ps: map_particles(render, 0, wd, ps))(world, poses)
+    chunked = jax.jit(lambda wd, ps: map_particles(render, 4, wd, ps))(world, poses)
+    for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(chunked)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-5)
 
 
 def _log_m64(n, s1, s2, nig, centre):

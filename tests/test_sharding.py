@@ -63,7 +63,10 @@ def test_sharded_filter_matches_unsharded(runs):
     np.testing.assert_allclose(a["pose_mean"][:, :2], b["pose_mean"][:, :2], atol=1e-4)
     np.testing.assert_allclose(a["pose_mean"][:, 2], b["pose_mean"][:, 2], atol=1e-6)
     np.testing.assert_allclose(a["ess"], b["ess"], rtol=1e-2)
-    np.testing.assert_allclose(a["log_evidence"], b["log_evidence"], rtol=1e-5, atol=1e-3)
+    # frame 0's evidence is a sum over 20-odd tempering stages of increments ~1e4 nats: two compilations
+    # (one device, four; vmap or chunks) round it differently by ~1e-5 relative (measured 0.02-0.045
+    # nats of 3525), with the particles themselves identical (below)
+    np.testing.assert_allclose(a["log_evidence"], b["log_evidence"], rtol=5e-5)
     # the same particles in the same slots (a different ancestor or move would differ by ~0.1 px or more),
     # and still distinct particles at the end
     np.testing.assert_allclose(a["lag_poses"], b["lag_poses"], atol=1e-4)
