@@ -124,7 +124,24 @@ Approximations, stated
 
 Everything is ``vmap``-ed over particles with fixed shapes; MCMC steps are ``lax.scan``, the tempering
 stages a bounded ``lax.while_loop``, and move types are drawn from keys shared by all particles so a
-``lax.switch`` runs one branch.
+``lax.switch`` runs one branch. The per-particle renders and moves run ``particle_chunk`` particles at a
+time (``map_particles``: a ``lax.map`` over ``vmap``-ed chunks), so their working set stays in cache and
+the cost per particle does not grow with ``N`` (measured with one ``vmap`` over all particles: 2.2x
+dearer per particle-stage at ``N = 1024`` than at 32, ``experiments.bench_scaling --particle-chunk 0``).
+
+Cost per frame and the stage count
+----------------------------------
+A frame costs ``N x (pose_steps x stages + explore_steps x L)`` renders: the pose moves run after every
+stage, the exploration (``L`` lag frames re-rendered per step) once at ``b = 1``. The stage count rises
+slowly with ``N``, and that is the algorithm, not an estimator's artefact to correct: the increments
+``l^i`` are clustered by map lineage (a few particles that found an object the others lack sit hundreds
+of nats above the rest), and a larger population holds rarer, better clusters, which adaptive tempering
+must absorb through more stages at the same ESS target (measured: 1024 particles' first-stage
+increments, subsampled to 32, give a first ``b`` up to 2.4x larger). The conditional ESS of Zhou,
+Johansen & Aston (2016) would not change this: every intermediate stage resamples, so the weights are
+uniform when the next increment is chosen and the conditional ESS equals the ESS; on the first stage of
+a frame, whose weights may not be uniform, the ESS is kept because it bounds the frame's final ESS
+(``ess >= target_ess x N``), which the conditional ESS does not.
 """
 
 from __future__ import annotations
@@ -381,7 +398,8 @@ def render_frame_statistics(config: FlightFilterConfig, world: Scene, pose: Pose
     the same inside-tests as ``model.flight.frame_owner_map``). The ``max_visible`` objects whose disc
     meets the frame are rendered on ``P x P`` windows; a scatter-min of their depth ranks gives the
     front-most owner of each pixel (ties to the lower slot, as ``model.render.owner_from_coverage``);
-    each object's statistics are summed over its own window, the background's over the frame.
+    each object's statistics are summed over its own window, the background's are the frame's totals
+    minus the objects' (every frame pixel has exactly one owner).
     """
     prior, (h, w), p = config.prior, config.shape, config.window
     cap, vmax = world.active.shape[0], min(config.max_visible, world.active.shape[0])
@@ -418,12 +436,12 @@ def render_frame_statistics(config: FlightFilterConfig, world: Scene, pose: Pose
     n_obj = jnp.sum(ownf, axis=(1, 2))
     s1_obj = jnp.einsum("vab,vabc->vc", ownf, zw)
     s2_obj = jnp.einsum("vab,vabc->vc", ownf, zw * zw)
-    image_canvas = canvas[p:p + h, p:p + w]
-    back = (image_canvas == vmax).astype(jnp.float32)
+    # the background owns the rest of the frame: its statistics are the frame's totals minus the objects'
+    # (no pass over the frame per particle; the totals do not depend on the particle)
     zi = padded[p:p + h, p:p + w]
-    n_bg = jnp.sum(back)
-    s1_bg = jnp.einsum("ab,abc->c", back, zi)
-    s2_bg = jnp.einsum("ab,abc->c", back, zi * zi)
+    n_bg = jnp.float32(h * w) - jnp.sum(n_obj)
+    s1_bg = jnp.sum(zi, axis=(0, 1)) - jnp.sum(s1_obj, axis=0)
+    s2_bg = jnp.sum(zi * zi, axis=(0, 1)) - jnp.sum(s2_obj, axis=0)
     ch = padded.shape[-1]
     n = jnp.zeros((cap + 1,), jnp.float32).at[order].set(n_obj).at[cap].set(n_bg)
     s1 = jnp.zeros((cap + 1, ch), jnp.float32).at[order].set(s1_obj).at[cap].set(s1_bg)
