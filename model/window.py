@@ -11,27 +11,38 @@ API (stable; moves in ``kernels/`` call only this):
 
 How a change is evaluated (report §5, "economizing log likelihood calculations proved vital")
 -----------------------------------------------------------------------------------------------
-Only pixels inside the bounding box of a changed slot, old or new, can change owner. Each changed slot
-``s`` has an old box ``B_s`` (in ``scene``) and a new box ``B'_s`` (in ``new_scene``); every box fits a
-fixed ``Lh x Lw`` window (``window_shape``: the largest object the prior allows), cut out of the cached
-owner map and the image with ``lax.dynamic_slice`` (the start is clamped into the image, so borders
-need no padding). The four boxes are processed in the order ``B_a, B_b, B'_a, B'_b``; a window only owns
-the pixels of its box not owned by an earlier box, so every pixel of the union is visited once.
+Only pixels inside the bounding box of a changed slot, old or new, can change owner: each changed slot
+``s`` has an old box ``B_s`` (in ``scene``) and a new box ``B'_s`` (in ``new_scene``), and every box of
+an object the prior allows fits ``window_shape``. The boxes are covered by at most four windows cut
+out of the cached owner map and the image with ``lax.dynamic_slice`` (starts clamped into the image, so
+borders need no padding):
 
-- In an old box the new owner is recomputed from scratch: the front-most (smallest depth, then smallest
-  slot index -- the full render's tie rule) of the active objects of ``new_scene`` whose boxes meet the
-  window. Those candidates are culled from all slots by box overlap and tested ``WINDOW_CANDIDATES`` at
-  a time in a bounded ``while_loop``: a crowded window costs another pass, it is never wrong.
-- In a new box outside the old boxes the old owner ``o(p)`` is not a changed slot, so it is still the
-  front-most unchanged object there and the new owner is the front-most of ``o(p)`` and the two
-  changed objects -- two inside-tests per pixel.
+- one window over the union of all boxes when it fits the largest window size (a near move, a resize,
+  a rotation, a two-object change in one place), else
+- per changed slot one window over ``B_s`` and ``B'_s`` together when they fit, else one window per box.
 
-Pixels whose owner changes move their statistics ``(1, z, z^2)`` (``z = y - centre``) from the old
-owner's component to the new one (segment sums over the window). The change of each component's log
-marginal is then computed from the old statistics and their increments in a form that avoids float32
-cancellation (``nig_log_marginal_change``), so the delta is more accurate than the difference of two
-float32 full renders. An object larger than the prior allows cannot be evaluated on the window: the
-delta is then NaN (a Metropolis-Hastings step rejects it) and ``CacheUpdate.exact`` is false.
+Window ``i`` owns the pixels of the boxes inside its rectangle that no earlier window owns, so every
+pixel of the union is visited once. A window's side is the smallest of a few fixed sizes that holds
+its rectangle (``window_classes``; a ``lax.switch`` picks the compiled size), so a small object costs a
+small window. In its pixels the new owner is recomputed: the front-most (smallest depth, then smallest
+slot -- the full render's tie rule) of the *candidates*, the active objects of ``new_scene`` whose
+boxes meet a changed box. Any object covering such a pixel is one of them. The first
+``FRONT_CANDIDATES`` are tested at once, the rest ``CANDIDATE_CHUNK`` at a time in a bounded
+``while_loop`` (a crowded window costs another pass; it is never wrong).
+
+Pixels whose owner changes move their statistics ``(1, z, z^2)`` (``z = y - centre``) from the old owner
+to the new one. Every component that can gain or lose pixels is a candidate, a changed slot or the
+background, so the window sums ``sum (1[new = c] - 1[old = c]) (1, z, z^2)`` for each non-background
+component ``c`` of that list (the first ``STATS_COMPONENTS`` at once, the rest in a ``while_loop``);
+the background's change is minus their total (pixels and their sums are conserved). Each is a plain
+reduction of a few window-sized arrays: no scatter, no one-hot over all components. The change of each
+component's log marginal is computed from the old statistics and their increments in a form that avoids
+float32 cancellation (``nig_log_marginal_change``), so the delta is more accurate than the difference of
+two float32 full renders. An object larger than the prior allows cannot be evaluated on the windows:
+the delta is then NaN (a Metropolis-Hastings step rejects it) and ``CacheUpdate.exact`` is false.
+
+Under ``vmap`` the size switch becomes a select and every size is computed; a single chain pays for
+its own window only.
 """
 
 from __future__ import annotations
@@ -51,11 +62,22 @@ from model.render import (ComponentStatistics, as_channels, component_log_likeli
 from model.scene import Scene
 from model.types import Array, Image, OwnerMap
 
-WINDOW_CANDIDATES = 4
-"""Objects tested together in one pass over an old-box window (more passes run when more overlap)."""
+FRONT_CANDIDATES = 2
+"""Candidates tested together in a window's first pass (most windows meet one or two objects)."""
+
+CANDIDATE_CHUNK = 4
+"""Candidates per further pass over a window (a crowded window)."""
+
+STATS_COMPONENTS = 1
+"""Non-background components whose moved statistics a window sums in its first pass."""
+
+STATS_CHUNK = 4
+"""Components per further statistics pass."""
 
 NUM_WINDOWS = 4
 """Old and new boxes of at most two changed slots."""
+
+_EMPTY = (1 << 28, -(1 << 28), 1 << 28, -(1 << 28))  # an empty box that unions and overlap tests ignore
 
 
 class LikelihoodCache(NamedTuple):
@@ -79,9 +101,10 @@ class CacheUpdate(NamedTuple):
     stats : per-component statistics of ``new_scene``.
     component_log_lik : (C + 1,) log marginals of ``new_scene``.
     log_likelihood : scalar log likelihood of ``new_scene``.
-    starts : (4, 2) int32 top-left ``(row, col)`` of each window.
-    region : (4, Lh, Lw) bool, the window pixels this update owns (disjoint across windows).
-    owner : (4, Lh, Lw) int32 new owners in each window (valid where ``region``).
+    starts : (4, 2) int32 top-left ``(row, col)`` of each window's block (blocks of the largest window
+        size ``(Mh, Mw)`` of ``window_classes``, inside the image).
+    region : (4, Mh, Mw) bool, the block pixels this update owns (disjoint across windows).
+    owner : (4, Mh, Mw) int32 new owners in each block where ``region``, -1 elsewhere.
     exact : bool, every changed object fits its window (else ``delta`` is NaN and commit is a no-op).
     """
 
@@ -135,59 +158,100 @@ def _in_boxes(boxes: Array, rows: Array, cols: Array) -> Array:
     return rin[:, :, None] & cin[:, None, :]
 
 
-def _front_of_candidates(prior: ScenePrior, scene: Scene, candidate: Array, px: Array, py: Array) -> Array:
-    """Owner of each window pixel among the ``candidate`` slots (background ``C`` where none covers).
+def window_classes(prior: ScenePrior, shape: tuple[int, int]) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """Window sizes ``(h, w)``: for windows that may hold a union of boxes, and for single-box windows.
 
-    The front-most object is the smallest ``(depth, slot)`` pair, as in the full render's argmin.
-    Candidates are visited in slot order, ``WINDOW_CANDIDATES`` per pass, until all are tested.
+    Sides grow by 8 pixels (by a quarter above 64) from 8 to one step beyond the largest box
+    (``window_shape``), clipped to the image; the last is the largest window. A window holding a single
+    box (the new box of a far move, windows 1 and 3) is rarer: it gets two sizes, 24 and the largest
+    box, which keeps the compiled program small.
     """
-    capacity = candidate.shape[0]
-    k = min(WINDOW_CANDIDATES, capacity)
-    passes = -(-capacity // k)
-    pad = passes * k - capacity
-    order = jnp.argsort(~candidate, stable=True).astype(jnp.int32)
-    valid = jnp.concatenate([candidate[order], jnp.zeros((pad,), bool)])
-    order = jnp.concatenate([order, jnp.zeros((pad,), jnp.int32)])
-    count = jnp.sum(candidate)
-    win = jnp.broadcast_shapes(px.shape, py.shape)
+    lh, lw = window_shape(prior, shape)
+    side = max(lh, lw)
+    sides, s = [], 8
+    while True:
+        sides.append(s)
+        if s >= side + 8:
+            break
+        s = s + 8 if s < 64 else int(math.ceil(s * 1.25 / 8) * 8)
+    box_side = next(s for s in sides if s >= side)
 
-    def body(carry):
-        j, best_depth, best_slot = carry
-        idx = lax.dynamic_slice(order, (j * k,), (k,))
-        ok = lax.dynamic_slice(valid, (j * k,), (k,))
-        sub = Scene(*(field[idx] for field in scene[:-1]), active=ok)
-        cover = coverage(prior, sub, px, py)
-        depth = jnp.where(cover, sub.depth[:, None, None], jnp.inf)
-        front_depth = jnp.min(depth, axis=0)
-        front_slot = jnp.min(jnp.where(cover & (depth == front_depth), idx[:, None, None], capacity), axis=0)
-        better = (front_depth < best_depth) | ((front_depth == best_depth) & (front_slot < best_slot))
-        return j + 1, jnp.where(better, front_depth, best_depth), jnp.where(better, front_slot, best_slot)
+    def clip(values):
+        out = []
+        for v in values:
+            c = (min(v, shape[0]), min(v, shape[1]))
+            if c not in out:
+                out.append(c)
+        return out
 
-    init = (jnp.int32(0), jnp.full(win, jnp.inf, jnp.float32), jnp.full(win, capacity, jnp.int32))
-    _, _, owner = lax.while_loop(lambda c: c[0] * k < count, body, init)
-    return owner
+    return clip(sides), clip(sorted({min(24, box_side), box_side}))
 
 
-def _front_of_cached(prior: ScenePrior, scene: Scene, slots: Array, cached: Array, px: Array, py: Array) -> Array:
-    """Owner where the cached owner is unchanged: the front-most of it and the changed objects."""
-    depth_ext = jnp.concatenate([scene.depth, jnp.full((1,), jnp.inf, scene.depth.dtype)])
-    best_depth, best_slot = depth_ext[cached], cached
-    sub = Scene(*(field[slots] for field in scene))
+def _normalised(boxes: Array) -> Array:
+    """Empty boxes replaced by ``_EMPTY`` (so a union ignores them and they overlap nothing)."""
+    return jnp.where(_box_is_empty(boxes)[..., None], jnp.array(_EMPTY, jnp.int32), boxes)
+
+
+def _union(a: Array, b: Array) -> Array:
+    return jnp.stack([jnp.minimum(a[0], b[0]), jnp.maximum(a[1], b[1]), jnp.minimum(a[2], b[2]), jnp.maximum(a[3], b[3])])
+
+
+def _fits(box: Array, shape: tuple[int, int]) -> Array:
+    return (box[0] > box[1]) | ((box[1] - box[0] + 1 <= shape[0]) & (box[3] - box[2] + 1 <= shape[1]))
+
+
+def _window_rectangles(boxes: Array, largest: tuple[int, int]) -> Array:
+    """``(4, 4)`` rectangles of the windows covering the four (normalised) changed boxes.
+
+    ``boxes`` are ``B_a, B_b, B'_a, B'_b``. All in one window if their union fits ``largest``; else per
+    slot ``B_s`` with ``B'_s`` when they fit together; else each box alone. Unused windows are empty.
+    """
+    ua, ub = _union(boxes[0], boxes[2]), _union(boxes[1], boxes[3])
+    uall = _union(ua, ub)
+    fa, fb, fall = _fits(ua, largest), _fits(ub, largest), _fits(uall, largest)
+    empty = jnp.array(_EMPTY, jnp.int32)
+    return jnp.stack([jnp.where(fall, uall, jnp.where(fa, ua, boxes[0])),
+                      jnp.where(fall | fa, empty, boxes[2]),
+                      jnp.where(fall, empty, jnp.where(fb, ub, boxes[1])),
+                      jnp.where(fall | fb, empty, boxes[3])])
+
+
+def _class_index(rect: Array, classes: list[tuple[int, int]]) -> Array:
+    """1 + the index of the smallest size in ``classes`` holding ``rect``; 0 for an empty rectangle."""
+    rh, rw = rect[1] - rect[0] + 1, rect[3] - rect[2] + 1
+    index = jnp.int32(0)
+    for q in range(len(classes) - 1, -1, -1):
+        index = jnp.where((rh <= classes[q][0]) & (rw <= classes[q][1]), q + 1, index)
+    return jnp.where((rh <= 0) | (rw <= 0), 0, index)
+
+
+def _front(prior: ScenePrior, scene: Scene, ids: Array, px: Array, py: Array, best_depth: Array,
+           best_slot: Array) -> tuple[Array, Array]:
+    """Fold the objects ``ids`` (ascending slots; ``capacity`` pads) into the front-most owner so far.
+
+    A strict ``<`` on depth keeps the earlier, smaller slot on ties: the full render's argmin rule.
+    """
+    sub = Scene(*(field[ids] for field in scene))
     cover = coverage(prior, sub, px, py)
-    for j in range(slots.shape[0]):  # two changed slots, unrolled at trace time
-        d = sub.depth[j]
-        better = cover[j] & ((d < best_depth) | ((d == best_depth) & (slots[j] < best_slot)))
-        best_depth, best_slot = jnp.where(better, d, best_depth), jnp.where(better, slots[j], best_slot)
-    return best_slot
+    for q in range(ids.shape[0]):  # a few candidates, unrolled at trace time
+        better = cover[q] & (sub.depth[q] < best_depth)
+        best_depth = jnp.where(better, sub.depth[q], best_depth)
+        best_slot = jnp.where(better, ids[q], best_slot)
+    return best_depth, best_slot
 
 
-def _moved_statistics(old: Array, new: Array, z: Array, num_components: int) -> Array:
-    """``(C + 1, 1 + 2 Ch)`` change of ``(n, s1, s2)`` when pixels move from owner ``old`` to ``new``."""
-    moved = (old != new).astype(z.dtype)[..., None]
-    feats = jnp.concatenate([jnp.ones_like(z[..., :1]), z, z * z], axis=-1) * moved
-    feats = feats.reshape(-1, feats.shape[-1])
-    seg = jnp.concatenate([old.reshape(-1), new.reshape(-1)])
-    return jax.ops.segment_sum(jnp.concatenate([-feats, feats]), seg, num_segments=num_components)
+def _moved_statistics(ids: Array, old: Array, new: Array, z: Array) -> Array:
+    """``(len(ids), 1 + 2 Ch)``: ``sum (1[new = c] - 1[old = c]) (1, z, z^2)`` for each component ``c``.
+
+    One reduction per statistic over the window: XLA on CPU runs separate plain sums faster than one
+    one-hot matrix product, scatter or multi-output reduction.
+    """
+    rows = []
+    for q in range(ids.shape[0]):
+        d = (new == ids[q]).astype(z.dtype) - (old == ids[q]).astype(z.dtype)
+        dz = d[..., None] * z
+        rows.append(jnp.concatenate([jnp.sum(d)[None], jnp.sum(dz, axis=(0, 1)), jnp.sum(dz * z, axis=(0, 1))]))
+    return jnp.stack(rows)
 
 
 def _gammaln_change(a: Array, h: Array) -> Array:
@@ -272,13 +336,17 @@ def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Sc
     """``log p(image | new_scene) - log p(image | scene)`` on windows, and the update ``commit`` applies.
 
     ``new_scene`` must differ from ``scene`` only in ``slots`` (``(2,)`` int32; ``slots[0] == slots[1]``
-    for a one-object change). Cost: two old-box windows with culled candidates and two new-box windows
-    with two inside-tests per pixel, independent of the image size and of the number of objects.
+    for a one-object change). Cost: one to four windows, each the smallest size class holding its boxes,
+    with culled candidates; independent of the image size and of the number of objects.
     """
     img = as_channels(image)
     shape = img.shape[:2]
     h, w = shape
+    ch = img.shape[-1]
+    num_stats = 1 + 2 * ch
     lh, lw = window_shape(prior, shape)
+    classes, single_classes = window_classes(prior, shape)
+    mh, mw = classes[-1]
     capacity = scene.active.shape[0]
     num_components = capacity + 1
     slots = jnp.asarray(slots, jnp.int32).reshape(2)
@@ -293,43 +361,91 @@ def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Sc
     is_empty = _box_is_empty(boxes)
     fits = is_empty | ((boxes[:, 1] - boxes[:, 0] + 1 <= lh) & (boxes[:, 3] - boxes[:, 2] + 1 <= lw))
     exact = jnp.all(fits)
-    starts = jnp.stack([jnp.clip(boxes[:, 0], 0, h - lh), jnp.clip(boxes[:, 2], 0, w - lw)], axis=-1)
+    boxes = _normalised(boxes)
+    rects = _window_rectangles(boxes, (mh, mw))
 
-    def window(i: int, recompute: bool):
-        r0, c0 = starts[i, 0], starts[i, 1]
-        rows = r0 + jnp.arange(lh, dtype=jnp.int32)
-        cols = c0 + jnp.arange(lw, dtype=jnp.int32)
-        in_box = _in_boxes(boxes, rows, cols)
-        region = in_box[i] & ~jnp.any(in_box[:i], axis=0) if i else in_box[i]
-        cached = lax.dynamic_slice(cache.owner, (r0, c0), (lh, lw))
-        px, py = pixel_centres((lh, lw), r0, c0)
-        if recompute:
-            box = boxes[i]
-            meets = ((new_boxes[:, 0] <= box[1]) & (new_boxes[:, 1] >= box[0])
-                     & (new_boxes[:, 2] <= box[3]) & (new_boxes[:, 3] >= box[2]))
-            fresh = _front_of_candidates(prior, new_scene, new_scene.active & meets, px, py)
-        else:
-            fresh = _front_of_cached(prior, new_scene, slots, cached, px, py)
-        fresh = jnp.where(region, fresh, cached)
-        z = lax.dynamic_slice(img, (r0, c0, 0), (lh, lw, img.shape[-1])) - prior.centre
-        return fresh, region, _moved_statistics(cached, fresh, z, num_components)
+    # Candidates: active objects of new_scene whose boxes meet a changed box (ascending slots, padded
+    # with ``capacity``, an inactive row). Components: those and the changed slots (old owners).
+    all_boxes = _normalised(new_boxes)
+    meets = jnp.any((all_boxes[:, None, 0] <= boxes[None, :, 1]) & (all_boxes[:, None, 1] >= boxes[None, :, 0])
+                    & (all_boxes[:, None, 2] <= boxes[None, :, 3]) & (all_boxes[:, None, 3] >= boxes[None, :, 2]),
+                    axis=1)
+    slot_index = jnp.arange(capacity)
+    candidate = new_scene.active & meets
+    component = candidate | (slot_index == slots[0]) | (slot_index == slots[1])
+    num_candidates, num_listed = jnp.sum(candidate), jnp.sum(component)
+    pad = max(CANDIDATE_CHUNK, STATS_CHUNK)
+    candidate_ids = jnp.nonzero(candidate, size=capacity + pad, fill_value=capacity)[0].astype(jnp.int32)
+    # padding one past the background: matches no owner and is dropped by the scatter
+    component_ids = jnp.nonzero(component, size=capacity + pad, fill_value=num_components)[0].astype(jnp.int32)
+    padded = Scene(*(jnp.concatenate([field, field[:1]]) for field in new_scene[:-1]),
+                   active=jnp.concatenate([new_scene.active, jnp.zeros((1,), bool)]))
 
-    def skipped(i: int):
-        return (jnp.zeros((lh, lw), jnp.int32), jnp.zeros((lh, lw), bool),
-                jnp.zeros((num_components, 1 + 2 * img.shape[-1]), jnp.float32))
+    def window(i: int, wh: int, ww: int):
+        r0 = jnp.clip(rects[i, 0], 0, h - wh)
+        c0 = jnp.clip(rects[i, 2], 0, w - ww)
+        rows = r0 + jnp.arange(wh, dtype=jnp.int32)
+        cols = c0 + jnp.arange(ww, dtype=jnp.int32)
+        in_rect = _in_boxes(rects[:i + 1], rows, cols)
+        region = jnp.any(_in_boxes(boxes, rows, cols), axis=0) & in_rect[i]
+        if i:
+            region = region & ~jnp.any(in_rect[:i], axis=0)
+        cached = lax.dynamic_slice(cache.owner, (r0, c0), (wh, ww))
+        px, py = pixel_centres((wh, ww), r0, c0)
 
-    results = [lax.cond(is_empty[i], lambda i=i: skipped(i), lambda i=i: window(i, i < 2))
-               for i in range(NUM_WINDOWS)]
-    owners = jnp.stack([r[0] for r in results])
-    regions = jnp.stack([r[1] for r in results])
+        first = FRONT_CANDIDATES
+        best = _front(prior, padded, candidate_ids[:first], px, py, jnp.full((wh, ww), jnp.inf, jnp.float32),
+                      jnp.full((wh, ww), capacity, jnp.int32))
+
+        def more_candidates(carry):
+            j, best_depth, best_slot = carry
+            ids = lax.dynamic_slice(candidate_ids, (first + j * CANDIDATE_CHUNK,), (CANDIDATE_CHUNK,))
+            return (j + 1, *_front(prior, padded, ids, px, py, best_depth, best_slot))
+
+        _, _, owner = lax.while_loop(lambda c: first + c[0] * CANDIDATE_CHUNK < num_candidates, more_candidates,
+                                     (jnp.int32(0), *best))
+        owner = jnp.where(region, owner, cached)
+        z = lax.dynamic_slice(img, (r0, c0, 0), (wh, ww, ch)) - prior.centre
+
+        listed = STATS_COMPONENTS
+        ids = component_ids[:listed]
+        moved = jnp.zeros((num_components, num_stats), jnp.float32).at[ids].add(
+            _moved_statistics(ids, cached, owner, z), mode="drop")
+
+        def more_components(carry):
+            j, moved = carry
+            ids = lax.dynamic_slice(component_ids, (listed + j * STATS_CHUNK,), (STATS_CHUNK,))
+            return j + 1, moved.at[ids].add(_moved_statistics(ids, cached, owner, z), mode="drop")
+
+        _, moved = lax.while_loop(lambda c: listed + c[0] * STATS_CHUNK < num_listed, more_components,
+                                  (jnp.int32(0), moved))
+        # Store the window in a block of the largest size, placed inside the image.
+        br, bc = jnp.minimum(r0, h - mh), jnp.minimum(c0, w - mw)
+        block = lax.dynamic_update_slice(jnp.full((mh, mw), -1, jnp.int32), jnp.where(region, owner, -1),
+                                         (r0 - br, c0 - bc))
+        return jnp.stack([br, bc]), block, moved
+
+    def skipped():
+        return (jnp.zeros((2,), jnp.int32), jnp.full((mh, mw), -1, jnp.int32),
+                jnp.zeros((num_components, num_stats), jnp.float32))
+
+    results = []
+    for i in range(NUM_WINDOWS):  # unrolled at trace time; each window switches on its size class
+        # Windows 0 and 2 may hold a union of boxes, windows 1 and 3 a single box.
+        sizes = classes if i % 2 == 0 else single_classes
+        index = jnp.where(exact, _class_index(rects[i], sizes), 0)
+        results.append(lax.switch(index, [skipped] + [lambda i=i, s=s: window(i, *s) for s in sizes]))
+    starts = jnp.stack([r[0] for r in results])
+    owners = jnp.stack([r[1] for r in results])
     moved = sum(r[2] for r in results)
-    ch = img.shape[-1]
+    # The background gains what the objects lose: pixels and their sums are conserved.
+    moved = moved.at[capacity].set(-jnp.sum(moved[:capacity], axis=0))
     dn, ds1, ds2 = moved[:, 0], moved[:, 1:1 + ch], moved[:, 1 + ch:]
     comp_change = component_log_likelihood_change(prior, cache.stats, dn, ds1, ds2)
     delta = jnp.where(exact, jnp.sum(comp_change), jnp.nan)
     stats = ComponentStatistics(cache.stats.n + dn, cache.stats.s1 + ds1, cache.stats.s2 + ds2)
     update = CacheUpdate(stats=stats, component_log_lik=cache.component_log_lik + comp_change,
-                         log_likelihood=cache.log_likelihood + delta, starts=starts, region=regions,
+                         log_likelihood=cache.log_likelihood + delta, starts=starts, region=owners >= 0,
                          owner=owners, exact=exact)
     return delta, update
 
@@ -338,10 +454,10 @@ def commit(cache: LikelihoodCache, update: CacheUpdate, accept: Array) -> Likeli
     """The updated cache where ``accept`` (and the update is exact), else ``cache``."""
     ok = jnp.asarray(accept) & update.exact
     owner = cache.owner
-    lh, lw = update.owner.shape[-2:]
+    mh, mw = update.owner.shape[-2:]
     for i in range(update.starts.shape[0]):  # the four windows, unrolled at trace time; regions are disjoint
         start = (update.starts[i, 0], update.starts[i, 1])
-        current = lax.dynamic_slice(owner, start, (lh, lw))
+        current = lax.dynamic_slice(owner, start, (mh, mw))
         owner = lax.dynamic_update_slice(owner, jnp.where(ok & update.region[i], update.owner[i], current), start)
     pick = lambda new, old: jnp.where(ok, new, old)  # noqa: E731
     return LikelihoodCache(owner=owner, stats=jax.tree_util.tree_map(pick, update.stats, cache.stats),
