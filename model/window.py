@@ -246,11 +246,13 @@ def _moved_statistics(ids: Array, old: Array, new: Array, z: Array) -> Array:
     One reduction per statistic over the window: XLA on CPU runs separate plain sums faster than one
     one-hot matrix product, scatter or multi-output reduction.
     """
+    channels = [z[..., c] for c in range(z.shape[-1])]
     rows = []
     for q in range(ids.shape[0]):
         d = (new == ids[q]).astype(z.dtype) - (old == ids[q]).astype(z.dtype)
-        dz = d[..., None] * z
-        rows.append(jnp.concatenate([jnp.sum(d)[None], jnp.sum(dz, axis=(0, 1)), jnp.sum(dz * z, axis=(0, 1))]))
+        # scalar sums, one per statistic and channel (a reduction to a channel vector runs slower)
+        rows.append(jnp.stack([jnp.sum(d)] + [jnp.sum(d * zc) for zc in channels]
+                              + [jnp.sum(d * zc * zc) for zc in channels]))
     return jnp.stack(rows)
 
 
@@ -431,8 +433,10 @@ def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Sc
 
     results = []
     for i in range(NUM_WINDOWS):  # unrolled at trace time; each window switches on its size class
-        # Windows 0 and 2 may hold a union of boxes, windows 1 and 3 a single box.
-        sizes = classes if i % 2 == 0 else single_classes
+        # Window 0 may hold a union of boxes; window 2 one of slot b's (rarer: two slots apart); 1 and 3 a box.
+        sizes = classes if i == 0 else single_classes
+        if i == 2 and classes[-1] not in sizes:
+            sizes = sizes + classes[-1:]
         index = jnp.where(exact, _class_index(rects[i], sizes), 0)
         results.append(lax.switch(index, [skipped] + [lambda i=i, s=s: window(i, *s) for s in sizes]))
     starts = jnp.stack([r[0] for r in results])

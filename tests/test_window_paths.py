@@ -1,0 +1,74 @@
+"""The window engine's layouts: one union window, one window per slot, one per box, and every size class.
+
+With the benchmark's object sizes (circles of radius 3-15, squares of half side 3-12) on an image large
+enough that no size class is clipped, random edits of every kind are evaluated and committed; the
+delta must equal the float64 difference of two full renders and the committed owner map the fresh
+render, and each layout and most size classes must actually have been used.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from model import window
+from model.prior import ScenePrior
+from model.scene import Scene
+from model.shapes import circle, square
+from model.simulate import paint, sample_appearance
+from scene_cases import EDITS, random_edit, random_state, reference_log_likelihood
+
+PRIOR = ScenePrior(types=(circle(3e-4, (3.0, 15.0)), square(2e-4, (3.0, 12.0))), capacity=12)
+SHAPE = (84, 100)
+PER_EDIT = 40
+
+
+def _layout(scene, new, slots):
+    """Number of windows used and the size index of the first (as ``evaluate_change`` picks them)."""
+    classes, _ = window.window_classes(PRIOR, SHAPE)
+    two = slots[0] != slots[1]
+    empty = jnp.array([1, 0, 1, 0], jnp.int32)
+    old = window.bounding_boxes(PRIOR, Scene(*(f[slots] for f in scene)), SHAPE)
+    nb = window.bounding_boxes(PRIOR, new, SHAPE)[slots]
+    boxes = window._normalised(jnp.stack([old[0], jnp.where(two, old[1], empty), nb[0], jnp.where(two, nb[1], empty)]))
+    rects = window._window_rectangles(boxes, classes[-1])
+    used = jnp.sum(rects[:, 0] <= rects[:, 1])
+    return used, window._class_index(rects[0], classes)
+
+
+def test_every_layout_and_size_matches_full_renders():
+    k_img, k_col, k_noise = jax.random.split(jax.random.PRNGKey(11), 3)
+    image = paint(k_noise, PRIOR, random_state(k_img, PRIOR, SHAPE), sample_appearance(k_col, PRIOR.capacity), SHAPE,
+                  0.05)
+    num = PER_EDIT * len(EDITS)
+    edits = jnp.arange(num) % len(EDITS)
+
+    @jax.jit
+    @jax.vmap
+    def one(key, edit):
+        k_state, k_edit = jax.random.split(key)
+        scene = random_state(k_state, PRIOR, SHAPE)
+        new, slots = random_edit(k_edit, PRIOR, SHAPE, scene, edit)
+        cache = window.init_cache(PRIOR, scene, image)
+        delta, update = window.evaluate_change(PRIOR, image, scene, new, cache, slots)
+        fresh = window.init_cache(PRIOR, new, image)
+        committed = window.commit(cache, update, True)
+        used, size = _layout(scene, new, slots)
+        return dict(delta=delta, exact=update.exact, old=cache.owner, new=fresh.owner, committed=committed.owner,
+                    used=used, size=size)
+
+    out = jax.device_get(one(jax.random.split(jax.random.PRNGKey(12), num), edits))
+    img = np.asarray(image)
+    ref = np.array([reference_log_likelihood(PRIOR, out["new"][i], img) - reference_log_likelihood(PRIOR, out["old"][i], img)
+                    for i in range(num)])
+    log_lik = np.array([reference_log_likelihood(PRIOR, out["new"][i], img) for i in range(num)])
+    assert out["exact"].all()
+    err = np.abs(out["delta"] - ref)
+    tol = 2e-3 + 1e-5 * np.abs(ref) + 5e-6 * np.abs(log_lik)
+    worst = int(np.argmax(err - tol))
+    assert np.all(err <= tol), (EDITS[int(edits[worst])], out["delta"][worst], ref[worst])
+    np.testing.assert_array_equal(out["committed"], out["new"])
+    # Layouts: one union window (near moves), two (far moves, one slot), three or four (two slots apart).
+    used = out["used"]
+    assert np.sum(used == 1) > 50 and np.sum(used == 2) > 20 and np.sum(used >= 3) > 5, np.bincount(used)
+    sizes = np.unique(out["size"][used >= 1])
+    assert len(sizes) >= 4, sizes
