@@ -101,9 +101,17 @@ def make_runs(prior: ScenePrior, image: jax.Array):
 
 def timed(fn, *args) -> tuple[float, object]:
     """Seconds of one call (result blocked on) and its result."""
-    start = time.perf_counter()
+    return timed_cpu(fn, *args)[::2]
+
+
+def timed_cpu(fn, *args) -> tuple[float, float, object]:
+    """Wall-clock and process CPU seconds of one call (result blocked on), and its result.
+
+    On a shared machine the CPU seconds of this (single-threaded) process are the steadier figure.
+    """
+    start, cpu = time.perf_counter(), time.process_time()
     out = jax.block_until_ready(fn(*args))
-    return time.perf_counter() - start, out
+    return time.perf_counter() - start, time.process_time() - cpu, out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     run_window.lower(k_win, scene, cache, args.moves).compile()
     compile_seconds = time.perf_counter() - compile_start
     timed(run_window, k_win, scene, cache, args.moves)  # warm (allocations, caches)
-    t_window, (w_scene, w_cache, _) = timed(run_window, k_win, scene, cache, args.moves)
+    t_window, cpu_window, (w_scene, w_cache, _) = timed_cpu(run_window, k_win, scene, cache, args.moves)
     timed(run_full, k_full, scene, cache, args.full_moves)  # compile and warm
     t_full, _ = timed(run_full, k_full, scene, cache, args.full_moves)
     window_rate = args.moves / t_window
@@ -143,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"image {SHAPE[0]}x{SHAPE[1]}, {NUM_OBJECTS} objects, capacity {CAPACITY}, "
           f"window {window.window_shape(prior, SHAPE)}")
-    print(f"window engine : {window_rate:10.1f} evaluations/s  ({args.moves} moves in {t_window:.3f} s)")
+    print(f"window engine : {window_rate:10.1f} evaluations/s  ({args.moves} moves in {t_window:.3f} s; "
+          f"{args.moves / cpu_window:.1f}/s per CPU second)")
     print(f"full re-render: {full_rate:10.1f} evaluations/s  ({args.full_moves} moves in {t_full:.3f} s)")
     print(f"speedup       : {window_rate / full_rate:10.1f}x   compile {compile_seconds:.2f} s")
     print(f"cached log likelihood after {args.moves} commits vs fresh render: |diff| = {drift:.4f}")
