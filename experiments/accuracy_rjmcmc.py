@@ -32,11 +32,12 @@ from experiments.cli_support import (UserError, add_common_options, output_folde
                                      write_json)
 
 MIN_COUNT, MAX_COUNT = 3, 10
-# Within-model moves get most of the weight, slice moves among them (the report found them better at
-# finding objects): every newborn object must be fitted before more births pile pieces onto one object.
-MOVES = ("birth_death_fit", "replace", "split_merge_fit", "birth_death_data", "split_merge", "morph", "location",
+# Births, replacements and merges from the refitted object proposal land on the likelihood's plateau; the
+# plain prior-driven births (uniform or from the residual map) only made rough fragments here, so they are
+# left out. Local and slice moves polish what the fitted moves propose.
+MOVES = ("birth_death_fit", "replace", "split_merge_fit", "split_merge", "morph", "location",
          "slice_location", "slice_size", "resize", "rotate", "depth_swap")
-WEIGHTS = (2.0, 1.5, 1.5, 0.5, 0.5, 0.5, 2.0, 2.0, 2.0, 1.0, 1.0, 0.5)
+WEIGHTS = (3.0, 3.0, 2.0, 0.5, 0.5, 2.0, 1.5, 1.5, 1.0, 1.0, 1.0)
 
 
 def study_prior(size: int, noise_sd: float):
@@ -159,12 +160,16 @@ def run(args: argparse.Namespace) -> int:
                      "p_true_count": float(res["count_probabilities"][count]), "correct": res["mode"] == count,
                      "rhat_count": res["rhat_count"], "rhat_log_lik": res["rhat_log_lik"],
                      "wall_seconds": wall / len(counts)})
+    # R-hat is inf (chains constant at different counts) or NaN (all constant, equal): JSON gets null
+    finite = lambda v: v if np.isfinite(v) else None  # noqa: E731
+    rows = [dict(r, rhat_count=finite(r["rhat_count"]), rhat_log_lik=finite(r["rhat_log_lik"])) for r in rows]
+    rhat_k = [r["rhat_count"] for r in rows if r["rhat_count"] is not None]
+    rhat_ll = [r["rhat_log_lik"] for r in rows if r["rhat_log_lik"] is not None]
     summary = {
         "num_scenes": len(rows), "num_correct": int(sum(r["correct"] for r in rows)),
         "chains": args.chains, "iterations_per_chain": args.warmup + args.samples, "size": args.size,
         "noise_sd": args.noise_sd, "total_wall_seconds": wall,
-        "max_rhat_count": float(np.nanmax([r["rhat_count"] for r in rows])),
-        "max_rhat_log_lik": float(np.nanmax([r["rhat_log_lik"] for r in rows])),
+        "max_rhat_count": max(rhat_k) if rhat_k else None, "max_rhat_log_lik": max(rhat_ll) if rhat_ll else None,
         "scenes": rows,
     }
     out.mkdir(parents=True, exist_ok=True)
@@ -174,8 +179,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"{'scene':>5} {'true K':>6} {'mode':>5} {'P(true)':>8} {'R-hat K':>8} {'R-hat LL':>9} {'wall s':>7}")
     for r in rows:
+        rk, rl = (f"{v:.3f}" if v is not None else "-" for v in (r["rhat_count"], r["rhat_log_lik"]))
         print(f"{r['scene']:>5} {r['true_count']:>6} {r['posterior_mode']:>5} {r['p_true_count']:>8.3f} "
-              f"{r['rhat_count']:>8.3f} {r['rhat_log_lik']:>9.3f} {r['wall_seconds']:>7.1f}")
+              f"{rk:>8} {rl:>9} {r['wall_seconds']:>7.1f}")
     print(f"posterior mode = truth in {summary['num_correct']}/{summary['num_scenes']} scenes; "
           f"{args.chains} chains x {args.warmup + args.samples} iterations; "
           f"total wall {summary['total_wall_seconds']:.0f} s")

@@ -43,7 +43,7 @@ clipped by an occluder, the image border or the watershed are off by a pixel or 
 error along an edge costs tens of nats, so only sub-pixel candidates get accepted). Every region has the
 same total weight, shared among its types' candidates in proportion to ``IoU^4``, the overlap of the region
 (with its edge pixels) and the refitted shape, so a round region proposes mostly circles and a square one
-squares. Candidate widths are ``SD_LOC`` and ``SD_SIZE``.
+squares. Every candidate comes in the two widths of ``CANDIDATE_WIDTHS``.
 """
 
 from __future__ import annotations
@@ -61,13 +61,15 @@ from model.types import Array, PRNGKey
 
 NUM_WRAPS = 3
 """Wrapped-normal terms each side of the central one."""
-ANGLE_SD = 0.05
+ANGLE_SD = 0.01
 """Angle sd (rad) of a candidate; below ``P/8`` for a square's ``P = pi/2``."""
 GRADIENT_SCALES = (1.0, 2.0)
 """Gradient scales (px): the finer one separates small objects, the coarser one finds faint ones."""
-SD_LOC, SD_SIZE = 0.15, 0.15
-"""Centre and size sd (px) of a refitted candidate: about the width of the likelihood's plateau (the
-pixels' inside-tests do not change over a fraction of a pixel)."""
+CANDIDATE_WIDTHS = ((0.03, 0.03), (0.3, 0.3))
+"""(centre sd, size sd) in px of the two copies of every candidate. The likelihood is piecewise constant
+with plateaus a few hundredths of a pixel wide (an edge pixel changing owner costs ~ contrast^2 / (2 sd^2),
+18 nats at contrast 0.3 and noise sd 0.05), so a refitted candidate proposes well only at that width; the
+wide copy covers a refit that is off."""
 GRADIENT_SIGMA = 3.0
 """Flat pixels: gradient magnitude below this many pure-noise sds."""
 
@@ -106,8 +108,9 @@ def prior_only_proposal(num_candidates: int) -> ObjectProposal:
 
 
 def default_num_candidates(prior: ScenePrior) -> int:
-    """Rows of the candidate table: two per slot and type (regions beyond that are dropped, smallest first)."""
-    return 2 * prior.capacity * prior.num_types
+    """Rows of the candidate table: four per slot and type (two widths of each candidate; regions beyond that
+    are dropped, smallest first)."""
+    return 4 * prior.capacity * prior.num_types
 
 
 def _type_log_terms(prior: ScenePrior, prop: ObjectProposal, kind: Array, x: Array, y: Array, size: Array,
@@ -264,7 +267,7 @@ def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: flo
     """
     lo, hi = obj_type.size_range
     period = obj_type.angle_period
-    coarse, fine = np.linspace(-1.5, 1.5, 25), np.linspace(-0.12, 0.12, 13)
+    coarse, fine = np.linspace(-1.5, 1.5, 25), np.linspace(-0.12, 0.12, 25)
     coarse_angle, fine_angle = np.linspace(-0.15, 0.15, 13), np.linspace(-0.012, 0.012, 7)
     axes = [np.eye(4)[k] for k in range(4 if period > 0 else 3)]
     if at_border:  # a clipped object: move the centre out while growing, the inner edge fixed
@@ -306,17 +309,22 @@ def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | 
     if not rows:
         return prior_only_proposal(n_rows)
     rows.sort(key=lambda r: -r[1])  # largest regions first; the smallest are dropped past n_rows
-    rows = rows[:n_rows]
-    k = len(rows)
-    weight = np.array([r[0] for r in rows])
+    # every candidate twice: a narrow copy that lands on the likelihood's plateau when the refit is right,
+    # and a wide one for when it is not (an occluded or clipped region)
+    rows = rows[:n_rows // len(CANDIDATE_WIDTHS)]
+    k = len(rows) * len(CANDIDATE_WIDTHS)
+    rep = lambda vals, dtype=np.float32: np.repeat(np.asarray(vals, dtype), len(CANDIDATE_WIDTHS))  # noqa: E731
+    weight = rep([r[0] for r in rows], np.float64) / len(CANDIDATE_WIDTHS)
     out = prior_only_proposal(n_rows)._asdict()
-    size = np.array([r[5] for r in rows])
+    size = rep([r[5] for r in rows])
+    sd_loc = np.tile(np.array([w[0] for w in CANDIDATE_WIDTHS], np.float32), len(rows))
+    sd_size = np.tile(np.array([w[1] for w in CANDIDATE_WIDTHS], np.float32), len(rows))
     fill = lambda base, vals, dtype=np.float32: np.concatenate([np.asarray(vals, dtype), np.asarray(base[k:], dtype)])
-    out.update(kind=fill(out["kind"], [r[2] for r in rows], np.int32), x=fill(out["x"], [r[3] for r in rows]),
-               y=fill(out["y"], [r[4] for r in rows]), size=fill(out["size"], size), size2=fill(out["size2"], size),
-               angle=fill(out["angle"], [r[6] for r in rows]), sd_loc=fill(out["sd_loc"], np.full_like(size, SD_LOC)),
-               sd_size=fill(out["sd_size"], np.full_like(size, SD_SIZE)),
-               log_weight=fill(out["log_weight"], np.log(weight / weight.sum())),
+    out.update(kind=fill(out["kind"], rep([r[2] for r in rows], np.int32), np.int32),
+               x=fill(out["x"], rep([r[3] for r in rows])), y=fill(out["y"], rep([r[4] for r in rows])),
+               size=fill(out["size"], size), size2=fill(out["size2"], size),
+               angle=fill(out["angle"], rep([r[6] for r in rows])), sd_loc=fill(out["sd_loc"], sd_loc),
+               sd_size=fill(out["sd_size"], sd_size), log_weight=fill(out["log_weight"], np.log(weight / weight.sum())),
                log_p_prior=np.float32(math.log(p_prior)))
     return ObjectProposal(**out)
 
