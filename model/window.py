@@ -65,13 +65,13 @@ from model.types import Array, Image, OwnerMap
 FRONT_CANDIDATES = 2
 """Candidates tested together in a window's first pass (most windows meet one or two objects)."""
 
-CANDIDATE_CHUNK = 4
+CANDIDATE_CHUNK = 2
 """Candidates per further pass over a window (a crowded window)."""
 
-STATS_COMPONENTS = 1
+STATS_COMPONENTS = 2
 """Non-background components whose moved statistics a window sums in its first pass."""
 
-STATS_CHUNK = 4
+STATS_CHUNK = 2
 """Components per further statistics pass."""
 
 NUM_WINDOWS = 4
