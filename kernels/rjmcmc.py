@@ -56,9 +56,13 @@ FITTED_MOVES = ("birth_death_fit", "replace", "split_merge_fit")
 """Moves that use the fitted object proposal (``ImageTables.proposal``)."""
 
 DEFAULT_WEIGHTS: dict[str, float] = {
-    "birth_death": 3.0, "location": 3.0, "resize": 2.0, "rotate": 1.0, "split_merge": 1.0, "morph": 1.0,
-    "depth_swap": 0.5,
+    "birth_death_fit": 3.0, "replace": 2.0, "split_merge_fit": 1.0, "split_merge": 0.5, "location": 3.0,
+    "resize": 2.0, "rotate": 1.0, "morph": 0.5, "depth_swap": 1.0,
 }
+"""The default mixture: births, replacements and refitting merges from the image-fitted object proposal
+(without an image it is the prior, and these are uniform births), polished by the cheap local
+Metropolis-Hastings moves. The slice moves cost 20-50 times a local move per call and are left to
+callers that can afford them (``experiments.accuracy_rjmcmc``)."""
 
 
 class ImageTables(NamedTuple):
