@@ -25,6 +25,7 @@ run uses those executables, each as soon as it is ready.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import resource
@@ -214,7 +215,8 @@ def run(args: argparse.Namespace) -> int:
     from experiments.flight_animation import animation_images, write_gif
 
     prior = simulate_flight.default_flight_prior()
-    config = track.filter_config(prior, SHAPE, CAPACITY)
+    # All 64 particles in one vmapped batch: chunks (the filter's default, for large N) cost ~10% here.
+    config = dataclasses.replace(track.filter_config(prior, SHAPE, CAPACITY), particle_chunk=NUM_PARTICLES)
     costs, levels = track.landing_costs_for(None, prior)
     pool = ThreadPoolExecutor(max_workers=3)
     layout = _compiled_layout(*_start_compiling(pool, config, prior, levels))
