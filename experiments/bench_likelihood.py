@@ -4,7 +4,8 @@ A 256x256 grey image of 30 objects (circles and squares, capacity 64) is simulat
 single-object moves (near and far translations, resizes, rotations) are evaluated and committed with a
 Metropolis-style accept, once with ``model.window`` (``evaluate_change`` + ``commit``) and once by a
 full re-render of the proposed scene, in the same process. Many moves run inside one ``jit`` as a
-``lax.scan`` so that Python dispatch does not dominate. XLA is pinned to one thread (one core).
+``lax.scan`` so that Python dispatch does not dominate. XLA is pinned to one thread; to hold the whole
+process to one core (the per-core target), run it under ``taskset -c 0``.
 
     python -m experiments.bench_likelihood [--json] [--moves N] [--chains K]
 
