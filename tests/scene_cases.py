@@ -4,6 +4,7 @@
 ends over-represented), centres near the borders, objects hidden behind a larger one in front; and
 ``random_edit`` makes one local change of a given kind, as the moves do. ``reference_log_likelihood``
 is an independent float64 NumPy evaluation of the collapsed likelihood from an owner map.
+``disc_and_square_image`` is the small grey test image of the detector's tests.
 """
 
 from __future__ import annotations
@@ -142,3 +143,15 @@ def _nig64(n, s1, s2, p: NormalInverseGamma):
     bn = p.beta + 0.5 * (t2 - t1 ** 2 / kn)
     return (gammaln(an) - gammaln(p.alpha) + p.alpha * np.log(p.beta) - an * np.log(bn)
             + 0.5 * (np.log(p.kappa) - np.log(kn)) - 0.5 * n * np.log(2 * np.pi))
+
+
+def disc_and_square_image(side: int, disc: tuple[float, float, float], square: tuple[float, float, float],
+                          seed: int = 0) -> np.ndarray:
+    """A ``side x side`` float32 grey image: a bright disc ``(cx, cy, radius)`` (0.9) and a dark axis-aligned
+    square ``(cx, cy, half_side)`` (0.1) on a 0.45 background, noise sd 0.02, clipped to [0, 1]."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.mgrid[:side, :side] + 0.5
+    image = np.full((side, side), 0.45)
+    image[(cols - disc[0]) ** 2 + (rows - disc[1]) ** 2 <= disc[2] ** 2] = 0.9
+    image[(np.abs(cols - square[0]) <= square[2]) & (np.abs(rows - square[1]) <= square[2])] = 0.1
+    return np.clip(image + 0.02 * rng.standard_normal(image.shape), 0, 1).astype(np.float32)

@@ -109,13 +109,9 @@ def flight() -> None:
 def detect() -> None:
     """The same seed on one device and with the chains over all devices: samples, extra fields, layout."""
     from experiments import detect as detect_command
+    from scene_cases import disc_and_square_image
 
-    rng = np.random.default_rng(0)
-    rows, cols = np.mgrid[:24, :24] + 0.5
-    image = np.full((24, 24), 0.45)
-    image[(cols - 8) ** 2 + (rows - 9) ** 2 <= 4.0 ** 2] = 0.9
-    image[(np.abs(cols - 17) <= 3) & (np.abs(rows - 16) <= 3)] = 0.1
-    image = np.clip(image + 0.02 * rng.standard_normal(image.shape), 0, 1).astype(np.float32)
+    image = disc_and_square_image(24, disc=(8, 9, 4.0), square=(17, 16, 3))
     prepared, prior = detect_command.prepare(image)
     options = dict(seed=3, chains=ARGS.devices, warmup=8, draws=6, moves={"location": 1.0, "resize": 1.0})
     runs = [detect_command.sample(prepared, prior, devices=k, **options) for k in (1, ARGS.devices)]

@@ -8,6 +8,7 @@ import pytest
 
 from experiments import detect
 from experiments.cli import main
+from scene_cases import disc_and_square_image
 
 CONTRACT_KEYS = {"width", "height", "count_distribution", "count_mean", "objects", "diagnostics"}
 OBJECT_KEYS = {"type", "x", "y", "size", "angle", "probability", "type_probabilities", "x_sd", "y_sd", "size_sd"}
@@ -18,14 +19,8 @@ FAST = ["--chains", "2", "--warmup", "40", "--draws", "30", "--moves", "birth_de
 
 def _scene_image(tmp_path):
     """A 32x32 grey image: a bright disc and a dark square on a mid-grey background, light noise."""
-    rng = np.random.default_rng(0)
-    yy, xx = np.mgrid[:32, :32] + 0.5
-    image = np.full((32, 32), 0.45)
-    image[(xx - 10) ** 2 + (yy - 11) ** 2 <= 4.5 ** 2] = 0.9
-    image[(np.abs(xx - 23) <= 4) & (np.abs(yy - 22) <= 4)] = 0.1
-    image = np.clip(image + 0.02 * rng.standard_normal(image.shape), 0, 1).astype(np.float32)
     path = tmp_path / "scene.npy"
-    np.save(path, image)
+    np.save(path, disc_and_square_image(32, disc=(10, 11, 4.5), square=(23, 22, 4)))
     return path
 
 
