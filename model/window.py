@@ -147,6 +147,17 @@ def bounding_boxes(prior: ScenePrior, scene: Scene, shape: tuple[int, int]) -> A
     return jnp.where(nonempty[..., None], box, jnp.array([1, 0, 1, 0], jnp.int32))
 
 
+def changed_boxes(prior: ScenePrior, scene: Scene, new_boxes: Array, slots: Array, shape: tuple[int, int]) -> Array:
+    """``(4, 4)`` boxes ``B_a, B_b, B'_a, B'_b``: the old (in ``scene``) and new (rows of ``new_boxes``, the
+    new scene's ``bounding_boxes``) box of each changed slot; slot ``b``'s are empty for a one-object change."""
+    slots = jnp.asarray(slots, jnp.int32).reshape(2)
+    two = slots[0] != slots[1]
+    old = bounding_boxes(prior, Scene(*(field[slots] for field in scene)), shape)
+    new = new_boxes[slots]
+    empty = jnp.array([1, 0, 1, 0], jnp.int32)
+    return jnp.stack([old[0], jnp.where(two, old[1], empty), new[0], jnp.where(two, new[1], empty)])
+
+
 def _box_is_empty(box: Array) -> Array:
     return (box[..., 0] > box[..., 1]) | (box[..., 2] > box[..., 3])
 
@@ -352,14 +363,9 @@ def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Sc
     capacity = scene.active.shape[0]
     num_components = capacity + 1
     slots = jnp.asarray(slots, jnp.int32).reshape(2)
-    two = slots[0] != slots[1]
 
     new_boxes = bounding_boxes(prior, new_scene, shape)
-    old_changed = bounding_boxes(prior, Scene(*(field[slots] for field in scene)), shape)
-    new_changed = new_boxes[slots]
-    empty = jnp.array([1, 0, 1, 0], jnp.int32)
-    boxes = jnp.stack([old_changed[0], jnp.where(two, old_changed[1], empty),
-                       new_changed[0], jnp.where(two, new_changed[1], empty)])
+    boxes = changed_boxes(prior, scene, new_boxes, slots, shape)
     is_empty = _box_is_empty(boxes)
     fits = is_empty | ((boxes[:, 1] - boxes[:, 0] + 1 <= lh) & (boxes[:, 3] - boxes[:, 2] + 1 <= lw))
     exact = jnp.all(fits)

@@ -12,7 +12,6 @@ import numpy as np
 
 from model import window
 from model.prior import ScenePrior
-from model.scene import Scene
 from model.shapes import circle, square
 from model.simulate import paint, sample_appearance
 from scene_cases import EDITS, random_edit, random_state, reference_log_likelihood
@@ -25,11 +24,8 @@ PER_EDIT = 40
 def _layout(scene, new, slots):
     """Number of windows used and the size index of the first (as ``evaluate_change`` picks them)."""
     classes, _ = window.window_classes(PRIOR, SHAPE)
-    two = slots[0] != slots[1]
-    empty = jnp.array([1, 0, 1, 0], jnp.int32)
-    old = window.bounding_boxes(PRIOR, Scene(*(f[slots] for f in scene)), SHAPE)
-    nb = window.bounding_boxes(PRIOR, new, SHAPE)[slots]
-    boxes = window._normalised(jnp.stack([old[0], jnp.where(two, old[1], empty), nb[0], jnp.where(two, nb[1], empty)]))
+    boxes = window._normalised(window.changed_boxes(PRIOR, scene, window.bounding_boxes(PRIOR, new, SHAPE), slots,
+                                                    SHAPE))
     rects = window._window_rectangles(boxes, classes[-1])
     used = jnp.sum(rects[:, 0] <= rects[:, 1])
     return used, window._class_index(rects[0], classes)
