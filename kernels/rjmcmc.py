@@ -52,7 +52,7 @@ from model.prior import ScenePrior
 from model.scene import Scene, counts_by_type, empty_scene, scene_to_sites, sites_to_scene
 from model.types import Array, PRNGKey
 
-FITTED_MOVES = ("birth_death_fit", "replace", "split_merge_fit")
+FITTED_MOVES = ("birth_death_fit", "replace", "split_merge_fit", "replace_local", "split_merge_pair")
 """Moves that use the fitted object proposal (``ImageTables.proposal``)."""
 
 DEFAULT_WEIGHTS: dict[str, float] = {

@@ -151,7 +151,6 @@ def draw(key: PRNGKey, prior: ScenePrior, prop: ObjectProposal, shape: tuple[int
 
     prop = as_arrays(prop)
     k_mix, k_prior, k_loc, k_c, k_noise, k_depth = jax.random.split(key, 6)
-    tab = type_table(prior)
     # from f (uniform location: prior intensity maps are not used by the studies that use this proposal)
     from_prior = draw_object_parameters(k_prior, prior)
     if prior.intensity is None:
@@ -162,7 +161,23 @@ def draw(key: PRNGKey, prior: ScenePrior, prop: ObjectProposal, shape: tuple[int
             log_w = jnp.asarray(np.log(prior.intensity / prior.intensity.sum()), jnp.float32)
         px, py = draw_location_from_map(k_loc, log_w)
     # from a candidate
-    c = jax.random.categorical(k_c, jnp.where(jnp.isfinite(prop.log_weight), prop.log_weight, -1e30))
+    cand = _candidate_draw(k_c, k_noise, k_depth, prior, prop, prop.log_weight)
+    pick_prior = jax.random.uniform(k_mix) < jnp.exp(prop.log_p_prior)
+    prior_obj = dict(from_prior, x=px, y=py)
+    return {name: jnp.where(pick_prior, prior_obj[name], cand[name]) for name in cand}
+
+
+def draw_candidate(key: PRNGKey, prior: ScenePrior, prop: ObjectProposal, log_weights: Array) -> dict[str, Array]:
+    """One object from the candidate part only, rows weighted by ``exp(log_weights)`` (``-inf``: never):
+    ``c ~ Categorical(log_weights)``, then ``nu ~ g_c``."""
+    k_c, k_noise, k_depth = jax.random.split(key, 3)
+    return _candidate_draw(k_c, k_noise, k_depth, prior, as_arrays(prop), log_weights)
+
+
+def _candidate_draw(k_c: PRNGKey, k_noise: PRNGKey, k_depth: PRNGKey, prior: ScenePrior, prop: ObjectProposal,
+                    log_weights: Array) -> dict[str, Array]:
+    tab = type_table(prior)
+    c = jax.random.categorical(k_c, jnp.where(jnp.isfinite(log_weights), log_weights, -1e30))
     z = jax.random.normal(k_noise, (5,))
     kind = prop.kind[c]
     period = jnp.asarray(tab["angle_period"])[kind]
@@ -171,11 +186,8 @@ def draw(key: PRNGKey, prior: ScenePrior, prop: ObjectProposal, shape: tuple[int
     safe_p = jnp.where(period > 0, period, 1.0)
     angle = jnp.mod(prop.angle[c] + ANGLE_SD * z[4], safe_p)
     angle = jnp.where((period > 0) & (angle < safe_p), angle, 0.0)
-    cand = {"kind": kind, "x": prop.x[c] + prop.sd_loc[c] * z[0], "y": prop.y[c] + prop.sd_loc[c] * z[1],
+    return {"kind": kind, "x": prop.x[c] + prop.sd_loc[c] * z[0], "y": prop.y[c] + prop.sd_loc[c] * z[1],
             "size": size, "size2": size2, "angle": angle, "depth": jax.random.uniform(k_depth)}
-    pick_prior = jax.random.uniform(k_mix) < jnp.exp(prop.log_p_prior)
-    prior_obj = dict(from_prior, x=px, y=py)
-    return {name: jnp.where(pick_prior, prior_obj[name], cand[name]) for name in cand}
 
 
 # -- fitting (NumPy, before sampling) -------------------------------------------------------------------

@@ -1,0 +1,182 @@
+"""Local replace and pair split/merge (``kernels.moves.local_refit``): the prior left invariant by each move
+alone (from exact prior draws), prior recovery from the empty scene paired with births, a Geweke
+joint-distribution test on a 16x16 image, and simulation-based calibration of two-object posteriors."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kernels.moves.birth_death import build_birth_death_move
+from kernels.moves.local_refit import build_local_replace_move, build_pair_split_merge_move, log_local_density
+from kernels.moves.location import build_location_move
+from kernels.scene_state import MoveContext
+from model.scene import scene_from_lists
+from rjmcmc_checks import assert_consistent_state, assert_recovered, prior_recovery_pvalues, run_chains
+from test_moves_object_proposal import synthetic_proposal
+from test_moves_split_merge import SHAPE, _prior
+
+
+def _ctx(seed: int) -> MoveContext:
+    prior = _prior()
+    # a broad table (p_prior 0.6, wide rows) so that local draws are often accepted under the prior
+    return MoveContext(prior, None, SHAPE, synthetic_proposal(prior, SHAPE, seed=seed, rows=16, used=12, p_prior=0.6))
+
+
+@pytest.mark.slow
+def test_local_replace_and_pair_split_merge_leave_the_prior_invariant():
+    # exact prior draws (birth/death chains), then the two local moves only: an error in either ratio moves
+    # the count law, the type proportions or the location/size marginals away from the prior
+    ctx = _ctx(seed=21)
+    start = run_chains(ctx, [(build_birth_death_move, 1.0)], num_chains=3000, num_steps=200, seed=22)
+    final = run_chains(ctx, [(build_pair_split_merge_move, 0.6), (build_local_replace_move, 0.4)],
+                       num_chains=3000, num_steps=150, seed=23, init=start)
+    assert_consistent_state(ctx, final)
+    assert_recovered(prior_recovery_pvalues(ctx.prior, SHAPE, final.scene))
+
+
+@pytest.mark.slow
+def test_pair_split_merge_recovers_the_prior_from_empty_paired_with_births():
+    ctx = _ctx(seed=24)
+    moves = [(build_pair_split_merge_move, 0.6), (build_local_replace_move, 0.15), (build_birth_death_move, 0.15),
+             (build_location_move, 0.1)]
+    final = run_chains(ctx, moves, num_chains=3000, num_steps=300, seed=25)
+    assert_consistent_state(ctx, final)
+    assert_recovered(prior_recovery_pvalues(ctx.prior, SHAPE, final.scene))
+
+
+def test_local_density_is_the_draws_density():
+    # importance identity E_Q[f / Q] = 1 (f the prior object density, a normalised density, and Q > 0
+    # wherever f > 0 through its e_q q part): a log density that is not the draws' density, or a wrongly
+    # normalised mixture part, shifts it. f / Q <= 1 / (e_q p_prior), so the estimate has a small MC error.
+    from kernels.moves.local_refit import draw_local
+    from model.prior import log_object_density
+
+    ctx = _ctx(seed=26)
+    prior = ctx.prior
+    anchor = scene_from_lists(prior.capacity, [0, 1], [12.0, 14.0], [10.0, 11.0], [4.0, 3.0])
+    n = 100_000
+
+    @jax.jit
+    def ratios(key, anchors, use):
+        def r(k):
+            obj = draw_local(k, prior, ctx.proposal, anchor, anchors, use, SHAPE)
+            sc = scene_from_lists(prior.capacity, [0], [0.0], [0.0], [1.0])
+            sc = sc._replace(**{name: getattr(sc, name).at[0].set(v) for name, v in obj.items()})
+            lq = log_local_density(prior, ctx.proposal, anchor, anchors, use, sc, 0, SHAPE)
+            return jnp.exp(log_object_density(prior, sc, SHAPE)[0] - lq)
+
+        return jax.vmap(r)(jax.random.split(key, n))
+
+    for anchors, use in ((jnp.array([0]), jnp.array([True])), (jnp.array([0, 1]), jnp.array([True, True]))):
+        w = np.asarray(ratios(jax.random.PRNGKey(int(anchors.shape[0])), anchors, use), np.float64)
+        w = np.where(np.isfinite(w), w, 0.0)  # draws off f's support (f = 0) contribute 0
+        assert abs(w.mean() - 1.0) < 4 * w.std() / np.sqrt(n), (w.mean(), w.std())
+
+
+@pytest.mark.slow
+def test_geweke_local_refit_moves(monkeypatch):
+    # the joint-distribution test of test_geweke with the two local moves carrying most of the steps
+    # (births keep K moving); the fixed synthetic table of test_geweke stands in for the fitted one
+    import arviz as az
+
+    import test_geweke
+    from rjmcmc_checks import use_full_render_engine
+
+    use_full_render_engine(monkeypatch)
+    prior = test_geweke._prior()
+    names = ["split_merge_pair", "replace_local", "birth_death_fit", "location"]
+    sc = test_geweke._successive_conditional(prior, names, seed=31)
+    mc = test_geweke._marginal_conditional(prior, seed=32)
+    report = {}
+    for name, draws in sc.items():
+        mcse = float(np.std(draws)) / np.sqrt(float(az.ess(draws)))
+        se_mc = float(np.std(mc[name])) / np.sqrt(len(mc[name]))
+        report[name] = (float(np.mean(draws)) - float(np.mean(mc[name]))) / np.hypot(mcse, se_mc)
+    bad = {k: round(v, 2) for k, v in report.items() if not abs(v) < 4}
+    assert not bad, f"Geweke test failed (z-scores): {bad}; all: {report}"
+
+
+@pytest.mark.slow
+def test_two_object_posteriors_are_calibrated(monkeypatch):
+    # SBC (Talts et al. 2018) at capacity 2 so that merges and splits act: theta* ~ p(theta), y ~ p(y | theta*),
+    # the local moves (with births/deaths and a location move) from the empty scene; label-invariant
+    # statistics of the scene (below) ranked among thinned draws
+    from scipy import stats
+
+    from kernels.move_mixture import mixture_step
+    from kernels.move_registry import build_move
+    from kernels.scene_state import init_state
+    from model.appearance import NormalInverseGamma
+    from model.prior import ScenePrior
+    from model.render import owner_map
+    from model.scene import empty_scene
+    from model.shapes import circle, square
+    from model.simulate import sample_scene
+    from rjmcmc_checks import P_MIN, use_full_render_engine
+    from test_geweke import simulate_image
+
+    use_full_render_engine(monkeypatch)
+    shape = (16, 16)
+    area = shape[0] * shape[1]
+    nig = NormalInverseGamma(mean=0.5, kappa=1.0, alpha=3.0, beta=0.08)
+    prior = ScenePrior(types=(circle(rate=0.8 / area, radius=(2, 4)), square(rate=0.6 / area, half_side=(1.5, 3.5))),
+                       appearance=nig, background=nig, capacity=2)
+    proposal = synthetic_proposal(prior, shape, seed=33, rows=6, used=4)
+    names = ("split_merge_pair", "replace_local", "birth_death_fit", "location", "resize")
+    weights = (3.0, 2.0, 1.0, 2.0, 1.0)
+    options = {"location": {"local_width": 0.3}, "resize": {"step": 0.15}}
+    reps, num_draws, thin, burn = 300, 9, 60, 300
+    log_w = jnp.log(jnp.asarray(weights, jnp.float32))
+    scales = jnp.ones((len(names),), jnp.float32)
+
+    cols = jnp.arange(shape[1], dtype=jnp.float32)[None, :] + 0.5
+
+    def statistics(scene):
+        # label-invariant, and blind to fully hidden objects (whose x has a flat posterior under their
+        # occluder, which local moves explore slowly: summed centres gave U-shaped ranks with the plain
+        # fitted moves too): the count, the covered area and the covered pixels' mean column
+        covered = (owner_map(prior, scene, shape) < prior.capacity).astype(jnp.float32)
+        area = jnp.sum(covered)
+        return jnp.stack([jnp.sum(scene.active).astype(jnp.float32), area,
+                          jnp.where(area > 0, jnp.sum(covered * cols) / jnp.maximum(area, 1.0), -1.0)])
+
+    def replication(key, sel_keys):
+        k_scene, k_image, k_run = jax.random.split(key, 3)
+        truth = sample_scene(k_scene, prior, shape)
+        image = simulate_image(k_image, prior, truth)
+        ctx = MoveContext(prior, image, shape, proposal)
+        with jax.ensure_compile_time_eval():
+            moves = [build_move(name, ctx, **options.get(name, {})) for name in names]
+
+        def step(st, ks):
+            return mixture_step(ks[0], ks[1], st, moves, log_w, scales)[0], None
+
+        keys = jax.random.split(k_run, burn + num_draws * thin)
+        state, _ = jax.lax.scan(step, init_state(ctx, empty_scene(2)), (sel_keys[:burn], keys[:burn]))
+
+        def draw(st, ks):
+            st, _ = jax.lax.scan(step, st, ks)
+            return st, statistics(st.scene)
+
+        blocks = (sel_keys[burn:].reshape(num_draws, thin, -1), keys[burn:].reshape(num_draws, thin, -1))
+        _, draws = jax.lax.scan(draw, state, blocks)
+        return statistics(truth), draws
+
+    @jax.jit
+    def run(key):
+        k_sel, k_reps = jax.random.split(key)
+        sel_keys = jax.random.split(k_sel, burn + num_draws * thin)
+        return jax.vmap(replication, in_axes=(0, None))(jax.random.split(k_reps, reps), sel_keys)
+
+    truth, draws = (np.asarray(a) for a in run(jax.random.PRNGKey(34)))
+    rng = np.random.default_rng(0)
+    for s, name in enumerate(("count", "covered_area", "covered_mean_x")):
+        below = (draws[:, :, s] < truth[:, None, s]).sum(axis=1)
+        ties = (draws[:, :, s] == truth[:, None, s]).sum(axis=1)
+        ranks = below + rng.integers(0, ties + 1)
+        hist = np.bincount(ranks, minlength=num_draws + 1)
+        p = stats.chisquare(hist).pvalue
+        assert p > P_MIN, f"{name}: rank histogram not uniform (p = {p:.2g}): {hist.tolist()}"
