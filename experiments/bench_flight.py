@@ -83,12 +83,13 @@ def run_filter(name: str, config, flight, truth_objects, num_particles: int, see
     import jax.numpy as jnp
 
     from experiments.track import map_objects
-    from kernels.flight_filter import flight_filter_init, flight_filter_step
+    from kernels.flight_filter import FRAME_ZERO_KEY, flight_filter_init, flight_filter_step, prepare_frame_zero
 
     key = jax.random.PRNGKey(seed)
     frames = flight.frames
     t0, c0 = time.perf_counter(), time.process_time()
-    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]))
+    start = prepare_frame_zero(jax.random.fold_in(key, FRAME_ZERO_KEY), config, jnp.asarray(frames[0]))
+    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]), start)
     infos = [jax.device_get(info)]
     frame0_s = time.perf_counter() - t0
     wall, cpu = [], []

@@ -227,7 +227,8 @@ def run(args: argparse.Namespace) -> int:
     recorder = _Recorder(prior, levels, costs)
     track_args = argparse.Namespace(frames=[str(out / "flight" / "frames.npy")], particles=NUM_PARTICLES,
                                     truth=str(out / "flight" / "truth.json"), prior=None, capacity=CAPACITY,
-                                    checkpoint_every=None, resume=None, devices=1, landing_radius=LANDING_RADIUS,
+                                    checkpoint_every=None, resume=None, devices=1, frame0_chains=0,
+                                    landing_radius=LANDING_RADIUS,
                                     landing_margin=LANDING_MARGIN, seed=args.seed, out=str(out))
     track.run(track_args, on_frame=recorder, layout=layout)
     print("drawing the animation ...", flush=True)

@@ -37,6 +37,7 @@ On a CPU host, ``XLA_FLAGS=--xla_force_host_platform_device_count=K`` splits it 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 from functools import lru_cache
@@ -71,6 +72,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", metavar="DIR", help="continue from DIR/checkpoint.npz")
     parser.add_argument("--devices", type=positive_int, default=1, metavar="K",
                         help="lay the particles over K local devices (default 1; N must be a multiple of K)")
+    parser.add_argument("--frame0-chains", type=non_negative_int, default=8, metavar="K",
+                        help="map frame 0 with K chains of the scene kernel before filtering (default 8; 0: start "
+                             "from the image-fitted candidates, which skips the kernel's compilation)")
     parser.add_argument("--landing-radius", type=positive_float, default=6.0, metavar="R",
                         help="radius in pixels of the crash-landing disc (default 6)")
     parser.add_argument("--landing-margin", type=non_negative_int, default=0, metavar="M",
@@ -124,12 +128,16 @@ def read_truth(path: str, num_frames: int) -> dict:
 
 
 @lru_cache(maxsize=8)
-def filter_config(prior, shape: tuple[int, int], capacity: int):
+def filter_config(prior, shape: tuple[int, int], capacity: int, frame0_chains: int | None = None):
     """The flight filter's configuration used by ``track`` (and the benchmark); one shared instance per
-    choice, so jitted code compiled for it is reused within a process."""
+    choice, so jitted code compiled for it is reused within a process. ``frame0_chains`` sets
+    ``initial_kernel_chains`` (default: the filter's)."""
     from kernels.flight_filter import FlightFilterConfig
 
-    return FlightFilterConfig(prior=prior, shape=tuple(shape), capacity=capacity)
+    config = FlightFilterConfig(prior=prior, shape=tuple(shape), capacity=capacity)
+    if frame0_chains is None:
+        return config
+    return dataclasses.replace(config, initial_kernel_chains=frame0_chains)
 
 
 def particle_layout(num_particles: int, num_devices: int):
@@ -448,10 +456,10 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    from kernels.flight_filter import flight_filter_init
+    from kernels.flight_filter import FRAME_ZERO_KEY, flight_filter_init, prepare_frame_zero
 
     init_fn, step_fn, place = layout or particle_layout(args.particles, args.devices)
-    config = filter_config(prior, tuple(int(v) for v in shape), args.capacity)
+    config = filter_config(prior, tuple(int(v) for v in shape), args.capacity, args.frame0_chains)
     key = jax.random.PRNGKey(args.seed)
     meta = {"version": CHECKPOINT_VERSION, "seed": args.seed, "particles": args.particles,
             "shape": list(shape), "capacity": args.capacity}
@@ -468,7 +476,12 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
             raise UserError(f"checkpoint {str(resume)!r} covers {start} frames but only {num_frames} were given")
         bar.update(start)
     else:
-        state, info = init_fn(jax.random.fold_in(key, 0), config, args.particles, jnp.asarray(frames[0]))
+        first = jnp.asarray(frames[0])
+        if layout is None:  # frame 0's maps from the scene kernel (``prepare_frame_zero``, host side)
+            start_maps = prepare_frame_zero(jax.random.fold_in(key, FRAME_ZERO_KEY), config, first)
+            state, info = init_fn(jax.random.fold_in(key, 0), config, args.particles, first, start=start_maps)
+        else:  # the demo's executables, compiled ahead of time for its own fast configuration
+            state, info = init_fn(jax.random.fold_in(key, 0), config, args.particles, first)
         records = [frame_record(0, jax.device_get(info))]
         start = 1
         bar.update(1)

@@ -31,18 +31,33 @@ the prior ``N(0, initial_speed_sd^2)`` per axis and ``N(0, initial_turn_sd^2)``.
 
 Frame 0
 -------
-Two options (``initial_smc``). By default (``False``) every particle is an independent reversible-jump
-chain from an empty world, ``initial_explore_steps`` steps with the likelihood annealed up from
-``INITIAL_ANNEAL`` over the first 60% (the report's "MCMC to initialise the particle filter", §3.2):
-equally weighted, so frame 0 is an MCMC *initialisation*, not an exact draw of ``pi_0``, but the
-particles' map errors are independent and later frames' weights choose between them. With ``True``,
-the exact alternative: every world is a draw of ``X cap D_0`` from the prior (``_prior_world``), the
-frame's likelihood is tempered in as in step 3 below (``initial_max_stages`` stages at most) with
-``initial_stage_explore_steps`` reversible-jump steps after every stage and ``initial_explore_steps``
-at ``b = 1``: an SMC sampler that targets ``pi_0`` exactly, whose resampling however collapses the
-population onto one map lineage within the frame (measured: on the benchmark's default flight the
-chains gave pose RMSE ~1 px, the sampler 3.5 px, from a worse shared map). Everything below holds from
-frame 1 on, given particles targeting ``pi_0``.
+Three options. By default (``initial_smc = False``) every particle is an independent reversible-jump
+chain (the report's "MCMC to initialise the particle filter", §3.2): equally weighted, so frame 0 is an
+MCMC *initialisation*, not an exact draw of ``pi_0``, but the particles' map errors are independent and
+later frames' weights choose between them. Where the chains start:
+
+* given ``start = prepare_frame_zero(key, config, frame)`` (what ``experiments.track`` and the
+  benchmark use): from the maps of ``initial_kernel_chains`` chains of the single-image scene kernel
+  (``kernels.frame_zero_map``: frame 0's pixel coordinates are world coordinates, so its map is the
+  image posterior ``p(scene | y_0)``, whose fitted births, replacements and refitting merges get within
+  a few hundred nats of the true scene where this filter's own moves stay over a thousand below it;
+  measured on the benchmark's first flight), particle ``i`` from chain ``i mod K``, then
+  ``initial_explore_steps`` of this filter's exploration at ``b = 1``, whose births and jumps draw 60%
+  of their objects whole from the image-fitted proposal (``kernels.moves.object_proposal``: sub-pixel
+  refitted regions; its density enters the ratios exactly, ``_log_birth_density``) and reach the
+  frame's dilated border, which the kernel's prior (centres inside the image) does not;
+* with ``initial_kernel_chains = 0``: from non-overlapping draws of the fitted candidates
+  (``kernels.initial_scene.draw_from_candidates``), then the same exploration;
+* without ``start``: from an empty world, the likelihood annealed up from ``INITIAL_ANNEAL`` over the
+  first 60% of the steps.
+
+With ``initial_smc = True``, the exact alternative: every world is a draw of ``X cap D_0`` from the prior
+(``_prior_world``), the frame's likelihood is tempered in as in step 3 below (``initial_max_stages``
+stages at most) with ``initial_stage_explore_steps`` reversible-jump steps after every stage and
+``initial_explore_steps`` at ``b = 1``: an SMC sampler that targets ``pi_0`` exactly, whose resampling
+however collapses the population onto one map lineage within the frame (measured: on the benchmark's
+default flight the chains gave pose RMSE ~1 px, the sampler 3.5 px, from a worse shared map).
+Everything below holds from frame 1 on, given particles targeting ``pi_0``.
 
 The algorithm per frame (annealed resample-move)
 ------------------------------------------------
@@ -120,7 +135,9 @@ Approximations, stated
 * The void probability ``exp(-Lambda |D_t|)`` depends on the current pose through ``|D_t|``; pose moves
   ignore it (a 0.05 px move changes it by ``~Lambda * 0.05 * 2 (W + H) ~ 1e-2`` nats, against likelihood
   changes of hundreds).
-* More than ``max_visible`` objects touching one frame is reported (``FrameInfo.overflow``), never silent.
+* The world prior is truncated to at most ``max_visible`` objects touching any one frame (the fixed-shape
+  renderer's bound): a pose or exploration move that would exceed it is rejected; a state that exceeds
+  it anyway (propagation alone) is reported (``FrameInfo.overflow``), never silent.
 
 Everything is ``vmap``-ed over particles with fixed shapes; MCMC steps are ``lax.scan``, the tempering
 stages a bounded ``lax.while_loop``, and move types are drawn from keys shared by all particles so a
@@ -157,8 +174,10 @@ import jax.numpy as jnp
 from jax import lax
 
 from kernels.ess import ess_from_log_weights, normalise_log_weights
-from kernels.initial_scene import draw_objects
+from kernels.initial_scene import draw_from_candidates, draw_objects
 from kernels.local_resampling import BlockGrid, default_grid, local_resample
+from kernels.moves import object_proposal
+from kernels.moves.object_proposal import ObjectProposal, as_arrays
 from kernels.resampling import get_scheme
 from model.flight import (FlightDynamics, FlightState, Pose, frame_to_world, initial_pose, log_motion_density, step_flight,
                           world_to_frame)
@@ -167,6 +186,11 @@ from model.render import ComponentStatistics, as_channels
 from model.scene import Scene, empty_scene
 from model.types import Array, Image, PRNGKey
 from model.window import component_log_likelihood_change, window_shape
+
+INITIAL_ANNEAL = 0.05
+INITIAL_DRAWS = 48
+FRAME_ZERO_KEY = 2**30
+"""``fold_in`` index of the key that prepares frame 0 (frames use ``0 .. T-1``)."""
 
 # Exploration move schedule (indices into the switch in ``_explore_step``).
 BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH = range(7)
@@ -210,6 +234,13 @@ class FlightFilterConfig:
     particle_chunk : particles rendered and moved together (``map_particles``): the per-particle work
         runs as a loop over chunks of this many, each chunk ``vmap``-ed, so its working set stays in
         cache and the time per particle does not grow with ``N``; 0 ``vmap``s all particles at once.
+    fitted_birth_fraction : share of frame 0's births (and jumps) drawn whole from the image-fitted object
+        proposal (``frame_zero_candidates``) when ``flight_filter_init`` is given one.
+    fitted_candidates : rows of that proposal's candidate table.
+    initial_kernel_chains, initial_kernel_iterations : frame 0's maps from that many ``SceneRJMCMC`` chains
+        of that length (``kernels.frame_zero_map``; ``prepare_frame_zero``), particle ``i`` starting from
+        chain ``i mod chains``; 0 chains start every particle from a draw of the fitted candidates.
+    initial_anneal : frame 0's chains start with the likelihood raised to this power (1: no annealing).
     """
 
     prior: ScenePrior
@@ -238,7 +269,12 @@ class FlightFilterConfig:
     local_resampling: bool = False
     block_side: float = 32.0
     block_count: int = 16
-    particle_chunk: int = 32
+    particle_chunk: int = 64
+    fitted_birth_fraction: float = 0.6
+    initial_kernel_chains: int = 8
+    initial_kernel_iterations: int = 2000
+    initial_anneal: float = INITIAL_ANNEAL
+    fitted_candidates: int = 64
 
     def __post_init__(self) -> None:
         if self.prior.intensity is not None:
@@ -247,6 +283,8 @@ class FlightFilterConfig:
             raise ValueError("lag, capacity, max_visible and max_stages must be >= 1")
         if self.particle_chunk < 0:
             raise ValueError("particle_chunk must be >= 0")
+        if not 0 < self.fitted_birth_fraction < 1:
+            raise ValueError("fitted_birth_fraction must lie in (0, 1)")
         if not 0 < self.target_ess < 1 or not 0 < self.resample_threshold <= 1:
             raise ValueError("target_ess must lie in (0, 1) and resample_threshold in (0, 1]")
         object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
@@ -562,7 +600,7 @@ def _pose_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, 
     movable = _movable(config, part, t, world.x, world.y, radius)
     stay = _relevant(config, moved, t, world.x, world.y, radius)
     valid = jnp.all(~(world.active & movable) | stay)
-    log_ratio = jnp.where(valid & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
+    log_ratio = jnp.where(valid & ~overflow & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
     accept = jnp.log(jax.random.uniform(k_acc)) < log_ratio
     new_particle = moved._replace(flight=new_flight,
                                   lag_stats=jax.tree.map(lambda s, x: s.at[-1].set(x), part.lag_stats, stats_t))
@@ -583,6 +621,9 @@ class BirthProposal(NamedTuple):
     centres : (M, 2) blob-detector candidate centres (frame coordinates).
     radii : (M,) candidate radii (equal-area circle radius).
     log_cand : (M,) normalised log probabilities of the candidates (``-inf`` for none).
+    fitted : the image-fitted whole-object proposal (``kernels.moves.object_proposal``, frame coordinates;
+        frame 0 only, fitted on the host by ``frame_zero_candidates``), or ``None``.
+    log_fitted_fraction : ``log e_f``, the share of births drawn from ``fitted`` (``-inf`` without it).
     """
 
     log_pixel: Array
@@ -590,10 +631,11 @@ class BirthProposal(NamedTuple):
     centres: Array
     radii: Array
     log_cand: Array
+    fitted: ObjectProposal | None = None
+    log_fitted_fraction: Array | float = -math.inf
 
 
 NUM_CANDIDATES = 24
-INITIAL_ANNEAL = 0.05
 POSE_SCALE_FLOOR = (0.004, 0.004, 1e-4)
 POSE_SCALE_FACTORS = (0.25, 1.0, 4.0)
 LOCAL_SCALE_FACTORS = (1.0, 0.2, 0.04)
@@ -652,8 +694,10 @@ def _box_margin(config: FlightFilterConfig) -> int:
     return int(math.ceil(config.dilation)) + 2
 
 
-def birth_proposal(config: FlightFilterConfig, frame_padded: Array, new_pixels: Array) -> BirthProposal:
-    """Pixel weights ``(10^-3 + |y - median|^2) (1 + 30 [pixel new])``; a centre is a drawn pixel's centre
+def birth_proposal(config: FlightFilterConfig, frame_padded: Array, new_pixels: Array,
+                   fitted: ObjectProposal | None = None) -> BirthProposal:
+    """With probability ``e_f`` (``config.fitted_birth_fraction`` when ``fitted`` has a candidate, else 0)
+    a whole object from the fitted table ``g`` (``kernels.moves.object_proposal``), otherwise: pixel weights ``(10^-3 + |y - median|^2) (1 + 30 [pixel new])``; a centre is a drawn pixel's centre
     plus an offset uniform on ``[-(k + 1/2), k + 1/2]^2``, whose density at ``c`` is the box sum of
     pixel probabilities over the ``(2k + 1)^2`` cells around ``floor(c)`` divided by ``(2k + 1)^2``."""
     h, w = config.shape
@@ -666,7 +710,13 @@ def birth_proposal(config: FlightFilterConfig, frame_padded: Array, new_pixels: 
     padded = jnp.pad(prob, ((e + k, e + k), (e + k, e + k)))
     box = lax.reduce_window(padded, 0.0, lax.add, (2 * k + 1, 2 * k + 1), (1, 1), "VALID")
     centres, radii, log_cand = blob_candidates(config, contrast, new_pixels)
-    return BirthProposal(jnp.log(prob).reshape(-1), jnp.log(box), centres, radii, log_cand)
+    if fitted is None:
+        return BirthProposal(jnp.log(prob).reshape(-1), jnp.log(box), centres, radii, log_cand)
+    # the table's own prior share is switched off: the other components keep q > 0 wherever f > 0
+    fitted = as_arrays(fitted)._replace(log_p_prior=jnp.float32(-jnp.inf))
+    any_candidate = jnp.any(jnp.isfinite(fitted.log_weight))
+    log_ef = jnp.where(any_candidate, math.log(config.fitted_birth_fraction), -jnp.inf)
+    return BirthProposal(jnp.log(prob).reshape(-1), jnp.log(box), centres, radii, log_cand, fitted, log_ef)
 
 
 def _equal_area_factors(config: FlightFilterConfig) -> Array:
@@ -675,10 +725,16 @@ def _equal_area_factors(config: FlightFilterConfig) -> Array:
 
 
 def _log_birth_density(config: FlightFilterConfig, proposal: BirthProposal, fx: Array, fy: Array, kind: Array,
-                       size: Array) -> Array:
-    """``log [q(c, s) / f(s)]``: the birth proposal density of centre ``c`` (frame coordinates) and first
-    size ``s`` divided by the prior size density (type, second size, angle and depth come from the prior
-    and cancel). ``q = (e_u U_Q(c) + e_p q_pix(c)) f(s) + e_c sum_j w_j N(c; m_j, sc^2) N(s; a_k r_j, ss^2)``."""
+                       size: Array, size2: Array, angle: Array) -> Array:
+    """``log [q(nu) / f(nu)]``: the birth proposal density of an object (centre ``c`` in frame coordinates,
+    frame angle ``angle``) divided by the prior mark density ``f`` (type, sizes, angle, depth). With
+    ``e_f`` the fitted share and ``g`` the fitted table's density,
+
+        q(nu) = (1 - e_f) [(e_u U_Q(c) + e_p q_pix(c)) f(nu)
+                           + e_c sum_j w_j N(c; m_j, sc^2) N(s; a_k r_j, ss^2) f(nu) / f(s)] + e_f g(nu),
+
+    so the first part's ``q / f`` depends on ``(c, s)`` only (type, second size, angle and depth are drawn
+    from the prior and cancel) and the fitted part contributes ``e_f g(nu) / f(nu)``."""
     h, w = config.shape
     r = config.dilation
     k, e = _offset_half(config), _box_margin(config)
@@ -699,7 +755,69 @@ def _log_birth_density(config: FlightFilterConfig, proposal: BirthProposal, fx: 
     log_c = (proposal.log_cand - 0.5 * ((fx - proposal.centres[:, 0]) ** 2 + (fy - proposal.centres[:, 1]) ** 2) / sc ** 2
              - math.log(2 * math.pi * sc * sc) - 0.5 * ((size - target_size) / ss) ** 2 - math.log(ss * math.sqrt(2 * math.pi)))
     log_cand = math.log(eps_c) + jax.nn.logsumexp(log_c) - log_f
-    return jnp.where(in_q, jnp.logaddexp(jnp.logaddexp(log_pix, log_uniform), log_cand), -jnp.inf)
+    log_ratio = jnp.logaddexp(jnp.logaddexp(log_pix, log_uniform), log_cand)
+    if proposal.fitted is not None:
+        log_g = object_proposal.log_density(config.prior, proposal.fitted, _one_object(kind, fx, fy, size, size2, angle),
+                                            0, config.shape)
+        log_fitted = proposal.log_fitted_fraction + log_g - _log_mark_density(config, kind, size, size2, angle)
+        log_ratio = jnp.logaddexp(jnp.log1p(-jnp.exp(proposal.log_fitted_fraction)) + log_ratio, log_fitted)
+    return jnp.where(in_q, log_ratio, -jnp.inf)
+
+
+def _one_object(kind: Array, x: Array, y: Array, size: Array, size2: Array, angle: Array) -> Scene:
+    """A one-slot scene holding the object (for ``object_proposal.log_density``)."""
+    one = lambda v, dtype=jnp.float32: jnp.asarray(v, dtype).reshape(1)  # noqa: E731
+    return Scene(kind=one(kind, jnp.int32), x=one(x), y=one(y), size=one(size), size2=one(size2), angle=one(angle),
+                 depth=one(0.5), active=jnp.ones((1,), bool))
+
+
+def _log_mark_density(config: FlightFilterConfig, kind: Array, size: Array, size2: Array, angle: Array) -> Array:
+    """``log f(nu)`` without the location: type probability, uniform sizes and angle, depth ``U(0, 1)``
+    (the object's values are taken inside the support; a proposal outside it is rejected anyway)."""
+    tab = {name: jnp.asarray(v) for name, v in type_table(config.prior).items()}
+    period = tab["angle_period"][kind]
+    return (tab["log_type_prob"][kind] - jnp.log(tab["size_hi"][kind] - tab["size_lo"][kind])
+            - jnp.where(tab["has_size2"][kind], jnp.log(tab["size2_hi"][kind] - tab["size2_lo"][kind]), 0.0)
+            - jnp.where(period > 0, jnp.log(jnp.where(period > 0, period, 1.0)), 0.0))
+
+
+def draw_birth_object(key: PRNGKey, config: FlightFilterConfig, proposal: BirthProposal) -> tuple[Array, ...]:
+    """An object from the birth proposal ``q`` (``_log_birth_density`` is its density over ``f``):
+    ``(kind, fx, fy, size, size2, angle, depth)``, centre and angle in frame coordinates."""
+    prior = config.prior
+    tab = {name: jnp.asarray(v) for name, v in type_table(prior).items()}
+    h, w = config.shape
+    ks = jax.random.split(key, 13)
+    kind = jax.random.categorical(ks[5], jnp.log(jnp.asarray(prior.type_probabilities, jnp.float32))).astype(jnp.int32)
+    which = jax.random.uniform(ks[0])
+    use_uniform = which < config.birth_uniform_fraction
+    use_cand = which >= 1.0 - CANDIDATE_FRACTION
+    r = config.dilation
+    ux = jax.random.uniform(ks[1], minval=-r, maxval=w + r)
+    uy = jax.random.uniform(ks[2], minval=-r, maxval=h + r)
+    pix = jax.random.categorical(ks[3], proposal.log_pixel)
+    k = _offset_half(config) + 0.5
+    off = jax.random.uniform(ks[4], (2,), minval=-k, maxval=k)
+    dx = (pix % w).astype(jnp.float32) + 0.5 + off[0]
+    dy = (pix // w).astype(jnp.float32) + 0.5 + off[1]
+    j = jax.random.categorical(ks[10], proposal.log_cand)
+    cxy = proposal.centres[j] + CANDIDATE_CENTRE_SD * jax.random.normal(ks[11], (2,))
+    csize = proposal.radii[j] * _equal_area_factors(config)[kind] + CANDIDATE_SIZE_SD * jax.random.normal(ks[12])
+    fx = jnp.where(use_uniform, ux, jnp.where(use_cand, cxy[0], dx))
+    fy = jnp.where(use_uniform, uy, jnp.where(use_cand, cxy[1], dy))
+    size = jnp.where(use_cand, csize, jax.random.uniform(ks[6], minval=tab["size_lo"][kind], maxval=tab["size_hi"][kind]))
+    size2 = jnp.where(tab["has_size2"][kind],
+                      jax.random.uniform(ks[7], minval=tab["size2_lo"][kind], maxval=tab["size2_hi"][kind]), size)
+    angle = jax.random.uniform(ks[8]) * tab["angle_period"][kind]
+    depth = jax.random.uniform(ks[9])
+    obj = (kind, fx, fy, size, size2, angle, depth)
+    if proposal.fitted is None:
+        return obj
+    k_fit, k_pick = jax.random.split(jax.random.fold_in(key, 1))
+    fit = object_proposal.draw(k_fit, prior, proposal.fitted, config.shape)
+    from_fit = jnp.log(jax.random.uniform(k_pick)) < proposal.log_fitted_fraction
+    fitted_obj = (fit["kind"], fit["x"], fit["y"], fit["size"], fit["size2"], fit["angle"], fit["depth"])
+    return tuple(jnp.where(from_fit, a, b) for a, b in zip(fitted_obj, obj))
 
 
 def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array,
@@ -740,68 +858,60 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     scale = jnp.asarray(LOCAL_SCALE_FACTORS, jnp.float32)[
         jax.random.randint(jax.random.fold_in(select_key, 1), (), 0, len(LOCAL_SCALE_FACTORS))]
 
-    def propose_centre_size(kind):
-        """A centre (frame coordinates) and first size from the birth proposal (its density is
-        ``_log_birth_density``)."""
-        which = jax.random.uniform(ks[0])
-        use_uniform = which < config.birth_uniform_fraction
-        use_cand = which >= 1.0 - CANDIDATE_FRACTION
-        r = config.dilation
-        ux = jax.random.uniform(ks[1], minval=-r, maxval=w + r)
-        uy = jax.random.uniform(ks[2], minval=-r, maxval=h + r)
-        pix = jax.random.categorical(ks[3], proposal.log_pixel)
-        k = _offset_half(config) + 0.5
-        off = jax.random.uniform(ks[4], (2,), minval=-k, maxval=k)
-        dx = (pix % w).astype(jnp.float32) + 0.5 + off[0]
-        dy = (pix // w).astype(jnp.float32) + 0.5 + off[1]
-        j = jax.random.categorical(jax.random.fold_in(ks[3], 1), proposal.log_cand)
-        kc = jax.random.split(ks[4], 2)
-        cxy = proposal.centres[j] + CANDIDATE_CENTRE_SD * jax.random.normal(kc[0], (2,))
-        csize = proposal.radii[j] * _equal_area_factors(config)[kind] + CANDIDATE_SIZE_SD * jax.random.normal(kc[1])
-        fx = jnp.where(use_uniform, ux, jnp.where(use_cand, cxy[0], dx))
-        fy = jnp.where(use_uniform, uy, jnp.where(use_cand, cxy[1], dy))
-        size = jnp.where(use_cand, csize,
-                         jax.random.uniform(ks[6], minval=tab["size_lo"][kind], maxval=tab["size_hi"][kind]))
-        return fx, fy, size
+    def propose_object():
+        return draw_birth_object(jax.random.fold_in(ks[9], 13), config, proposal)
+
+    def to_world(kind, fx, fy, angle):
+        """Frame centre and angle to world ones (a rigid map: unit Jacobian); angles wrap at the period."""
+        wx, wy = frame_to_world(pose_t, (h, w), fx, fy)
+        period = tab["angle_period"][kind]
+        safe = jnp.where(period > 0, period, 1.0)
+        return wx, wy, jnp.where(period > 0, jnp.mod(angle + pose_t.heading, safe), 0.0)
+
+    def frame_angle(kind, angle):
+        period = tab["angle_period"][kind]
+        safe = jnp.where(period > 0, period, 1.0)
+        return jnp.where(period > 0, jnp.mod(angle - pose_t.heading, safe), 0.0)
+
+    def in_support(kind, size, size2):
+        return ((size >= tab["size_lo"][kind]) & (size <= tab["size_hi"][kind])
+                & (size2 >= jnp.where(tab["has_size2"][kind], tab["size2_lo"][kind], size))
+                & (size2 <= jnp.where(tab["has_size2"][kind], tab["size2_hi"][kind], size)))
 
     def birth():
         slot = jnp.argmin(world.active.astype(jnp.int32))
         has_free = ~world.active[slot]
-        kind = jax.random.categorical(ks[5], jnp.log(jnp.asarray(prior.type_probabilities, jnp.float32))).astype(jnp.int32)
-        fx, fy, size = propose_centre_size(kind)
-        wx, wy = frame_to_world(pose_t, (h, w), fx, fy)
-        size2 = jnp.where(tab["has_size2"][kind],
-                          jax.random.uniform(ks[7], minval=tab["size2_lo"][kind], maxval=tab["size2_hi"][kind]), size)
-        angle = jax.random.uniform(ks[8]) * tab["angle_period"][kind]
-        depth = jax.random.uniform(ks[9])
+        kind, fx, fy, size, size2, fangle, depth = propose_object()
+        wx, wy, angle = to_world(kind, fx, fy, fangle)
         new_world = Scene(*(getattr(world, name).at[slot].set(value) for name, value in
                             (("kind", kind), ("x", wx), ("y", wy), ("size", size), ("size2", size2),
                              ("angle", angle), ("depth", depth), ("active", True))))
         r_new = circumradius(prior, kind, size, size2)
-        in_range = (size >= tab["size_lo"][kind]) & (size <= tab["size_hi"][kind])
-        ok = (has_free & in_range & _recent(config, part, t, wx, wy, r_new)
+        ok = (has_free & in_support(kind, size, size2) & _recent(config, part, t, wx, wy, r_new)
               & _relevant(config, part, t, wx, wy, r_new))
-        extra = log_rate - _log_birth_density(config, proposal, fx, fy, kind, size) - jnp.log(num_recent + 1.0)
+        extra = (log_rate - _log_birth_density(config, proposal, fx, fy, kind, size, size2, fangle)
+                 - jnp.log(num_recent + 1.0))
         return new_world, ok, extra
 
     def jump():
-        """Independence MH: one recent object's centre and size redrawn from the birth proposal
-        (type, size2, angle, depth kept): ``log r = dL + log[q(old)/f(old)] - log[q(new)/f(new)]``
-        (the uniform size prior makes ``f`` cancel unless a size leaves its range: rejected)."""
+        """Independence MH: one recent object redrawn whole from the birth proposal (depth kept, so the
+        occlusion order does not change): ``log r = dL + log[q(old)/f(old)] - log[q(new)/f(new)]``
+        (the prior ratio ``f(new)/f(old)`` times the proposal ratio ``q(old)/q(new)``; depth's prior
+        and proposal are both ``U(0, 1)``)."""
         slot = pick_recent(jax.random.fold_in(ks[9], 3))
-        kind = world.kind[slot]
-        fx, fy, size = propose_centre_size(kind)
-        wx, wy = frame_to_world(pose_t, (h, w), fx, fy)
-        size2 = jnp.where(tab["has_size2"][kind], world.size2[slot], size)
-        new_world = world._replace(x=world.x.at[slot].set(wx), y=world.y.at[slot].set(wy),
-                                   size=world.size.at[slot].set(size), size2=world.size2.at[slot].set(size2))
+        kind, fx, fy, size, size2, fangle, _ = propose_object()
+        wx, wy, angle = to_world(kind, fx, fy, fangle)
+        new_world = world._replace(kind=world.kind.at[slot].set(kind), x=world.x.at[slot].set(wx),
+                                   y=world.y.at[slot].set(wy), size=world.size.at[slot].set(size),
+                                   size2=world.size2.at[slot].set(size2), angle=world.angle.at[slot].set(angle))
         r_new = circumradius(prior, kind, size, size2)
         ofx, ofy = world_to_frame(pose_t, (h, w), world.x[slot], world.y[slot])
-        in_range = (size >= tab["size_lo"][kind]) & (size <= tab["size_hi"][kind])
-        ok = ((num_recent > 0) & in_range & _recent(config, part, t, wx, wy, r_new)
+        okind = world.kind[slot]
+        ok = ((num_recent > 0) & in_support(kind, size, size2) & _recent(config, part, t, wx, wy, r_new)
               & _relevant(config, part, t, wx, wy, r_new))
-        extra = (_log_birth_density(config, proposal, ofx, ofy, kind, world.size[slot])
-                 - _log_birth_density(config, proposal, fx, fy, kind, size))
+        extra = (_log_birth_density(config, proposal, ofx, ofy, okind, world.size[slot], world.size2[slot],
+                                    frame_angle(okind, world.angle[slot]))
+                 - _log_birth_density(config, proposal, fx, fy, kind, size, size2, fangle))
         return new_world, ok, extra
 
     def pick_recent(k):
@@ -813,7 +923,9 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         ok = num_recent > 0
         fx, fy = world_to_frame(pose_t, (h, w), world.x[slot], world.y[slot])
         new_world = world._replace(active=world.active.at[slot].set(False))
-        extra = (-log_rate + _log_birth_density(config, proposal, fx, fy, world.kind[slot], world.size[slot])
+        kind = world.kind[slot]
+        extra = (-log_rate + _log_birth_density(config, proposal, fx, fy, kind, world.size[slot], world.size2[slot],
+                                                frame_angle(kind, world.angle[slot]))
                  + jnp.log(jnp.maximum(num_recent, 1.0)))
         return new_world, ok, extra
 
@@ -885,7 +997,9 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     change_before = log_marginal_change(prior, before, d_before)
     change_all = log_marginal_change(prior, _add(before, now), _add(d_before, _sub(new_now, now)))
     log_ratio = (1.0 - beta) * change_before + beta * change_all + extra
-    log_ratio = jnp.where(ok & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
+    # more than max_visible objects in a frame would not all be rendered: such a state is outside the
+    # filter's support (a truncation of the prior), so the move is rejected rather than mis-scored
+    log_ratio = jnp.where(ok & ~overflow & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
     accept = jnp.log(jax.random.uniform(jax.random.fold_in(key, 7))) < log_ratio
     new_particle = part._replace(world=new_world, lag_stats=new_lag)
     new_increment = log_marginal_change(prior, new_before, new_now)
@@ -927,17 +1041,19 @@ def _choose_increment(log_weights: Array, increment: Array, room: Array, target:
 def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weights: Array, t: Array,
                 lag_frames: Array, new_pixels: Array, pose_moves: bool, rendered: int, stage_explore_steps: int,
                 final_explore_steps: int, max_stages: int, bridge: tuple[Array, Array] | None = None,
-                frame_zero: bool = False, ramp: bool = False) -> tuple[_Work, Array, FrameInfo]:
+                frame_zero: bool = False, ramp: bool = False, fitted: ObjectProposal | None = None
+                ) -> tuple[_Work, Array, FrameInfo]:
     """Tempered reweighting, resampling and MCMC for frame ``t`` (module docstring, steps 3-5).
 
     The tempered quantity is ``l_t - c`` (``c = work.log_bridge``, 0 except on frame 1's proposal
     bridge), so stage ``b`` targets ``pi_{t-1} p(x_t | x_{t-1}) exp((1 - b) c + b l_t)``. Exploration
     runs ``stage_explore_steps`` reversible-jump steps after every intermediate stage and
-    ``final_explore_steps`` at ``b = 1``; at most ``max_stages`` stages (the last jumps to ``b = 1``)."""
+    ``final_explore_steps`` at ``b = 1``; at most ``max_stages`` stages (the last jumps to ``b = 1``).
+    ``fitted`` (frame 0) adds the image-fitted object proposal to the births (``birth_proposal``)."""
     num = log_weights.shape[0]
     scheme = get_scheme(config.scheme)
     target = config.target_ess * num
-    proposal = birth_proposal(config, lag_frames[-1], new_pixels)
+    proposal = birth_proposal(config, lag_frames[-1], new_pixels, fitted)
     chunk = config.particle_chunk
 
     def pose_stepper(keys, w, b, s, v):
@@ -948,6 +1064,10 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
                              chunk, keys, w)
 
     def tempered(w):
+        if frame_zero and not config.initial_smc:
+            # frame 0 as independent MCMC chains: equally weighted whatever their start (their start
+            # differs between particles when drawn from the fitted candidates), so nothing is reweighted
+            return jnp.zeros_like(w.increment)
         return w.increment - w.log_bridge
 
     one_step_ess = ess_from_log_weights(log_weights + tempered(work) - jnp.max(tempered(work)))
@@ -961,7 +1081,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
             k_sel, k_run = jax.random.split(jax.random.fold_in(k, i))
             b = beta
             if ramp:  # frame 0 as independent chains: the likelihood annealed up over 60% of the steps
-                b = beta * jnp.minimum(INITIAL_ANNEAL + (1.0 - INITIAL_ANNEAL) * i / (0.6 * steps), 1.0)
+                b = beta * jnp.minimum(config.initial_anneal + (1.0 - config.initial_anneal) * i / (0.6 * steps), 1.0)
             w, a = explore_stepper(k_sel, jax.random.split(k_run, num), w, b)
             return w, acc + jnp.mean(a)
 
@@ -1091,7 +1211,8 @@ def _prior_world(key: PRNGKey, config: FlightFilterConfig) -> Scene:
     return world._replace(active=world.active & meets)
 
 
-def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: int, channels: int) -> FlightParticles:
+def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: int, channels: int,
+                       candidates: ObjectProposal | None = None, worlds: Scene | None = None) -> FlightParticles:
     h, w = config.shape
     k_v, k_o = jax.random.split(key)
     vel = config.initial_speed_sd * jax.random.normal(k_v, (num_particles, 2))
@@ -1102,6 +1223,15 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     flight = FlightState(Pose(x, y, zero), vel[:, 0], vel[:, 1], omega)
     if config.initial_smc:
         world = jax.vmap(lambda k: _prior_world(k, config))(jax.random.split(jax.random.fold_in(key, 2), num_particles))
+    elif worlds is not None:
+        world = jax.tree.map(lambda leaf: leaf[jnp.arange(num_particles) % leaf.shape[0]], worlds)
+        world = world._replace(active=world.active & (jnp.cumsum(world.active, axis=-1) <= config.max_visible))
+    elif candidates is not None:
+        # each chain starts from its own non-overlapping draw of the fitted candidates (frame 0's pixel
+        # coordinates are world coordinates)
+        world = jax.vmap(lambda k: draw_from_candidates(k, config.prior, candidates, config.capacity, INITIAL_DRAWS)
+                         )(jax.random.split(jax.random.fold_in(key, 3), num_particles))
+        world = world._replace(active=world.active & (jnp.cumsum(world.active, axis=-1) <= config.max_visible))
     else:
         world = jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, (num_particles,) + leaf.shape),
                              empty_scene(config.capacity))
@@ -1113,15 +1243,62 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     return FlightParticles(flight, world, lag_poses, stats((num_particles, config.lag)), stats((num_particles,)))
 
 
+class FrameZeroStart(NamedTuple):
+    """What frame 0's exploration starts from (``prepare_frame_zero``; host-side, from the image only).
+
+    candidates : the image-fitted object proposal (births and jumps).
+    worlds : ``(K, C)`` start scenes (the scene kernel's chains), or ``None``: draws of the candidates.
+    """
+
+    candidates: ObjectProposal
+    worlds: Scene | None
+
+
+def prepare_frame_zero(key: PRNGKey, config: FlightFilterConfig, frame: Image) -> FrameZeroStart | None:
+    """Fit frame 0's candidate table and, with ``config.initial_kernel_chains > 0``, run the scene kernel's
+    chains on it (``kernels.frame_zero_map.frame_zero_maps``) for ``flight_filter_init(..., start=)``.
+    ``None`` (with a warning) when the fit fails on this image: the filter then explores from empty."""
+    import warnings
+
+    from kernels.frame_zero_map import frame_zero_maps
+
+    try:
+        candidates = frame_zero_candidates(config, frame)
+    except ValueError as err:  # the NumPy region fit can fail on a degenerate region; frame 0 still runs
+        warnings.warn(f"frame 0's fitted object proposal failed ({err}); exploring it from an empty world",
+                      RuntimeWarning, stacklevel=2)
+        return None
+    worlds = None
+    if config.initial_kernel_chains > 0 and config.initial_kernel_iterations > 0:
+        worlds = frame_zero_maps(key, config.prior, jnp.asarray(frame), config.initial_kernel_chains,
+                                 config.initial_kernel_iterations, config.capacity)
+    return FrameZeroStart(candidates, worlds)
+
+
+def frame_zero_candidates(config: FlightFilterConfig, frame: Image) -> ObjectProposal:
+    """The image-fitted whole-object proposal of frame 0 (``kernels.moves.object_proposal``: flat regions
+    refitted to the pixels, sub-pixel centres), fitted on the host in NumPy; frame 0's pixel coordinates
+    are world coordinates. A function of the image only, so a valid proposal for ``flight_filter_init``."""
+    import numpy as np
+
+    table = object_proposal.fit_object_proposal(np.asarray(frame), config.prior, num_candidates=config.fitted_candidates)
+    return as_arrays(table)
+
+
 @partial(jax.jit, static_argnums=(1, 2))
-def flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: int, frame: Image
-                       ) -> tuple[FlightFilterState, FrameInfo]:
+def flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: int, frame: Image,
+                       start: FrameZeroStart | None = None) -> tuple[FlightFilterState, FrameInfo]:
     """Assimilate frame 0: pose ``(W/2, H/2, 0)``, velocity from its prior, the world explored by
     independent annealed reversible-jump chains from empty, or (``config.initial_smc``) by the tempered
-    SMC sampler from the world prior (module docstring, "Frame 0")."""
+    SMC sampler from the world prior (module docstring, "Frame 0"). ``start``
+    (``prepare_frame_zero(key, config, frame)``) starts the chains from the scene kernel's maps (or from
+    draws of the fitted candidates) and adds whole fitted objects to the births; the chains then run at
+    ``b = 1`` without annealing."""
+    candidates = None if start is None else start.candidates
     k_init, k_run = jax.random.split(key)
     frame = as_channels(frame)
-    particles = _initial_particles(k_init, config, num_particles, frame.shape[-1])
+    particles = _initial_particles(k_init, config, num_particles, frame.shape[-1], candidates,
+                                   None if start is None else start.worlds)
     padded = pad_frame(config, frame)
     lag_frames = jnp.zeros((config.lag,) + padded.shape, jnp.float32).at[-1].set(padded)
     t = jnp.int32(0)
@@ -1130,7 +1307,8 @@ def flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     fresh = jnp.ones(config.shape, bool)
     work, log_w, info = _assimilate(k_run, config, work, log_w, t, lag_frames, fresh, False, 1,
                                     config.initial_stage_explore_steps, config.initial_explore_steps,
-                                    config.initial_max_stages, frame_zero=True, ramp=not config.initial_smc)
+                                    config.initial_max_stages, frame_zero=True,
+                                    ramp=not config.initial_smc and candidates is None, fitted=candidates)
     state = FlightFilterState(work.particle, log_w, info.log_evidence_increment, t, lag_frames)
     return state, info
 
@@ -1396,7 +1574,9 @@ def run_flight_filter(key: PRNGKey, config: FlightFilterConfig, frames: Array, n
 
     ``progress(t, info)`` is called after each frame (a progress bar); returns the final state and
     the per-frame infos (host-side NumPy)."""
-    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]))
+    first = jnp.asarray(frames[0])
+    start = prepare_frame_zero(jax.random.fold_in(key, FRAME_ZERO_KEY), config, first)
+    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num_particles, first, start)
     infos = [jax.device_get(info)]
     if progress is not None:
         progress(0, infos[-1])

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from model.prior import ScenePrior, type_table
-from model.scene import Scene
+from model.scene import Scene, empty_scene
 from model.types import Array, PRNGKey
 
 
@@ -47,3 +47,35 @@ def saturated_count(prior: ScenePrior, shape: tuple[int, int]) -> int:
     (and at least one), so that births remain possible."""
     mean = prior.expected_count(shape)
     return int(max(1, min(prior.capacity // 2 if prior.capacity > 1 else 1, round(2 * mean + 10))))
+
+
+def draw_from_candidates(key: PRNGKey, prior: ScenePrior, table, capacity: int, num_draws: int) -> Scene:
+    """A start scene built from an image-fitted candidate table (``kernels.moves.object_proposal``).
+
+    ``num_draws`` objects are drawn from the table's candidate mixture ``g`` in turn (``object_proposal.draw``
+    with its prior share switched off); a draw is kept when no kept object's centre lies within the larger of
+    the two circumradii (the table holds each object several times: one candidate per segmentation, type and
+    width), and at most ``capacity`` are kept. A starting point for MCMC (report §3.1's saturated start, made
+    data-driven), not a draw from any target: the chain that follows corrects it.
+    """
+    from kernels.moves import object_proposal
+    from model.prior import circumradius
+
+    table = object_proposal.as_arrays(table)._replace(log_p_prior=jnp.float32(-jnp.inf))
+    any_candidate = jnp.any(jnp.isfinite(table.log_weight))
+    start = empty_scene(capacity)
+
+    def body(scene, k):
+        obj = object_proposal.draw(k, prior, table, (1, 1))
+        r_new = circumradius(prior, obj["kind"], obj["size"], obj["size2"])
+        r_old = circumradius(prior, scene.kind, scene.size, scene.size2)
+        near = scene.active & (jnp.hypot(scene.x - obj["x"], scene.y - obj["y"]) < jnp.maximum(r_old, r_new))
+        slot = jnp.argmin(scene.active.astype(jnp.int32))
+        keep = any_candidate & ~jnp.any(near) & ~scene.active[slot]
+        new = Scene(**{name: getattr(scene, name).at[slot].set(obj[name]) for name in
+                       ("kind", "x", "y", "size", "size2", "angle", "depth")}, active=scene.active.at[slot].set(True))
+        return jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, scene), None
+
+    scene, _ = jax.lax.scan(body, start, jax.random.split(key, num_draws))
+    return scene
+

@@ -59,7 +59,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from kernels.flight_filter import FlightFilterConfig, FlightFilterState, FrameInfo, flight_filter_init, flight_filter_step
+from kernels.flight_filter import (FlightFilterConfig, FlightFilterState, FrameInfo, FrameZeroStart, flight_filter_init,
+                                   flight_filter_step)
 from model.types import Array, Image, PRNGKey
 
 PARTICLE_AXIS = "particles"
@@ -142,12 +143,15 @@ def _sharded_filter(mesh: Mesh) -> tuple[Callable, Callable]:
 
 
 def sharded_flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: int, frame: Image,
-                               mesh: Mesh) -> tuple[FlightFilterState, FrameInfo]:
+                               mesh: Mesh, start: FrameZeroStart | None = None) -> tuple[FlightFilterState, FrameInfo]:
     """``kernels.flight_filter.flight_filter_init`` with the particles laid over ``mesh`` (``N / K``
-    per device); frame 0's exploration runs on each device's own particles."""
+    per device); frame 0's exploration runs on each device's own particles (``start``, from
+    ``prepare_frame_zero`` on the host, is replicated)."""
     check_layout(num_particles, mesh.size)
     init, _ = _sharded_filter(mesh)
-    return init(replicate(key, mesh), config, num_particles, replicate(frame, mesh))
+    if start is None:
+        return init(replicate(key, mesh), config, num_particles, replicate(frame, mesh))
+    return init(replicate(key, mesh), config, num_particles, replicate(frame, mesh), replicate(start, mesh))
 
 
 def sharded_flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFilterState, frame: Image,

@@ -150,3 +150,38 @@ def test_blob_blur_matches_scipy_on_images_smaller_than_its_kernel():
         image = np.random.default_rng(0).random(shape).astype(np.float32)
         expected = convolve2d(convolve2d(image, g[None, :], mode="same"), g[:, None], mode="same")
         np.testing.assert_allclose(np.asarray(_gaussian_blur(jnp.asarray(image), sigma)), expected, atol=1e-6)
+
+
+def test_birth_proposal_density_matches_its_sampler():
+    """``_log_birth_density`` is the density of ``draw_birth_object`` over the prior marks: with the
+    fitted whole-object component (frame 0; the mixture holds every other component too),
+    ``E_q[f(nu) / q(nu)]`` over draws in the prior's support is the area of the centre region (``q > 0``
+    on all of it), within 4 MCSE."""
+    from kernels.flight_filter import _log_birth_density, birth_proposal, draw_birth_object, frame_zero_candidates
+
+    flight = simulate_flight(jax.random.PRNGKey(3), PRIOR, SHAPE, 1)
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16)
+    frame = jnp.asarray(flight.frames[0])
+    candidates = frame_zero_candidates(config, frame)
+    assert np.isfinite(np.asarray(candidates.log_weight)).any()
+    h, w = SHAPE
+    r = config.dilation
+    area = (w + 2 * r) * (h + 2 * r)
+    lo = jnp.asarray([t.size_range[0] for t in PRIOR.types])
+    hi = jnp.asarray([t.size_range[1] for t in PRIOR.types])
+    for fitted in (candidates,):
+        proposal = birth_proposal(config, pad_frame(config, frame), jnp.ones(SHAPE, bool), fitted)
+
+        @jax.jit
+        def weights(keys):
+            def one(k):
+                kind, fx, fy, size, size2, angle, _ = draw_birth_object(k, config, proposal)
+                ok = (size >= lo[kind]) & (size <= hi[kind])
+                log_ratio = _log_birth_density(config, proposal, fx, fy, kind, size, size2, angle)
+                return jnp.where(ok, jnp.exp(-log_ratio), 0.0)
+
+            return jax.vmap(one)(keys)
+
+        wts = np.asarray(weights(jax.random.split(jax.random.PRNGKey(5), 20000)), np.float64)
+        mcse = wts.std() / math.sqrt(wts.size)
+        assert abs(wts.mean() - area) < 4 * mcse, (fitted is None, wts.mean(), area, mcse)

@@ -1,7 +1,9 @@
 """``skyscene track``: contract fields, determinism, checkpoint/resume, bad inputs.
 
 One tiny simulated flight (4 frames of 48 x 48) and 8 particles; every run happens in this process, so
-the filter compiles once (``experiments.track.filter_config`` shares its configuration object).
+the filter compiles once (``experiments.track.filter_config`` shares its configuration object). Frame 0
+starts from the image-fitted candidates (``--frame0-chains 0``): the scene kernel's compilation, the
+default's, would add about a minute here.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ def flight(tmp_path_factory):
 @pytest.fixture(scope="module")
 def first_run(flight, tmp_path_factory):
     out = tmp_path_factory.mktemp("track") / "a"
-    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--seed", "5",
+    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5",
                  "--truth", str(flight / "truth.json"), "--out", str(out)]) == 0
     return json.loads((out / "track.json").read_text()), out
 
@@ -72,10 +74,10 @@ def test_track_contract_fields(first_run):
 def test_same_seed_same_track_and_png_frames(first_run, flight, tmp_path):
     pngs = sorted(str(p) for p in flight.glob("frame_*.png"))
     out = tmp_path / "b"
-    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--seed", "5", "--out", str(out)]) == 0
+    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5", "--out", str(out)]) == 0
     assert json.loads((out / "track.json").read_text()) == first_run[0]
     # the PNG frames (8-bit) take the same path
-    assert main(["track", *reversed(pngs), "--particles", PARTICLES, "--seed", "5", "--out", str(tmp_path / "c")]) == 0
+    assert main(["track", *reversed(pngs), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5", "--out", str(tmp_path / "c")]) == 0
     png_doc = json.loads((tmp_path / "c" / "track.json").read_text())
     assert [f["index"] for f in png_doc["frames"]] == [0, 1, 2, 3]
 
@@ -84,15 +86,15 @@ def test_resume_equals_uninterrupted(first_run, flight, tmp_path):
     frames = np.load(flight / "frames.npy")
     np.save(tmp_path / "first3.npy", frames[:3])
     crashed = tmp_path / "crashed"
-    assert main(["track", str(tmp_path / "first3.npy"), "--particles", PARTICLES, "--seed", "5",
+    assert main(["track", str(tmp_path / "first3.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5",
                  "--checkpoint-every", "2", "--out", str(crashed)]) == 0
     assert (crashed / "checkpoint.npz").exists()
     resumed = tmp_path / "resumed"
-    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--seed", "5",
+    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5",
                  "--resume", str(crashed), "--out", str(resumed)]) == 0
     assert json.loads((resumed / "track.json").read_text()) == first_run[0]
     # a checkpoint from other options is refused with one line
-    assert main(["track", str(flight / "frames.npy"), "--particles", "9", "--seed", "5",
+    assert main(["track", str(flight / "frames.npy"), "--particles", "9", "--frame0-chains", "0", "--seed", "5",
                  "--resume", str(crashed), "--out", str(tmp_path / "x")]) == 2
 
 
