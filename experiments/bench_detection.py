@@ -9,7 +9,7 @@ are common; their number is reported.
 skyscene runs as ``skyscene detect`` does -- background flattening, the default prior for the image size
 (it does not know the simulation prior), the segmentation start, the detector's move mixture, chains,
 warm-up and draws -- through
-``experiments.batched_posterior`` so that all scenes share one compilation. Its detections are the
+``experiments.sequential_sampler`` (chains one after another) so that all scenes share one compilation. Its detections are the
 posterior summary's clusters with their existence probabilities. The classical detectors
 (``experiments.classical_detectors``) get the true radius range (4-12 px, squares included) and are
 type-blind: they are scored on detection only.
@@ -86,26 +86,25 @@ def _inside_fraction(obj: dict) -> float:
 
 
 def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, draws: int, thin: int,
-                 progress: bool) -> tuple[list[list[dict]], float]:
-    """Detections of every scene (all scenes in one compiled batch) and the wall time per image."""
+                 progress: bool, moves: dict[str, float] | None = None) -> tuple[list[list[dict]], float]:
+    """Detections of every scene (one compiled sampler for all scenes) and the wall time per image."""
     import jax
 
     from experiments import detect
-    from experiments.batched_posterior import sample_batch
+    from experiments.sequential_sampler import SequentialSampler
     from kernels.detection_summary import detection_record, summarise_scene_posterior
 
     start = time.perf_counter()
     prepared = [detect.prepare(s["image"]) for s in scenes]
     prior = prepared[0][1]  # the default prior depends on the image shape only: the same for every scene
-    images = np.stack([p[0] for p in prepared])
-    starts = [detect.initial_scene(image, prior) for image in images]
-    initial = jax.tree_util.tree_map(lambda *fields: np.stack(fields), *starts)
-    samples = sample_batch(jax.random.PRNGKey(seed), images, prior, detect.KERNEL_MOVES, chains=chains,
-                           warmup=warmup, draws=draws, thin=thin, initial=initial, progress=progress)
+    sampler = SequentialSampler(detect.build_kernel(seed, moves), prior, chains=chains, thin=thin,
+                                chunk=detect.SEQUENTIAL_CHUNK)
     detections = []
-    for b in range(len(scenes)):
-        summary = summarise_scene_posterior({k: v[b] for k, v in samples.items()}, prior,
-                                            min_probability=detect.MIN_REPORTED_PROBABILITY)
+    for b, (image, _) in enumerate(prepared):
+        run = sampler.run(jax.random.fold_in(jax.random.PRNGKey(seed), b), image, warmup=warmup, draws=draws,
+                          initial=detect.initial_scene(image, prior), progress=progress,
+                          description=f"scene {b + 1}/{len(scenes)}")
+        summary = summarise_scene_posterior(run.samples, prior, min_probability=detect.MIN_REPORTED_PROBABILITY)
         detections.append([detection_record(d) for d in summary.detections])
     return detections, (time.perf_counter() - start) / len(scenes)
 
@@ -160,18 +159,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--draws", type=int, default=detect.DEFAULT_DRAWS)
     parser.add_argument("--thin", type=int, default=2, help="keep every n-th draw (memory), default 2")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--moves", default=None, metavar="NAME:WEIGHT,...",
+                        help="skyscene's move mixture (default: the detector's, as skyscene detect)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     args = parser.parse_args(argv)
     if args.scenes < len(NOISE_LEVELS):
         parser.error(f"--scenes must be >= {len(NOISE_LEVELS)}")
 
+    moves = detect.parse_moves(args.moves) if args.moves else None
     scenes = simulate_scenes(args.seed, args.scenes)
     classical = run_classical(scenes)
     with py_warnings.catch_warnings():
         py_warnings.simplefilter("ignore")
         sky_detections, sky_seconds = run_skyscene(scenes, seed=args.seed, chains=args.chains, warmup=args.warmup,
                                                    draws=args.draws // args.thin, thin=args.thin,
-                                                   progress=not args.json)
+                                                   progress=not args.json, moves=moves)
     results = {"skyscene": score(scenes, sky_detections, sky_seconds, typed=True)}
     for name, (found, seconds) in classical.items():
         results[name] = score(scenes, found, seconds, typed=False)
@@ -180,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         "scenes": args.scenes, "shape": list(SHAPE), "objects": sum(len(s["truth"]) for s in scenes),
         "occluded_objects": sum(s["occluded"] for s in scenes),
         "settings": {"chains": args.chains, "warmup": args.warmup, "draws": args.draws, "thin": args.thin,
-                     "seed": args.seed},
+                     "seed": args.seed, "moves": moves or detect.kernel_moves()},
         "detectors": {k: {kk: vv for kk, vv in v.items() if kk != "matches"} for k, v in results.items()},
         "calibration": table, "calibration_max_gap": gap,
     }

@@ -45,19 +45,25 @@ RHAT_LIMIT = 1.01
 MIN_REPORTED_PROBABILITY = 0.01
 """Detections rarer than this (transient births) are left out of ``detections.json``."""
 
-KERNEL_MOVES: dict[str, float] = {
-    "birth_death_data": 3.0, "birth_death": 1.0, "location": 3.0, "slice_location": 0.5, "slice_size": 0.5,
-    "resize": 2.0, "rotate": 1.0, "split_merge": 1.0, "morph": 1.0, "depth_swap": 0.5,
-}
-"""Move mixture of the detector and its weights (``SceneRJMCMC(moves=..., weights=...)``). Data-driven
-births put new objects where the background fits badly; the slice moves let a rough birth snap onto its
-object (on a 64x64 test scene, slice and grid-search moves brought the chains' log likelihood within a few
-nats of the truth's in 8000 iterations, where the kernel's default mixture stayed ~100 nats below). The
-grid-search move is left out: it scores up to 32 x 32 cells with one window evaluation each, which on a
-300 x 400 photograph made an iteration ~100 times dearer than the other moves."""
-KERNEL_INIT = "segmentation"
-"""Chains start from ``experiments.segmentation_start`` (one object per blob); "empty" and "saturated"
-are the kernel's own starts."""
+def kernel_moves() -> dict[str, float]:
+    """Move mixture of the detector and its weights (``SceneRJMCMC(moves=..., weights=...)``): the kernel's
+    default mixture (``kernels.rjmcmc.DEFAULT_WEIGHTS``) -- births, replacements and refitting merges drawn
+    from the image-fitted object proposal, polished by cheap local moves. (Session 1's own mixture, with
+    data-driven and uniform births and slice moves, reached F1 0.57-0.86 on the benchmark; a slice move costs
+    20-50 local moves.) Imported when needed, so ``--help`` and input errors do not load JAX."""
+    from kernels.rjmcmc import DEFAULT_WEIGHTS
+
+    return dict(DEFAULT_WEIGHTS)
+
+
+CACHE_ENV = "SKYSCENE_COMPILATION_CACHE"
+"""Environment variable naming the compilation cache folder (``compilation_cache_dir``)."""
+SEQUENTIAL_CHUNK = 250
+"""Iterations per compiled call of the sequential sampler (the progress bar advances between calls)."""
+KERNEL_INIT = "greedy"
+"""Chains start from ``experiments.greedy_start`` (greedy selection of the fitted object candidates);
+"segmentation" (one object per blob, ``experiments.segmentation_start``), "empty" and "saturated" are the
+other starts."""
 
 
 class DetectionResult(NamedTuple):
@@ -117,12 +123,13 @@ def run(args: argparse.Namespace) -> int:
     if args.prior is not None and args.types is not None:
         raise UserError("give either --types (for the default prior) or --prior, not both")
     types = parse_types(args.types) if args.types is not None else None
-    moves = parse_moves(args.moves) if args.moves is not None else KERNEL_MOVES
+    moves = parse_moves(args.moves) if args.moves is not None else None
     user_prior = load_prior_or_fail(args.prior) if args.prior is not None else None
     out = output_folder(args.out)
     check_devices(args.chains, args.devices)
     prepared, prior = prepare(image, types=types, prior=user_prior, flatten=args.background == "flatten")
 
+    enable_compilation_cache()
     result = detect(prepared, prior, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws,
                     moves=moves, progress=True, devices=args.devices)
     write_outputs(out, image, result, source=str(args.image))
@@ -132,6 +139,42 @@ def run(args: argparse.Namespace) -> int:
     for line in warning_lines(result.diagnostics):
         print(line)
     return 0
+
+
+def compilation_cache_dir(environ: Mapping[str, str] | None = None) -> Path | None:
+    """Where compiled samplers are kept between runs: ``$SKYSCENE_COMPILATION_CACHE`` if set (``""``,
+    ``"0"`` or ``"off"`` turn the cache off), else ``$XDG_CACHE_HOME/skyscene/jax`` (``~/.cache`` by
+    default)."""
+    import os
+
+    environ = os.environ if environ is None else environ
+    chosen = environ.get(CACHE_ENV)
+    if chosen is not None:
+        return None if chosen.strip().lower() in ("", "0", "off", "no", "false") else Path(chosen).expanduser()
+    base = environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "skyscene" / "jax"
+
+
+def enable_compilation_cache() -> Path | None:
+    """Turn on JAX's persistent compilation cache in ``compilation_cache_dir()``.
+
+    Compiling the sampler is most of a first run's time (one copy of the window engine per move: 40-110 s
+    on a shared 2-core CPU for the default mixture); the program depends only on the prior, the image shape
+    and the settings, so a later run on an image of the same shape loads it from disk instead. The cache
+    changes no result (the same executable runs). An unusable folder just leaves the cache off.
+    """
+    import jax
+
+    folder = compilation_cache_dir()
+    if folder is None:
+        return None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return folder
 
 
 def check_devices(chains: int, devices: int) -> None:
@@ -202,8 +245,12 @@ def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None
 
 # -- sampling and summaries ----------------------------------------------------------------------------
 def initial_scene(image: np.ndarray, prior, init: str = KERNEL_INIT):
-    """The chains' start: the segmentation scene of ``image`` for ``"segmentation"``, else ``init`` itself
-    (``"empty"`` / ``"saturated"``)."""
+    """The chains' start: the greedy candidate scene of ``image`` for ``"greedy"``, its blob segmentation
+    for ``"segmentation"``, else ``init`` itself (``"empty"`` / ``"saturated"``)."""
+    if init == "greedy":
+        from experiments.greedy_start import greedy_scene
+
+        return greedy_scene(image, prior)
     if init != "segmentation":
         return init
     from experiments.default_prior import noise_sd
@@ -213,12 +260,12 @@ def initial_scene(image: np.ndarray, prior, init: str = KERNEL_INIT):
 
 
 def build_kernel(seed: int = 0, moves: Mapping[str, float] | None = None, init="empty"):
-    """The detector's ``SceneRJMCMC``: ``moves`` (default ``KERNEL_MOVES``) with their weights, started
+    """The detector's ``SceneRJMCMC``: ``moves`` (default ``kernel_moves()``) with their weights, started
     from ``init`` (a ``Scene``, "empty" or "saturated")."""
     from kernels.rjmcmc import SceneRJMCMC
     from model.scene_model import scene_model
 
-    moves = KERNEL_MOVES if moves is None else moves
+    moves = kernel_moves() if moves is None else moves
     return SceneRJMCMC(scene_model, moves=tuple(moves), weights=dict(moves), init=init, seed=seed)
 
 
@@ -250,6 +297,22 @@ def sample(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     return mcmc
 
 
+def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS,
+                      warmup: int = DEFAULT_WARMUP, draws: int = DEFAULT_DRAWS,
+                      moves: Mapping[str, float] | None = None, progress: bool = False):
+    """Run the kernel's chains one after another in one compiled loop (``experiments.sequential_sampler``):
+    a ``ChainRun`` with ``get_samples``/``get_extra_fields`` like a finished ``numpyro.infer.MCMC``."""
+    import jax
+
+    from experiments.sequential_sampler import SequentialSampler
+
+    start = initial_scene(image, prior)
+    kernel = build_kernel(seed, moves, start if isinstance(start, str) else "empty")
+    sampler = SequentialSampler(kernel, prior, chains=chains, chunk=SEQUENTIAL_CHUNK)
+    return sampler.run(jax.random.PRNGKey(seed), image, warmup=warmup, draws=draws,
+                       initial=None if isinstance(start, str) else start, progress=progress)
+
+
 def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
            draws: int = DEFAULT_DRAWS, moves: Mapping[str, float] | None = None,
            progress: bool = False, devices: int = 1) -> DetectionResult:
@@ -259,8 +322,12 @@ def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     from kernels.occupancy import occupancy_map
 
     start = time.perf_counter()
-    mcmc = sample(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
-                  progress=progress, devices=devices)
+    if devices > 1:
+        mcmc = sample(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
+                      progress=progress, devices=devices)
+    else:
+        mcmc = sample_sequential(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
+                                 progress=progress)
     samples = {name: np.asarray(value) for name, value in mcmc.get_samples(group_by_chain=True).items()}
     extra = {name: np.asarray(value) for name, value in mcmc.get_extra_fields(group_by_chain=True).items()}
     move_names = mcmc.sampler.move_names

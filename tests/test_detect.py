@@ -24,9 +24,10 @@ def _scene_image(tmp_path):
     return path
 
 
-def test_detect_end_to_end_writes_the_contract(tmp_path, capsys):
+def test_detect_end_to_end_writes_the_contract(tmp_path, capsys, monkeypatch):
     import arviz as az
 
+    monkeypatch.setenv(detect.CACHE_ENV, "off")  # no compilation cache written from the test run
     out = tmp_path / "out"
     assert main(["detect", str(_scene_image(tmp_path)), *FAST, "--seed", "3", "--out", str(out)]) == 0
     assert {p.name for p in out.iterdir()} == OUTPUTS  # no temporary files left behind
@@ -47,6 +48,8 @@ def test_detect_end_to_end_writes_the_contract(tmp_path, capsys):
     assert set(diag["acceptance"]) == {"birth_death_data", "location", "resize"}
     idata = az.from_netcdf(out / "posterior.nc")
     assert idata.posterior["num_objects"].shape == (2, 30)
+    # the chains run one after another with their own move schedules
+    assert not np.array_equal(idata.sample_stats["move_id"].values[0], idata.sample_stats["move_id"].values[1])
     assert "log_likelihood" in idata.posterior
     text = (out / "diagnostics.txt").read_text()
     assert "R-hat" in text and "ESS" in text and "birth_death_data" in text
@@ -144,3 +147,10 @@ def test_parse_moves():
     for bad in ("location:-1", "location:x", "teleport"):
         with pytest.raises(detect.UserError):
             detect.parse_moves(bad)
+
+
+def test_compilation_cache_folder(tmp_path):
+    assert detect.compilation_cache_dir({detect.CACHE_ENV: str(tmp_path)}) == tmp_path
+    for off in ("", "0", "off", "OFF"):
+        assert detect.compilation_cache_dir({detect.CACHE_ENV: off}) is None
+    assert detect.compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "skyscene" / "jax"

@@ -1,0 +1,163 @@
+"""The detector's chains run one after another in one compiled loop, reused for every image of a shape.
+
+Why not ``numpyro.infer.MCMC``? Its ``"vectorized"`` chains ``vmap`` the kernel, and under ``vmap`` the
+window engine's ``lax.switch`` over window sizes and its bounded loops run every branch for every chain,
+at the cost of the slowest (``model.window``). Its ``"sequential"`` chains do run one at a time, but
+without a progress bar each chain's ``fori_collect`` loop is a new ``jit`` and compiles again (one
+compilation of the detector's mixture is 20-50 s on a 2-core CPU), and with the bar every iteration is a
+separate dispatch from Python. Here the same kernel (``SceneRJMCMC.step_for``) runs as one compiled
+function over a chunk of ``chunk`` iterations, ``lax.map``-ped over the chains (each chain its own
+branches and its own move schedule), with the image and the run's tables as traced arguments:
+
+- one compilation per (prior, image shape, chains, chunk, thin) -- ``SequentialSampler`` holds it, so a
+  benchmark's many images share it;
+- a tqdm bar advanced between chunks;
+- every ``thin``-th state's sample sites (``kernels.rjmcmc.scene_sites``) and its move id, acceptance and
+  log acceptance ratio are kept after warm-up, as ``MCMC.get_samples``/``get_extra_fields`` would give.
+
+Every chain is a mixture-kernel chain for ``p(scene | image)``: its move schedule is drawn from a key
+independent of its state (``fold_in(fold_in(select_key, chain), iteration)``), each move is invariant, and
+proposal scales adapt only during warm-up (``SceneRJMCMC``). A full re-render of every chain's likelihood
+cache every ``RESYNC_EVERY`` iterations keeps float32 rounding from accumulating (the scene is unchanged).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kernels.rjmcmc import SceneRJMCMC, scene_sites
+from kernels.scene_state import MoveContext, init_state
+from model.prior import ScenePrior
+from model.scene import Scene, scene_to_sites
+from model.types import PRNGKey
+
+RESYNC_EVERY = 1000
+"""Full re-render of every chain's cache this often (``SceneRJMCMC``'s ``resync_every``)."""
+EXTRA_FIELDS = ("move_id", "accepted", "log_accept_ratio")
+
+
+class ChainRun(NamedTuple):
+    """One image's chains, shaped like a finished ``numpyro.infer.MCMC`` for ``kernels.arviz_conversion``.
+
+    sampler : the ``SceneRJMCMC`` (its ``context`` and ``move_names``).
+    samples : sample sites, arrays of shape ``(chains, draws, ...)``.
+    extra : ``move_id``, ``accepted``, ``log_accept_ratio`` per kept draw, ``(chains, draws)``.
+    seconds : wall time of the run (initial states, compilation if it happened now, sampling).
+    """
+
+    sampler: SceneRJMCMC
+    samples: dict
+    extra: dict
+    seconds: float
+
+    def get_samples(self, group_by_chain: bool = True) -> dict:
+        """The sample sites (``group_by_chain=False`` merges chains and draws)."""
+        return self.samples if group_by_chain else _merged(self.samples)
+
+    def get_extra_fields(self, group_by_chain: bool = True) -> dict:
+        """The kept draws' move diagnostics."""
+        return self.extra if group_by_chain else _merged(self.extra)
+
+
+def _merged(values: Mapping[str, np.ndarray]) -> dict:
+    return {k: v.reshape((-1,) + v.shape[2:]) for k, v in values.items()}
+
+
+class SequentialSampler:
+    """Chains of one ``SceneRJMCMC`` over images of one shape, compiled once (module docstring).
+
+    Parameters
+    ----------
+    kernel : the kernel (its moves, weights, starting scene, seed).
+    prior : the prior of every image.
+    chains : chains per image.
+    chunk : iterations per compiled call (rounded to a multiple of ``thin``).
+    thin : keep every ``thin``-th draw.
+    """
+
+    def __init__(self, kernel: SceneRJMCMC, prior: ScenePrior, *, chains: int, chunk: int = 250, thin: int = 1):
+        self.kernel = kernel
+        self.prior = prior
+        self.chains = int(chains)
+        self.thin = max(1, int(thin))
+        self.chunk = max(self.thin, (int(chunk) // self.thin) * self.thin)
+        self._run_chunk = jax.jit(self._chunk)
+
+    def _chunk(self, states, image, select_key, t0):
+        """``chunk`` iterations of every chain, one chain after another; the kept blocks' sites."""
+        prior, kernel = self.prior, self.kernel
+        shape = tuple(image.shape[:2])
+        tables = jax.tree_util.tree_map(lambda a: a[0], states.tables)  # the same in every chain
+        ctx, step = kernel.step_for(MoveContext(prior, image, shape), tables)
+
+        def one_chain(args):
+            chain, state = args
+            chain_key = jax.random.fold_in(select_key, chain)
+
+            def iteration(s, t):
+                s = step(jax.random.fold_in(chain_key, t), s)
+                s = jax.lax.cond((t + 1) % RESYNC_EVERY == 0, lambda u: u._replace(z=init_state(ctx, u.z.scene)),
+                                 lambda u: u, s)
+                return s, None
+
+            def block(s, b):
+                ts = t0 + b * self.thin + jnp.arange(self.thin)
+                s, _ = jax.lax.scan(iteration, s, ts)
+                kept = scene_sites(prior, s.z)
+                kept.update(move_id=s.move_id, accepted=s.accepted, log_accept_ratio=s.log_accept_ratio)
+                return s, kept
+
+            return jax.lax.scan(block, state, jnp.arange(self.chunk // self.thin))
+
+        return jax.lax.map(one_chain, (jnp.arange(self.chains), states))
+
+    def run(self, key: PRNGKey, image: np.ndarray, *, warmup: int, draws: int, initial: Scene | None = None,
+            progress: bool = False, description: str = "sampling") -> ChainRun:
+        """Sample ``p(scene | image)``: ``warmup`` iterations (scales adapted, nothing kept), then ``draws``
+        kept draws per chain, one every ``thin`` iterations; chains start at ``initial`` (default: the
+        kernel's ``init``)."""
+        start = time.perf_counter()
+        image = jnp.asarray(image, jnp.float32)
+        k_init, k_select = jax.random.split(key)
+        params = None
+        if initial is not None:
+            sites = scene_to_sites(initial)
+            params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (self.chains,) + a.shape), sites)
+        # eager: the image tables (the fitted proposal is NumPy) once, the chains' initial states
+        states = self.kernel.init(jax.random.split(k_init, self.chains), warmup, params, (image, self.prior), {})
+        total = warmup + draws * self.thin
+        kept = []
+        bar = _progress(total * self.chains, progress, description)
+        t = 0
+        while t < total:
+            states, sites = self._run_chunk(states, image, k_select, jnp.int32(t))
+            # sites: (chains, blocks, ...) for iterations t + thin - 1, t + 2 thin - 1, ...
+            ends = t + self.thin * (np.arange(self.chunk // self.thin) + 1)
+            keep = (ends > warmup) & (ends <= total)
+            if keep.any():
+                kept.append({k: np.asarray(v)[:, keep] for k, v in sites.items()})
+            bar.update(self.chains * (min(t + self.chunk, total) - t))
+            t += self.chunk
+        bar.close()
+        merged = {k: np.concatenate([c[k] for c in kept], axis=1)[:, :draws] for k in kept[0]}
+        extra = {k: merged.pop(k) for k in EXTRA_FIELDS}
+        return ChainRun(self.kernel, merged, extra, time.perf_counter() - start)
+
+
+def _progress(total: int, enabled: bool, description: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, disable=not enabled, desc=description, unit="it", leave=False)
+
+
+def sampler_for(moves: Mapping[str, float], prior: ScenePrior, *, chains: int, seed: int = 0, thin: int = 1,
+                chunk: int = 250, kernel_options: Mapping[str, Any] | None = None) -> SequentialSampler:
+    """A ``SequentialSampler`` of ``SceneRJMCMC(moves=..., weights=moves)`` without a model function (the
+    kernel evaluates the scene density itself)."""
+    kernel = SceneRJMCMC(None, moves=tuple(moves), weights=dict(moves), seed=seed, **dict(kernel_options or {}))
+    return SequentialSampler(kernel, prior, chains=chains, chunk=chunk, thin=thin)
