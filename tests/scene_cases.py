@@ -2,8 +2,10 @@
 
 ``random_states`` draws batches of scenes that stress the engine: any count from 0 to capacity (both
 ends over-represented), centres near the borders, objects hidden behind a larger one in front; and
-``random_edit`` makes one local change of a given kind, as the moves do. ``reference_log_likelihood``
-is an independent float64 NumPy evaluation of the collapsed likelihood from an owner map.
+``random_edit`` makes one local change of a given kind, as the moves do. ``edit_trial`` evaluates one
+random edit with the window engine beside a fresh render; ``reference_log_likelihood`` is an
+independent float64 NumPy evaluation of the collapsed likelihood from an owner map, and
+``assert_deltas_match`` compares the engine's deltas with it.
 ``disc_and_square_image`` is the small grey test image of the detector's tests.
 """
 
@@ -14,6 +16,9 @@ import jax
 import jax.numpy as jnp
 from scipy.special import gammaln
 
+from typing import NamedTuple
+
+from model import window
 from model.appearance import NormalInverseGamma
 from model.prior import ScenePrior, type_table
 from model.scene import Scene
@@ -110,6 +115,50 @@ def random_edit(key, prior: ScenePrior, shape, scene: Scene, edit: int) -> tuple
                  jnp.stack([on, on])),
     ]
     return jax.lax.switch(edit, branches)
+
+
+class EditTrial(NamedTuple):
+    """One random state ``scene``, its edit ``new`` (changed ``slots``), the engine's ``delta`` and
+    ``update`` from the state's ``cache``, and ``fresh``, the cache of a full render of ``new``."""
+
+    scene: Scene
+    new: Scene
+    slots: jax.Array
+    cache: window.LikelihoodCache
+    delta: jax.Array
+    update: window.CacheUpdate
+    fresh: window.LikelihoodCache
+
+
+def edit_trial(key, edit, prior: ScenePrior, shape, image) -> EditTrial:
+    """A random state and a random edit of kind ``edit`` (index into ``EDITS``), evaluated by the window
+    engine; jit/vmap-able."""
+    k_state, k_edit = jax.random.split(key)
+    scene = random_state(k_state, prior, shape)
+    new, slots = random_edit(k_edit, prior, shape, scene, edit)
+    cache = window.init_cache(prior, scene, image)
+    delta, update = window.evaluate_change(prior, image, scene, new, cache, slots)
+    return EditTrial(scene, new, slots, cache, delta, update, window.init_cache(prior, new, image))
+
+
+def reference_deltas(prior: ScenePrior, owner_old, owner_new, image) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 ``log p(image | owner_new) - log p(image | owner_old)`` per case, and the first term."""
+    img = np.asarray(image)
+    new_ll = np.array([reference_log_likelihood(prior, o, img) for o in owner_new])
+    return new_ll - np.array([reference_log_likelihood(prior, o, img) for o in owner_old]), new_ll
+
+
+def assert_deltas_match(delta, ref, log_lik, labels) -> None:
+    """Every engine ``delta`` equals the float64 reference ``ref`` (``reference_deltas``).
+
+    The window delta is formed from the changed pixels' statistics (no large sums cancel); what is left
+    is float32 rounding of each component's cached scatter, ~1e-7 of its sums (hence the ``|log_lik|``
+    term). ``labels[i]`` names case ``i`` in the failure message."""
+    delta = np.asarray(delta)
+    err = np.abs(delta - ref)
+    tol = 2e-3 + 1e-5 * np.abs(ref) + 5e-6 * np.abs(log_lik)
+    worst = int(np.argmax(err - tol))
+    assert np.all(err <= tol), (labels[worst], float(delta[worst]), ref[worst])
 
 
 def reference_log_likelihood(prior: ScenePrior, owner: np.ndarray, image: np.ndarray) -> float:

@@ -16,7 +16,8 @@ from model import render, window
 from model.prior import KnownGaussian, ScenePrior
 from model.shapes import circle, ellipse, rectangle, square
 from model.simulate import paint, sample_appearance
-from scene_cases import EDITS, random_edit, random_state, reference_log_likelihood
+from scene_cases import (EDITS, assert_deltas_match, edit_trial, random_edit, random_state, reference_deltas,
+                         reference_log_likelihood)
 
 SMALL_TYPES = (circle(2e-3, (2.0, 6.0)), square(1e-3, (2.0, 5.0)), rectangle(1e-3, (1.5, 4.0), (2.0, 5.0)),
                ellipse(1e-3, (2.0, 5.0), (1.5, 4.0)))
@@ -45,25 +46,19 @@ def _run_case(name):
     @jax.jit
     @jax.vmap
     def one(key, edit):
-        k_state, k_edit = jax.random.split(key)
-        scene = random_state(k_state, prior, shape)
-        new, slots = random_edit(k_edit, prior, shape, scene, edit)
-        cache = window.init_cache(prior, scene, image)
-        delta, update = window.evaluate_change(prior, image, scene, new, cache, slots)
-        committed = window.commit(cache, update, True)
-        kept = window.commit(cache, update, False)
-        fresh = window.init_cache(prior, new, image)
-        full32 = render.log_likelihood(prior, new, image) - render.log_likelihood(prior, scene, image)
-        return dict(delta=delta, full32=full32, log_lik=fresh.log_likelihood, exact=update.exact, owner_old=cache.owner, owner_new=fresh.owner,
-                    committed=committed, fresh=fresh, kept_same=jnp.all(kept.owner == cache.owner)
-                    & jnp.all(kept.stats.n == cache.stats.n) & (kept.log_likelihood == cache.log_likelihood),
-                    n_changed=jnp.sum(cache.owner != fresh.owner))
+        t = edit_trial(key, edit, prior, shape, image)
+        kept = window.commit(t.cache, t.update, False)
+        full32 = render.log_likelihood(prior, t.new, image) - render.log_likelihood(prior, t.scene, image)
+        return dict(delta=t.delta, full32=full32, log_lik=t.fresh.log_likelihood, exact=t.update.exact,
+                    owner_old=t.cache.owner, owner_new=t.fresh.owner, fresh=t.fresh,
+                    committed=window.commit(t.cache, t.update, True),
+                    kept_same=jnp.all(kept.owner == t.cache.owner) & jnp.all(kept.stats.n == t.cache.stats.n)
+                    & (kept.log_likelihood == t.cache.log_likelihood),
+                    n_changed=jnp.sum(t.cache.owner != t.fresh.owner))
 
     out = jax.device_get(one(jax.random.split(jax.random.PRNGKey(7), num), edits))
-    img = np.asarray(image)
-    ref = np.array([reference_log_likelihood(prior, out["owner_new"][i], img)
-                    - reference_log_likelihood(prior, out["owner_old"][i], img) for i in range(num)])
-    return prior, out, ref, np.asarray(edits)
+    ref, ref_log_lik = reference_deltas(prior, out["owner_old"], out["owner_new"], image)
+    return prior, out, (ref, ref_log_lik), np.asarray(edits)
 
 
 @pytest.fixture(scope="module", params=sorted(CASES))
@@ -81,18 +76,13 @@ def test_every_edit_kind_changes_pixels(case):
 
 
 def test_window_delta_equals_difference_of_full_renders(case):
-    name, (_, out, ref, edits) = case
+    name, (_, out, (ref, ref_log_lik), edits) = case
     assert out["exact"].all()
-    err = np.abs(out["delta"] - ref)
-    # The window delta is formed from the changed pixels' statistics (no large sums cancel); what is
-    # left is float32 rounding of each component's cached scatter, ~1e-7 of its sums (hence |log lik|).
-    tol = 2e-3 + 1e-5 * np.abs(ref) + 5e-6 * np.abs(out["log_lik"])
-    worst = np.argmax(err - tol)
-    assert np.all(err <= tol), (name, EDITS[edits[worst]], out["delta"][worst], ref[worst])
+    assert_deltas_match(out["delta"], ref, ref_log_lik, [(name, EDITS[e]) for e in edits])
     # Each float32 full render carries rounding of a few 1e-7 |log lik| (large sums, lgamma of large
     # counts), so their difference is only that good.
     err32 = np.abs(out["full32"] - ref)
-    assert np.all(err32 <= 1e-2 + 2e-5 * np.abs(out["log_lik"])), name
+    assert np.all(err32 <= 1e-2 + 2e-5 * np.abs(ref_log_lik)), name
 
 
 def test_committed_cache_equals_fresh_render(case):

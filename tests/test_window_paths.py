@@ -14,7 +14,7 @@ from model import window
 from model.prior import ScenePrior
 from model.shapes import circle, square
 from model.simulate import paint, sample_appearance
-from scene_cases import EDITS, random_edit, random_state, reference_log_likelihood
+from scene_cases import EDITS, assert_deltas_match, edit_trial, random_state, reference_deltas
 
 PRIOR = ScenePrior(types=(circle(3e-4, (3.0, 15.0)), square(2e-4, (3.0, 12.0))), capacity=12)
 SHAPE = (84, 100)
@@ -41,27 +41,15 @@ def test_every_layout_and_size_matches_full_renders():
     @jax.jit
     @jax.vmap
     def one(key, edit):
-        k_state, k_edit = jax.random.split(key)
-        scene = random_state(k_state, PRIOR, SHAPE)
-        new, slots = random_edit(k_edit, PRIOR, SHAPE, scene, edit)
-        cache = window.init_cache(PRIOR, scene, image)
-        delta, update = window.evaluate_change(PRIOR, image, scene, new, cache, slots)
-        fresh = window.init_cache(PRIOR, new, image)
-        committed = window.commit(cache, update, True)
-        used, size = _layout(scene, new, slots)
-        return dict(delta=delta, exact=update.exact, old=cache.owner, new=fresh.owner, committed=committed.owner,
-                    used=used, size=size)
+        t = edit_trial(key, edit, PRIOR, SHAPE, image)
+        used, size = _layout(t.scene, t.new, t.slots)
+        return dict(delta=t.delta, exact=t.update.exact, old=t.cache.owner, new=t.fresh.owner,
+                    committed=window.commit(t.cache, t.update, True).owner, used=used, size=size)
 
     out = jax.device_get(one(jax.random.split(jax.random.PRNGKey(12), num), edits))
-    img = np.asarray(image)
-    ref = np.array([reference_log_likelihood(PRIOR, out["new"][i], img) - reference_log_likelihood(PRIOR, out["old"][i], img)
-                    for i in range(num)])
-    log_lik = np.array([reference_log_likelihood(PRIOR, out["new"][i], img) for i in range(num)])
     assert out["exact"].all()
-    err = np.abs(out["delta"] - ref)
-    tol = 2e-3 + 1e-5 * np.abs(ref) + 5e-6 * np.abs(log_lik)
-    worst = int(np.argmax(err - tol))
-    assert np.all(err <= tol), (EDITS[int(edits[worst])], out["delta"][worst], ref[worst])
+    ref, log_lik = reference_deltas(PRIOR, out["old"], out["new"], image)
+    assert_deltas_match(out["delta"], ref, log_lik, [EDITS[e] for e in np.asarray(edits)])
     np.testing.assert_array_equal(out["committed"], out["new"])
     # Layouts: one union window (near moves), two (far moves, one slot), three or four (two slots apart).
     used = out["used"]
