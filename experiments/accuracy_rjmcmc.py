@@ -32,12 +32,15 @@ from experiments.cli_support import (UserError, add_common_options, output_folde
                                      write_json)
 
 MIN_COUNT, MAX_COUNT = 3, 10
-# Births, replacements and merges from the refitted object proposal land on the likelihood's plateau; the
-# plain prior-driven births (uniform or from the residual map) only made rough fragments here, so they are
-# left out. Local and slice moves polish what the fitted moves propose.
-MOVES = ("birth_death_fit", "replace", "split_merge_fit", "split_merge", "morph", "location",
+# Births from the refitted object proposal land on the likelihood's plateau; the plain prior-driven births
+# (uniform or from the residual map) only made rough fragments here, so they are left out. Chains then
+# settled on pairs of slightly-off copies of one object, which only a move that removes one copy AND refits
+# the other resolves: the local moves (kernels.moves.local_refit) draw from the candidates near the pair,
+# where the global replace/split_merge_fit hit the right one of ~100 rows about 1 % of the time. Local and
+# slice moves polish what the fitted moves propose.
+MOVES = ("birth_death_fit", "replace_local", "split_merge_pair", "replace", "morph", "location",
          "slice_location", "slice_size", "resize", "rotate", "depth_swap")
-WEIGHTS = (3.0, 3.0, 2.0, 0.5, 0.5, 2.0, 1.5, 1.5, 1.0, 1.0, 1.0)
+WEIGHTS = (3.0, 3.0, 4.0, 1.0, 0.5, 2.0, 1.5, 1.5, 1.0, 1.0, 1.0)
 
 
 def study_prior(size: int, noise_sd: float):

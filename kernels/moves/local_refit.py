@@ -9,10 +9,13 @@ candidate a ~1 % event. The moves here draw from the candidates near the object(
 The local proposal
 ------------------
 For anchor objects ``a`` (one, or a pair), ``N(a)`` is the set of candidate rows ``c`` of ``q`` whose centre
-is within ``r_a + REACH`` (Euclidean, px) of some anchor's centre (``r_a`` its circumradius), and
-``W_N = sum_{c in N} w_c``. With ``g_c`` the candidate densities of ``q`` (``q = p f + (1 - p) sum w_c g_c``),
+is within ``r_a + REACH`` (Euclidean, px) of some anchor's centre (``r_a`` its circumradius). Each row of
+``N(a)`` gets the weight ``v_c = w_c * max_a exp(-d_ca^2 / (2 SIGMA^2)) * (1 if kind_c is an anchor's kind
+else TYPE_OTHER)`` (``d_ca`` the distance of the candidate's centre from anchor ``a``'s): the candidate of
+the object a pair of copies stands for sits at (nearly) their centre, a neighbour's a few px away; and
+``W_N = sum_{c in N} v_c``. With ``g_c`` the candidate densities of ``q`` (``q = p f + (1 - p) sum w_c g_c``),
 
-    q_N(nu | a) = sum_{c in N(a)} w_c g_c(nu) / W_N                          (when W_N > 0),
+    q_N(nu | a) = sum_{c in N(a)} v_c g_c(nu) / W_N                          (when W_N > 0),
     j(nu | a)   = [kind = kind_a] N(x; x_a, s_l^2) N(y; y_a, s_l^2) N(size; size_a, s_s^2)
                   [N(size2; size2_a, s_s^2) if the type has two sizes] [WN_P(angle; angle_a, s_a^2) if P > 0]
                   * 1[0 <= depth < 1]                                      (a jitter of the first anchor),
@@ -91,6 +94,10 @@ from model.types import Array, PRNGKey
 REACH = 3.0
 """Candidates centred within ``r_a + REACH`` px of an anchor are ``N(a)`` (a fragment's centre may sit a few
 px off its object's)."""
+SIGMA = 2.0
+"""Distance scale (px) of the near rows' weights."""
+TYPE_OTHER = 0.25
+"""Relative weight of near rows whose type is no anchor's (a fragment may be of another type than its object)."""
 MIX = (0.8, 0.1, 0.1)
 """``(e_N, e_j, e_q)``: weights of the near candidates, the jitter and the global ``q`` in ``Q``."""
 JITTER = (0.3, 0.3, 0.05)
@@ -101,11 +108,17 @@ def _log_normal(v: Array, m: Array, s: float | Array) -> Array:
     return -0.5 * ((v - m) / s) ** 2 - jnp.log(s) - 0.5 * math.log(2.0 * math.pi)
 
 
-def near_mask(prior: ScenePrior, prop: ObjectProposal, scene: Scene, anchors: Array, use: Array) -> Array:
-    """``(N,)`` bool: candidate rows centred within ``r_a + REACH`` of an anchor slot (``use`` masks anchors)."""
-    r = circumradius(prior, scene.kind[anchors], scene.size[anchors], scene.size2[anchors])  # (A,)
-    d = jnp.hypot(prop.x[:, None] - scene.x[anchors][None], prop.y[:, None] - scene.y[anchors][None])
-    return jnp.any((d <= r[None] + REACH) & use[None], axis=1) & jnp.isfinite(prop.log_weight)
+def near_log_weights(prior: ScenePrior, prop: ObjectProposal, scene: Scene, anchors: Array, use: Array) -> Array:
+    """``(N,)`` ``log v_c`` of the candidate rows near the anchor slots (``-inf`` off ``N(a)``; ``use`` masks
+    anchors): module docstring."""
+    kind = scene.kind[anchors]
+    r = circumradius(prior, kind, scene.size[anchors], scene.size2[anchors])  # (A,)
+    d = jnp.hypot(prop.x[:, None] - scene.x[anchors][None], prop.y[:, None] - scene.y[anchors][None])  # (N, A)
+    near = jnp.any((d <= r[None] + REACH) & use[None], axis=1) & jnp.isfinite(prop.log_weight)
+    log_k = jnp.max(jnp.where(use[None], -0.5 * (d / SIGMA) ** 2, -jnp.inf), axis=1)
+    same_type = jnp.any((prop.kind[:, None] == kind[None]) & use[None], axis=1)
+    log_v = prop.log_weight + log_k + jnp.where(same_type, 0.0, math.log(TYPE_OTHER))
+    return jnp.where(near, log_v, -jnp.inf)
 
 
 def _log_jitter(prior: ScenePrior, obj: dict[str, Array], anchor: dict[str, Array]) -> Array:
@@ -148,22 +161,22 @@ def _slot_object(scene: Scene, slot: Array) -> dict[str, Array]:
     return {name: getattr(scene, name)[slot] for name in ("kind", "x", "y", "size", "size2", "angle", "depth")}
 
 
-def _mixture_log_weights(near: Array, prop: ObjectProposal) -> tuple[Array, Array]:
-    """``log`` of the normalised ``(e_N 1[W_N>0], e_j, e_q)`` and the near rows' log weights ``log w_c / W_N``."""
-    log_w = jnp.where(near, prop.log_weight, -jnp.inf)
-    log_wn = jax.nn.logsumexp(log_w)
+def _mixture_log_weights(log_v: Array) -> tuple[Array, Array]:
+    """``log`` of the normalised ``(e_N 1[W_N>0], e_j, e_q)`` and the near rows' ``log v_c / W_N``."""
+    log_wn = jax.nn.logsumexp(log_v)
     has_near = jnp.isfinite(log_wn)
     e = jnp.asarray(MIX, jnp.float32) * jnp.stack([has_near.astype(jnp.float32), 1.0, 1.0])
     log_e = jnp.log(e) - jnp.log(jnp.sum(e))
-    return log_e, jnp.where(near, log_w - jnp.where(has_near, log_wn, 0.0), -jnp.inf)
+    return log_e, jnp.where(jnp.isfinite(log_v), log_v - jnp.where(has_near, log_wn, 0.0), -jnp.inf)
 
 
 def log_local_density(prior: ScenePrior, prop: ObjectProposal, anchor_scene: Scene, anchors: Array, use: Array,
                       scene: Scene, slot: Array, shape: tuple[int, int]) -> Array:
     """``log Q(nu | a)`` of the object in ``slot`` of ``scene``, anchors ``anchor_scene[anchors]`` (``use``:
     which anchors count for ``N(a)``; the jitter is around ``anchors[0]``)."""
-    near = near_mask(prior, prop, anchor_scene, anchors, use)
-    log_e, log_wn = _mixture_log_weights(near, prop)
+    log_v = near_log_weights(prior, prop, anchor_scene, anchors, use)
+    log_e, log_wn = _mixture_log_weights(log_v)
+    near = jnp.isfinite(log_v)
     obj = _slot_object(scene, slot)
     terms = object_proposal._type_log_terms(prior, prop, obj["kind"], obj["x"], obj["y"], obj["size"],
                                             obj["size2"], obj["angle"])  # log w_c + log g_c
@@ -178,10 +191,9 @@ def draw_local(key: PRNGKey, prior: ScenePrior, prop: ObjectProposal, anchor_sce
                use: Array, shape: tuple[int, int]) -> dict[str, Array]:
     """One object ``nu ~ Q(. | a)`` (module docstring)."""
     k_part, k_near, k_jit, k_q = jax.random.split(key, 4)
-    near = near_mask(prior, prop, anchor_scene, anchors, use)
-    log_e, log_wn = _mixture_log_weights(near, prop)
+    log_e, log_wn = _mixture_log_weights(near_log_weights(prior, prop, anchor_scene, anchors, use))
     part = jax.random.categorical(k_part, log_e)
-    from_near = object_proposal.draw_candidate(k_near, prior, prop, jnp.where(near, log_wn, -1e30))
+    from_near = object_proposal.draw_candidate(k_near, prior, prop, log_wn)
     from_jitter = _draw_jitter(k_jit, prior, _slot_object(anchor_scene, anchors[0]))
     from_q = object_proposal.draw(k_q, prior, prop, shape)
     return {name: jnp.select([part == 0, part == 1], [from_near[name], from_jitter[name]], from_q[name])
