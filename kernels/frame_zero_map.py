@@ -30,13 +30,14 @@ from model.types import Image, PRNGKey
 
 
 def frame_zero_weights() -> dict[str, float]:
-    """The kernel's default mixture plus its local refit moves (a candidate redrawn near an object, and
-    pair merges of duplicate copies with their exact reverse split): on the benchmark's first flight, 4
-    chains of 2,000 iterations ended 560-630 nats below the true scene's log likelihood with 13-17
-    objects for 12 true ones, against 580-720 nats (and one chain 9,200) with 15-19 objects without them."""
+    """The kernel's default mixture (``kernels.rjmcmc.DEFAULT_WEIGHTS``). Measured on the benchmark's first
+    flight, its local refit moves (``replace_local``, ``split_merge_pair``) raised frame 0's chains' log
+    likelihood (4 chains of 2,000 iterations: 560-630 nats below the true scene with 13-17 objects for 12
+    true ones, against 580-720 with 15-19) but the filter then tracked that flight worse (pose RMSE
+    1.5-1.9 px in two runs, against 0.34 px), so they are left out until that is understood."""
     from kernels.rjmcmc import DEFAULT_WEIGHTS
 
-    return dict(DEFAULT_WEIGHTS, replace_local=2.0, split_merge_pair=1.0)
+    return dict(DEFAULT_WEIGHTS)
 
 
 def frame_zero_maps(key: PRNGKey, prior: ScenePrior, frame: Image, chains: int, iterations: int,
