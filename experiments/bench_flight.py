@@ -21,7 +21,9 @@ blocks, ``kernels.local_resampling``; ``sir``: ``kernels.bootstrap_flight``) it 
   retired blocks exchanged per frame (local resampling);
 * ``frames_per_s`` (wall) and ``frames_per_cpu_s`` (frames per second of this process's CPU time: the
   machine is shared, so wall time is noisy) over frames 2..T-1 (frame 1 compiles), and the frame-0 and
-  frame-1 times (``frame0_s``, ``frame1_s``: each includes its compilation when not cached).
+  frame-1 times (``frame0_s``, ``frame1_s``: each includes its compilation when not cached; ``frame0_s``
+  also holds frame 0's map from the scene kernel's chains, ``kernels.flight_filter.prepare_frame_zero``,
+  which both filters start from).
 
 ``--json`` prints one line ``{"flights": [...], "summary": {"rbpf": {...}, "rbpf_local": {...}, "sir": {...}}}``.
 """
