@@ -15,7 +15,10 @@ posterior summary's clusters with their existence probabilities. The classical d
 type-blind: they are scored on detection only.
 
 Scores (``experiments.detection_metrics``), per noise level: precision, recall and F1 at IoU >= 0.5 for
-detections with probability >= 0.5, skyscene's type accuracy over matched objects, mean absolute count
+detections with probability >= 0.5 against the identifiable true objects -- a true object whose visible pixels
+differ from their surroundings by under ``MIN_SNR`` standard errors, or with under half its area visible, is
+*difficult* and ignored (PASCAL VOC's rule; the simulation draws colours independently, so some objects have
+the background's colour) -- with the F1 against every true object beside it (``F1all``), skyscene's type accuracy over matched objects, mean absolute count
 error, and seconds per image (skyscene: wall time of the whole batch, compilation included, divided by the
 number of scenes). The calibration table bins all of skyscene's detections by probability and gives the
 fraction that match a true object; its largest gap to the diagonal is printed.
@@ -36,6 +39,12 @@ NOISE_LEVELS = (0.02, 0.05, 0.1, 0.2)
 SHAPE = (128, 128)
 RADIUS = (4.0, 12.0)
 HALF_SIDE = (4.0, 10.0)
+MIN_SNR = 10.0
+"""A true object is *difficult* (ignored in the scores, ``experiments.detection_metrics``) when its visible
+pixels differ from their surroundings by less than this many standard errors, ``sqrt(n) |c| / sigma``
+(the log likelihood gain of an object is about ``n c^2 / (2 sigma^2)``, here < 50 nats) ..."""
+MIN_VISIBLE = 0.5
+"""... or when less than this fraction of its area (inside the image) is visible."""
 RATE = 2e-4
 """Per type, objects per pixel^2: ~6.6 objects expected in a 128 x 128 image."""
 
@@ -66,15 +75,31 @@ def simulate_scenes(seed: int, num_scenes: int) -> list[dict]:
         k = int(scene.active.sum())
         owner = np.asarray(owner_map(prior, scene, SHAPE))
         truth, occluded = [], 0
+        img = np.asarray(image, np.float64)
+        grey = img.mean(axis=-1) if img.ndim == 3 else img
         for j in range(k):
             obj = {"type": names[int(scene.kind[j])], "x": float(scene.x[j]), "y": float(scene.y[j]),
                    "size": float(scene.size[j]), "angle": float(scene.angle[j])}
-            truth.append(obj)
-            visible = int((owner == j).sum())
+            visible = owner == j
             area = math.pi * obj["size"] ** 2 if obj["type"] == "circle" else 4 * obj["size"] ** 2
-            occluded += visible < 0.95 * area * _inside_fraction(obj)
+            shown = visible.sum() / max(area * _inside_fraction(obj), 1.0)
+            occluded += shown < 0.95
+            obj["difficult"] = bool(shown < MIN_VISIBLE or _snr(grey, visible, noise) < MIN_SNR)
+            truth.append(obj)
         scenes.append({"image": np.asarray(image, np.float32), "truth": truth, "noise": noise, "occluded": occluded})
     return scenes
+
+
+def _snr(grey: np.ndarray, visible: np.ndarray, noise: float) -> float:
+    """``sqrt(n) |mean(visible) - mean(ring)| / sigma``: the evidence of an object's ``n`` visible pixels
+    against the 2-pixel ring around them (whatever lies there: background or other objects)."""
+    from scipy import ndimage
+
+    n = int(visible.sum())
+    ring = ndimage.binary_dilation(visible, iterations=2) & ~visible
+    if n == 0 or not ring.any():
+        return 0.0
+    return math.sqrt(n) * abs(float(grey[visible].mean() - grey[ring].mean())) / noise
 
 
 def _inside_fraction(obj: dict) -> float:
@@ -123,18 +148,21 @@ def run_classical(scenes: list[dict]) -> dict[str, tuple[list[list[dict]], float
 
 
 def score(scenes: list[dict], detections: list[list[dict]], seconds: float, typed: bool) -> dict:
-    """Scores per noise level (and over all scenes) of one detector."""
+    """Scores per noise level (and over all scenes) of one detector: against the identifiable objects
+    (difficult ones ignored), with the F1 against every true object beside it (``f1_all``)."""
     from experiments.detection_metrics import aggregate, evaluate_image
 
     matches = [evaluate_image(d, s["truth"]) for s, d in zip(scenes, detections)]
+    every = [evaluate_image(d, [dict(t, difficult=False) for t in s["truth"]]) for s, d in zip(scenes, detections)]
     table = {}
     for level in (*NOISE_LEVELS, "all"):
-        chosen = [m for m, s in zip(matches, scenes) if level == "all" or s["noise"] == level]
-        scores = aggregate(chosen)
+        chosen = [i for i, s in enumerate(scenes) if level == "all" or s["noise"] == level]
+        scores = aggregate([matches[i] for i in chosen])
         table[str(level)] = {"precision": scores.precision, "recall": scores.recall, "f1": scores.f1,
                              "type_accuracy": scores.type_accuracy if typed else None,
                              "count_error": scores.mean_abs_count_error, "tp": scores.tp, "fp": scores.fp,
-                             "fn": scores.fn, "scenes": scores.num_images}
+                             "fn": scores.fn, "scenes": scores.num_images,
+                             "f1_all": aggregate([every[i] for i in chosen]).f1}
     return {"by_noise": table, "seconds_per_image": seconds, "matches": matches}
 
 
@@ -181,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "scenes": args.scenes, "shape": list(SHAPE), "objects": sum(len(s["truth"]) for s in scenes),
         "occluded_objects": sum(s["occluded"] for s in scenes),
+        "difficult_objects": sum(t["difficult"] for s in scenes for t in s["truth"]),
         "settings": {"chains": args.chains, "warmup": args.warmup, "draws": args.draws, "thin": args.thin,
                      "seed": args.seed, "moves": moves or detect.kernel_moves()},
         "detectors": {k: {kk: vv for kk, vv in v.items() if kk != "matches"} for k, v in results.items()},
@@ -199,12 +228,13 @@ def format_report(report: dict) -> str:
         return "   -" if value is None else f"{value:.{digits}f}"
 
     lines = [f"{report['scenes']} scenes {report['shape'][0]}x{report['shape'][1]}, {report['objects']} objects "
-             f"({report['occluded_objects']} partly occluded); skyscene: {report['settings']}",
+             f"({report['occluded_objects']} partly occluded, {report['difficult_objects']} difficult: ignored in the scores "
+             f"except F1all); skyscene: {report['settings']}",
              "",
-             f"{'detector':<9} {'noise':>5} {'prec':>6} {'recall':>6} {'F1':>6} {'type':>6} {'|dK|':>6} {'s/img':>7}"]
+             f"{'detector':<9} {'noise':>5} {'prec':>6} {'recall':>6} {'F1':>6} {'F1all':>6} {'type':>6} {'|dK|':>6} {'s/img':>7}"]
     for name, res in report["detectors"].items():
         for level, row in res["by_noise"].items():
-            lines.append(f"{name:<9} {level:>5} {f(row['precision']):>6} {f(row['recall']):>6} {f(row['f1']):>6} "
+            lines.append(f"{name:<9} {level:>5} {f(row['precision']):>6} {f(row['recall']):>6} {f(row['f1']):>6} {f(row['f1_all']):>6} "
                          f"{f(row['type_accuracy']):>6} {f(row['count_error'], 2):>6} "
                          f"{res['seconds_per_image']:>7.2f}")
     lines += ["", "calibration (skyscene, all detections): bin, count, mean probability, fraction real"]

@@ -38,7 +38,7 @@ def run_coins(out: Path, *, seed: int = 0, progress: bool = True, chains: int | 
     from experiments.coins_truth import coin_objects
     from experiments.detection_metrics import evaluate_image
 
-    start = time.perf_counter()
+    start = time.perf_counter()  # the prior, background, start, compilation, sampling and summaries
     image = coins_image()
     prepared, prior = detect.prepare(image, types=("circle",))
     result = detect.detect(prepared, prior, seed=seed, progress=progress,
@@ -67,6 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     args = parser.parse_args(argv)
+    from experiments.detect import enable_compilation_cache
+
+    enable_compilation_cache()  # as skyscene detect does
     summary = run_coins(Path(args.out), seed=args.seed)
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -9,12 +9,16 @@ Pipeline
    (sizes and rates scaled to the image, appearance prior from the image's noise level). Unless
    ``--background raw``, a sigma-clipped mesh background is subtracted first (``flatten_background``), so a
    slowly varying background in a photograph is not explained by spurious objects.
-3. **Sampling.** ``numpyro.infer.MCMC(SceneRJMCMC(scene_model, ...), chain_method="vectorized")``: all
-   chains advance together in one compiled step, with one tqdm progress bar on stderr. The move mixture
-   and its weights are ``KERNEL_MOVES``; chains start from ``KERNEL_INIT``. With ``--devices K`` the chain
-   axis is laid over a mesh of ``K`` local devices (``kernels.sharding``): the per-chain keys numpyro would
-   split itself are placed ``chains / K`` per device and the compiled sampler is partitioned along them,
-   so each device advances its own chains (the same draws as on one device).
+3. **Sampling.** The kernel (``SceneRJMCMC`` with the mixture ``kernel_moves()``, the kernel's default) runs
+   its chains one after another in one compiled loop (``experiments.sequential_sampler``; vectorised chains
+   would run every branch of the window engine for every chain), with one tqdm progress bar on stderr.
+   Every chain starts from the greedy scene of the fitted object candidates (``KERNEL_INIT``,
+   ``experiments.greedy_start``). The command line keeps compiled programs in a persistent cache
+   (``enable_compilation_cache``), so a second image of the same shape skips compilation. With
+   ``--devices K`` the chains instead run vectorised (``numpyro.infer.MCMC``, ``chain_method="vectorized"``)
+   with the chain axis laid over a mesh of ``K`` local devices (``kernels.sharding``): the per-chain keys
+   numpyro would split itself are placed ``chains / K`` per device and the compiled sampler is partitioned
+   along them, so each device advances its own chains (the same draws as on one device).
 4. **Summaries.** Label-invariant detections (``kernels.detection_summary``: Hungarian clustering of the
    object samples across draws and chains), the occupancy map (``kernels.occupancy``), ArviZ
    ``InferenceData`` and its R-hat/ESS of the object count and the log likelihood.

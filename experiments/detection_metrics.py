@@ -142,20 +142,29 @@ def match_objects(predicted: Sequence[Mapping], truth: Sequence[Mapping], *,
 def evaluate_image(predicted: Sequence[Mapping], truth: Sequence[Mapping], *,
                    probability_threshold: float = PROBABILITY_THRESHOLD, iou_threshold: float = IOU_THRESHOLD,
                    grid: int = GRID) -> ImageMatch:
-    """Score one image's predictions (each with ``probability``, default 1) against its true objects."""
+    """Score one image's predictions (each with ``probability``, default 1) against its true objects.
+
+    A true object marked ``"difficult": True`` (one the image cannot show: too faint or mostly hidden) is
+    ignored, as PASCAL VOC does: it is matched like any other, but a prediction matched to it is neither a
+    true nor a false positive, and missing it is no false negative.
+    """
     predicted, truth = list(predicted), list(truth)
+    difficult = np.array([bool(t.get("difficult", False)) for t in truth], bool)
     iou = iou_matrix(predicted, truth, grid=grid)
     prob = np.array([float(p.get("probability", 1.0)) for p in predicted])
     kept = np.nonzero(prob >= probability_threshold)[0]
     kept_pred = [predicted[i] for i in kept]
     matches = match_objects(kept_pred, truth, iou_threshold=iou_threshold, iou=iou[kept])
-    type_correct = sum(kept_pred[p]["type"] == truth[t]["type"] for p, t in matches)
+    scored = [(p, t) for p, t in matches if not difficult[t]]
+    ignored = len(matches) - len(scored)
+    type_correct = sum(kept_pred[p]["type"] == truth[t]["type"] for p, t in scored)
     real = np.zeros(len(predicted), bool)
     for p, _ in match_objects(predicted, truth, iou_threshold=iou_threshold, iou=iou):
         real[p] = True
-    tp = len(matches)
-    return ImageMatch(tp=tp, fp=len(kept_pred) - tp, fn=len(truth) - tp, type_correct=int(type_correct),
-                      count_error=len(kept_pred) - len(truth), probabilities=prob, real=real)
+    tp = len(scored)
+    easy = int(np.sum(~difficult))
+    return ImageMatch(tp=tp, fp=len(kept_pred) - tp - ignored, fn=easy - tp, type_correct=int(type_correct),
+                      count_error=len(kept_pred) - ignored - easy, probabilities=prob, real=real)
 
 
 def aggregate(matches: Iterable[ImageMatch]) -> Scores:

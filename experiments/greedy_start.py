@@ -50,37 +50,39 @@ def candidate_table(image: np.ndarray, prior: ScenePrior) -> dict[str, np.ndarra
 
 
 def _scorers(prior: ScenePrior, shape: tuple[int, int]):
-    """Compiled pieces of the search: ``render(image, scene) -> SceneState`` (full render), and the log
-    joint changes of every addition (``add(image, state, slot, table, depth)``, the candidates put into
-    ``slot`` at ``depth``) and of every removal (``remove(image, state)``, per slot), each from the window
-    engine (``model.window.evaluate_change``) plus the prior change; NaN (a window that does not fit) and
+    """Compiled pieces of the search: ``render(image, scene) -> SceneState`` (full render), and
+    ``gains(image, state, slot, table, depth) -> (add, remove)``: the log joint change of putting each
+    candidate of ``table`` into ``slot`` at ``depth``, and of removing each object, from the window engine
+    (``model.window.evaluate_change``) plus the prior change. Both kinds run through one
+    ``evaluate_change`` (one compiled copy of the window engine); NaN (a window that does not fit) and
     invalid rows are ``-inf``."""
 
     def render(image, scene):
         return init_state(MoveContext(prior, image, shape), scene)
 
-    def change(image, state, new_scene, slot):
-        delta, _ = evaluate_change(prior, image, state.scene, new_scene, state.cache, jnp.stack([slot, slot]))
-        gain = delta + log_prior(prior, new_scene, shape) - state.log_prior
-        return jnp.where(jnp.isnan(gain), -jnp.inf, gain)
+    def gains(image, state, slot, table, depth):
+        rows = table[0].shape[0]
+        cap = state.scene.active.shape[0]
 
-    def add(image, state, slot, table, depth):
-        def one(row):
-            kind, x, y, size, size2, angle, valid = row
-            new = replace_slot(state.scene, slot, kind=kind, x=x, y=y, size=size, size2=size2, angle=angle,
-                               depth=depth, active=True)
-            return jnp.where(valid, change(image, state, new, slot), -jnp.inf)
+        def one(i):
+            is_add = i < rows
+            r = jnp.minimum(i, rows - 1)
+            j = jnp.clip(i - rows, 0, cap - 1)
+            kind, x, y, size, size2, angle, valid = (a[r] for a in table)
+            added = replace_slot(state.scene, slot, kind=kind, x=x, y=y, size=size, size2=size2, angle=angle,
+                                 depth=depth, active=True)
+            removed = replace_slot(state.scene, j, active=False)
+            new = jax.tree_util.tree_map(lambda u, v: jnp.where(is_add, u, v), added, removed)
+            changed = jnp.where(is_add, slot, j)
+            delta, _ = evaluate_change(prior, image, state.scene, new, state.cache, jnp.stack([changed, changed]))
+            gain = delta + log_prior(prior, new, shape) - state.log_prior
+            ok = jnp.where(is_add, valid, state.scene.active[j]) & ~jnp.isnan(gain)
+            return jnp.where(ok, gain, -jnp.inf)
 
-        return jax.lax.map(one, table)
+        values = jax.lax.map(one, jnp.arange(rows + cap, dtype=jnp.int32))
+        return values[:rows], values[rows:]
 
-    def remove(image, state):
-        def one(j):
-            new = replace_slot(state.scene, j, active=False)
-            return jnp.where(state.scene.active[j], change(image, state, new, j), -jnp.inf)
-
-        return jax.lax.map(one, jnp.arange(state.scene.active.shape[0], dtype=jnp.int32))
-
-    return jax.jit(render), jax.jit(add), jax.jit(remove)
+    return jax.jit(render), jax.jit(gains)
 
 
 _SCORERS: dict = {}
@@ -109,7 +111,7 @@ def greedy_scene(image: np.ndarray, prior: ScenePrior, candidates: dict[str, np.
     scene = empty_scene(cap)
     if n == 0 or limit == 0:
         return scene
-    render, add, remove = _scorer(prior, shape)
+    render, gains = _scorer(prior, shape)
     rows = max(n, default_num_candidates(prior) // 2)  # a fixed table length: one compilation per prior
     pad = lambda a, dtype: jnp.asarray(np.concatenate([np.asarray(a, dtype), np.zeros(rows - n, dtype)]))  # noqa: E731
     table = (pad(cand["kind"], np.int32), *(pad(cand[f], np.float32) for f in ("x", "y", "size", "size2", "angle")),
@@ -121,9 +123,9 @@ def greedy_scene(image: np.ndarray, prior: ScenePrior, candidates: dict[str, np.
         slot = jnp.int32(int(np.argmin(active)))  # the first free slot
         # in front of every current object, or behind all of them
         levels = (0.5,) if depths.size == 0 else (float(depths.min()) / 2, (1.0 + float(depths.max())) / 2)
-        gains = np.stack([np.asarray(add(image, state, slot, table, jnp.float32(d))) for d in levels])
-        best = np.unravel_index(int(np.argmax(gains)), gains.shape)
-        if not gains[best] > MIN_GAIN:
+        added = np.stack([np.asarray(gains(image, state, slot, table, jnp.float32(d))[0]) for d in levels])
+        best = np.unravel_index(int(np.argmax(added)), added.shape)
+        if not added[best] > MIN_GAIN:
             break
         c = best[1]
         scene = replace_slot(state.scene, slot, kind=int(cand["kind"][c]), x=float(cand["x"][c]),
@@ -131,7 +133,7 @@ def greedy_scene(image: np.ndarray, prior: ScenePrior, candidates: dict[str, np.
                              angle=float(cand["angle"][c]), depth=levels[best[0]], active=True)
         state = render(image, scene)
         while int(np.sum(np.asarray(state.scene.active))) > 1:
-            losses = np.asarray(remove(image, state))
+            losses = np.asarray(gains(image, state, slot, table, jnp.float32(0.5))[1])
             j = int(np.argmax(losses))
             if not losses[j] > MIN_GAIN:
                 break
