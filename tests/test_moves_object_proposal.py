@@ -80,3 +80,17 @@ def test_fit_finds_the_objects_of_a_simulated_image():
     assert np.min(np.abs(prop.angle[square_rows] - 0.4)) < 0.1
     # no image: q = f
     assert float(prior_only_proposal(4).log_p_prior) == 0.0
+
+
+def test_fit_skips_a_region_its_window_cannot_score():
+    """Frame 0 of this simulated flight has a thin region (32 px spread across the frame's width) whose
+    centroid's window holds none of it; the fit must pass over it (it took the median of no pixels and
+    crashed on NaN scores)."""
+    from experiments.simulate_flight import default_flight_prior
+    from model.flight import simulate_flight
+
+    prior = default_flight_prior()
+    frame = np.asarray(simulate_flight(jax.random.PRNGKey(1002), prior, (96, 96), 30).frames[0])
+    proposal = fit_object_proposal(frame, prior)
+    used = np.isfinite(np.asarray(proposal.log_weight))
+    assert used.sum() >= 3 and np.all(np.isfinite(np.asarray(proposal.x)[used]))

@@ -385,8 +385,13 @@ def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_s
                 on = on_image[win]
                 region = (padded_labels[win] == lab) & on
                 patch, bg = padded_grey[win], large[padded_labels[win]] & on
+                outside = bg if bg.any() else on & ~region
+                # a region off its own window (a ring or a long strip: its centroid is outside it) or one
+                # filling the window's on-image part has no colour contrast to fit here
+                if not (region.any() and outside.any()):
+                    continue
                 c_in = float(np.median(patch[region]))
-                c_bg = float(np.median(patch[bg])) if bg.any() else float(np.median(patch[on & ~region]))
+                c_bg = float(np.median(patch[outside]))
                 # an edge pixel goes to either side in the watershed: its value decides
                 like_in = (np.abs(patch - c_in) < 2.5 * noise_sd) & (np.abs(patch - c_in) < np.abs(patch - c_bg))
                 # the log likelihood ratio "object colour vs background colour" of each pixel (clipped: a
