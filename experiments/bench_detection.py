@@ -82,8 +82,8 @@ def simulate_scenes(seed: int, num_scenes: int) -> list[dict]:
                    "size": float(scene.size[j]), "angle": float(scene.angle[j])}
             visible = owner == j
             area = math.pi * obj["size"] ** 2 if obj["type"] == "circle" else 4 * obj["size"] ** 2
-            shown = visible.sum() / max(area * _inside_fraction(obj), 1.0)
-            occluded += shown < 0.95
+            shown = float(visible.sum()) / max(area * _inside_fraction(obj), 1.0)
+            occluded += int(shown < 0.95)
             obj["difficult"] = bool(shown < MIN_VISIBLE or _snr(grey, visible, noise) < MIN_SNR)
             truth.append(obj)
         scenes.append({"image": np.asarray(image, np.float32), "truth": truth, "noise": noise, "occluded": occluded})
