@@ -3,9 +3,9 @@
 Frame 0's pose is ``(W/2, H/2, 0)`` by definition, so its pixel coordinates are world coordinates and
 its map is the single-image scene posterior ``p(scene | y_0)`` of ``kernels.rjmcmc.SceneRJMCMC`` (the same
 collapsed likelihood, ``model.window``). That kernel's default mixture (fitted births, replacements and
-refitting merges from the image-fitted object proposal, plus local moves) gets within a few nats of the
-true scene's log likelihood in a few thousand iterations, where the flight filter's own exploration
-(windowed renders of whole frames per step) stays hundreds of nats below it. ``frame_zero_maps`` runs
+refitting merges from the image-fitted object proposal, plus local moves) ends 560-720 nats below the
+true scene's log likelihood after 2,000 iterations on the benchmark's first flight, where the flight
+filter's own 300-step exploration (windowed renders of whole frames per step) stayed about 1,300 below. ``frame_zero_maps`` runs
 ``chains`` such chains one after another (``lax.map``: under ``vmap`` the window engine's bounded loops
 would run at the slowest chain's cost) and returns their last scenes; the flight filter starts its
 particles from them (``flight_filter_init(..., start=...)``) and keeps exploring the frame's dilated
