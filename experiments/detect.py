@@ -434,17 +434,26 @@ def plot_trace(idata, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     names = ["num_objects", "log_likelihood"]
+    # the log likelihood (~1e4-1e5 nats, float32) is drawn relative to its median in float64: its spread
+    # can be a few nats, too narrow for ArviZ's density bins at that magnitude
+    values = {name: np.asarray(idata.posterior[name].values, np.float64) for name in names}
+    offset = float(np.median(values["log_likelihood"]))
+    values["log_likelihood"] = values["log_likelihood"] - offset
+    shown = az.from_dict(posterior=values)
     fig, axes = plt.subplots(len(names), 3, figsize=(13, 5.5), constrained_layout=True)
     for row, name in zip(axes, names):
-        values = np.asarray(idata.posterior[name].values, float)
+        values = np.asarray(shown.posterior[name].values, float)
         if np.ptp(values) == 0:
             for ax in row:
                 ax.text(0.5, 0.5, f"{name} constant at {values.flat[0]:g}", ha="center", va="center",
                         transform=ax.transAxes)
                 ax.set_title(name)
             continue
-        az.plot_trace(idata, var_names=[name], axes=row[None, :2], compact=True)
-        az.plot_rank(idata, var_names=[name], ax=row[2])
+        az.plot_trace(shown, var_names=[name], axes=row[None, :2], compact=True)
+        az.plot_rank(shown, var_names=[name], ax=row[2])
+        if name == "log_likelihood":
+            for ax in row:
+                ax.set_title(f"log_likelihood - {offset:.1f}")
     save_figure(fig, path, dpi=100)
 
 

@@ -142,6 +142,18 @@ def test_trace_plot_copes_with_a_constant_count(tmp_path):
     assert (tmp_path / "trace.png").stat().st_size > 0
 
 
+def test_trace_plot_copes_with_a_narrow_float32_log_likelihood(tmp_path):
+    """A log likelihood near 4e4 in float32 that varies by hundredths: ArviZ's density bins fail on it as
+    it is (a 128 x 128 run crashed there), so it is drawn relative to its median."""
+    import arviz as az
+
+    rng = np.random.default_rng(0)
+    ll = (40000 + 0.01 * rng.normal(size=(4, 200))).astype(np.float32)
+    idata = az.from_dict(posterior={"num_objects": rng.integers(5, 7, (4, 200)), "log_likelihood": ll})
+    detect.plot_trace(idata, tmp_path / "trace.png")
+    assert (tmp_path / "trace.png").stat().st_size > 0
+
+
 def test_parse_moves():
     assert detect.parse_moves("location:3,resize") == {"location": 3.0, "resize": 1.0}
     for bad in ("location:-1", "location:x", "teleport"):
