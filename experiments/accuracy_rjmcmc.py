@@ -37,10 +37,10 @@ MIN_COUNT, MAX_COUNT = 3, 10
 # settled on pairs of slightly-off copies of one object, which only a move that removes one copy AND refits
 # the other resolves: the local moves (kernels.moves.local_refit) draw from the candidates near the pair,
 # where the global replace/split_merge_fit hit the right one of ~100 rows about 1 % of the time. Local and
-# slice moves polish what the fitted moves propose.
+# slice moves polish what the fitted moves propose (fewer of them, for more merges, got 2/10 instead of 7/10).
 MOVES = ("birth_death_fit", "replace_local", "split_merge_pair", "replace", "morph", "location",
          "slice_location", "slice_size", "resize", "rotate", "depth_swap")
-WEIGHTS = (3.0, 3.0, 4.0, 1.0, 0.5, 2.0, 1.5, 1.5, 1.0, 1.0, 1.0)
+WEIGHTS = (3.0, 3.0, 4.0, 1.0, 0.5, 2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
 
 
 def study_prior(size: int, noise_sd: float):

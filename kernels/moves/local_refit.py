@@ -100,8 +100,10 @@ TYPE_OTHER = 0.25
 """Relative weight of near rows whose type is no anchor's (a fragment may be of another type than its object)."""
 MIX = (0.8, 0.1, 0.1)
 """``(e_N, e_j, e_q)``: weights of the near candidates, the jitter and the global ``q`` in ``Q``."""
-JITTER = (0.3, 0.3, 0.05)
-"""``(s_l, s_s, s_a)``: the jitter's centre (px), size (px) and angle (rad) sds."""
+JITTER = (0.15, 0.15, 0.03)
+"""``(s_l, s_s, s_a)``: the jitter's centre (px), size (px) and angle (rad) sds. The reverse of a merge
+regenerates the surviving copy by this jitter around the merged object, and a copy that is right sits within
+~0.2 px of it: at (0.3, 0.3, 0.05) the accuracy study got 6/10 scenes, at these widths 7/10."""
 
 
 def _log_normal(v: Array, m: Array, s: float | Array) -> Array:
