@@ -7,6 +7,8 @@ most two slots, plus the log ratio of reverse to forward proposal densities (inc
 ``metropolis_hastings_step`` adds the change in log prior (``model.prior.log_prior``) and in log
 likelihood (``model.window``, evaluated only on the window the edit touches), accepts with probability
 ``min(1, exp(log_ratio))`` (a NaN ratio is a rejection), and commits the cache only on acceptance.
+Such moves are written as a ``Proposal`` function wrapped in ``ProposalMove``, so that a mixture can
+share one accept/reject step (and one compiled window engine) among them.
 """
 
 from __future__ import annotations
@@ -70,6 +72,53 @@ class MoveContext:
 
 
 Move = Callable[[PRNGKey, SceneState, Array], tuple[SceneState, MoveInfo]]
+
+
+class Proposal(NamedTuple):
+    """What a Metropolis-Hastings move proposes, before the accept/reject step.
+
+    accept_key : the key of the accept/reject draw.
+    new_scene : the proposed scene (differs from the current one only in ``slots``).
+    slots : (2,) int32 changed slots (repeat one slot for a one-slot change).
+    log_proposal_ratio : ``log q(current | proposed) - log q(proposed | current)`` (+ log Jacobian).
+    valid : ``False`` forces a rejection.
+    """
+
+    accept_key: PRNGKey
+    new_scene: Scene
+    slots: Array
+    log_proposal_ratio: Array
+    valid: Array
+
+
+class ProposalMove:
+    """A Metropolis-Hastings move given by its proposal ``propose(key, state, scale) -> Proposal``.
+
+    Calling it proposes and then runs ``metropolis_hastings_step``, so it is a ``Move``. A mixture of
+    such moves (``kernels.move_mixture.mixture_step``) instead switches over their proposals and runs one
+    accept/reject step after the switch: the window engine, most of a kernel's compiled code, is then
+    traced and compiled once per mixture instead of once per move. The chain is the same either way.
+    """
+
+    def __init__(self, ctx: MoveContext, propose: Callable[[PRNGKey, SceneState, Array], Proposal]):
+        self.ctx = ctx
+        self._propose = propose
+
+    def propose(self, key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
+        """The move's proposal, with its fields cast to the types every branch of a switch shares."""
+        p = self._propose(key, state, scale)
+        return p._replace(slots=jnp.asarray(p.slots, jnp.int32),
+                          log_proposal_ratio=jnp.asarray(p.log_proposal_ratio, jnp.float32),
+                          valid=jnp.asarray(p.valid, bool))
+
+    def __call__(self, key: PRNGKey, state: SceneState, scale: Array) -> tuple[SceneState, MoveInfo]:
+        return accept_proposal(self.ctx, state, self.propose(key, state, scale))
+
+
+def accept_proposal(ctx: MoveContext, state: SceneState, proposal: Proposal) -> tuple[SceneState, MoveInfo]:
+    """``metropolis_hastings_step`` on a ``Proposal``."""
+    return metropolis_hastings_step(proposal.accept_key, ctx, state, proposal.new_scene, proposal.slots,
+                                    proposal.log_proposal_ratio, proposal.valid)
 
 
 def init_state(ctx: MoveContext, scene: Scene) -> SceneState:

@@ -64,7 +64,7 @@ import numpy as np
 from kernels.moves.prior_draws import (draw_location_from_map, draw_object_parameters, draw_uniform_location,
                                        first_free_slot, log_map_density)
 from kernels.moves.slot_choice import choose_slot
-from kernels.scene_state import Move, MoveContext, MoveInfo, SceneState, metropolis_hastings_step, replace_slot
+from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.prior import log_location_density, log_object_density
 from model.render import as_channels
 from model.scene import capacity_of, num_objects
@@ -161,7 +161,7 @@ def _build(ctx: MoveContext, draw_location: LocationDraw, log_location_ratio: Lo
     """The birth/death move for a location proposal; ``log q(nu) = log f(nu) + log_location_ratio(x, y)``."""
     prior, shape = ctx.prior, ctx.shape
 
-    def move(key: PRNGKey, state: SceneState, scale: Array) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
         k_dir, k_loc, k_par, k_rest = jax.random.split(key, 4)
         k_slot, k_acc = jax.random.split(k_rest)
@@ -187,7 +187,6 @@ def _build(ctx: MoveContext, draw_location: LocationDraw, log_location_ratio: Lo
         slot = jnp.where(is_birth, free, victim)
         log_proposal_ratio = jnp.where(is_birth, -log_q_born, log_q_died)
         valid = jnp.where(is_birth, count < capacity, count > 0)
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, jnp.stack([slot, slot]),
-                                        log_proposal_ratio, valid)
+        return Proposal(k_acc, new_scene, jnp.stack([slot, slot]), log_proposal_ratio, valid)
 
-    return move
+    return ProposalMove(ctx, propose)

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from kernels.moves.slot_choice import choose_slot
-from kernels.scene_state import Move, MoveContext, MoveInfo, SceneState, metropolis_hastings_step, replace_slot
+from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.prior import circumradius
 from model.scene import Scene
 from model.types import Array, PRNGKey
@@ -43,7 +43,7 @@ def overlapping(ctx: MoveContext, scene: Scene, slot: Array) -> Array:
 def build_depth_swap_move(ctx: MoveContext) -> Move:
     """The depth-swap move (ignores ``scale``)."""
 
-    def move(key: PRNGKey, state: SceneState, scale: Array) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         k_first, k_second, k_acc = jax.random.split(key, 3)
         scene = state.scene
         first, count = choose_slot(k_first, scene.active)
@@ -51,7 +51,6 @@ def build_depth_swap_move(ctx: MoveContext) -> Move:
         new_scene = replace_slot(replace_slot(scene, first, depth=scene.depth[second]), second,
                                  depth=scene.depth[first])
         slots = jnp.stack([first, second]).astype(jnp.int32)
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slots, jnp.zeros((), jnp.float32),
-                                        (count > 0) & (n_first > 0))
+        return Proposal(k_acc, new_scene, slots, jnp.zeros((), jnp.float32), (count > 0) & (n_first > 0))
 
-    return move
+    return ProposalMove(ctx, propose)

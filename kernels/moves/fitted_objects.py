@@ -70,10 +70,10 @@ from kernels.moves.object_proposal import ObjectProposal
 from kernels.moves.prior_draws import draw_object_parameters, first_free_slot
 from kernels.moves.slot_choice import choose_slot, slot_pair
 from kernels.moves.split_merge import centred_in_box
-from kernels.scene_state import Move, MoveContext, MoveInfo, SceneState, metropolis_hastings_step, replace_slot
+from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.prior import circumradius, log_location_density, log_object_density
 from model.scene import Scene, capacity_of, num_objects
-from model.types import PRNGKey
+from model.types import Array, PRNGKey
 
 
 def context_proposal(ctx: MoveContext, proposal: ObjectProposal | None = None, p_prior: float = 0.2
@@ -101,7 +101,7 @@ def build_fitted_birth_death_move(ctx: MoveContext, proposal: ObjectProposal | N
     prior, shape = ctx.prior, ctx.shape
     prop = context_proposal(ctx, proposal, p_prior)
 
-    def move(key: PRNGKey, state: SceneState, scale) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
         k_dir, k_new, k_slot, k_acc = jax.random.split(key, 4)
         is_birth = jax.random.uniform(k_dir) < 0.5
@@ -117,9 +117,9 @@ def build_fitted_birth_death_move(ctx: MoveContext, proposal: ObjectProposal | N
             lambda b, o: jnp.where(is_birth, b, o), born, scene), slot, shape)
         log_proposal_ratio = jnp.where(is_birth, -log_q, log_q)
         valid = jnp.where(is_birth, count < capacity_of(scene), count > 0)
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slot_pair(slot), log_proposal_ratio, valid)
+        return Proposal(k_acc, new_scene, slot_pair(slot), log_proposal_ratio, valid)
 
-    return move
+    return ProposalMove(ctx, propose)
 
 
 def build_replace_move(ctx: MoveContext, proposal: ObjectProposal | None = None, p_prior: float = 0.2) -> Move:
@@ -127,7 +127,7 @@ def build_replace_move(ctx: MoveContext, proposal: ObjectProposal | None = None,
     prior, shape = ctx.prior, ctx.shape
     prop = context_proposal(ctx, proposal, p_prior)
 
-    def move(key: PRNGKey, state: SceneState, scale) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
         k_slot, k_new, k_acc = jax.random.split(key, 3)
         scene = state.scene
@@ -135,9 +135,9 @@ def build_replace_move(ctx: MoveContext, proposal: ObjectProposal | None = None,
         new_scene = replace_slot(scene, j, **object_proposal.draw(k_new, prior, prop, shape))
         log_proposal_ratio = (object_proposal.log_density(prior, prop, scene, j, shape)
                               - object_proposal.log_density(prior, prop, new_scene, j, shape))
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slot_pair(j), log_proposal_ratio, n > 0)
+        return Proposal(k_acc, new_scene, slot_pair(j), log_proposal_ratio, n > 0)
 
-    return move
+    return ProposalMove(ctx, propose)
 
 
 def build_fitted_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | None = None,
@@ -154,7 +154,7 @@ def build_fitted_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | N
     def log_box_area(scene: Scene, j) -> jnp.ndarray:
         return 2.0 * jnp.log(2.0 * circumradius(prior, scene.kind[j], scene.size[j], scene.size2[j]))
 
-    def move(key: PRNGKey, state: SceneState, scale) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
         k_dir, k_j, k_q, k_rest = jax.random.split(key, 4)
         k_new, k_loc, k_i, k_acc = jax.random.split(k_rest, 4)
@@ -190,6 +190,6 @@ def build_fitted_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | N
         slots = jnp.stack([j, jnp.where(is_split, free, i)]).astype(jnp.int32)
         log_proposal_ratio = jnp.where(is_split, log_ratio_split, log_ratio_merge)
         valid = jnp.where(is_split, (count >= 1) & (count < capacity) & (b_split >= 1), b_merge >= 1)
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slots, log_proposal_ratio, valid)
+        return Proposal(k_acc, new_scene, slots, log_proposal_ratio, valid)
 
-    return move
+    return ProposalMove(ctx, propose)

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from jax.scipy.special import logsumexp
 
 from kernels.moves.slot_choice import choose_slot, slot_pair
-from kernels.scene_state import Move, MoveContext, MoveInfo, SceneState, metropolis_hastings_step, replace_slot
+from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.prior import circumradius, log_location_density, type_table
 from model.types import Array, PRNGKey
 from model.window import evaluate_change
@@ -61,7 +61,7 @@ def build_grid_search_move(ctx: MoveContext, max_cells_per_axis: int = 32) -> Mo
     col = jnp.arange(nx, dtype=jnp.float32)
     row = jnp.arange(ny, dtype=jnp.float32)
 
-    def move(key: PRNGKey, state: SceneState, scale: Array) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         k_slot, k_cell, k_jit, k_acc = jax.random.split(key, 4)
         scene = state.scene
         slot, count = choose_slot(k_slot, scene.active)
@@ -93,6 +93,6 @@ def build_grid_search_move(ctx: MoveContext, max_cells_per_axis: int = 32) -> Mo
         old_cell = old_b * nx + old_a
         log_q_ratio = (log_t[old_cell] - log_t[cell]) + (log_area[cell] - log_area[old_cell])
         new_scene = replace_slot(scene, slot, x=new_x, y=new_y)
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slot_pair(slot), log_q_ratio, count > 0)
+        return Proposal(k_acc, new_scene, slot_pair(slot), log_q_ratio, count > 0)
 
-    return move
+    return ProposalMove(ctx, propose)

@@ -86,7 +86,7 @@ from kernels.moves.object_proposal import NUM_WRAPS, ObjectProposal
 from kernels.moves.prior_draws import draw_object_parameters, first_free_slot
 from kernels.moves.slot_choice import choose_slot, slot_pair
 from kernels.moves.split_merge import centred_in_box
-from kernels.scene_state import Move, MoveContext, MoveInfo, SceneState, metropolis_hastings_step, replace_slot
+from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.prior import ScenePrior, circumradius, log_location_density, log_object_density, type_table
 from model.scene import Scene, capacity_of, num_objects
 from model.types import Array, PRNGKey
@@ -208,7 +208,7 @@ def build_local_replace_move(ctx: MoveContext, proposal: ObjectProposal | None =
     prop = context_proposal(ctx, proposal, p_prior)
     one = jnp.ones((1,), bool)
 
-    def move(key: PRNGKey, state: SceneState, scale) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
         k_slot, k_new, k_acc = jax.random.split(key, 3)
         scene = state.scene
@@ -217,9 +217,9 @@ def build_local_replace_move(ctx: MoveContext, proposal: ObjectProposal | None =
         new_scene = replace_slot(scene, j, **draw_local(k_new, prior, prop, scene, anchor, one, shape))
         log_proposal_ratio = (log_local_density(prior, prop, new_scene, anchor, one, scene, j, shape)
                               - log_local_density(prior, prop, scene, anchor, one, new_scene, j, shape))
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slot_pair(j), log_proposal_ratio, n > 0)
+        return Proposal(k_acc, new_scene, slot_pair(j), log_proposal_ratio, n > 0)
 
-    return move
+    return ProposalMove(ctx, propose)
 
 
 def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | None = None,
@@ -239,7 +239,7 @@ def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | Non
     def log_box_area(scene: Scene, j) -> Array:
         return 2.0 * jnp.log(2.0 * circumradius(prior, scene.kind[j], scene.size[j], scene.size2[j]))
 
-    def move(key: PRNGKey, state: SceneState, scale) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
         k_dir, k_j, k_i, k_rest = jax.random.split(key, 4)
         k_split_j, k_new, k_loc, k_merge, k_acc = jax.random.split(k_rest, 5)
@@ -280,6 +280,6 @@ def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | Non
         slots = jnp.stack([j, jnp.where(is_split, free, i)]).astype(jnp.int32)
         log_proposal_ratio = jnp.where(is_split, log_ratio_split, log_ratio_merge)
         valid = jnp.where(is_split, (count >= 1) & (count < capacity) & (b_split >= 1), b_merge >= 1)
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slots, log_proposal_ratio, valid)
+        return Proposal(k_acc, new_scene, slots, log_proposal_ratio, valid)
 
-    return move
+    return ProposalMove(ctx, propose)

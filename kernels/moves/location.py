@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from kernels.moves.slot_choice import choose_slot, slot_pair
-from kernels.scene_state import Move, MoveContext, MoveInfo, SceneState, metropolis_hastings_step, replace_slot
+from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.types import Array, PRNGKey
 
 
@@ -42,7 +42,7 @@ def build_location_move(ctx: MoveContext, local_width: float = 2.0, p_local: flo
         raise ValueError(f"p_local must be in [0, 1], got {p_local!r}")
     h, w = ctx.shape
 
-    def move(key: PRNGKey, state: SceneState, scale: Array) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         k_slot, k_mix, k_box, k_uni, k_acc = jax.random.split(key, 5)
         scene = state.scene
         slot, count = choose_slot(k_slot, scene.active)
@@ -52,7 +52,6 @@ def build_location_move(ctx: MoveContext, local_width: float = 2.0, p_local: flo
         new_xy = jnp.where(jax.random.uniform(k_mix) < p_local, box, uniform)
         new_scene = replace_slot(scene, slot, x=new_xy[0], y=new_xy[1])
         # symmetric mixture proposal: log q(old | new) - log q(new | old) = 0
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slot_pair(slot), jnp.zeros((), jnp.float32),
-                                        count > 0)
+        return Proposal(k_acc, new_scene, slot_pair(slot), jnp.zeros((), jnp.float32), count > 0)
 
-    return move
+    return ProposalMove(ctx, propose)

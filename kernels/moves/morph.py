@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kernels.moves.slot_choice import choose_slot, slot_pair
-from kernels.scene_state import Move, MoveContext, MoveInfo, SceneState, metropolis_hastings_step, replace_slot
+from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.prior import ScenePrior, type_table
 from model.types import Array, PRNGKey
 
@@ -102,7 +102,7 @@ def build_morph_move(ctx: MoveContext) -> Move:
         """``log |d(a, u) / d phi|`` of type ``m`` at first size ``size``."""
         return jnp.log(2.0 * c[m]) + jnp.where(has2[m], 0.0, jnp.log(size))
 
-    def move(key: PRNGKey, state: SceneState, scale: Array) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
         k_slot, k_type, k_aspect, k_angle, k_acc = jax.random.split(key, 5)
         scene = state.scene
@@ -128,7 +128,6 @@ def build_morph_move(ctx: MoveContext) -> Move:
 
         log_proposal_ratio = (log_rho_ratio + log_h(old, a) - log_h(new, a)
                               + log_jacobian(old, size) - log_jacobian(new, new_size))
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slot_pair(j), log_proposal_ratio,
-                                        (count > 0) & feasible)
+        return Proposal(k_acc, new_scene, slot_pair(j), log_proposal_ratio, (count > 0) & feasible)
 
-    return move
+    return ProposalMove(ctx, propose)

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from kernels.moves.slot_choice import choose_slot, slot_pair
-from kernels.scene_state import Move, MoveContext, MoveInfo, SceneState, metropolis_hastings_step, replace_slot
+from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.prior import type_table
 from model.types import Array, PRNGKey
 
@@ -31,7 +31,7 @@ def build_resize_move(ctx: MoveContext, step: float = 0.75) -> Move:
         raise ValueError(f"step must be positive, got {step!r}")
     has_size2 = jnp.asarray(type_table(ctx.prior)["has_size2"])
 
-    def move(key: PRNGKey, state: SceneState, scale: Array) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         k_slot, k_step, k_acc = jax.random.split(key, 3)
         scene = state.scene
         slot, count = choose_slot(k_slot, scene.active)
@@ -39,7 +39,6 @@ def build_resize_move(ctx: MoveContext, step: float = 0.75) -> Move:
         new_size = scene.size[slot] + e[0]
         new_size2 = jnp.where(has_size2[scene.kind[slot]], scene.size2[slot] + e[1], new_size)
         new_scene = replace_slot(scene, slot, size=new_size, size2=new_size2)
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slot_pair(slot), jnp.zeros((), jnp.float32),
-                                        count > 0)
+        return Proposal(k_acc, new_scene, slot_pair(slot), jnp.zeros((), jnp.float32), count > 0)
 
-    return move
+    return ProposalMove(ctx, propose)

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from kernels.moves.slot_choice import choose_slot, slot_pair
-from kernels.scene_state import Move, MoveContext, MoveInfo, SceneState, metropolis_hastings_step, replace_slot
+from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.prior import type_table
 from model.types import Array, PRNGKey
 
@@ -33,7 +33,7 @@ def build_rotate_move(ctx: MoveContext, step: float = 0.2) -> Move:
         raise ValueError(f"step must be positive, got {step!r}")
     period = jnp.asarray(type_table(ctx.prior)["angle_period"])
 
-    def move(key: PRNGKey, state: SceneState, scale: Array) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         k_slot, k_step, k_acc = jax.random.split(key, 3)
         scene = state.scene
         p_all = period[scene.kind]
@@ -43,7 +43,6 @@ def build_rotate_move(ctx: MoveContext, step: float = 0.2) -> Move:
         # float32 mod can return exactly P for tiny negative inputs; the prior's support is [0, P)
         new_angle = jnp.where(new_angle >= p, 0.0, new_angle)
         new_scene = replace_slot(scene, slot, angle=new_angle)
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slot_pair(slot), jnp.zeros((), jnp.float32),
-                                        count > 0)
+        return Proposal(k_acc, new_scene, slot_pair(slot), jnp.zeros((), jnp.float32), count > 0)
 
-    return move
+    return ProposalMove(ctx, propose)

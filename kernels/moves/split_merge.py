@@ -44,7 +44,7 @@ import jax.numpy as jnp
 
 from kernels.moves.prior_draws import draw_object_parameters, first_free_slot
 from kernels.moves.slot_choice import choose_slot
-from kernels.scene_state import Move, MoveContext, MoveInfo, SceneState, metropolis_hastings_step, replace_slot
+from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.prior import circumradius, log_location_density, log_object_density
 from model.scene import Scene, capacity_of, num_objects
 from model.types import Array, PRNGKey
@@ -74,7 +74,7 @@ def build_split_merge_move(ctx: MoveContext) -> Move:
         return (log_object_density(prior, scene, shape)[slot]
                 - log_location_density(prior, scene.x[slot], scene.y[slot], shape))
 
-    def move(key: PRNGKey, state: SceneState, scale: Array) -> tuple[SceneState, MoveInfo]:
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
         k_dir, k_j, k_new, k_rest = jax.random.split(key, 4)
         k_loc, k_i, k_acc = jax.random.split(k_rest, 3)
@@ -110,7 +110,6 @@ def build_split_merge_move(ctx: MoveContext) -> Move:
         # boundary from giving log(0)
         valid = jnp.where(is_split, (count >= 1) & (count < capacity_of(scene)) & (b_after_split >= 1),
                           b_before_merge >= 1)
-        return metropolis_hastings_step(k_acc, ctx, state, new_scene, slots.astype(jnp.int32),
-                                        log_proposal_ratio, valid)
+        return Proposal(k_acc, new_scene, slots.astype(jnp.int32), log_proposal_ratio, valid)
 
-    return move
+    return ProposalMove(ctx, propose)
