@@ -69,7 +69,7 @@ from kernels.moves import object_proposal
 from kernels.moves.object_proposal import ObjectProposal
 from kernels.moves.prior_draws import draw_object_parameters, first_free_slot
 from kernels.moves.slot_choice import choose_slot, slot_pair
-from kernels.moves.split_merge import centred_in_box
+from kernels.moves.split_merge import centred_in_box, split_or_merge
 from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
 from model.prior import circumradius, log_location_density, log_object_density
 from model.scene import Scene, capacity_of, num_objects
@@ -186,10 +186,8 @@ def build_fitted_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | N
         log_ratio_merge = -(jnp.log((count - 1).astype(jnp.float32)) - jnp.log(b_merge.astype(jnp.float32))
                             + log_box_area(scene, j) - log_f0(scene, i) + log_q_new - log_q_old)
 
-        new_scene = jax.tree_util.tree_map(lambda a, b: jnp.where(is_split, a, b), split, merged)
-        slots = jnp.stack([j, jnp.where(is_split, free, i)]).astype(jnp.int32)
-        log_proposal_ratio = jnp.where(is_split, log_ratio_split, log_ratio_merge)
-        valid = jnp.where(is_split, (count >= 1) & (count < capacity) & (b_split >= 1), b_merge >= 1)
-        return Proposal(k_acc, new_scene, slots, log_proposal_ratio, valid)
+        return split_or_merge(k_acc, is_split, (split, jnp.stack([j, free]), log_ratio_split,
+                                                (count >= 1) & (count < capacity) & (b_split >= 1)),
+                              (merged, jnp.stack([j, i]), log_ratio_merge, b_merge >= 1))
 
     return ProposalMove(ctx, propose)

@@ -103,13 +103,18 @@ def build_split_merge_move(ctx: MoveContext) -> Move:
         log_ratio_merge = (jnp.log(b_before_merge.astype(jnp.float32)) - jnp.log((count - 1).astype(jnp.float32))
                            - log_box_area + log_f0(scene, i))
 
-        new_scene = jax.tree_util.tree_map(lambda s, m: jnp.where(is_split, s, m), split, merged)
-        slots = jnp.where(is_split, jnp.stack([free, free]), jnp.stack([i, i]))
-        log_proposal_ratio = jnp.where(is_split, log_ratio_split, log_ratio_merge)
         # b_after_split >= 1 always holds in exact arithmetic; the guard stops a float32 edge case at the box
         # boundary from giving log(0)
-        valid = jnp.where(is_split, (count >= 1) & (count < capacity_of(scene)) & (b_after_split >= 1),
-                          b_before_merge >= 1)
-        return Proposal(k_acc, new_scene, slots.astype(jnp.int32), log_proposal_ratio, valid)
+        return split_or_merge(k_acc, is_split, (split, jnp.stack([free, free]), log_ratio_split,
+                                                (count >= 1) & (count < capacity_of(scene)) & (b_after_split >= 1)),
+                              (merged, jnp.stack([i, i]), log_ratio_merge, b_before_merge >= 1))
 
     return ProposalMove(ctx, propose)
+
+
+def split_or_merge(accept_key: PRNGKey, is_split: Array, split: tuple, merge: tuple) -> Proposal:
+    """The proposal of a split/merge move: ``split`` or ``merge``, each ``(scene, slots, log proposal ratio,
+    valid)``, as the coin ``is_split`` chose (both halves are computed: the choice is traced)."""
+    scene, slots, log_ratio, valid = (jax.tree_util.tree_map(lambda a, b: jnp.where(is_split, a, b), s, m)
+                                      for s, m in zip(split, merge))
+    return Proposal(accept_key, scene, slots.astype(jnp.int32), log_ratio, valid)
