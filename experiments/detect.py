@@ -34,6 +34,7 @@ import argparse
 import math
 import sys
 import time
+import warnings as py_warnings
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple, Sequence
 
@@ -439,7 +440,10 @@ def plot_trace(idata, path: Path) -> None:
     values = {name: np.asarray(idata.posterior[name].values, np.float64) for name in names}
     offset = float(np.median(values["log_likelihood"]))
     values["log_likelihood"] = values["log_likelihood"] - offset
-    shown = az.from_dict(posterior=values)
+    with py_warnings.catch_warnings():
+        # the log likelihood is drawn as a posterior variable on purpose (a trace, not for LOO/WAIC)
+        py_warnings.filterwarnings("ignore", message="log_likelihood variable found in posterior group")
+        shown = az.from_dict(posterior=values)
     fig, axes = plt.subplots(len(names), 3, figsize=(13, 5.5), constrained_layout=True)
     for row, name in zip(axes, names):
         values = np.asarray(shown.posterior[name].values, float)
