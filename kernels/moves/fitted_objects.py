@@ -69,9 +69,9 @@ from kernels.moves import object_proposal
 from kernels.moves.object_proposal import ObjectProposal
 from kernels.moves.prior_draws import draw_object_parameters, first_free_slot
 from kernels.moves.slot_choice import choose_slot, slot_pair
-from kernels.moves.split_merge import centred_in_box, split_or_merge
+from kernels.moves.split_merge import centred_in_box, log_box_area, log_density_without_location, split_or_merge
 from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
-from model.prior import circumradius, log_location_density, log_object_density
+from model.prior import circumradius
 from model.scene import Scene, capacity_of, num_objects
 from model.types import Array, PRNGKey
 
@@ -146,13 +146,8 @@ def build_fitted_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | N
     prior, shape = ctx.prior, ctx.shape
     prop = context_proposal(ctx, proposal, p_prior)
 
-    def log_f0(scene: Scene, slot) -> jnp.ndarray:
-        # f without its location factor; NaN when the centre is off the image (f = 0): rejected
-        return (log_object_density(prior, scene, shape)[slot]
-                - log_location_density(prior, scene.x[slot], scene.y[slot], shape))
-
-    def log_box_area(scene: Scene, j) -> jnp.ndarray:
-        return 2.0 * jnp.log(2.0 * circumradius(prior, scene.kind[j], scene.size[j], scene.size2[j]))
+    def log_f0(scene: Scene, slot) -> Array:
+        return log_density_without_location(prior, scene, slot, shape)
 
     def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
@@ -176,7 +171,7 @@ def build_fitted_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | N
                              **draw_object_parameters(k_new, prior))
         b_split = jnp.sum(centred_in_box(split, redrawn.x[j], redrawn.y[j], r_new) & (slot_ids != j))
         log_ratio_split = (jnp.log(count.astype(jnp.float32)) - jnp.log(b_split.astype(jnp.float32))
-                           + log_box_area(redrawn, j) - log_f0(split, free) + log_q_old - log_q_new)
+                           + log_box_area(prior, redrawn, j) - log_f0(split, free) + log_q_old - log_q_new)
 
         # merge: i among the others centred in the current box_j, deleted; nu_j replaced by nu' ~ q
         r_old = circumradius(prior, scene.kind[j], scene.size[j], scene.size2[j])
@@ -184,7 +179,7 @@ def build_fitted_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | N
         i, b_merge = choose_slot(k_i, neighbours)
         merged = replace_slot(redrawn, i, active=False)
         log_ratio_merge = -(jnp.log((count - 1).astype(jnp.float32)) - jnp.log(b_merge.astype(jnp.float32))
-                            + log_box_area(scene, j) - log_f0(scene, i) + log_q_new - log_q_old)
+                            + log_box_area(prior, scene, j) - log_f0(scene, i) + log_q_new - log_q_old)
 
         return split_or_merge(k_acc, is_split, (split, jnp.stack([j, free]), log_ratio_split,
                                                 (count >= 1) & (count < capacity) & (b_split >= 1)),

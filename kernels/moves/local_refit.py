@@ -85,9 +85,9 @@ from kernels.moves.fitted_objects import context_proposal
 from kernels.moves.object_proposal import NUM_WRAPS, ObjectProposal
 from kernels.moves.prior_draws import draw_object_parameters, first_free_slot
 from kernels.moves.slot_choice import choose_slot, slot_pair
-from kernels.moves.split_merge import centred_in_box, split_or_merge
+from kernels.moves.split_merge import centred_in_box, log_box_area, log_density_without_location, split_or_merge
 from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
-from model.prior import ScenePrior, circumradius, log_location_density, log_object_density, type_table
+from model.prior import ScenePrior, circumradius, type_table
 from model.scene import Scene, capacity_of, num_objects
 from model.types import Array, PRNGKey
 
@@ -232,12 +232,7 @@ def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | Non
     both = jnp.ones((2,), bool)
 
     def log_f0(scene: Scene, slot) -> Array:
-        # f without its location factor; NaN when the centre is off the image (f = 0): rejected
-        return (log_object_density(prior, scene, shape)[slot]
-                - log_location_density(prior, scene.x[slot], scene.y[slot], shape))
-
-    def log_box_area(scene: Scene, j) -> Array:
-        return 2.0 * jnp.log(2.0 * circumradius(prior, scene.kind[j], scene.size[j], scene.size2[j]))
+        return log_density_without_location(prior, scene, slot, shape)
 
     def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
@@ -260,7 +255,7 @@ def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | Non
         b_split = jnp.sum(centred_in_box(split, refit.x[j], refit.y[j], r_new) & (slot_ids != j))
         pair_after = jnp.stack([j, free])
         log_ratio_split = (jnp.log(count.astype(jnp.float32)) - jnp.log(b_split.astype(jnp.float32))
-                           + log_box_area(refit, j) - log_f0(split, free)
+                           + log_box_area(prior, refit, j) - log_f0(split, free)
                            + log_local_density(prior, prop, split, pair_after, both, scene, j, shape)
                            - log_local_density(prior, prop, scene, j[None], one, split, j, shape))
 
@@ -272,7 +267,7 @@ def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | Non
         merged = replace_slot(scene, j, **draw_local(k_merge, prior, prop, scene, pair, both, shape))
         merged = replace_slot(merged, i, active=False)
         log_ratio_merge = -(jnp.log((count - 1).astype(jnp.float32)) - jnp.log(b_merge.astype(jnp.float32))
-                            + log_box_area(scene, j) - log_f0(scene, i)
+                            + log_box_area(prior, scene, j) - log_f0(scene, i)
                             + log_local_density(prior, prop, scene, pair, both, merged, j, shape)
                             - log_local_density(prior, prop, merged, j[None], one, scene, j, shape))
 

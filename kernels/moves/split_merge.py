@@ -45,7 +45,7 @@ import jax.numpy as jnp
 from kernels.moves.prior_draws import draw_object_parameters, first_free_slot
 from kernels.moves.slot_choice import choose_slot
 from kernels.scene_state import Move, MoveContext, Proposal, ProposalMove, SceneState, replace_slot
-from model.prior import circumradius, log_location_density, log_object_density
+from model.prior import ScenePrior, circumradius, log_location_density, log_object_density
 from model.scene import Scene, capacity_of, num_objects
 from model.types import Array, PRNGKey
 
@@ -65,14 +65,24 @@ def centred_in_box(scene: Scene, centre_x: Array, centre_y: Array, half_width: A
     return scene.active & (jnp.abs(scene.x - centre_x) <= half_width) & (jnp.abs(scene.y - centre_y) <= half_width)
 
 
+def log_density_without_location(prior: ScenePrior, scene: Scene, slot: Array, shape: tuple[int, int]) -> Array:
+    """``log f_0(nu_slot)``: the object density ``f`` without its location factor (type, sizes, angle,
+    depth); NaN when the centre is off the image (``f = 0``), which the moves reject."""
+    return (log_object_density(prior, scene, shape)[slot]
+            - log_location_density(prior, scene.x[slot], scene.y[slot], shape))
+
+
+def log_box_area(prior: ScenePrior, scene: Scene, slot: Array) -> Array:
+    """``log |box_j|``: the area of the square of half width the circumradius of object ``slot``."""
+    return 2.0 * jnp.log(2.0 * circumradius(prior, scene.kind[slot], scene.size[slot], scene.size2[slot]))
+
+
 def build_split_merge_move(ctx: MoveContext) -> Move:
     """The split/merge move (module docstring)."""
     prior, shape = ctx.prior, ctx.shape
 
     def log_f0(scene: Scene, slot: Array) -> Array:
-        # f without its location factor; NaN when the centre is off the image (f = 0): rejected
-        return (log_object_density(prior, scene, shape)[slot]
-                - log_location_density(prior, scene.x[slot], scene.y[slot], shape))
+        return log_density_without_location(prior, scene, slot, shape)
 
     def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
@@ -85,7 +95,7 @@ def build_split_merge_move(ctx: MoveContext) -> Move:
 
         j, _ = choose_slot(k_j, scene.active)
         r_j = circumradius(prior, scene.kind[j], scene.size[j], scene.size2[j])
-        log_box_area = 2.0 * jnp.log(2.0 * r_j)
+        log_area = log_box_area(prior, scene, j)
 
         # split: nu* from the prior, centred uniformly in box_j, into the first free slot
         free = first_free_slot(scene.active)
@@ -94,14 +104,14 @@ def build_split_merge_move(ctx: MoveContext) -> Move:
                              **draw_object_parameters(k_new, prior))
         b_after_split = jnp.sum(centred_in_box(split, scene.x[j], scene.y[j], r_j) & (slot_ids != j))
         log_ratio_split = (jnp.log(count.astype(jnp.float32)) - jnp.log(b_after_split.astype(jnp.float32))
-                           + log_box_area - log_f0(split, free))
+                           + log_area - log_f0(split, free))
 
         # merge: i uniform among the other objects centred in box_j, removed
         neighbours = centred_in_box(scene, scene.x[j], scene.y[j], r_j) & (slot_ids != j)
         i, b_before_merge = choose_slot(k_i, neighbours)
         merged = replace_slot(scene, i, active=False)
         log_ratio_merge = (jnp.log(b_before_merge.astype(jnp.float32)) - jnp.log((count - 1).astype(jnp.float32))
-                           - log_box_area + log_f0(scene, i))
+                           - log_area + log_f0(scene, i))
 
         # b_after_split >= 1 always holds in exact arithmetic; the guard stops a float32 edge case at the box
         # boundary from giving log(0)
