@@ -22,11 +22,12 @@ from scipy import stats
 
 import kernels.scene_state
 from kernels.move_mixture import mixture_step
-from kernels.move_registry import MOVES
+from kernels.move_registry import MOVES, build_move
 from kernels.scene_state import MoveContext, SceneState, init_state
 from model.prior import ScenePrior, type_table
 from model.render import ComponentStatistics, component_log_likelihood, component_statistics, owner_map
 from model.scene import empty_scene
+from model.simulate import sample_scene
 
 P_MIN = 1e-3  # the p-value below which a recovery check fails (fixed seeds: deterministic)
 
@@ -181,3 +182,55 @@ def use_full_render_engine(monkeypatch) -> None:
                          ("commit", full_render_commit)):
             if name in vars(module):
                 monkeypatch.setattr(module, name, fn)
+
+
+def assert_sbc_ranks_uniform(key, prior: ScenePrior, shape, proposal, names: Sequence[str], weights: Sequence[float],
+                             options: dict, simulate_image: Callable, statistics: Callable, stat_names: Sequence[str],
+                             *, reps: int, num_draws: int, thin: int, burn: int) -> None:
+    """Simulation-based calibration (Talts et al. 2018) of the mixture ``names`` / ``weights``.
+
+    Each of ``reps`` replications draws ``theta* ~ p(theta)``, ``y = simulate_image(key, prior, theta*)``,
+    runs the mixture from the empty scene on ``y`` for ``burn`` steps and keeps ``num_draws`` draws
+    ``thin`` steps apart; ``statistics(scene)`` gives the ranked quantities. If the sampler targets
+    ``p(theta | y)``, the rank of ``g(theta*)`` among the draws is uniform on ``0..num_draws``; ties are
+    broken uniformly at random, which keeps it uniform. Fails when a rank histogram's chi-square p-value
+    is below ``P_MIN``. One move schedule serves every replication (DESIGN.md)."""
+    log_w = jnp.log(jnp.asarray(weights, jnp.float32))
+    scales = jnp.ones((len(names),), jnp.float32)
+
+    def replication(key, sel_keys):
+        k_scene, k_image, k_run = jax.random.split(key, 3)
+        truth = sample_scene(k_scene, prior, shape)
+        ctx = MoveContext(prior, simulate_image(k_image, prior, truth), shape, proposal)
+        with jax.ensure_compile_time_eval():
+            moves = [build_move(name, ctx, **options.get(name, {})) for name in names]
+
+        def step(st, ks):
+            return mixture_step(ks[0], ks[1], st, moves, log_w, scales)[0], None
+
+        keys = jax.random.split(k_run, burn + num_draws * thin)
+        state, _ = jax.lax.scan(step, init_state(ctx, empty_scene(prior.capacity)), (sel_keys[:burn], keys[:burn]))
+
+        def draw(st, ks):
+            st, _ = jax.lax.scan(step, st, ks)
+            return st, statistics(st.scene)
+
+        blocks = (sel_keys[burn:].reshape(num_draws, thin, -1), keys[burn:].reshape(num_draws, thin, -1))
+        _, draws = jax.lax.scan(draw, state, blocks)
+        return statistics(truth), draws
+
+    @jax.jit
+    def run(key):
+        k_sel, k_reps = jax.random.split(key)
+        sel_keys = jax.random.split(k_sel, burn + num_draws * thin)
+        return jax.vmap(replication, in_axes=(0, None))(jax.random.split(k_reps, reps), sel_keys)
+
+    truth, draws = (np.asarray(a) for a in run(key))
+    rng = np.random.default_rng(0)
+    for s, name in enumerate(stat_names):
+        below = (draws[:, :, s] < truth[:, None, s]).sum(axis=1)
+        ties = (draws[:, :, s] == truth[:, None, s]).sum(axis=1)
+        ranks = below + rng.integers(0, ties + 1)  # uniform position among the ties
+        hist = np.bincount(ranks, minlength=num_draws + 1)
+        p = stats.chisquare(hist).pvalue
+        assert p > P_MIN, f"{name}: rank histogram not uniform (p = {p:.2g}): {hist.tolist()}"

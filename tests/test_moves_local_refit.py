@@ -71,18 +71,11 @@ def test_two_object_posteriors_are_calibrated(monkeypatch):
     # SBC (Talts et al. 2018) at capacity 2 so that merges and splits act: theta* ~ p(theta), y ~ p(y | theta*),
     # the local moves (with births/deaths and a location move) from the empty scene; label-invariant
     # statistics of the scene (below) ranked among thinned draws
-    from scipy import stats
-
-    from kernels.move_mixture import mixture_step
-    from kernels.move_registry import build_move
-    from kernels.scene_state import init_state
     from model.appearance import NormalInverseGamma
     from model.prior import ScenePrior
     from model.render import owner_map
-    from model.scene import empty_scene
     from model.shapes import circle, square
-    from model.simulate import sample_scene
-    from rjmcmc_checks import P_MIN, use_full_render_engine
+    from rjmcmc_checks import assert_sbc_ranks_uniform, use_full_render_engine
     from test_geweke import simulate_image
 
     use_full_render_engine(monkeypatch)
@@ -98,8 +91,6 @@ def test_two_object_posteriors_are_calibrated(monkeypatch):
     # posterior too slowly for 9 x 100 steps (ranks came out U-shaped with the plain fitted moves as well)
     options = {"resize": {"step": 0.15}}
     reps, num_draws, thin, burn = 150, 9, 70, 400
-    log_w = jnp.log(jnp.asarray(weights, jnp.float32))
-    scales = jnp.ones((len(names),), jnp.float32)
 
     cols = jnp.arange(shape[1], dtype=jnp.float32)[None, :] + 0.5
 
@@ -112,40 +103,6 @@ def test_two_object_posteriors_are_calibrated(monkeypatch):
         return jnp.stack([jnp.sum(scene.active).astype(jnp.float32), area,
                           jnp.where(area > 0, jnp.sum(covered * cols) / jnp.maximum(area, 1.0), -1.0)])
 
-    def replication(key, sel_keys):
-        k_scene, k_image, k_run = jax.random.split(key, 3)
-        truth = sample_scene(k_scene, prior, shape)
-        image = simulate_image(k_image, prior, truth)
-        ctx = MoveContext(prior, image, shape, proposal)
-        with jax.ensure_compile_time_eval():
-            moves = [build_move(name, ctx, **options.get(name, {})) for name in names]
-
-        def step(st, ks):
-            return mixture_step(ks[0], ks[1], st, moves, log_w, scales)[0], None
-
-        keys = jax.random.split(k_run, burn + num_draws * thin)
-        state, _ = jax.lax.scan(step, init_state(ctx, empty_scene(2)), (sel_keys[:burn], keys[:burn]))
-
-        def draw(st, ks):
-            st, _ = jax.lax.scan(step, st, ks)
-            return st, statistics(st.scene)
-
-        blocks = (sel_keys[burn:].reshape(num_draws, thin, -1), keys[burn:].reshape(num_draws, thin, -1))
-        _, draws = jax.lax.scan(draw, state, blocks)
-        return statistics(truth), draws
-
-    @jax.jit
-    def run(key):
-        k_sel, k_reps = jax.random.split(key)
-        sel_keys = jax.random.split(k_sel, burn + num_draws * thin)
-        return jax.vmap(replication, in_axes=(0, None))(jax.random.split(k_reps, reps), sel_keys)
-
-    truth, draws = (np.asarray(a) for a in run(jax.random.PRNGKey(34)))
-    rng = np.random.default_rng(0)
-    for s, name in enumerate(("count", "covered_area", "covered_mean_x")):
-        below = (draws[:, :, s] < truth[:, None, s]).sum(axis=1)
-        ties = (draws[:, :, s] == truth[:, None, s]).sum(axis=1)
-        ranks = below + rng.integers(0, ties + 1)
-        hist = np.bincount(ranks, minlength=num_draws + 1)
-        p = stats.chisquare(hist).pvalue
-        assert p > P_MIN, f"{name}: rank histogram not uniform (p = {p:.2g}): {hist.tolist()}"
+    assert_sbc_ranks_uniform(jax.random.PRNGKey(34), prior, shape, proposal, names, weights, options, simulate_image,
+                             statistics, ("count", "covered_area", "covered_mean_x"), reps=reps, num_draws=num_draws,
+                             thin=thin, burn=burn)

@@ -14,19 +14,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
-from scipy import stats
 
-from kernels.move_mixture import mixture_step
-from kernels.move_registry import build_move
-from kernels.scene_state import MoveContext, init_state
 from model.appearance import NormalInverseGamma
 from model.prior import ScenePrior
-from model.scene import empty_scene
 from model.shapes import circle, square
-from model.simulate import sample_scene
-from rjmcmc_checks import P_MIN, use_full_render_engine
+from rjmcmc_checks import assert_sbc_ranks_uniform, use_full_render_engine
 from test_geweke import simulate_image
 from test_moves_object_proposal import synthetic_proposal
 
@@ -60,44 +53,6 @@ def _statistics(scene) -> jnp.ndarray:
 @pytest.mark.slow
 def test_one_object_posteriors_are_calibrated(monkeypatch):
     use_full_render_engine(monkeypatch)  # the moves are under test; 16x16 full renders are cheap
-    prior = _prior()
-    log_w = jnp.log(jnp.asarray(WEIGHTS, jnp.float32))
-    scales = jnp.ones((len(MOVES),), jnp.float32)
-
-    def replication(key, sel_keys):
-        k_scene, k_image, k_run = jax.random.split(key, 3)
-        truth = sample_scene(k_scene, prior, SHAPE)
-        image = simulate_image(k_image, prior, truth)
-        ctx = MoveContext(prior, image, SHAPE, PROPOSAL)
-        with jax.ensure_compile_time_eval():
-            moves = [build_move(name, ctx, **OPTIONS.get(name, {})) for name in MOVES]
-
-        def step(st, ks):
-            return mixture_step(ks[0], ks[1], st, moves, log_w, scales)[0], None
-
-        keys = jax.random.split(k_run, BURN + NUM_DRAWS * THIN)
-        state, _ = jax.lax.scan(step, init_state(ctx, empty_scene(1)), (sel_keys[:BURN], keys[:BURN]))
-
-        def draw(st, ks):
-            st, _ = jax.lax.scan(step, st, ks)
-            return st, _statistics(st.scene)
-
-        blocks = (sel_keys[BURN:].reshape(NUM_DRAWS, THIN, -1), keys[BURN:].reshape(NUM_DRAWS, THIN, -1))
-        _, draws = jax.lax.scan(draw, state, blocks)
-        return _statistics(truth), draws  # (3,), (L, 3)
-
-    @jax.jit
-    def run(key):
-        k_sel, k_reps = jax.random.split(key)
-        sel_keys = jax.random.split(k_sel, BURN + NUM_DRAWS * THIN)  # one move schedule for all replications
-        return jax.vmap(replication, in_axes=(0, None))(jax.random.split(k_reps, NUM_REPS), sel_keys)
-
-    truth, draws = (np.asarray(a) for a in run(jax.random.PRNGKey(3)))
-    rng = np.random.default_rng(0)
-    for s, name in enumerate(("count", "x", "size")):
-        below = (draws[:, :, s] < truth[:, None, s]).sum(axis=1)
-        ties = (draws[:, :, s] == truth[:, None, s]).sum(axis=1)
-        ranks = below + rng.integers(0, ties + 1)  # uniform position among the ties
-        hist = np.bincount(ranks, minlength=NUM_DRAWS + 1)
-        p = stats.chisquare(hist).pvalue
-        assert p > P_MIN, f"{name}: rank histogram not uniform (p = {p:.2g}): {hist.tolist()}"
+    assert_sbc_ranks_uniform(jax.random.PRNGKey(3), _prior(), SHAPE, PROPOSAL, MOVES, WEIGHTS, OPTIONS, simulate_image,
+                             _statistics, ("count", "x", "size"), reps=NUM_REPS, num_draws=NUM_DRAWS, thin=THIN,
+                             burn=BURN)
