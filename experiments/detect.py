@@ -249,13 +249,22 @@ def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None
 
 
 # -- sampling and summaries ----------------------------------------------------------------------------
-def initial_scene(image: np.ndarray, prior, init: str = KERNEL_INIT):
-    """The chains' start: the greedy candidate scene of ``image`` for ``"greedy"``, its blob segmentation
-    for ``"segmentation"``, else ``init`` itself (``"empty"`` / ``"saturated"``)."""
-    if init == "greedy":
-        from experiments.greedy_start import greedy_scene
+def fitted_proposal(image: np.ndarray, prior):
+    """The image-fitted object proposal (``kernels.moves.object_proposal``), fitted once per image: the
+    greedy start's candidates and the kernel's fitted moves share it."""
+    from kernels.moves.object_proposal import default_num_candidates, fit_object_proposal
 
-        return greedy_scene(image, prior)
+    return fit_object_proposal(np.asarray(image), prior, num_candidates=default_num_candidates(prior))
+
+
+def initial_scene(image: np.ndarray, prior, init: str = KERNEL_INIT, proposal=None):
+    """The chains' start: the greedy candidate scene of ``image`` (from ``proposal``, default fitted here)
+    for ``"greedy"``, its blob segmentation for ``"segmentation"``, else ``init`` itself (``"empty"`` /
+    ``"saturated"``)."""
+    if init == "greedy":
+        from experiments.greedy_start import candidate_table, greedy_scene
+
+        return greedy_scene(image, prior, candidate_table(image, prior, proposal))
     if init != "segmentation":
         return init
     from experiments.default_prior import noise_sd
@@ -264,14 +273,16 @@ def initial_scene(image: np.ndarray, prior, init: str = KERNEL_INIT):
     return segmentation_scene(image, prior, noise_sd(image))
 
 
-def build_kernel(seed: int = 0, moves: Mapping[str, float] | None = None, init="empty"):
+def build_kernel(seed: int = 0, moves: Mapping[str, float] | None = None, init="empty", proposal=None):
     """The detector's ``SceneRJMCMC``: ``moves`` (default ``kernel_moves()``) with their weights, started
-    from ``init`` (a ``Scene``, "empty" or "saturated")."""
+    from ``init`` (a ``Scene``, "empty" or "saturated"), its fitted moves drawing from ``proposal``
+    (default: fitted to the image by the kernel)."""
     from kernels.rjmcmc import SceneRJMCMC
     from model.scene_model import scene_model
 
     moves = kernel_moves() if moves is None else moves
-    return SceneRJMCMC(scene_model, moves=tuple(moves), weights=dict(moves), init=init, seed=seed)
+    return SceneRJMCMC(scene_model, moves=tuple(moves), weights=dict(moves), init=init, seed=seed,
+                       proposal=proposal)
 
 
 def sample(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
@@ -310,10 +321,14 @@ def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = 
     import jax
 
     from experiments.sequential_sampler import SequentialSampler
+    from model.scene import empty_scene
 
-    start = initial_scene(image, prior)
-    kernel = build_kernel(seed, moves, start if isinstance(start, str) else "empty")
+    proposal = fitted_proposal(image, prior)
+    kernel = build_kernel(seed, moves, KERNEL_INIT if KERNEL_INIT in ("empty", "saturated") else "empty", proposal)
     sampler = SequentialSampler(kernel, prior, chains=chains, chunk=SEQUENTIAL_CHUNK)
+    # the sampler compiles (most of a cold run) while the greedy start and the initial states are built
+    sampler.precompile(image, warmup=warmup, initial=empty_scene(prior.capacity))
+    start = initial_scene(image, prior, proposal=proposal)
     return sampler.run(jax.random.PRNGKey(seed), image, warmup=warmup, draws=draws,
                        initial=None if isinstance(start, str) else start, progress=progress)
 

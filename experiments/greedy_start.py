@@ -10,15 +10,18 @@ most objects, one per region and type, so the start is built from them directly:
 1. the candidates are the proposal's rows with positive weight (one copy of each: the two widths share
    their centre, sizes and angle);
 2. starting from the empty scene, every candidate is scored added in front of and behind all current
-   objects, by the log joint ``log p(scene) + log p(image | scene)`` (``kernels.scene_state.init_state``,
-   change from the window engine); the best addition is kept while it raises the log joint;
+   objects, by the change of the log joint ``log p(scene) + log p(image | scene)`` (the likelihood's on
+   one fixed-size window around the edit, ``_window_delta``); the best addition is kept while it raises
+   the log joint;
 3. then every current object is scored removed, and the best removal is made while it raises the log
    joint (a candidate added early can be made redundant by later, better ones).
 
 This is a greedy ascent of the posterior density over subsets of the candidates, so the start is a
 local optimum of that restricted problem: a candidate-free object (one the proposal missed) is left to the
 chains' births. Cost per addition: ``2 N`` window evaluations (``N`` candidates, one after another in a
-``lax.map``), one per removal candidate, and one full render; one compilation per prior and image shape.
+``lax.map``), one per removal candidate, and one full render. It runs before the sampler, on the
+start-up path of ``skyscene detect``, so it avoids a second compiled copy of the window engine (12 s of a
+cold run on a loaded 2-core CPU): its four small programs compile in about 1.5 s, once per prior and shape.
 """
 
 from __future__ import annotations
@@ -30,16 +33,19 @@ import numpy as np
 from kernels.moves.object_proposal import ObjectProposal, default_num_candidates, fit_object_proposal
 from kernels.scene_state import MoveContext, init_state, replace_slot
 from model.prior import ScenePrior, log_prior
-from model.scene import Scene, compact, empty_scene
-from model.window import evaluate_change
+from model.render import as_channels, coverage, owner_from_coverage, pixel_centres
+from model.scene import Scene, empty_scene
+from model.window import bounding_boxes, component_log_likelihood_change, window_shape
 
 MIN_GAIN = 1e-3
 """An addition or removal must raise the log joint by more than this (nats)."""
 
 
-def candidate_table(image: np.ndarray, prior: ScenePrior) -> dict[str, np.ndarray]:
-    """The distinct candidates of the fitted proposal: ``kind, x, y, size, size2, angle`` arrays."""
-    prop = fit_object_proposal(np.asarray(image), prior, num_candidates=default_num_candidates(prior))
+def candidate_table(image: np.ndarray, prior: ScenePrior, proposal: ObjectProposal | None = None) -> dict[str, np.ndarray]:
+    """The distinct candidates of the fitted proposal (``proposal``, default fitted to ``image`` here):
+    ``kind, x, y, size, size2, angle`` arrays."""
+    prop = (fit_object_proposal(np.asarray(image), prior, num_candidates=default_num_candidates(prior))
+            if proposal is None else proposal)
     keep = np.isfinite(np.asarray(prop.log_weight))
     fields = {name: np.asarray(getattr(prop, name))[keep] for name in ("kind", "x", "y", "size", "size2", "angle")}
     # the proposal lists every candidate in two widths; the centre, sizes and angle are the same
@@ -49,40 +55,89 @@ def candidate_table(image: np.ndarray, prior: ScenePrior) -> dict[str, np.ndarra
     return {name: value[first] for name, value in fields.items()}
 
 
+def _window_delta(prior: ScenePrior, image, state, new_owner_fn, box, shape: tuple[int, int]):
+    """``log p(image | new) - log p(image | old)`` for an edit whose pixels all lie in ``box``.
+
+    One fixed-size window (``model.window.window_shape``, which holds the box of any object the prior
+    allows) is cut out around ``box``; its old owners come from the chain's cached owner map and its new
+    ones from ``new_owner_fn(px, py, old_owner)``. Owners outside ``box`` do not change, so
+
+        delta = sum_c [log m(stats_c + d_c) - log m(stats_c)],
+        d_c = sum_{pixels p of the window} (1[new_p = c] - 1[old_p = c]) (1, z_p, z_p^2),
+
+    with ``model.window.component_log_likelihood_change`` (no float32 cancellation). Unlike the window
+    engine (a ``lax.switch`` over window sizes and culled candidate loops, costly to compile), this is one
+    window size and plain reductions: it compiles in about a second. NaN if ``box`` does not fit.
+    """
+    img = as_channels(image)
+    h, w = shape
+    lh, lw = window_shape(prior, shape)
+    r0, r1, c0, c1 = box[0], box[1], box[2], box[3]
+    fits = (r1 - r0 < lh) & (c1 - c0 < lw)
+    row0, col0 = jnp.clip(r0, 0, h - lh), jnp.clip(c0, 0, w - lw)
+    old = jax.lax.dynamic_slice(state.cache.owner, (row0, col0), (lh, lw)).reshape(-1)
+    px, py = pixel_centres((lh, lw), row0, col0)
+    new = new_owner_fn(px, py, old.reshape(lh, lw)).reshape(-1)
+    z = jax.lax.dynamic_slice(img, (row0, col0, 0), (lh, lw, img.shape[-1])).reshape(lh * lw, -1) - prior.centre
+    components = state.cache.stats.n.shape[0]
+    moved = (jax.nn.one_hot(new, components, dtype=jnp.float32) - jax.nn.one_hot(old, components, dtype=jnp.float32)).T
+    change = component_log_likelihood_change(prior, state.cache.stats, jnp.sum(moved, axis=1), moved @ z,
+                                             moved @ (z * z))
+    return jnp.where(fits, jnp.sum(change), jnp.nan)
+
+
 def _scorers(prior: ScenePrior, shape: tuple[int, int]):
-    """Compiled pieces of the search: ``render(image, scene) -> SceneState`` (full render), and
-    ``gains(image, state, slot, table, depth) -> (add, remove)``: the log joint change of putting each
-    candidate of ``table`` into ``slot`` at ``depth``, and of removing each object, from the window engine
-    (``model.window.evaluate_change``) plus the prior change. Both kinds run through one
-    ``evaluate_change`` (one compiled copy of the window engine); NaN (a window that does not fit) and
-    invalid rows are ``-inf``."""
+    """Compiled pieces of the search: ``render(image, scene) -> SceneState`` (full render);
+    ``additions(image, state, slot, table, depth)``, the log joint change of putting each candidate of
+    ``table`` into the free ``slot`` at ``depth``; ``removals(image, state)``, that of removing each object;
+    ``place(scene, slot, table, c, depth)``, the scene with candidate ``c`` put in. The likelihood changes
+    come from ``_window_delta``; invalid rows (padding, inactive slots, windows that do not fit) are
+    ``-inf``."""
+    cap = prior.capacity
 
     def render(image, scene):
         return init_state(MoveContext(prior, image, shape), scene)
 
-    def gains(image, state, slot, table, depth):
-        rows = table[0].shape[0]
-        cap = state.scene.active.shape[0]
+    def place(scene, slot, table, c, depth):
+        kind, x, y, size, size2, angle, _ = (a[c] for a in table)
+        return replace_slot(scene, slot, kind=kind, x=x, y=y, size=size, size2=size2, angle=angle, depth=depth,
+                            active=True)
 
-        def one(i):
-            is_add = i < rows
-            r = jnp.minimum(i, rows - 1)
-            j = jnp.clip(i - rows, 0, cap - 1)
-            kind, x, y, size, size2, angle, valid = (a[r] for a in table)
-            added = replace_slot(state.scene, slot, kind=kind, x=x, y=y, size=size, size2=size2, angle=angle,
-                                 depth=depth, active=True)
-            removed = replace_slot(state.scene, j, active=False)
-            new = jax.tree_util.tree_map(lambda u, v: jnp.where(is_add, u, v), added, removed)
-            changed = jnp.where(is_add, slot, j)
-            delta, _ = evaluate_change(prior, image, state.scene, new, state.cache, jnp.stack([changed, changed]))
+    def additions(image, state, slot, table, depth):
+        def one(c):
+            new = place(state.scene, slot, table, c, depth)
+            obj = Scene(*(f[slot] for f in new))
+            depths = jnp.concatenate([state.scene.depth, jnp.array([jnp.inf], jnp.float32)])
+
+            def new_owner(px, py, old):
+                # the added object takes the pixels it covers where it is in front of the current owner
+                # (smaller depth, ties to the smaller slot: the full render's rule)
+                covers = coverage(prior, Scene(*(f[None] for f in obj)), px, py)[0]
+                front = (depth < depths[old]) | ((depth == depths[old]) & (slot < old))
+                return jnp.where(covers & front, slot, old)
+
+            delta = _window_delta(prior, image, state, new_owner, bounding_boxes(prior, obj, shape), shape)
             gain = delta + log_prior(prior, new, shape) - state.log_prior
-            ok = jnp.where(is_add, valid, state.scene.active[j]) & ~jnp.isnan(gain)
-            return jnp.where(ok, gain, -jnp.inf)
+            return jnp.where(table[6][c] & ~jnp.isnan(gain), gain, -jnp.inf)
 
-        values = jax.lax.map(one, jnp.arange(rows + cap, dtype=jnp.int32))
-        return values[:rows], values[rows:]
+        return jax.lax.map(one, jnp.arange(table[0].shape[0], dtype=jnp.int32))
 
-    return jax.jit(render), jax.jit(gains)
+    def removals(image, state):
+        boxes = bounding_boxes(prior, state.scene, shape)
+
+        def one(j):
+            new = replace_slot(state.scene, j, active=False)
+
+            def new_owner(px, py, old):
+                return owner_from_coverage(coverage(prior, new, px, py), new.depth)
+
+            delta = _window_delta(prior, image, state, new_owner, boxes[j], shape)
+            gain = delta + log_prior(prior, new, shape) - state.log_prior
+            return jnp.where(state.scene.active[j] & ~jnp.isnan(gain), gain, -jnp.inf)
+
+        return jax.lax.map(one, jnp.arange(cap, dtype=jnp.int32))
+
+    return jax.jit(render), jax.jit(additions), jax.jit(removals), jax.jit(place)
 
 
 _SCORERS: dict = {}
@@ -111,7 +166,7 @@ def greedy_scene(image: np.ndarray, prior: ScenePrior, candidates: dict[str, np.
     scene = empty_scene(cap)
     if n == 0 or limit == 0:
         return scene
-    render, gains = _scorer(prior, shape)
+    render, additions, removals, place = _scorer(prior, shape)
     rows = max(n, default_num_candidates(prior) // 2)  # a fixed table length: one compilation per prior
     pad = lambda a, dtype: jnp.asarray(np.concatenate([np.asarray(a, dtype), np.zeros(rows - n, dtype)]))  # noqa: E731
     table = (pad(cand["kind"], np.int32), *(pad(cand[f], np.float32) for f in ("x", "y", "size", "size2", "angle")),
@@ -123,25 +178,26 @@ def greedy_scene(image: np.ndarray, prior: ScenePrior, candidates: dict[str, np.
         slot = jnp.int32(int(np.argmin(active)))  # the first free slot
         # in front of every current object, or behind all of them
         levels = (0.5,) if depths.size == 0 else (float(depths.min()) / 2, (1.0 + float(depths.max())) / 2)
-        added = np.stack([np.asarray(gains(image, state, slot, table, jnp.float32(d))[0]) for d in levels])
+        added = np.stack([np.asarray(additions(image, state, slot, table, jnp.float32(d))) for d in levels])
         best = np.unravel_index(int(np.argmax(added)), added.shape)
         if not added[best] > MIN_GAIN:
             break
-        c = best[1]
-        scene = replace_slot(state.scene, slot, kind=int(cand["kind"][c]), x=float(cand["x"][c]),
-                             y=float(cand["y"][c]), size=float(cand["size"][c]), size2=float(cand["size2"][c]),
-                             angle=float(cand["angle"][c]), depth=levels[best[0]], active=True)
-        state = render(image, scene)
+        state = render(image, place(state.scene, slot, table, jnp.int32(best[1]), jnp.float32(levels[best[0]])))
         while int(np.sum(np.asarray(state.scene.active))) > 1:
-            losses = np.asarray(gains(image, state, slot, table, jnp.float32(0.5))[1])
+            losses = np.asarray(removals(image, state))
             j = int(np.argmax(losses))
             if not losses[j] > MIN_GAIN:
                 break
-            state = render(image, replace_slot(state.scene, j, active=False))
-    scene = compact(state.scene)
-    k = int(np.sum(np.asarray(scene.active)))
-    # depths rescaled into (0, 1) in their order
-    order = np.argsort(np.asarray(scene.depth)[:k])
-    depth = np.asarray(scene.depth).copy()
-    depth[order] = (np.arange(k) + 0.5) / max(k, 1)
-    return scene._replace(depth=jnp.asarray(depth, jnp.float32))
+            active = np.asarray(state.scene.active).copy()
+            active[j] = False
+            state = render(image, state.scene._replace(active=jnp.asarray(active)))
+    # active slots first (their order kept), depths rescaled into (0, 1) in their order; in NumPy, so the
+    # start costs no compilations beyond the four above
+    fields = {name: np.asarray(value) for name, value in state.scene._asdict().items()}
+    order = np.argsort(~fields["active"], kind="stable")
+    fields = {name: value[order] for name, value in fields.items()}
+    k = int(fields["active"].sum())
+    depth = fields["depth"].copy()
+    depth[np.argsort(depth[:k], kind="stable")] = (np.arange(k) + 0.5) / max(k, 1)
+    fields["depth"] = depth.astype(np.float32)
+    return Scene(**{name: jnp.asarray(value) for name, value in fields.items()})

@@ -12,6 +12,9 @@ branches and its own move schedule), with the image and the run's tables as trac
 - one compilation per (prior, image shape, chains, chunk, thin) -- ``SequentialSampler`` holds it, so a
   benchmark's many images share it;
 - a tqdm bar advanced between chunks;
+- ``precompile`` starts that compilation in a background thread from the shapes alone (XLA releases the
+  GIL while it compiles), so a one-image caller (``skyscene detect``) overlaps it with the work that
+  precedes sampling (the greedy start, the chains' initial states) instead of waiting for it after;
 - every ``thin``-th state's sample sites (``kernels.rjmcmc.scene_sites``) and its move id, acceptance and
   log acceptance ratio are kept after warm-up, as ``MCMC.get_samples``/``get_extra_fields`` would give.
 
@@ -23,8 +26,9 @@ cache every ``RESYNC_EVERY`` iterations keeps float32 rounding from accumulating
 
 from __future__ import annotations
 
+import threading
 import time
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Callable, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -87,6 +91,7 @@ class SequentialSampler:
         self.thin = max(1, int(thin))
         self.chunk = max(self.thin, (int(chunk) // self.thin) * self.thin)
         self._run_chunk = jax.jit(self._chunk)
+        self._pending: tuple[Any, threading.Thread, dict] | None = None
 
     def _chunk(self, states, image, select_key, t0):
         """``chunk`` iterations of every chain, one chain after another; the kept blocks' sites."""
@@ -116,6 +121,55 @@ class SequentialSampler:
 
         return jax.lax.map(one_chain, (jnp.arange(self.chains), states))
 
+    def _initial_params(self, initial: Scene | None):
+        if initial is None:
+            return None
+        sites = scene_to_sites(initial)
+        return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (self.chains,) + a.shape), sites)
+
+    def precompile(self, image: np.ndarray, *, warmup: int, initial: Scene | None = None) -> bool:
+        """Start compiling the chunk program for ``image``'s shape in a background thread; ``run`` with the
+        same shapes then waits for it and uses it. The chains' state shapes come from ``kernel.init``
+        evaluated abstractly (``jax.eval_shape``), which needs a kernel that does not fit its proposal to
+        the image itself (``SceneRJMCMC(proposal=...)``); otherwise nothing starts and ``False`` is
+        returned (``run`` compiles as usual). ``initial`` only matters by its shapes (any ``Scene``)."""
+        params = self._initial_params(initial)
+        keys = jax.eval_shape(lambda: jax.random.split(jax.random.PRNGKey(0), self.chains))
+        select_key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
+        image_spec = jax.ShapeDtypeStruct(np.shape(image), jnp.float32)
+        init = lambda k, p, im: self.kernel.init(k, warmup, p, (im, self.prior), {})  # noqa: E731
+        try:
+            states = jax.eval_shape(init, keys, params, image_spec)
+        except jax.errors.TracerArrayConversionError:
+            return False  # the kernel fits its proposal to the concrete image in init
+        args = (states, image_spec, select_key, jax.ShapeDtypeStruct((), jnp.int32))
+        result: dict = {}
+
+        def compile_chunk():
+            try:
+                result["compiled"] = self._run_chunk.lower(*args).compile()
+            except Exception as err:  # noqa: BLE001 -- reported when run needs the program
+                result["error"] = err
+
+        thread = threading.Thread(target=compile_chunk, name="skyscene-compile", daemon=True)
+        thread.start()
+        self._pending = (jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), args), thread, result)
+        return True
+
+    def _chunk_program(self, states, image, select_key, t0) -> Callable:
+        """The precompiled chunk program if one was started for these shapes, else the jitted one."""
+        if self._pending is None:
+            return self._run_chunk
+        spec, thread, result = self._pending
+        args = (states, image, select_key, t0)
+        if jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), args) != spec:
+            return self._run_chunk
+        thread.join()
+        self._pending = None
+        if "error" in result:
+            raise result["error"]
+        return result["compiled"]
+
     def run(self, key: PRNGKey, image: np.ndarray, *, warmup: int, draws: int, initial: Scene | None = None,
             progress: bool = False, description: str = "sampling") -> ChainRun:
         """Sample ``p(scene | image)``: ``warmup`` iterations (scales adapted, nothing kept), then ``draws``
@@ -124,18 +178,16 @@ class SequentialSampler:
         start = time.perf_counter()
         image = jnp.asarray(image, jnp.float32)
         k_init, k_select = jax.random.split(key)
-        params = None
-        if initial is not None:
-            sites = scene_to_sites(initial)
-            params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (self.chains,) + a.shape), sites)
+        params = self._initial_params(initial)
         # eager: the image tables (the fitted proposal is NumPy) once, the chains' initial states
         states = self.kernel.init(jax.random.split(k_init, self.chains), warmup, params, (image, self.prior), {})
         total = warmup + draws * self.thin
         kept = []
         bar = _progress(total * self.chains, progress, description)
+        run_chunk = self._chunk_program(states, image, k_select, jnp.int32(0))
         t = 0
         while t < total:
-            states, sites = self._run_chunk(states, image, k_select, jnp.int32(t))
+            states, sites = run_chunk(states, image, k_select, jnp.int32(t))
             # sites: (chains, blocks, ...) for iterations t + thin - 1, t + 2 thin - 1, ...
             ends = t + self.thin * (np.arange(self.chunk // self.thin) + 1)
             keep = (ends > warmup) & (ends <= total)

@@ -198,3 +198,40 @@ def test_greedy_start_is_a_better_subset_of_the_candidates():
                                 angle=[float(table["angle"][c])], depth=[0.5]) for c in range(len(table["x"]))]
     assert best > joint(scene_from_lists(prior.capacity, kind=[], x=[], y=[], size=[]))
     assert all(best > joint(single) for single in singles)
+
+
+def test_greedy_window_gains_match_full_renders():
+    """The greedy search's window scores (``experiments.greedy_start._window_delta``) equal the change of
+    the full-render log joint, for every candidate added (in front and behind) and every object removed."""
+    import jax.numpy as jnp
+
+    from experiments.greedy_start import _scorer, candidate_table
+    from kernels.scene_state import MoveContext, init_state
+    from model.scene import scene_from_lists
+
+    image = disc_and_square_image(32, disc=(10, 11, 3.5), square=(22, 21, 3))
+    prepared, prior = detect.prepare(image)
+    table_np = candidate_table(prepared, prior)
+    render, additions, removals, place = _scorer(prior, prepared.shape)
+    n = len(table_np["x"])
+    table = (jnp.asarray(table_np["kind"], jnp.int32),
+             *(jnp.asarray(table_np[f], jnp.float32) for f in ("x", "y", "size", "size2", "angle")),
+             jnp.ones(n, bool))
+    ctx = MoveContext(prior, jnp.asarray(prepared), prepared.shape)
+    joint = lambda sc: float(init_state(ctx, sc).log_prior) + float(init_state(ctx, sc).log_likelihood)  # noqa: E731
+    # two overlapping objects: the disc and a square over its edge, so occlusion matters
+    scene = scene_from_lists(prior.capacity, kind=[0, 1], x=[10.0, 13.0], y=[11.0, 12.0], size=[3.5, 3.0],
+                             depth=[0.3, 0.6])
+    state = render(jnp.asarray(prepared), scene)
+    base = joint(scene)
+    for depth in (0.1, 0.8):
+        gains = np.asarray(additions(jnp.asarray(prepared), state, jnp.int32(2), table, jnp.float32(depth)))
+        for c in range(n):
+            new = place(scene, jnp.int32(2), table, jnp.int32(c), jnp.float32(depth))
+            assert gains[c] == pytest.approx(joint(new) - base, abs=0.05), (depth, c)
+        assert np.isfinite(gains).sum() >= 2
+    losses = np.asarray(removals(jnp.asarray(prepared), state))
+    for j in range(2):
+        new = scene._replace(active=scene.active.at[j].set(False))
+        assert losses[j] == pytest.approx(joint(new) - base, abs=0.05)
+    assert np.all(np.isneginf(losses[2:]))
