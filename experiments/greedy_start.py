@@ -104,10 +104,11 @@ def _scorers(prior: ScenePrior, shape: tuple[int, int]):
                             active=True)
 
     def additions(image, state, slot, table, depth):
-        def one(c):
+        depths = jnp.concatenate([state.scene.depth, jnp.array([jnp.inf], jnp.float32)])
+
+        def gain(c):
             new = place(state.scene, slot, table, c, depth)
             obj = Scene(*(f[slot] for f in new))
-            depths = jnp.concatenate([state.scene.depth, jnp.array([jnp.inf], jnp.float32)])
 
             def new_owner(px, py, old):
                 # the added object takes the pixels it covers where it is in front of the current owner
@@ -117,24 +118,27 @@ def _scorers(prior: ScenePrior, shape: tuple[int, int]):
                 return jnp.where(covers & front, slot, old)
 
             delta = _window_delta(prior, image, state, new_owner, bounding_boxes(prior, obj, shape), shape)
-            gain = delta + log_prior(prior, new, shape) - state.log_prior
-            return jnp.where(table[6][c] & ~jnp.isnan(gain), gain, -jnp.inf)
+            value = delta + log_prior(prior, new, shape) - state.log_prior
+            return jnp.where(jnp.isnan(value), -jnp.inf, value)
 
+        # padding rows (the table has a fixed length) are skipped, not scored
+        one = lambda c: jax.lax.cond(table[6][c], gain, lambda _: jnp.float32(-jnp.inf), c)  # noqa: E731
         return jax.lax.map(one, jnp.arange(table[0].shape[0], dtype=jnp.int32))
 
     def removals(image, state):
         boxes = bounding_boxes(prior, state.scene, shape)
 
-        def one(j):
+        def gain(j):
             new = replace_slot(state.scene, j, active=False)
 
             def new_owner(px, py, old):
                 return owner_from_coverage(coverage(prior, new, px, py), new.depth)
 
             delta = _window_delta(prior, image, state, new_owner, boxes[j], shape)
-            gain = delta + log_prior(prior, new, shape) - state.log_prior
-            return jnp.where(state.scene.active[j] & ~jnp.isnan(gain), gain, -jnp.inf)
+            value = delta + log_prior(prior, new, shape) - state.log_prior
+            return jnp.where(jnp.isnan(value), -jnp.inf, value)
 
+        one = lambda j: jax.lax.cond(state.scene.active[j], gain, lambda _: jnp.float32(-jnp.inf), j)  # noqa: E731
         return jax.lax.map(one, jnp.arange(cap, dtype=jnp.int32))
 
     return jax.jit(render), jax.jit(additions), jax.jit(removals), jax.jit(place)
