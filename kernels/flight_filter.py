@@ -84,7 +84,9 @@ The algorithm per frame (annealed resample-move)
    ``pi_{t,b} propto pi_{t-1} p(x_t | x_{t-1}) exp(b l_t)``: random-walk Metropolis on the current pose
    (with or without the velocity shifted along, so both the position residual and the velocity
    increment can change), steps scaled to the particle cloud's spread (a mixture of three scales,
-   floored); at ``b = 1`` (and at every stage where ``stage_explore_steps > 0``) also the
+   floored), ``pose_budget`` steps per frame in all (``pose_steps`` after each intermediate stage
+   while the budget lasts, the rest, at least ``final_pose_steps``, at ``b = 1``; "Cost per frame"
+   below); at ``b = 1`` (and at every stage where ``stage_explore_steps > 0``) also the
    reversible-jump *exploration* of newly visible pixels: births (data-driven: blob-detector
    candidates, contrast-weighted pixels, uniform), deaths, local moves (location, size, angle), an
    independence "jump" of one object to a fresh proposal, and an equal-area type morph, all on *movable*
@@ -148,17 +150,25 @@ dearer per particle-stage at ``N = 1024`` than at 32, ``experiments.bench_scalin
 
 Cost per frame and the stage count
 ----------------------------------
-A frame costs ``N x (pose_steps x stages + explore_steps x L)`` renders: the pose moves run after every
-stage, the exploration (``L`` lag frames re-rendered per step) once at ``b = 1``. The stage count rises
+A frame costs ``N x (B + explore_steps x L)`` renders plus, per stage, an ``O(N)`` reweighting (the
+increments ``l^i`` are cached: every move that changes a particle updates its ``l^i``, so a stage's
+reweighting renders nothing) and a resampling gather: the pose moves have a fixed per-frame budget
+``B = pose_budget`` and the exploration (``L`` lag frames re-rendered per step) runs once at ``b = 1``.
+So the rendering work per frame is linear in ``N`` whatever the stage count. The stage count itself rises
 slowly with ``N``, and that is the algorithm, not an estimator's artefact to correct: the increments
 ``l^i`` are clustered by map lineage (a few particles that found an object the others lack sit hundreds
 of nats above the rest), and a larger population holds rarer, better clusters, which adaptive tempering
 must absorb through more stages at the same ESS target (measured: 1024 particles' first-stage
-increments, subsampled to 32, give a first ``b`` up to 2.4x larger). The conditional ESS of Zhou,
-Johansen & Aston (2016) would not change this: every intermediate stage resamples, so the weights are
-uniform when the next increment is chosen and the conditional ESS equals the ESS; on the first stage of
-a frame, whose weights may not be uniform, the ESS is kept because it bounds the frame's final ESS
-(``ess >= target_ess x N``), which the conditional ESS does not.
+increments, subsampled to 32, give a first ``b`` up to 2.4x larger). With ``pose_steps`` after every
+stage (``pose_budget = None``, the layout before the budget) the frame's cost was ``N x (pose_steps x
+stages + explore_steps x L)`` renders and grew like ``N^1.04`` over ``N = 32..1024``
+(``experiments.bench_scaling``). The budget keeps every stage's kernel invariant for that stage's target
+(how many steps a stage runs depends only on its index within the frame's adaptive schedule, as the
+temperatures do; zero steps is the identity kernel), so the argument above is unchanged. The conditional
+ESS of Zhou, Johansen & Aston (2016) would not reduce the stage count: every intermediate stage
+resamples, so the weights are uniform when the next increment is chosen and the conditional ESS equals
+the ESS; on the first stage of a frame, whose weights may not be uniform, the ESS is kept because it
+bounds the frame's final ESS (``ess >= target_ess x N``), which the conditional ESS does not.
 """
 
 from __future__ import annotations
@@ -211,7 +221,12 @@ class FlightFilterConfig:
     target_ess : ESS fraction each tempering stage aims at.
     resample_threshold : resample the last stage when ESS < this fraction of N.
     max_stages : bound on tempering stages per frame (the last one jumps to b = 1).
-    pose_steps : pose Metropolis steps after every stage.
+    pose_steps : pose Metropolis steps after an intermediate stage (while the frame's budget lasts).
+    pose_budget : pose Metropolis steps per frame in all (``None``: ``pose_steps`` after every stage, so
+        the frame's cost grows with its stage count). Intermediate stages run ``pose_steps`` each until
+        ``pose_budget - final_pose_steps`` have run, later ones none; the last stage (``b = 1``) runs
+        the rest, at least ``final_pose_steps``.
+    final_pose_steps : the budget's share kept for the last stage.
     explore_steps : reversible-jump steps at ``b = 1`` per frame (``initial_explore_steps`` at frame 0).
     stage_explore_steps : reversible-jump steps after every intermediate stage (``initial_stage_explore_steps``
         at frame 0, where the world starts from its prior and every stage must move it).
@@ -255,6 +270,8 @@ class FlightFilterConfig:
     resample_threshold: float = 0.5
     max_stages: int = 24
     pose_steps: int = 2
+    pose_budget: int | None = 12
+    final_pose_steps: int = 4
     explore_steps: int = 16
     initial_explore_steps: int = 300
     initial_stage_explore_steps: int = 10
@@ -281,6 +298,8 @@ class FlightFilterConfig:
             raise ValueError("the flight filter needs a homogeneous prior (no intensity map)")
         if self.lag < 1 or self.capacity < 1 or self.max_visible < 1 or self.max_stages < 1:
             raise ValueError("lag, capacity, max_visible and max_stages must be >= 1")
+        if self.pose_budget is not None and not 0 <= self.final_pose_steps <= self.pose_budget:
+            raise ValueError("final_pose_steps must lie in [0, pose_budget]")
         if self.particle_chunk < 0:
             raise ValueError("particle_chunk must be >= 0")
         if not 0 < self.fitted_birth_fraction < 1:
@@ -616,7 +635,9 @@ def _pose_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, 
 class BirthProposal(NamedTuple):
     """A frame's data-driven birth proposal (shared by all particles; depends on the image only).
 
-    log_pixel : (H * W,) log probability of each frame pixel.
+    pixel_cdf : (H * W,) cumulative pixel probabilities (row-major): a pixel is drawn by inverting it
+        with one ``searchsorted`` per particle (a categorical over ``H W`` logits would draw ``H W``
+        Gumbel variates per particle and cost more than the move's renders).
     log_box : (H + 2E, W + 2E) log of the box-summed pixel probabilities around each grid cell.
     centres : (M, 2) blob-detector candidate centres (frame coordinates).
     radii : (M,) candidate radii (equal-area circle radius).
@@ -626,7 +647,7 @@ class BirthProposal(NamedTuple):
     log_fitted_fraction : ``log e_f``, the share of births drawn from ``fitted`` (``-inf`` without it).
     """
 
-    log_pixel: Array
+    pixel_cdf: Array
     log_box: Array
     centres: Array
     radii: Array
@@ -710,13 +731,14 @@ def birth_proposal(config: FlightFilterConfig, frame_padded: Array, new_pixels: 
     padded = jnp.pad(prob, ((e + k, e + k), (e + k, e + k)))
     box = lax.reduce_window(padded, 0.0, lax.add, (2 * k + 1, 2 * k + 1), (1, 1), "VALID")
     centres, radii, log_cand = blob_candidates(config, contrast, new_pixels)
+    cdf = jnp.cumsum(prob.reshape(-1))
     if fitted is None:
-        return BirthProposal(jnp.log(prob).reshape(-1), jnp.log(box), centres, radii, log_cand)
+        return BirthProposal(cdf, jnp.log(box), centres, radii, log_cand)
     # the table's own prior share is switched off: the other components keep q > 0 wherever f > 0
     fitted = as_arrays(fitted)._replace(log_p_prior=jnp.float32(-jnp.inf))
     any_candidate = jnp.any(jnp.isfinite(fitted.log_weight))
     log_ef = jnp.where(any_candidate, math.log(config.fitted_birth_fraction), -jnp.inf)
-    return BirthProposal(jnp.log(prob).reshape(-1), jnp.log(box), centres, radii, log_cand, fitted, log_ef)
+    return BirthProposal(cdf, jnp.log(box), centres, radii, log_cand, fitted, log_ef)
 
 
 def _equal_area_factors(config: FlightFilterConfig) -> Array:
@@ -795,7 +817,9 @@ def draw_birth_object(key: PRNGKey, config: FlightFilterConfig, proposal: BirthP
     r = config.dilation
     ux = jax.random.uniform(ks[1], minval=-r, maxval=w + r)
     uy = jax.random.uniform(ks[2], minval=-r, maxval=h + r)
-    pix = jax.random.categorical(ks[3], proposal.log_pixel)
+    cdf = proposal.pixel_cdf
+    # inverse CDF: P(pix = i) = cdf[i] - cdf[i - 1], the pixel's probability
+    pix = jnp.minimum(jnp.searchsorted(cdf, jax.random.uniform(ks[3]) * cdf[-1], side="right"), cdf.shape[0] - 1)
     k = _offset_half(config) + 0.5
     off = jax.random.uniform(ks[4], (2,), minval=-k, maxval=k)
     dx = (pix % w).astype(jnp.float32) + 0.5 + off[0]
@@ -1088,7 +1112,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         w, acc = lax.fori_loop(0, steps, body, (w, jnp.float32(0.0)))
         return w, acc / jnp.maximum(steps, 1)
 
-    def mcmc(k, work, beta, log_weights, final):
+    def mcmc(k, work, beta, log_weights, final, pose_count):
         mean, sd = _weighted_pose_moments(log_weights, work.particle.lag_poses)
         # Random-walk scales follow the cloud's spread, floored at the pose posterior's typical width
         # (a collapsed cloud must still move), and each step picks one of POSE_SCALE_FACTORS with a key
@@ -1097,18 +1121,19 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         # resampling).
         scales = jnp.maximum(2.38 / math.sqrt(3.0) * sd, jnp.asarray(POSE_SCALE_FLOOR, jnp.float32))
         k_pose, k_explore = jax.random.split(k)
-        pose_acc = jnp.float32(0.0)
-        if pose_moves and config.move_pose and config.pose_steps > 0:
-            def pose_body(w, kk):
-                k_sel, k_run, k_fac = jax.random.split(kk, 3)
+        pose_acc = jnp.float32(0.0)  # summed over the steps
+        if pose_enabled:
+            def pose_body(i, carry):
+                w, acc_sum = carry
+                k_sel, k_run, k_fac = jax.random.split(jax.random.fold_in(k_pose, i), 3)
                 with_velocity = jax.random.bernoulli(k_sel)
                 factor = jnp.asarray(POSE_SCALE_FACTORS, jnp.float32)[
                     jax.random.randint(k_fac, (), 0, len(POSE_SCALE_FACTORS))]
                 w, acc = pose_stepper(jax.random.split(k_run, num), w, beta, scales * factor, with_velocity)
-                return w, jnp.mean(acc)
+                return w, acc_sum + jnp.mean(acc)
 
-            moved, accs = lax.scan(pose_body, work, jax.random.split(k_pose, config.pose_steps))
-            pose_acc = jnp.mean(accs)
+            # a traced count: one loop body whatever the stage's share of the budget
+            moved, pose_acc = lax.fori_loop(0, pose_count, pose_body, (work, jnp.float32(0.0)))
         else:
             moved = work
         if stage_explore_steps == 0 and final_explore_steps == 0:
@@ -1117,6 +1142,17 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
             steps = jnp.where(final, final_explore_steps, stage_explore_steps).astype(jnp.int32)
             moved, explore_acc = explore(k_explore, moved, beta, steps)
         return moved, pose_acc, explore_acc
+
+    pose_enabled = pose_moves and config.move_pose and config.pose_steps + (config.pose_budget or 0) > 0
+
+    def pose_schedule(used, final):
+        """Pose steps of this stage (``FlightFilterConfig.pose_budget``): a function of the stage's place
+        in the frame only, like the temperatures, so every stage's kernel is still invariant for its target."""
+        if config.pose_budget is None:
+            return jnp.int32(config.pose_steps)
+        budget = config.pose_budget
+        early = jnp.clip(budget - config.final_pose_steps - used, 0, config.pose_steps)
+        return jnp.where(final, budget - used, early).astype(jnp.int32)
 
     class Carry(NamedTuple):
         key: PRNGKey
@@ -1131,6 +1167,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         pose_mean: Array
         pose_sd: Array
         pose_acc: Array
+        pose_used: Array
         explore_acc: Array
 
     def cond(c):
@@ -1162,19 +1199,20 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
             return jax.tree.map(lambda leaf: leaf[idx], work), jnp.full((num,), -math.log(num), jnp.float32)
 
         work, log_w = lax.cond(do_resample, resample, lambda a: a, (c.work, log_w))
-        work, pose_acc, explore_acc = mcmc(k_mcmc, work, beta, log_w, final)
-        n_st = c.stage + 1
-        return Carry(k_next, work, log_w, beta, n_st, jnp.minimum(c.min_ess, ess), ess, c.log_increment + total,
-                     c.resampled | do_resample, mean, sd, c.pose_acc + (pose_acc - c.pose_acc) / n_st,
+        pose_count = pose_schedule(c.pose_used, final)
+        work, pose_acc, explore_acc = mcmc(k_mcmc, work, beta, log_w, final, pose_count)
+        return Carry(k_next, work, log_w, beta, c.stage + 1, jnp.minimum(c.min_ess, ess), ess, c.log_increment + total,
+                     c.resampled | do_resample, mean, sd, c.pose_acc + pose_acc, c.pose_used + pose_count,
                      jnp.where(final, explore_acc, c.explore_acc))
 
     init = Carry(key, work, log_weights, jnp.float32(0.0), jnp.int32(0), jnp.float32(num), jnp.float32(num),
-                 jnp.float32(0.0), jnp.bool_(False), jnp.zeros(3), jnp.zeros(3), jnp.float32(0.0), jnp.float32(0.0))
+                 jnp.float32(0.0), jnp.bool_(False), jnp.zeros(3), jnp.zeros(3), jnp.float32(0.0), jnp.int32(0),
+                 jnp.float32(0.0))
     out = lax.while_loop(cond, body, init)
     count = jnp.sum(jnp.exp(out.log_weights) * jnp.sum(out.work.particle.world.active, axis=-1))
     info = FrameInfo(pose_mean=out.pose_mean, pose_sd=out.pose_sd, ess=out.final_ess, ess_min_stage=out.min_ess,
                      ess_one_step=one_step_ess, log_evidence_increment=out.log_increment, resampled=out.resampled,
-                     num_stages=out.stage, pose_acceptance=out.pose_acc, explore_acceptance=out.explore_acc,
+                     num_stages=out.stage, pose_acceptance=out.pose_acc / jnp.maximum(out.pose_used, 1), explore_acceptance=out.explore_acc,
                      num_objects_mean=count, overflow=jnp.any(out.work.overflow), blocks_exchanged=jnp.int32(0))
     return out.work, out.log_weights, info
 
