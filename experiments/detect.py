@@ -329,18 +329,26 @@ def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = 
     # the sampler compiles (most of a cold run) while the greedy start and the initial states are built
     sampler.precompile(image, warmup=warmup, initial=empty_scene(prior.capacity))
     start = initial_scene(image, prior, proposal=proposal)
+    _import_summary_modules()  # 1-2 s of imports, also while the compiler works
     return sampler.run(jax.random.PRNGKey(seed), image, warmup=warmup, draws=draws,
                        initial=None if isinstance(start, str) else start, progress=progress)
+
+
+def _import_summary_modules() -> None:
+    """Import what the summaries and figures need (ArviZ, xarray, matplotlib), so that the imports run
+    while the sampler compiles in its background thread rather than after sampling."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+    import kernels.arviz_conversion  # noqa: F401  (ArviZ, xarray)
 
 
 def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
            draws: int = DEFAULT_DRAWS, moves: Mapping[str, float] | None = None,
            progress: bool = False, devices: int = 1) -> DetectionResult:
     """Sample the posterior of ``image`` under ``prior`` and summarise it (module docstring, steps 3-4)."""
-    from kernels.arviz_conversion import to_inference_data
-    from kernels.detection_summary import detections_document, summarise_scene_posterior
-    from kernels.occupancy import occupancy_map
-
     start = time.perf_counter()
     if devices > 1:
         mcmc = sample(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
@@ -348,6 +356,10 @@ def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     else:
         mcmc = sample_sequential(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
                                  progress=progress)
+    from kernels.arviz_conversion import to_inference_data
+    from kernels.detection_summary import detections_document, summarise_scene_posterior
+    from kernels.occupancy import occupancy_map
+
     samples = {name: np.asarray(value) for name, value in mcmc.get_samples(group_by_chain=True).items()}
     extra = {name: np.asarray(value) for name, value in mcmc.get_extra_fields(group_by_chain=True).items()}
     move_names = mcmc.sampler.move_names
