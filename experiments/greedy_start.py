@@ -14,7 +14,11 @@ most objects, one per region and type, so the start is built from them directly:
    one fixed-size window around the edit, ``_window_delta``); the best addition is kept while it raises
    the log joint;
 3. then every current object is scored removed, and the best removal is made while it raises the log
-   joint (a candidate added early can be made redundant by later, better ones).
+   joint (a candidate added early can be made redundant by later, better ones);
+4. a candidate that is a copy of a current object -- within ``kernels.detection_summary.DEFAULT_GATE``
+   of it, the summary's notion of one object -- is not added: a slightly shifted second copy behind the
+   first often raises the log joint (it claims a few edge pixels the first copy misses), and every
+   chain would then start with, and keep, the duplicate.
 
 This is a greedy ascent of the posterior density over subsets of the candidates, so the start is a
 local optimum of that restricted problem: a candidate-free object (one the proposal missed) is left to the
@@ -30,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kernels.detection_summary import DEFAULT_GATE
 from kernels.moves.object_proposal import ObjectProposal, default_num_candidates, fit_object_proposal
 from kernels.scene_state import MoveContext, init_state, replace_slot
 from model.prior import ScenePrior, log_prior
@@ -144,6 +149,15 @@ def _scorers(prior: ScenePrior, shape: tuple[int, int]):
     return jax.jit(render), jax.jit(additions), jax.jit(removals), jax.jit(place)
 
 
+def _copies(cand: dict[str, np.ndarray], c: int) -> np.ndarray:
+    """Candidates that describe the same object as candidate ``c`` (itself included): centre and size within
+    ``DEFAULT_GATE`` of it, in units of its size (``kernels.detection_summary``'s matching cost)."""
+    scale = max(float(cand["size"][c]), 1e-6)
+    cost = ((cand["x"] - cand["x"][c]) ** 2 + (cand["y"] - cand["y"][c]) ** 2
+            + (cand["size"] - cand["size"][c]) ** 2) / scale ** 2
+    return cost <= DEFAULT_GATE ** 2
+
+
 _SCORERS: dict = {}
 
 
@@ -176,7 +190,9 @@ def greedy_scene(image: np.ndarray, prior: ScenePrior, candidates: dict[str, np.
     table = (pad(cand["kind"], np.int32), *(pad(cand[f], np.float32) for f in ("x", "y", "size", "size2", "angle")),
              pad(np.ones(n, bool), bool))
     state = render(image, scene)
+    valid = np.ones(n, bool)
     for _ in range(limit):
+        table = table[:6] + (pad(valid, bool),)
         active = np.asarray(state.scene.active)
         depths = np.asarray(state.scene.depth)[active]
         slot = jnp.int32(int(np.argmin(active)))  # the first free slot
@@ -187,6 +203,7 @@ def greedy_scene(image: np.ndarray, prior: ScenePrior, candidates: dict[str, np.
         if not added[best] > MIN_GAIN:
             break
         state = render(image, place(state.scene, slot, table, jnp.int32(best[1]), jnp.float32(levels[best[0]])))
+        valid &= ~_copies(cand, best[1])
         while int(np.sum(np.asarray(state.scene.active))) > 1:
             losses = np.asarray(removals(image, state))
             j = int(np.argmax(losses))
