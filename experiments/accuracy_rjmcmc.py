@@ -1,6 +1,6 @@
 """Posterior accuracy of the reversible-jump sampler on simulated scenes (issue 4).
 
-    python -m experiments.accuracy_rjmcmc [--scenes 10] [--chains 4] [--warmup 1000] [--samples 1000]
+    python -m experiments.accuracy_rjmcmc [--scenes 10] [--scene-ids 5,6,7] [--chains 4] [--warmup 1000] [--samples 1000]
                                           [--size 128] [--noise-sd 0.05] [--seed 0] [--json] [--out DIR]
 
 For each of ``--scenes`` simulated ``size x size`` images (circles and squares like the report's
@@ -41,6 +41,10 @@ MIN_COUNT, MAX_COUNT = 3, 10
 MOVES = ("birth_death_fit", "replace_local", "split_merge_pair", "replace", "morph", "location",
          "slice_location", "slice_size", "resize", "rotate", "depth_swap")
 WEIGHTS = (3.0, 3.0, 4.0, 1.0, 0.5, 2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
+# Annealed warm-up (kernels.rjmcmc): a per-object penalty of 30 nats falling to 0 over the first 80 % of
+# warm-up kills copies that explain little beyond their twin while the slice moves polish the survivor
+# (on scene 6 of 10, P(true count) 0.39 -> 0.96); the kept draws are the posterior's either way.
+ANNEALING = {"anneal_warmup": 0.8, "anneal_count_penalty": 30.0}
 
 
 def study_prior(size: int, noise_sd: float):
@@ -118,7 +122,7 @@ def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, s
     from experiments.batched_posterior import sample_batch
 
     draws = sample_batch(jax.random.PRNGKey(seed), images, prior, dict(zip(MOVES, WEIGHTS)), chains=chains,
-                         warmup=warmup, draws=samples, progress=True, sequential=True)
+                         warmup=warmup, draws=samples, progress=True, sequential=True, kernel_options=ANNEALING)
     out = []
     for b in range(images.shape[0]):
         counts = np.asarray(draws["num_objects"][b])
@@ -130,9 +134,21 @@ def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, s
     return out
 
 
+def _scene_ids(text: str) -> list[int]:
+    try:
+        ids = sorted({int(v) for v in text.split(",") if v.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated scene numbers, got {text!r}") from None
+    if not ids or ids[0] < 0:
+        raise argparse.ArgumentTypeError(f"expected non-negative scene numbers, got {text!r}")
+    return ids
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of the accuracy study."""
     parser.add_argument("--scenes", type=positive_int, default=10, help="number of simulated scenes (default 10)")
+    parser.add_argument("--scene-ids", type=_scene_ids, default=None,
+                        help="comma-separated scene numbers of the --scenes layout to run (default all), e.g. 5,6,7")
     parser.add_argument("--chains", type=positive_int, default=4, help="chains per scene (default 4)")
     parser.add_argument("--warmup", type=positive_int, default=1000, help="warm-up iterations (default 1000)")
     parser.add_argument("--samples", type=positive_int, default=1000, help="kept iterations (default 1000)")
@@ -148,17 +164,21 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--size must be at least 32, got {args.size}")
     if args.chains < 2:
         raise UserError("--chains must be at least 2 (R-hat needs several chains)")
+    ids = args.scene_ids if args.scene_ids is not None else list(range(args.scenes))
+    if ids[-1] >= args.scenes:
+        raise UserError(f"--scene-ids: scene {ids[-1]} is not among the {args.scenes} scenes (0..{args.scenes - 1})")
     out = output_folder(args.out)
 
     prior = study_prior(args.size, args.noise_sd)
-    counts = true_counts(args.scenes)
+    # scene i is the same image whichever subset runs (its seed and count follow from i and --scenes)
+    counts = [true_counts(args.scenes)[i] for i in ids]
     images = np.stack([np.asarray(simulate(args.seed * 1000 + i, prior, args.size, args.noise_sd, count)[0])
-                       for i, count in enumerate(counts)])
+                       for i, count in zip(ids, counts)])
     start = time.perf_counter()
     results = run_scenes(args.seed * 1000 + 500, images, prior, args.chains, args.warmup, args.samples)
     wall = time.perf_counter() - start
     rows = []
-    for i, (count, res) in enumerate(zip(counts, results)):
+    for i, count, res in zip(ids, counts, results):
         rows.append({"scene": i, "true_count": count, "posterior_mode": res["mode"],
                      "p_true_count": float(res["count_probabilities"][count]), "correct": res["mode"] == count,
                      "rhat_count": res["rhat_count"], "rhat_log_lik": res["rhat_log_lik"],

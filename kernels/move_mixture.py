@@ -11,6 +11,11 @@ switch picks among their proposals and one ``metropolis_hastings_step`` follows 
 engine is compiled once for the group rather than once per move (a mixture of nine moves compiled its
 engine nine times). Other moves (slice sampling, grid search: they evaluate the likelihood themselves)
 are branches of their own. Each step still applies exactly the move drawn, so the kernel is unchanged.
+
+``beta`` (default 1) and ``count_penalty`` (default 0) change the Metropolis-Hastings moves' target to
+``p(scene) p(y | scene)^beta exp(-count_penalty K)`` (``kernels.scene_state.metropolis_hastings_step``);
+the other moves ignore them. Only the defaults give a kernel invariant for the posterior;
+``SceneRJMCMC`` uses other values during an annealed warm-up only.
 """
 
 from __future__ import annotations
@@ -25,15 +30,23 @@ from model.types import Array, PRNGKey
 
 
 def mixture_step(select_key: PRNGKey, move_key: PRNGKey, state: SceneState, moves: Sequence[Move],
-                 log_weights: Array, scales: Array) -> tuple[SceneState, MoveInfo]:
-    """Pick move ``m ~ Categorical(weights)`` with ``select_key``; apply it with ``move_key``, ``scales[m]``."""
+                 log_weights: Array, scales: Array, beta: float | Array = 1.0,
+                 count_penalty: float | Array = 0.0) -> tuple[SceneState, MoveInfo]:
+    """Pick move ``m ~ Categorical(weights)`` with ``select_key``; apply it with ``move_key``, ``scales[m]``
+    (Metropolis-Hastings moves for the warm-up target of ``beta``, ``count_penalty``: module docstring)."""
+
+    def apply(mv: Move):
+        if isinstance(mv, ProposalMove):
+            return lambda k, s, c: accept_proposal(mv.ctx, s, mv.propose(k, s, c), beta, count_penalty)
+        return lambda k, s, c: mv(k, s, c)
+
     move_id = jax.random.categorical(select_key, log_weights)
     scale = scales[move_id]
     proposing = [mv for mv in moves if isinstance(mv, ProposalMove)]
     ctx = proposing[0].ctx if proposing else None
     grouped = [i for i, mv in enumerate(moves) if isinstance(mv, ProposalMove) and mv.ctx is ctx]
     if len(grouped) < 2:
-        branches = [lambda k, s, c, mv=mv: mv(k, s, c) for mv in moves]
+        branches = [apply(mv) for mv in moves]
         new_state, info = jax.lax.switch(move_id, branches, move_key, state, scale)
         return new_state, info._replace(move_id=move_id.astype(jnp.int32))
 
@@ -45,8 +58,8 @@ def mixture_step(select_key: PRNGKey, move_key: PRNGKey, state: SceneState, move
 
     def group(k, s, c):
         proposal = jax.lax.switch(member_of[move_id], proposers, k, s, c)
-        return accept_proposal(ctx, s, proposal)
+        return accept_proposal(ctx, s, proposal, beta, count_penalty)
 
-    branches = [group] + [lambda k, s, c, mv=moves[i]: mv(k, s, c) for i in others]
+    branches = [group] + [apply(moves[i]) for i in others]
     new_state, info = jax.lax.switch(branch_of[move_id], branches, move_key, state, scale)
     return new_state, info._replace(move_id=move_id.astype(jnp.int32))

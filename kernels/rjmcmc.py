@@ -10,6 +10,27 @@ proposal ``scale`` by Robbins-Monro on the log scale,
 applied to the move just used; the scales are frozen after warm-up, so the collected samples come from a
 fixed, invariant kernel.
 
+Annealed warm-up (``anneal_warmup = a > 0``). For the first ``n_a = a * num_warmup`` iterations the
+Metropolis-Hastings moves target
+
+    pi_t(scene) ∝ p(scene) p(y | scene)^beta_t exp(-gamma_t K),      s_t = (t + 1) / n_a,
+    beta_t = beta_0 + (1 - beta_0) s_t,       gamma_t = gamma_0 (1 - s_t),
+
+(``beta_0 = anneal_beta``, ``gamma_0 = anneal_count_penalty`` nats per object), so their log ratio is
+``beta_t (log L' - log L) + log p'/p - gamma_t (K' - K) + log q-ratio``
+(``kernels.scene_state.metropolis_hastings_step``: each move's ratio is derived for an arbitrary
+unnormalised target of the scene, and ``pi_t`` is one). The slice and grid moves keep the posterior: they
+only polish objects, and warm-up need not leave any target invariant. From iteration ``n_a`` on, and so for
+every kept draw (``n_a <= num_warmup``), ``beta = 1`` and ``gamma = 0``: the kernel is exactly the posterior
+kernel, and warm-up only chooses where the kept draws start.
+
+Why (measured on ``experiments.accuracy_rjmcmc``'s failing scenes): started empty, every birth that gains a
+few nats is taken while the objects are still rough, so K overshoots by 3-5 and chains end as pairs of
+slightly-off copies of one object, 14-30 nats below the true scene, that only a rare refitting merge
+resolves. Under the penalty a copy that explains fewer than ``gamma_t`` nats beyond the others dies (or is
+never born) while the slice moves polish the survivor; true objects explain hundreds of nats and are
+unaffected.
+
 Under ``chain_method="vectorized"`` NumPyro hands this kernel a batch of states and the kernel
 ``vmap``s its own step over chains. The move is picked with a key that all chains share -- derived
 from a per-run seed and the iteration counter, both identical across chains -- and passed into the
@@ -107,13 +128,39 @@ class RJMCMCState(NamedTuple):
     tables: ImageTables
 
 
+class Annealing(NamedTuple):
+    """The annealed warm-up (module docstring).
+
+    fraction : ``a``, the annealed fraction of warm-up (0: the posterior from the first iteration).
+    beta : ``beta_0``, the likelihood power at the start (1: no tempering).
+    count_penalty : ``gamma_0``, the per-object penalty (nats) at the start.
+    """
+
+    fraction: float = 0.0
+    beta: float = 1.0
+    count_penalty: float = 0.0
+
+
+def annealed_target(iteration: Array, num_warmup: int | Array, annealing: Annealing) -> tuple[Array, Array]:
+    """``(beta_t, gamma_t)`` of iteration ``t`` (0-based) (module docstring): ``(1, 0)`` from ``t + 1 >= n_a``
+    on, ``n_a = max(1, floor(fraction * num_warmup))``, so always after warm-up."""
+    n_a = jnp.maximum(jnp.floor(annealing.fraction * jnp.asarray(num_warmup, jnp.float32)), 1.0)
+    s = jnp.minimum((iteration.astype(jnp.float32) + 1.0) / n_a, 1.0)
+    return annealing.beta + (1.0 - annealing.beta) * s, annealing.count_penalty * (1.0 - s)
+
+
 def build_step(moves: Sequence[Callable], log_weights: Array, adapt: Array, num_warmup: int | Array,
-               target_accept: float) -> Callable[[PRNGKey, RJMCMCState], RJMCMCState]:
-    """The pure kernel ``step(select_key, state) -> state``; ``select_key`` picks the move."""
+               target_accept: float, annealing: Annealing = Annealing()
+               ) -> Callable[[PRNGKey, RJMCMCState], RJMCMCState]:
+    """The pure kernel ``step(select_key, state) -> state``; ``select_key`` picks the move; ``annealing``
+    the warm-up's target schedule (module docstring; the default: the posterior throughout)."""
+    annealed = annealing.fraction > 0 and (annealing.beta != 1.0 or annealing.count_penalty != 0.0)
 
     def step(select_key: PRNGKey, state: RJMCMCState) -> RJMCMCState:
         rng_key, move_key = jax.random.split(state.rng_key)
-        chain, info = mixture_step(select_key, move_key, state.z, moves, log_weights, jnp.exp(state.log_scales))
+        beta, gamma = annealed_target(state.iteration, num_warmup, annealing) if annealed else (1.0, 0.0)
+        chain, info = mixture_step(select_key, move_key, state.z, moves, log_weights, jnp.exp(state.log_scales),
+                                   beta, gamma)
         m = info.move_id
         accept_prob = jnp.exp(jnp.minimum(info.log_accept_ratio, 0.0))
         gain = (state.iteration.astype(jnp.float32) + 1.0) ** -0.6
@@ -155,6 +202,11 @@ class SceneRJMCMC(MCMCKernel):
     seed : extra seed of the move schedule (mixed with the run's key).
     proposal : the fitted object proposal of the ``FITTED_MOVES`` (default: fitted to each run's image by
         ``kernels.moves.object_proposal.fit_object_proposal``).
+    anneal_warmup, anneal_beta, anneal_count_penalty : the annealed warm-up (module docstring): over the
+        first ``anneal_warmup`` fraction (0-1) of warm-up the Metropolis-Hastings moves' likelihood power
+        rises linearly from ``anneal_beta`` to 1 and their per-object penalty falls from
+        ``anneal_count_penalty`` nats to 0. The defaults (0, 1, 0) sample the posterior from the first
+        iteration; the kept draws target the posterior whatever the values.
     resync_every : every so many iterations the likelihood cache and both densities are recomputed
         from the scene by a full render, so float32 rounding in the incremental updates cannot
         accumulate (the scene, hence the chain, is unchanged by it); 0 turns it off.
@@ -169,7 +221,8 @@ class SceneRJMCMC(MCMCKernel):
                  weights: Sequence[float] | Mapping[str, float] | None = None, init: str | Scene = "empty",
                  adapt_scales: bool = True, target_accept: float = 0.3,
                  move_options: Mapping[str, Mapping[str, Any]] | None = None, seed: int = 0,
-                 resync_every: int = 1000, proposal: ObjectProposal | None = None):
+                 resync_every: int = 1000, proposal: ObjectProposal | None = None, anneal_warmup: float = 0.0,
+                 anneal_beta: float = 1.0, anneal_count_penalty: float = 0.0):
         self._model = scene_model
         self._moves = tuple(moves) if moves is not None else tuple(DEFAULT_WEIGHTS)
         if not self._moves:
@@ -200,6 +253,13 @@ class SceneRJMCMC(MCMCKernel):
             raise ValueError(f"resync_every must be >= 0, got {resync_every!r}")
         self._resync_every = int(resync_every)
         self._proposal = proposal
+        if not 0.0 <= float(anneal_warmup) <= 1.0:
+            raise ValueError(f"anneal_warmup must be in [0, 1], got {anneal_warmup!r}")
+        if not 0.0 <= float(anneal_beta) <= 1.0:
+            raise ValueError(f"anneal_beta must be in [0, 1], got {anneal_beta!r}")
+        if not (np.isfinite(anneal_count_penalty) and float(anneal_count_penalty) >= 0.0):
+            raise ValueError(f"anneal_count_penalty must be finite and >= 0, got {anneal_count_penalty!r}")
+        self._annealing = Annealing(float(anneal_warmup), float(anneal_beta), float(anneal_count_penalty))
         self._ctx: MoveContext | None = None
         self._vectorized = False
         self._sample_fn = None
@@ -282,7 +342,8 @@ class SceneRJMCMC(MCMCKernel):
         adapt = jnp.asarray([self._adapt_scales and MOVES[m].adapts_scale for m in self._moves])
         with np.errstate(divide="ignore"):
             log_weights = jnp.asarray(np.log(self._weights), jnp.float32)
-        return ctx, build_step(moves, log_weights, adapt, tables.num_warmup, self._target_accept)
+        return ctx, build_step(moves, log_weights, adapt, tables.num_warmup, self._target_accept,
+                               self._annealing)
 
     def _tables(self, ctx: MoveContext, num_warmup: int) -> ImageTables:
         """The run's ``ImageTables`` from a concrete image (or none)."""

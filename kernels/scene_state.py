@@ -115,10 +115,12 @@ class ProposalMove:
         return accept_proposal(self.ctx, state, self.propose(key, state, scale))
 
 
-def accept_proposal(ctx: MoveContext, state: SceneState, proposal: Proposal) -> tuple[SceneState, MoveInfo]:
-    """``metropolis_hastings_step`` on a ``Proposal``."""
+def accept_proposal(ctx: MoveContext, state: SceneState, proposal: Proposal, beta: float | Array = 1.0,
+                    count_penalty: float | Array = 0.0) -> tuple[SceneState, MoveInfo]:
+    """``metropolis_hastings_step`` on a ``Proposal`` (``beta``, ``count_penalty``: the warm-up target's
+    likelihood power and per-object penalty; 1 and 0 for the posterior)."""
     return metropolis_hastings_step(proposal.accept_key, ctx, state, proposal.new_scene, proposal.slots,
-                                    proposal.log_proposal_ratio, proposal.valid)
+                                    proposal.log_proposal_ratio, proposal.valid, beta, count_penalty)
 
 
 def init_state(ctx: MoveContext, scene: Scene) -> SceneState:
@@ -131,21 +133,32 @@ def init_state(ctx: MoveContext, scene: Scene) -> SceneState:
 
 
 def metropolis_hastings_step(key: PRNGKey, ctx: MoveContext, state: SceneState, new_scene: Scene,
-                             slots: Array, log_proposal_ratio: Array, valid: Array = True
+                             slots: Array, log_proposal_ratio: Array, valid: Array = True,
+                             beta: float | Array = 1.0, count_penalty: float | Array = 0.0
                              ) -> tuple[SceneState, MoveInfo]:
     """Accept or reject ``new_scene`` (which differs from ``state.scene`` only in ``slots``).
 
     ``log_proposal_ratio = log q(current | proposed) - log q(proposed | current)`` (+ log Jacobian);
     ``valid = False`` forces a rejection (e.g. no object to delete). The MH ratio is
 
-        log r = [log p(y | new) - log p(y | old)] + [log p(new) - log p(old)] + log_proposal_ratio.
+        log r = beta [log p(y | new) - log p(y | old)] + [log p(new) - log p(old)] + log_proposal_ratio
+                - gamma (K_new - K_old),
+
+    the ratio for the target ``p(scene) p(y | scene)^beta exp(-gamma K)`` (``gamma = count_penalty``, ``K``
+    the object count): ``beta = 1, gamma = 0`` (the defaults) is the posterior; other values are
+    ``SceneRJMCMC``'s annealed warm-up. The state keeps the untempered ``log p(y | scene)`` either way.
     """
     new_lp = log_prior(ctx.prior, new_scene, ctx.shape)
     if ctx.has_likelihood:
         delta, update = evaluate_change(ctx.prior, ctx.image, state.scene, new_scene, state.cache, slots)
     else:
         delta, update = jnp.zeros((), jnp.float32), None
-    log_ratio = delta + (new_lp - state.log_prior) + log_proposal_ratio
+    # a Python 1.0 leaves the traced program as it was (no multiply)
+    tempered = delta if isinstance(beta, (int, float)) and beta == 1.0 else beta * delta
+    log_ratio = tempered + (new_lp - state.log_prior) + log_proposal_ratio
+    if not (isinstance(count_penalty, (int, float)) and count_penalty == 0.0):
+        dk = jnp.sum(new_scene.active) - jnp.sum(state.scene.active)
+        log_ratio = log_ratio - count_penalty * dk.astype(jnp.float32)
     log_ratio = jnp.where(valid & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
     accept = jnp.log(jax.random.uniform(key)) < log_ratio
     scene = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new_scene, state.scene)

@@ -94,3 +94,27 @@ def test_fit_skips_a_region_its_window_cannot_score():
     proposal = fit_object_proposal(frame, prior)
     used = np.isfinite(np.asarray(proposal.log_weight))
     assert used.sum() >= 3 and np.all(np.isfinite(np.asarray(proposal.x)[used]))
+
+
+def test_refit_reaches_the_true_shapes_score():
+    """``_refine`` on a noisy pixel score (+4.5 inside a true circle or square at a sub-pixel position,
+    -4.5 outside, sd 0.3 noise), started up to 1 px and 0.7 px of size off: the refit's score ``S`` is at
+    least the true shape's in at least 17 of 20 cases (the coordinate sweeps alone: 6 of 20; a refit short
+    of the true plateau costs the sampler an object copy)."""
+    from kernels.moves.object_proposal import _refine, _shape_mask, _shape_scores
+
+    rng = np.random.default_rng(0)
+    types = [circle(rate=1e-3, radius=(3, 12)), square(rate=1e-3, half_side=(3, 10))]
+    gy, gx = np.mgrid[0:40, 0:40]
+    px, py = gx + 0.5, gy + 0.5
+    reached = 0
+    for trial in range(20):
+        t = types[trial % 2]
+        cx, cy, size = rng.uniform(17, 23), rng.uniform(17, 23), rng.uniform(5, 9)
+        angle = rng.uniform(0, np.pi / 2) if t.angle_period > 0 else 0.0
+        score = np.where(_shape_mask(t, size, angle, px - cx, py - cy), 4.5, -4.5) + rng.normal(0, 0.3, px.shape)
+        best = _shape_scores(t, score, px, py, np.array([[cx, cy, size, angle]]), 0.0, 100.0)[0]
+        start = (cx + rng.uniform(-1, 1), cy + rng.uniform(-1, 1), size + rng.uniform(-0.7, 0.7), angle)
+        refit = _refine(t, score, px, py, *start)
+        reached += _shape_scores(t, score, px, py, np.array([refit]), 0.0, 100.0)[0] >= best - 1e-6
+    assert reached >= 17, reached

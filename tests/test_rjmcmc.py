@@ -8,7 +8,7 @@ import pytest
 
 from kernels.initial_scene import saturated_count
 from kernels.move_registry import MOVES, MoveSpec, move_builder
-from kernels.rjmcmc import SceneRJMCMC
+from kernels.rjmcmc import Annealing, SceneRJMCMC, annealed_target
 from model.prior import log_prior
 from model.render import log_likelihood
 from model.scene import sites_to_scene
@@ -140,5 +140,60 @@ def test_kernel_recovers_the_prior_with_births_and_deaths():
     mcmc = numpyro.infer.MCMC(kernel, num_warmup=200, num_samples=1, num_chains=400, chain_method="vectorized",
                               progress_bar=False)
     mcmc.run(jax.random.PRNGKey(3), None, prior, shape=SHAPE)
+    scenes = sites_to_scene({k: jnp.asarray(v[:, 0]) for k, v in mcmc.get_samples(group_by_chain=True).items()})
+    assert_recovered(prior_recovery_pvalues(prior, SHAPE, scenes))
+
+
+def test_annealing_schedule_ends_at_the_posterior():
+    """``(beta_t, gamma_t)`` moves linearly from ``(beta_0, gamma_0)`` and is exactly ``(1, 0)`` from
+    iteration ``n_a - 1`` on, so for every kept draw."""
+    annealing = Annealing(fraction=0.5, beta=0.2, count_penalty=30.0)
+    t = jnp.arange(0, 400)
+    beta, gamma = (np.asarray(v) for v in annealed_target(t, 200, annealing))
+    np.testing.assert_allclose(beta[:100], 0.2 + 0.8 * (np.arange(100) + 1) / 100, rtol=1e-6)
+    np.testing.assert_allclose(gamma[:100], 30.0 * (1 - (np.arange(100) + 1) / 100), atol=1e-5)
+    assert np.all(beta[99:] == 1.0) and np.all(gamma[99:] == 0.0)
+    beta, gamma = annealed_target(jnp.int32(199), 200, Annealing(fraction=1.0, beta=0.0, count_penalty=5.0))
+    assert float(beta) == 1.0 and float(gamma) == 0.0  # the whole warm-up annealed: still (1, 0) at its end
+    with pytest.raises(ValueError, match="anneal_warmup"):
+        SceneRJMCMC(None, moves=("location",), anneal_warmup=1.5)
+    with pytest.raises(ValueError, match="anneal_count_penalty"):
+        SceneRJMCMC(None, moves=("location",), anneal_warmup=0.5, anneal_count_penalty=-1.0)
+
+
+def test_tempered_target_ratio():
+    """``metropolis_hastings_step``'s log ratio for ``p(scene) p(y | scene)^beta exp(-gamma K)``:
+    ``beta dlog L + dlog p + log q-ratio - gamma dK`` (a birth: ``dK = 1``)."""
+    from kernels.scene_state import MoveContext, init_state, metropolis_hastings_step, replace_slot
+    from model.scene import empty_scene
+
+    image, prior = image_and_prior()
+    ctx = MoveContext(prior, jnp.asarray(image, jnp.float32), SHAPE)
+    state = init_state(ctx, empty_scene(prior.capacity))
+    born = replace_slot(state.scene, 0, kind=0, x=8.0, y=8.0, size=3.0, size2=3.0, angle=0.0, depth=0.5,
+                        active=True)
+    new = init_state(ctx, born)
+    d_ll = float(new.log_likelihood - state.log_likelihood)
+    d_lp = float(new.log_prior - state.log_prior)
+    slots = jnp.asarray([0, 0], jnp.int32)
+    key = jax.random.PRNGKey(0)
+    for beta, gamma in ((1.0, 0.0), (0.25, 0.0), (0.6, 7.0)):
+        _, info = metropolis_hastings_step(key, ctx, state, born, slots, jnp.float32(0.5), True,
+                                           jnp.float32(beta), jnp.float32(gamma))
+        np.testing.assert_allclose(float(info.log_accept_ratio), beta * d_ll + d_lp + 0.5 - gamma, rtol=1e-5,
+                                   atol=1e-3)
+
+
+@pytest.mark.slow
+def test_annealed_warmup_keeps_the_prior():
+    """With a strong per-object penalty over the first third of warm-up (``gamma_0 = 2`` nats, which
+    would shift the count far from the prior's), the kept draws of 400 chains are still iid prior
+    draws: the schedule reaches the exact kernel before the draws are kept."""
+    prior = tiny_prior()
+    kernel = SceneRJMCMC(None, moves=MOVE_SET, weights={m: 4.0 if m == "birth_death" else 1.0 for m in MOVE_SET},
+                         anneal_warmup=1 / 3, anneal_beta=0.0, anneal_count_penalty=2.0)
+    mcmc = numpyro.infer.MCMC(kernel, num_warmup=300, num_samples=1, num_chains=400, chain_method="vectorized",
+                              progress_bar=False)
+    mcmc.run(jax.random.PRNGKey(5), None, prior, shape=SHAPE)
     scenes = sites_to_scene({k: jnp.asarray(v[:, 0]) for k, v in mcmc.get_samples(group_by_chain=True).items()})
     assert_recovered(prior_recovery_pvalues(prior, SHAPE, scenes))

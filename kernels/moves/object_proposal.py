@@ -262,13 +262,40 @@ REFIT_SWEEPS = 3
 """Coordinate-ascent sweeps of a candidate's refit (``_refine``)."""
 
 
+PATTERN_STEPS = (0.3, 0.15, 0.08, 0.04, 0.02, 0.01)
+"""Step lengths (px; rad / 10 for the angle) of the joint pattern search after the coordinate sweeps."""
+PATTERN_MOVES = 8
+"""Most improving pattern-search moves per step length."""
+
+
+def _shape_scores(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, p: np.ndarray,
+                  lo: float, hi: float) -> np.ndarray:
+    """``sum_{pixel in shape} score`` for every parameter row ``p = (cx, cy, size, angle)`` (``-inf`` off
+    the size range)."""
+    col = lambda k: p[:, k, None, None]  # noqa: E731
+    ca, sa = np.cos(col(3)), np.sin(col(3))
+    dx, dy = px[None] - col(0), py[None] - col(1)
+    inside = np.asarray(obj_type.inside(ca * dx + sa * dy, -sa * dx + ca * dy, col(2), col(2)), bool)
+    return np.where((p[:, 2] >= lo) & (p[:, 2] <= hi), np.sum(np.where(inside, score[None], 0.0), axis=(1, 2)),
+                    -np.inf)
+
+
 def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: float, cy: float, size: float,
             angle: float, at_border: bool = False) -> tuple[float, float, float, float]:
-    """A candidate refitted to its region: coordinate ascent of ``sum_{p in shape} score_p`` over centre,
-    size and angle on sub-pixel grids, ``REFIT_SWEEPS`` coarse sweeps then a fine one (each step moves to
-    the middle of the best plateau). ``at_border``: the object may be cut by the image border, and the
-    ascent also moves the centre and the size together (one coordinate alone cannot move a clipped
-    object outwards: its inner edge would move too).
+    """A candidate refitted to its region: ascent of ``S(theta) = sum_{p in shape(theta)} score_p`` over
+    ``theta = (centre, size, angle)``: ``REFIT_SWEEPS`` coarse coordinate sweeps, a joint pattern search,
+    then a fine coordinate sweep (each coordinate step moves to the middle of the best plateau).
+    ``at_border``: the object may be cut by the image border, and the sweeps also move the centre and the
+    size together (one coordinate alone cannot move a clipped object outwards: its inner edge would move
+    too).
+
+    Why the pattern search: ``S`` is piecewise constant, and where a better plateau is reached only by moving
+    centre and size together (an edge pixel enters on one side only if another leaves elsewhere) the
+    coordinate sweeps stop short: on the accuracy study's scenes they left candidates 0.1-0.15 px off with
+    ``S`` 8-60 below the true object's, and the sampler then kept two off copies of the object. The search
+    tries every move ``h e`` with ``e`` in ``{-1, 0, 1}^d \\ {0}`` (``d`` = 3, or 4 with an angle; the
+    angle's step ``h / 10``), takes the best strict improvement (at most ``PATTERN_MOVES`` per ``h``) and
+    shrinks ``h`` through ``PATTERN_STEPS``; it never lowers ``S``.
 
     ``score`` is each pixel's log likelihood ratio of the region's colour against the background's (on the
     region, its edge pixels and the background: regions too large for any type), slightly negative on other regions (occluders or neighbours: the shape may extend under them, which a
@@ -277,28 +304,41 @@ def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: flo
     (a one-pixel error on an object's edge costs tens of nats, so rougher candidates are never accepted).
     Image-only, like the rest of the table.
     """
+    import itertools
+
     lo, hi = obj_type.size_range
     period = obj_type.angle_period
+    dims = 4 if period > 0 else 3
     coarse, fine = np.linspace(-1.5, 1.5, 25), np.linspace(-0.12, 0.12, 25)
     coarse_angle, fine_angle = np.linspace(-0.15, 0.15, 13), np.linspace(-0.012, 0.012, 7)
-    axes = [np.eye(4)[k] for k in range(4 if period > 0 else 3)]
+    axes = [np.eye(4)[k] for k in range(dims)]
     if at_border:  # a clipped object: move the centre out while growing, the inner edge fixed
         axes += [np.array([sx, sy, 1.0, 0.0]) for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
     params = np.array([cx, cy, size, angle], np.float64)
-    for sweep in range(REFIT_SWEEPS + 1):
-        steps, angle_steps = (coarse, coarse_angle) if sweep < REFIT_SWEEPS else (fine, fine_angle)
+
+    def sweep(params, steps, angle_steps):
         for axis in axes:
             grid = angle_steps if axis[3] else steps
-            p = params[None, :] + grid[:, None] * axis[None, :]  # (n, 4), all grid points at once
-            col = lambda k: p[:, k, None, None]  # noqa: E731
-            ca, sa = np.cos(col(3)), np.sin(col(3))
-            dx, dy = px[None] - col(0), py[None] - col(1)
-            inside = np.asarray(obj_type.inside(ca * dx + sa * dy, -sa * dx + ca * dy, col(2), col(2)), bool)
-            values = np.where((p[:, 2] >= lo) & (p[:, 2] <= hi), np.sum(np.where(inside, score[None], 0.0), axis=(1, 2)),
-                              -np.inf)
+            values = _shape_scores(obj_type, score, px, py, params[None, :] + grid[:, None] * axis[None, :], lo, hi)
             best = np.flatnonzero(values >= values.max() - 1e-9)
             t = float(np.mean(grid[best])) if best.max() - best.min() + 1 == len(best) else float(grid[best[0]])
             params = params + t * axis
+        return params
+
+    for _ in range(REFIT_SWEEPS):
+        params = sweep(params, coarse, coarse_angle)
+    directions = np.array([e for e in itertools.product((-1.0, 0.0, 1.0), repeat=dims) if any(e)])
+    directions = np.pad(directions, ((0, 0), (0, 4 - dims)))
+    current = float(_shape_scores(obj_type, score, px, py, params[None], lo, hi)[0])
+    for h in PATTERN_STEPS:
+        step = directions * np.array([h, h, h, h / 10.0])
+        for _ in range(PATTERN_MOVES):
+            values = _shape_scores(obj_type, score, px, py, params[None] + step, lo, hi)
+            k = int(np.argmax(values))
+            if not values[k] > current + 1e-9:
+                break
+            params, current = params + step[k], float(values[k])
+    params = sweep(params, fine, fine_angle)
     params = [float(v) for v in params]
     if period > 0:
         params[3] = float(np.mod(params[3], period))
