@@ -16,14 +16,6 @@ most one per draw, that describe the same physical object. We find the clusters 
 2. Refinement passes: with the centres fixed at their members' means, re-assign every draw the same
    way (new clusters open for unmatched objects), drop empty clusters, and recompute the centres.
    Stop when the assignment no longer changes (at most ``max_iterations`` passes).
-3. Merging alternatives: two clusters that never occur in the same draw and whose centres lie within
-   ``merge_gate`` (in units of the larger cluster's size, the cost above) are one object described two
-   ways -- one chain (or one stretch of a chain) holding it at a slightly different place or size than
-   the others, a chain hopping between two modes -- so they are merged, closest pair first, while such
-   pairs remain. Without this, an object whose chains disagree by more than ``gate`` is split into a
-   probable and an improbable detection (e.g. 0.75 and 0.25), and the improbable part is reported as an
-   object that probably does not exist. Clusters that share a draw are never merged: in that draw the
-   posterior sample has two objects there (a duplicate copy, or two real objects).
 
 Because a draw contributes at most one object to a cluster, the detection's existence probability is
 
@@ -56,8 +48,6 @@ from model.prior import ScenePrior
 
 DEFAULT_GATE = 0.5
 """Largest matching distance, in units of the cluster's size (half a radius)."""
-DEFAULT_MERGE_GATE = 1.0
-"""Largest distance between the centres of two never co-occurring clusters that are merged (one radius)."""
 
 
 class Detection(NamedTuple):
@@ -107,8 +97,7 @@ class PosteriorSummary(NamedTuple):
 
 def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence[str],
                          angle_periods: Sequence[float], *, gate: float = DEFAULT_GATE,
-                         merge_gate: float = DEFAULT_MERGE_GATE, max_iterations: int = 20,
-                         min_probability: float = 0.0) -> PosteriorSummary:
+                         max_iterations: int = 20, min_probability: float = 0.0) -> PosteriorSummary:
     """Cluster posterior object samples into detections (see the module docstring for the method).
 
     Parameters
@@ -118,15 +107,11 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
         (``model.scene.scene_to_sites`` per draw). Leading axes (chains, draws) are flattened to ``S``.
     type_names, angle_periods : per type index, its name and rotational period (0: rotation-invariant).
     gate : largest matching distance in units of the cluster size.
-    merge_gate : largest centre distance (units of the larger cluster's size) at which two clusters that
-        never share a draw are merged (step 3; 0 turns merging off).
     max_iterations : bound on the refinement passes.
     min_probability : detections less probable than this are left out of the list (not of the counts).
     """
     if gate <= 0:
         raise ValueError(f"gate must be positive, got {gate!r}")
-    if merge_gate < 0:
-        raise ValueError(f"merge_gate must be >= 0, got {merge_gate!r}")
     counts = np.asarray(samples["num_objects"]).reshape(-1).astype(np.int64)
     num_draws = counts.shape[0]
     if num_draws == 0:
@@ -152,8 +137,6 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
         if np.array_equal(new_labels, labels):
             break
         labels = new_labels
-    if merge_gate > 0 and labels.size:
-        labels = _merge_alternatives(objects, labels, draw_of, num_draws, merge_gate)
 
     detections = [_describe(objects, labels == k, num_draws, type_names, angle_periods)
                   for k in range(labels.max() + 1 if labels.size else 0)]
@@ -264,45 +247,6 @@ def _assign(objects: Mapping[str, np.ndarray], starts: np.ndarray, centres: np.n
     _, first, dense = np.unique(labels, return_index=True, return_inverse=True)
     order = np.argsort(np.argsort(first))
     return order[dense].astype(np.int64)
-
-
-def _merge_alternatives(objects: Mapping[str, np.ndarray], labels: np.ndarray, draw_of: np.ndarray,
-                        num_draws: int, merge_gate: float) -> np.ndarray:
-    """Step 3 of the module docstring: merge clusters that never share a draw and lie within ``merge_gate``,
-    closest pair first; labels renumbered densely."""
-    k = int(labels.max()) + 1
-    present = np.zeros((k, num_draws), bool)
-    present[labels, draw_of] = True
-    counts = np.bincount(labels, minlength=k).astype(np.float64)
-    # centres as member sums, so a merge is an addition
-    sums = np.stack([np.bincount(labels, weights=objects[name], minlength=k) for name in ("x", "y", "size")], axis=1)
-    # shared[i, j]: clusters i and j occur together in some draw (kept up to date through the merges)
-    as_float = present.astype(np.float32)
-    shared = (as_float @ as_float.T) > 0
-    np.fill_diagonal(shared, True)
-    alive = np.ones(k, bool)
-    parent = np.arange(k)
-    limit = merge_gate * merge_gate
-    while True:
-        centre = sums / counts[:, None]
-        diff = centre[:, None, :] - centre[None, :, :]
-        scale = np.maximum(np.maximum(centre[:, None, 2], centre[None, :, 2]), 1e-6)
-        cost = np.sum(diff * diff, axis=-1) / scale ** 2
-        blocked = shared | ~alive[:, None] | ~alive[None, :] | (cost > limit)
-        cost = np.where(blocked, np.inf, cost)
-        flat = int(np.argmin(cost))
-        if not np.isfinite(cost.flat[flat]):
-            break
-        a, b = divmod(flat, k)
-        sums[a] += sums[b]
-        counts[a] += counts[b]
-        shared[a] |= shared[b]
-        shared[:, a] |= shared[:, b]
-        alive[b] = False
-        parent[parent == b] = a
-    merged = parent[labels]
-    _, dense = np.unique(merged, return_inverse=True)
-    return dense.astype(np.int64)
 
 
 def _describe(objects: Mapping[str, np.ndarray], mask: np.ndarray, num_draws: int,

@@ -162,34 +162,3 @@ def test_detections_document_has_the_contract_fields():
     assert doc["width"] == 160 and doc["height"] == 120 and len(doc["objects"]) == 5
     assert doc["count_distribution"]["5"] == 0.5
     json.dumps(doc, allow_nan=False)
-
-
-def test_an_object_the_chains_place_differently_is_one_detection():
-    """Step 3 (merging alternatives): an object at (30, 30) in three chains and at (33, 30.6) with a larger
-    size in the fourth -- beyond the matching gate, never in the same draw -- is one detection of probability
-    1 (not 0.75 and 0.25); a duplicate copy present in the same draws as the object stays a separate
-    detection, and so does a distant object that exists in one chain only."""
-    rng = np.random.default_rng(3)
-    draws = []
-    for d in range(400):
-        jitter = rng.normal(0.0, 0.1, size=3)
-        chain = d // 100
-        main = ((0, 30 + jitter[0], 30 + jitter[1], 5 + jitter[2], 0.0) if chain < 3
-                else (0, 33.0 + jitter[0], 30.6 + jitter[1], 6 + jitter[2], 0.0))
-        objs = [main, (1, 70 + jitter[0], 70 + jitter[1], 6.0, 0.1), (1, 70.3, 70.2, 6.1, 0.1)]
-        if chain == 1:
-            objs.append((0, 100.0, 20.0 + jitter[1], 4.0, 0.0))
-        draws.append(objs)
-    samples = pack(draws, rng)
-    merged = summarise_detections(samples, TYPES, PERIODS)
-    near = [d for d in merged.detections if abs(d.x - 30.5) < 3 and abs(d.y - 30) < 3]
-    assert len(near) == 1 and near[0].probability == 1.0
-    assert near[0].x == pytest.approx(np.mean([o[0][1] for o in draws]), abs=1e-9)
-    squares = [d for d in merged.detections if abs(d.x - 70) < 2]
-    assert len(squares) == 2 and all(d.probability == 1.0 for d in squares)
-    lonely = [d for d in merged.detections if abs(d.x - 100) < 1]
-    assert len(lonely) == 1 and lonely[0].probability == 0.25
-    split = summarise_detections(samples, TYPES, PERIODS, merge_gate=0.0)
-    assert sorted(d.probability for d in split.detections if abs(d.x - 31) < 3) == [0.25, 0.75]
-    with pytest.raises(ValueError):
-        summarise_detections(samples, TYPES, PERIODS, merge_gate=-1.0)
