@@ -20,8 +20,10 @@ resident memory its own. Printed per configuration:
 * ``us_per_particle_frame``: wall time per frame / N; constant or falling in ``N`` means time per frame
   grows at most linearly; the fitted exponent ``b`` of ``time ~ N^b`` over the sweep is reported with
   its standard error, for wall and for CPU time;
-* ``stages_per_frame`` (the adaptive tempering's stages, each a reweighting, a resampling and MCMC
-  moves: the work per frame is ~ stages x N) and ``us_per_particle_stage``, wall time / (stages x N);
+* ``stages_per_frame`` (the adaptive tempering's stages, each a reweighting and a resampling of cached
+  increments), ``pose_steps_per_frame`` (the pose moves' renders per particle: the filter's fixed
+  ``pose_budget``, so a frame renders ``N x (pose_budget + explore_steps x L)`` times however many stages
+  it takes) and ``us_per_particle_stage``, wall time / (stages x N);
 * ``bytes_per_particle``: the particle state pytree's bytes / N (every leaf of ``FlightParticles`` plus
   the log weight), and ``peak_rss_mb``, the worker's peak resident set size (JAX runtime and compiled
   code included; its slope over ``N`` is the marginal memory per particle);
@@ -31,7 +33,9 @@ Forced host devices share the host's cores: with 2 cores, 4 devices cannot be fa
 device sweep then measures the sharding's overhead (collectives, partitioned compile), not a speed-up.
 
 ``--particle-chunk B`` overrides the filter's ``particle_chunk`` (0: ``vmap`` over all particles at
-once, the layout before chunking, whose time per particle grew with ``N``).
+once, the layout before chunking, whose time per particle grew with ``N``). ``--no-pose-budget`` runs
+``pose_steps`` pose moves after every stage instead (the layout before the budget: the frame's renders
+then grow with its stage count, which rises with ``N``).
 
 ``--json`` prints one line ``{"particle_sweep": [...], "device_sweep": [...], "time_exponent",
 "time_exponent_se", "cpu_time_exponent", "cpu_time_exponent_se", "host"}``.
@@ -56,6 +60,7 @@ DEFAULT_DEVICES = (1, 2, 4)
 COLUMNS = (("particles", "N", "d"), ("devices", "K", "d"), ("frames_per_s", "frames/s", ".2f"),
            ("ms_per_frame", "ms/frame", ".0f"), ("us_per_particle_frame", "us/(N frame)", ".0f"),
            ("frames_per_cpu_s", "frames/cpu-s", ".2f"), ("stages_per_frame", "stages/frame", ".1f"),
+           ("pose_steps_per_frame", "pose/frame", ".1f"),
            ("us_per_particle_stage", "us/(N stage)", ".0f"), ("bytes_per_particle", "B/particle", ".0f"),
            ("peak_rss_mb", "peak RSS MB", ".0f"), ("init_s", "frame0 s", ".1f"), ("first_step_s", "frame1 s", ".1f"))
 
@@ -82,9 +87,10 @@ def particle_state_bytes(state) -> int:
 
 
 def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity: int, seed: int,
-               particle_chunk: int | None = None) -> dict:
+               particle_chunk: int | None = None, pose_budget: bool = True) -> dict:
     """Filter the saved frames with ``num_particles`` over ``num_devices`` and time it (``particle_chunk``
-    overrides the filter's, ``FlightFilterConfig.particle_chunk``; 0 vmaps all particles at once)."""
+    overrides the filter's, ``FlightFilterConfig.particle_chunk``; 0 vmaps all particles at once;
+    ``pose_budget=False`` runs ``pose_steps`` pose moves after every stage)."""
     import dataclasses
 
     import resource
@@ -99,13 +105,15 @@ def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity:
     config = filter_config(default_flight_prior(), tuple(int(v) for v in frames.shape[1:3]), capacity)
     if particle_chunk is not None:
         config = dataclasses.replace(config, particle_chunk=particle_chunk)
+    if not pose_budget:
+        config = dataclasses.replace(config, pose_budget=None)
     init, step, _ = particle_layout(num_particles, num_devices)
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
     state, info = init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]))
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t0
-    wall, cpu, stages = [], [], []
+    wall, cpu, stages, pose_steps = [], [], [], []
     for t in range(1, len(frames)):
         t0, c0 = time.perf_counter(), time.process_time()
         state, info = step(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
@@ -113,6 +121,7 @@ def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity:
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
         stages.append(int(info.num_stages))
+        pose_steps.append(int(info.pose_steps))
     timed_wall, timed_cpu = sum(wall[1:]), sum(cpu[1:])
     frames_timed = len(wall) - 1
     rows = sorted({s.data.shape[0] for s in state.log_weights.addressable_shards})
@@ -124,7 +133,7 @@ def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity:
         "frames_per_s": frames_timed / max(timed_wall, 1e-9), "ms_per_frame": 1e3 * timed_wall / frames_timed,
         "us_per_particle_frame": 1e6 * timed_wall / frames_timed / num_particles,
         "frames_per_cpu_s": frames_timed / max(timed_cpu, 1e-9),
-        "stages_per_frame": float(np.mean(stages[1:])),
+        "stages_per_frame": float(np.mean(stages[1:])), "pose_steps_per_frame": float(np.mean(pose_steps[1:])),
         "us_per_particle_stage": 1e6 * timed_wall / sum(stages[1:]) / num_particles,
         "state_bytes": state_bytes, "bytes_per_particle": state_bytes / num_particles,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -133,7 +142,7 @@ def run_worker(frames_path: str, num_particles: int, num_devices: int, capacity:
 
 
 def _spawn(frames_path: Path, num_particles: int, num_devices: int, capacity: int, seed: int,
-           particle_chunk: int | None) -> dict:
+           particle_chunk: int | None, pose_budget: bool = True) -> dict:
     env = dict(os.environ)
     flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
     if num_devices > 1:
@@ -143,6 +152,8 @@ def _spawn(frames_path: Path, num_particles: int, num_devices: int, capacity: in
            str(num_particles), "--devices", str(num_devices), "--capacity", str(capacity), "--seed", str(seed)]
     if particle_chunk is not None:
         cmd += ["--particle-chunk", str(particle_chunk)]
+    if not pose_budget:
+        cmd.append("--no-pose-budget")
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         raise RuntimeError(f"worker N={num_particles} K={num_devices} failed:\n{proc.stderr[-2000:]}")
@@ -186,12 +197,15 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--particle-chunk", type=int, default=None, metavar="B",
                         help="particles per vmapped chunk (default: the filter's; 0: all at once, the old layout)")
+    parser.add_argument("--no-pose-budget", action="store_true",
+                        help="pose moves after every stage (the layout before the per-frame pose budget)")
     parser.add_argument("--json", action="store_true", help="print one JSON line")
     parser.add_argument("--worker", metavar="FRAMES.npy", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args.worker:
-        row = run_worker(args.worker, args.particles[0], args.devices[0], args.capacity, args.seed, args.particle_chunk)
+        row = run_worker(args.worker, args.particles[0], args.devices[0], args.capacity, args.seed, args.particle_chunk,
+                         not args.no_pose_budget)
         print(json.dumps(row))
         return 0
     if args.frames < 3:
@@ -215,7 +229,7 @@ def main(argv=None) -> int:
         np.save(path, flight.frames)
         for n, k in configs:
             start = time.perf_counter()
-            results[(n, k)] = _spawn(path, n, k, args.capacity, args.seed, args.particle_chunk)
+            results[(n, k)] = _spawn(path, n, k, args.capacity, args.seed, args.particle_chunk, not args.no_pose_budget)
             print(f"N={n} K={k}: {results[(n, k)]['frames_per_s']:.2f} frames/s "
                   f"({time.perf_counter() - start:.0f} s)", file=sys.stderr, flush=True)
     particle_rows = [results[(n, 1)] for n in args.particles]

@@ -367,6 +367,7 @@ class FrameInfo(NamedTuple):
     resampled : whether any stage resampled.
     num_stages : tempering stages used.
     pose_acceptance, explore_acceptance : mean acceptance rates of the pose and exploration moves.
+    pose_steps : pose Metropolis steps the frame ran (``pose_budget`` from frame 1 on with a budget).
     num_objects_mean : weighted mean number of world objects.
     overflow : some particle showed more than ``max_visible`` objects in a frame.
     blocks_exchanged : retired blocks whose objects local resampling exchanged (0 when it is off).
@@ -382,6 +383,7 @@ class FrameInfo(NamedTuple):
     num_stages: Array
     pose_acceptance: Array
     explore_acceptance: Array
+    pose_steps: Array
     num_objects_mean: Array
     overflow: Array
     blocks_exchanged: Array
@@ -862,7 +864,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     the Geyer-Moller ratios for a Poisson process restricted to the recent region (birth and death are
     chosen equally often; a birth with no free slot or outside the recent region is rejected).
     Location / size / angle moves are symmetric random walks (scale ``0.7 / 0.4 / 0.15`` times one of
-    ``LOCAL_SCALE_FACTORS``) on one uniformly chosen recent object:
+    ``LOCAL_SCALE_FACTORS``) on one uniformly chosen recent object (for the angle, one with an angle):
     ``log r = dL`` when the result stays in the prior's support and the recent region.
     """
     prior = config.prior
@@ -977,12 +979,15 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         return new_world, ok, jnp.float32(0.0)
 
     def rotate():
-        slot = pick_recent(ks[0])
+        # among the recent objects that have an angle (a circle's rotation would be a wasted render); the
+        # set does not change under the move, so the choice is symmetric
+        turnable = recent & (tab["angle_period"][world.kind] > 0)
+        slot = jax.random.categorical(ks[0], jnp.where(turnable, 0.0, -jnp.inf))
         period = tab["angle_period"][world.kind[slot]]
         a = jnp.where(period > 0, jnp.mod(world.angle[slot] + 0.15 * scale * jax.random.normal(ks[1]),
                                           jnp.where(period > 0, period, 1.0)), 0.0)
         new_world = world._replace(angle=world.angle.at[slot].set(a))
-        return new_world, (num_recent > 0) & (period > 0), jnp.float32(0.0)
+        return new_world, jnp.any(turnable) & (period > 0), jnp.float32(0.0)
 
     def morph():
         """Type switch at equal area (one-size types): ``s' = s a_k'/a_k``, a fresh angle from the new
@@ -1060,6 +1065,20 @@ def _choose_increment(log_weights: Array, increment: Array, room: Array, target:
 
     lo, _ = lax.fori_loop(0, 30, body, (jnp.float32(0.0), room))
     return jnp.where(ess(room) >= target, room, jnp.maximum(lo, 1e-6 * room))
+
+
+def pose_step_schedule(config: FlightFilterConfig, used: Array, final: Array) -> Array:
+    """Pose Metropolis steps of a stage, given the ``used`` steps of the frame's earlier stages and whether
+    this stage reaches ``b = 1`` (``FlightFilterConfig.pose_budget``): ``min(pose_steps, B - F - used)``
+    (at least 0) at an intermediate stage, ``B - used`` at the last, so a frame runs exactly ``B`` steps
+    whatever its stage count; ``pose_steps`` every stage without a budget. A function of the stage's place
+    in the frame's adaptive schedule only, like the temperatures: every stage's kernel stays invariant
+    for its target (zero steps is the identity)."""
+    if config.pose_budget is None:
+        return jnp.int32(config.pose_steps)
+    budget = config.pose_budget
+    early = jnp.clip(budget - config.final_pose_steps - used, 0, config.pose_steps)
+    return jnp.where(final, budget - used, early).astype(jnp.int32)
 
 
 def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weights: Array, t: Array,
@@ -1145,15 +1164,6 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
 
     pose_enabled = pose_moves and config.move_pose and config.pose_steps + (config.pose_budget or 0) > 0
 
-    def pose_schedule(used, final):
-        """Pose steps of this stage (``FlightFilterConfig.pose_budget``): a function of the stage's place
-        in the frame only, like the temperatures, so every stage's kernel is still invariant for its target."""
-        if config.pose_budget is None:
-            return jnp.int32(config.pose_steps)
-        budget = config.pose_budget
-        early = jnp.clip(budget - config.final_pose_steps - used, 0, config.pose_steps)
-        return jnp.where(final, budget - used, early).astype(jnp.int32)
-
     class Carry(NamedTuple):
         key: PRNGKey
         work: _Work
@@ -1199,7 +1209,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
             return jax.tree.map(lambda leaf: leaf[idx], work), jnp.full((num,), -math.log(num), jnp.float32)
 
         work, log_w = lax.cond(do_resample, resample, lambda a: a, (c.work, log_w))
-        pose_count = pose_schedule(c.pose_used, final)
+        pose_count = pose_step_schedule(config, c.pose_used, final)
         work, pose_acc, explore_acc = mcmc(k_mcmc, work, beta, log_w, final, pose_count)
         return Carry(k_next, work, log_w, beta, c.stage + 1, jnp.minimum(c.min_ess, ess), ess, c.log_increment + total,
                      c.resampled | do_resample, mean, sd, c.pose_acc + pose_acc, c.pose_used + pose_count,
@@ -1212,7 +1222,9 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
     count = jnp.sum(jnp.exp(out.log_weights) * jnp.sum(out.work.particle.world.active, axis=-1))
     info = FrameInfo(pose_mean=out.pose_mean, pose_sd=out.pose_sd, ess=out.final_ess, ess_min_stage=out.min_ess,
                      ess_one_step=one_step_ess, log_evidence_increment=out.log_increment, resampled=out.resampled,
-                     num_stages=out.stage, pose_acceptance=out.pose_acc / jnp.maximum(out.pose_used, 1), explore_acceptance=out.explore_acc,
+                     num_stages=out.stage, pose_acceptance=out.pose_acc / jnp.maximum(out.pose_used, 1),
+                     explore_acceptance=out.explore_acc,
+                     pose_steps=jnp.where(pose_enabled, out.pose_used, 0),
                      num_objects_mean=count, overflow=jnp.any(out.work.overflow), blocks_exchanged=jnp.int32(0))
     return out.work, out.log_weights, info
 

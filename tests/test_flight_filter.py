@@ -125,6 +125,8 @@ def test_short_flight_tracks_with_healthy_weights():
             # tempering keeps the last stage's ESS (the frame's) at >= target_ess * N, frame 1's bridge
             # from its registration proposal included (up to the bisection's resolution)
             assert float(info.ess) >= config.target_ess * 8 - 0.5, (t, float(info.ess))
+        # the pose budget: a fixed number of pose steps per frame whatever its stage count (frame 0 has none)
+        assert int(info.pose_steps) == (0 if t == 0 else config.pose_budget), (t, int(info.pose_steps))
         err = np.hypot(*(np.asarray(info.pose_mean)[:2] - flight.poses[t][:2]))
         # 8 particles on a 48 x 48 frame: a smoke test against losing the track (frames move 1.5-2.5 px);
         # accuracy is what bench_flight measures (and falls short of 0.5 px, see the report)
@@ -185,3 +187,25 @@ def test_birth_proposal_density_matches_its_sampler():
         wts = np.asarray(weights(jax.random.split(jax.random.PRNGKey(5), 20000)), np.float64)
         mcse = wts.std() / math.sqrt(wts.size)
         assert abs(wts.mean() - area) < 4 * mcse, (fitted is None, wts.mean(), area, mcse)
+
+
+def test_pose_step_schedule_spends_the_budget_whatever_the_stage_count():
+    """A frame of K stages (the last at b = 1) runs exactly ``pose_budget`` pose steps, at least
+    ``final_pose_steps`` of them at b = 1 and at most ``pose_steps`` after an intermediate stage; without a
+    budget every stage runs ``pose_steps``."""
+    import dataclasses
+
+    from kernels.flight_filter import pose_step_schedule
+
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, pose_steps=2, pose_budget=12, final_pose_steps=4)
+    schedule = jax.jit(lambda used, final: pose_step_schedule(config, used, final))
+    for stages in range(1, 30):
+        used, counts = 0, []
+        for k in range(stages):
+            n = int(schedule(jnp.int32(used), jnp.bool_(k == stages - 1)))
+            counts.append(n)
+            used += n
+        assert used == 12, (stages, counts)
+        assert counts[-1] >= 4 and all(0 <= n <= 2 for n in counts[:-1]), (stages, counts)
+    unbudgeted = dataclasses.replace(config, pose_budget=None)
+    assert int(pose_step_schedule(unbudgeted, jnp.int32(40), jnp.bool_(True))) == 2
