@@ -1,7 +1,8 @@
 """Posterior accuracy of the reversible-jump sampler on simulated scenes (issue 4).
 
-    python -m experiments.accuracy_rjmcmc [--scenes 10] [--scene-ids 5,6,7] [--chains 4] [--warmup 1000] [--samples 1000]
-                                          [--size 128] [--noise-sd 0.05] [--seed 0] [--json] [--out DIR]
+    python -m experiments.accuracy_rjmcmc [--scenes 10] [--scene-ids 5,6,7] [--chains 4] [--warmup 1000]
+                                          [--samples 1000] [--size 128] [--noise-sd 0.05] [--seed 0] [--json]
+                                          [--out DIR]
 
 For each of ``--scenes`` simulated ``size x size`` images (circles and squares like the report's
 Figure 4, drawn from the study's prior, with the true count spread evenly over 3..10 and flat colours
@@ -16,7 +17,9 @@ visible and its colour ``MIN_CONTRAST`` away from the background's and its neigh
   traced arguments of the kernel, ``--chains`` chains per scene vectorised), so the total includes one
   compilation and the per-scene figure is the total over the number of scenes.
 
-Prints a table (or one JSON line with ``--json``) and writes ``accuracy.json`` into ``--out``.
+``--scene-ids`` runs only those scenes of the ``--scenes`` layout (each scene's image depends only on its
+number and ``--scenes``; the chains' random numbers depend on the subset). Prints a table (or one JSON
+line with ``--json``) and writes ``accuracy.json`` into ``--out``.
 """
 
 from __future__ import annotations

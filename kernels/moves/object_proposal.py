@@ -38,9 +38,10 @@ components of the pixels whose smoothed value is far from the background level (
 A region whose area is within ``[0.4, 1.6]`` times a type's allowed areas gives that type's candidate: the
 centroid, the size with the region's area (``area(s, s) = A``, solved on a grid), the angle from the phase
 of the region's ``n``-th harmonic moment ``sum (dx + i dy)^n`` (``n = 2 pi / P``) against the same type
-drawn at angle 0, then refitted to the pixels by coordinate ascent (``_refine``: moments of a region
-clipped by an occluder, the image border or the watershed are off by a pixel or more, and a one-pixel
-error along an edge costs tens of nats, so only sub-pixel candidates get accepted). Every region has the
+drawn at angle 0, then refitted to the pixels by coordinate ascent and a joint pattern search
+(``_refine``: moments of a region clipped by an occluder, the image border or the watershed are off by a
+pixel or more, and a one-pixel error along an edge costs tens of nats, so only sub-pixel candidates get
+accepted). Every region has the
 same total weight, shared among its types' candidates in proportion to ``IoU^4``, the overlap of the region
 (with its edge pixels) and the refitted shape, so a round region proposes mostly circles and a square one
 squares. Every candidate comes in the two widths of ``CANDIDATE_WIDTHS``.
