@@ -235,3 +235,14 @@ def test_greedy_window_gains_match_full_renders():
         new = scene._replace(active=scene.active.at[j].set(False))
         assert losses[j] == pytest.approx(joint(new) - base, abs=0.05)
     assert np.all(np.isneginf(losses[2:]))
+
+
+def test_precompile_needs_a_given_proposal():
+    """``SequentialSampler.precompile`` starts nothing for a kernel that fits its proposal to the concrete
+    image in ``init`` (the state shapes cannot be traced), so ``run`` then compiles as usual."""
+    from experiments.sequential_sampler import SequentialSampler
+
+    prepared, prior = detect.prepare(disc_and_square_image(32, disc=(10, 11, 3.5), square=(22, 21, 3)))
+    sampler = SequentialSampler(detect.build_kernel(0, {"birth_death_fit": 1.0}), prior, chains=2, chunk=10)
+    assert sampler.precompile(prepared, warmup=5) is False
+    assert sampler._pending is None
