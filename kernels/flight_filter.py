@@ -216,7 +216,11 @@ class FlightFilterConfig:
     capacity : world object slots per particle.
     dynamics : the motion model's noise scales.
     initial_speed_sd, initial_turn_sd : prior sd of frame 0's velocity (px/frame) and turn rate (rad/frame).
-    lag : ``L``, frames over which recent objects stay movable.
+    lag : ``L``, frames over which recent objects stay movable. An object entering the view at 1-3 px
+        per frame is frozen ``L`` frames later, often still partly outside: on bench_flight's three
+        flights ``L = 4`` with 12 exploration steps (the same ``explore_steps x L`` renders as ``L = 3``
+        with 16) tracked and mapped better on every flight (pose RMSE 1.14 / 0.17 / 0.16 px against
+        1.44 / 0.31 / 0.21, map F1 0.50 / 0.67 / 0.55 against 0.46 / 0.62 / 0.48).
     max_visible : objects one frame may show (fixed-shape renderer).
     target_ess : ESS fraction each tempering stage aims at.
     resample_threshold : resample the last stage when ESS < this fraction of N.
@@ -264,7 +268,7 @@ class FlightFilterConfig:
     dynamics: FlightDynamics = field(default_factory=FlightDynamics)
     initial_speed_sd: float = 3.0
     initial_turn_sd: float = 0.01
-    lag: int = 3
+    lag: int = 4
     max_visible: int = 16
     target_ess: float = 0.3
     resample_threshold: float = 0.5
@@ -272,7 +276,7 @@ class FlightFilterConfig:
     pose_steps: int = 2
     pose_budget: int | None = 12
     final_pose_steps: int = 4
-    explore_steps: int = 16
+    explore_steps: int = 12
     initial_explore_steps: int = 300
     initial_stage_explore_steps: int = 10
     initial_max_stages: int = 96

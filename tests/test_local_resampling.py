@@ -170,8 +170,8 @@ def test_filter_exchanges_only_retired_blocks(setup):
     moves."""
     from kernels.flight_filter import FlightFilterConfig, block_grid, exchange_retired_blocks, retired_blocks
 
-    config = FlightFilterConfig(prior=setup["prior"], shape=(96, 96), capacity=CAP, max_visible=CAP,
-                                block_side=32.0, block_count=3)
+    config = FlightFilterConfig(prior=setup["prior"], shape=(96, 96), capacity=CAP, max_visible=CAP, lag=3,
+                                block_side=32.0, block_count=3)  # lag 3: the shapes of ``_particles``
     assert block_grid(config) == setup["grid"]
     t = jnp.int32(10)
     far = _particles(setup, 400.0)
