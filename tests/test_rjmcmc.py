@@ -169,19 +169,20 @@ def test_tempered_target_ratio():
 
     image, prior = image_and_prior()
     ctx = MoveContext(prior, jnp.asarray(image, jnp.float32), SHAPE)
-    state = init_state(ctx, empty_scene(prior.capacity))
+    render = jax.jit(lambda scene: init_state(ctx, scene))
+    state = render(empty_scene(prior.capacity))
     born = replace_slot(state.scene, 0, kind=0, x=8.0, y=8.0, size=3.0, size2=3.0, angle=0.0, depth=0.5,
                         active=True)
-    new = init_state(ctx, born)
+    new = render(born)
     d_ll = float(new.log_likelihood - state.log_likelihood)
     d_lp = float(new.log_prior - state.log_prior)
     slots = jnp.asarray([0, 0], jnp.int32)
-    key = jax.random.PRNGKey(0)
+    # one compilation for the three (beta, gamma): eager, the window engine takes ~8 s a call
+    log_ratio = jax.jit(lambda beta, gamma: metropolis_hastings_step(
+        jax.random.PRNGKey(0), ctx, state, born, slots, jnp.float32(0.5), True, beta, gamma)[1].log_accept_ratio)
     for beta, gamma in ((1.0, 0.0), (0.25, 0.0), (0.6, 7.0)):
-        _, info = metropolis_hastings_step(key, ctx, state, born, slots, jnp.float32(0.5), True,
-                                           jnp.float32(beta), jnp.float32(gamma))
-        np.testing.assert_allclose(float(info.log_accept_ratio), beta * d_ll + d_lp + 0.5 - gamma, rtol=1e-5,
-                                   atol=1e-3)
+        np.testing.assert_allclose(float(log_ratio(jnp.float32(beta), jnp.float32(gamma))),
+                                   beta * d_ll + d_lp + 0.5 - gamma, rtol=1e-5, atol=1e-3)
 
 
 @pytest.mark.slow
