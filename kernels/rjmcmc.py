@@ -301,10 +301,8 @@ class SceneRJMCMC(MCMCKernel):
         self._vectorized = not is_prng_key(rng_key)
         shared = jax.random.fold_in(rng_key[0] if self._vectorized else rng_key, self._seed)
         init_one = lambda key, params: self._init_one(self._ctx, key, shared, params, tables)
-        if self._vectorized:
-            state = jax.vmap(init_one)(rng_key, init_params)
-        else:
-            state = init_one(rng_key, init_params)
+        # one compiled program: run op by op, the initial render and densities cost ~180 small compiles
+        state = jax.jit(jax.vmap(init_one) if self._vectorized else init_one)(rng_key, init_params)
         self._sample_fn = self.sample
         return state
 
