@@ -252,9 +252,12 @@ def main(argv=None) -> int:
           f"{host['cpus']} CPUs, load average {host['load_average']:.1f}")
     print("\nparticles (one device):")
     print(format_table(particle_rows))
-    linear = "at most" if exponent <= 1.0 else ("linear within" if exponent - exponent_se <= 1.0 else "worse than")
-    print(f"time per frame ~ N^{exponent:.2f} +- {exponent_se:.2f} (wall; CPU time ~ N^{cpu_exponent:.2f} +- "
-          f"{cpu_exponent_se:.2f}) over N = {args.particles[0]}..{args.particles[-1]} ({linear} linear)")
+    if math.isnan(exponent):  # one particle count: no slope to fit, so no verdict
+        print("time per frame ~ N^b: needs at least two particle counts (--particles)")
+    else:
+        linear = "at most" if exponent <= 1.0 else ("linear within" if exponent - exponent_se <= 1.0 else "worse than")
+        print(f"time per frame ~ N^{exponent:.2f} +- {exponent_se:.2f} (wall; CPU time ~ N^{cpu_exponent:.2f} +- "
+              f"{cpu_exponent_se:.2f}) over N = {args.particles[0]}..{args.particles[-1]} ({linear} linear)")
     if "rss_mb_per_1000_particles" in host:
         print(f"peak RSS grows {host['rss_mb_per_1000_particles']:.1f} MB per 1000 particles")
     print(f"\ndevices ({args.device_particles} particles; forced host devices share the {host['cpus']} CPUs):")
