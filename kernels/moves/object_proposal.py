@@ -49,6 +49,7 @@ squares. Every candidate comes in the two widths of ``CANDIDATE_WIDTHS``.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import NamedTuple
 
@@ -305,8 +306,6 @@ def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: flo
     (a one-pixel error on an object's edge costs tens of nats, so rougher candidates are never accepted).
     Image-only, like the rest of the table.
     """
-    import itertools
-
     lo, hi = obj_type.size_range
     period = obj_type.angle_period
     dims = 4 if period > 0 else 3
