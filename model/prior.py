@@ -74,6 +74,10 @@ class ScenePrior:
     capacity : number of object slots; the count prior is truncated there.
     intensity : optional relative intensity map ``w`` of shape ``(H, W)``, non-negative, not all zero.
     centre : reference value for the float32 sufficient statistics.
+    likelihood_power : ``beta`` in (0, 1], the power of the pixel likelihood (``model.render``): the
+        posterior is ``p(scene) p(y | scene)^beta`` (a coarsened / power posterior, Miller & Dunson 2019),
+        for images whose residuals are spatially correlated, where the iid pixel likelihood counts each
+        patch of ``1 / beta`` correlated pixels as that many independent ones. 1: the exact likelihood.
     """
 
     types: tuple[ObjectType, ...]
@@ -82,6 +86,7 @@ class ScenePrior:
     capacity: int = 64
     intensity: np.ndarray | None = None
     centre: float = 0.5
+    likelihood_power: float = 1.0
 
     def __post_init__(self) -> None:
         types = tuple(self.types)
@@ -99,6 +104,11 @@ class ScenePrior:
             raise ValueError("appearance must be a NormalInverseGamma")
         if not isinstance(self.background, (NormalInverseGamma, KnownGaussian)):
             raise ValueError("background must be a NormalInverseGamma or a KnownGaussian")
+        power = self.likelihood_power
+        if not (isinstance(power, (int, float, np.floating)) and not isinstance(power, bool)
+                and math.isfinite(power) and 0.0 < power <= 1.0):
+            raise ValueError(f"likelihood_power must be a number in (0, 1], got {power!r}")
+        object.__setattr__(self, "likelihood_power", float(power))
         if self.intensity is not None:
             w = np.asarray(self.intensity, dtype=np.float64)
             if w.ndim != 2 or not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
@@ -166,7 +176,8 @@ class ScenePrior:
         """Build from a parsed TOML/JSON mapping (see ``from_toml`` for the format)."""
         if not isinstance(spec, dict):
             raise ValueError("prior: expected a table of settings")
-        known = {"types", "appearance", "background", "capacity", "intensity", "centre", "costs", "landing"}
+        known = {"types", "appearance", "background", "capacity", "intensity", "centre", "likelihood_power",
+                 "costs", "landing"}
         unknown = set(spec) - known
         if unknown:
             raise ValueError(f"prior: unknown field(s) {sorted(unknown)}")
@@ -201,6 +212,8 @@ class ScenePrior:
             kwargs["capacity"] = spec["capacity"]
         if "centre" in spec:
             kwargs["centre"] = float(spec["centre"])
+        if "likelihood_power" in spec:
+            kwargs["likelihood_power"] = spec["likelihood_power"]
         if "intensity" in spec:
             kwargs["intensity"] = np.asarray(spec["intensity"], dtype=np.float64)
         return cls(**kwargs)
@@ -210,6 +223,7 @@ class ScenePrior:
         """Load a prior from a TOML file::
 
             capacity = 64
+            likelihood_power = 1.0   # optional, in (0, 1]: a power (coarsened) likelihood
             [[types]]
             kind = "circle"
             rate = 2e-4

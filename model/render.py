@@ -7,7 +7,17 @@ marginal, so
 
     log p(y | scene) = sum_{k = 0..K} log m(n_k, s1_k, s2_k),
 
-a sum over components of the marginal of their sufficient statistics (``model.appearance``). Component
+a sum over components of the marginal of their sufficient statistics (``model.appearance``).
+
+**Power likelihood.** With ``prior.likelihood_power = beta < 1`` the pixel likelihood is raised to
+``beta`` before the colours are integrated out: for a Gaussian owner,
+``prod_i N(y_i | mu, s2)^beta = (2 pi s2)^(-beta n / 2) exp(-beta sum_i (y_i - mu)^2 / (2 s2))`` is the
+likelihood of ``beta n`` pixels with statistics ``beta (s1, s2)``, so
+
+    log int p(y_k | mu, s2)^beta dNIG(mu, s2) = log m(beta n_k, beta s1_k, beta s2_k)
+
+exactly (and a known-Gaussian background's log likelihood, linear in its statistics, is multiplied by
+``beta``). ``beta = 1`` is the model above. Component
 ``c < capacity`` is slot ``c``; component ``capacity`` is the background. A full render costs
 ``O(capacity * H * W)``: it is for initialisation and tests; moves use ``model.window``.
 """
@@ -90,8 +100,19 @@ def component_statistics(owner: OwnerMap, image: Image, num_components: int, cen
     return ComponentStatistics(n, s1, s2)
 
 
+def powered_statistics(prior: ScenePrior, stats: ComponentStatistics) -> ComponentStatistics:
+    """``beta (n, s1, s2)`` with ``beta = prior.likelihood_power``: the statistics whose plain marginal is the
+    power likelihood's (module docstring); ``stats`` itself for ``beta = 1``."""
+    power = prior.likelihood_power
+    if power == 1.0:
+        return stats
+    return ComponentStatistics(stats.n * power, stats.s1 * power, stats.s2 * power)
+
+
 def component_log_likelihood(prior: ScenePrior, stats: ComponentStatistics) -> Array:
-    """``(C + 1,)`` log marginal of each component's pixels (channels summed); background last."""
+    """``(C + 1,)`` log marginal of each component's pixels (channels summed); background last; under the
+    prior's likelihood power (module docstring)."""
+    stats = powered_statistics(prior, stats)
     n = stats.n[:, None]
     obj = jnp.sum(log_marginal_nig(n[:-1], stats.s1[:-1], stats.s2[:-1], prior.appearance, prior.centre), axis=-1)
     bg = prior.background
@@ -103,7 +124,8 @@ def component_log_likelihood(prior: ScenePrior, stats: ComponentStatistics) -> A
 
 
 def log_likelihood(prior: ScenePrior, scene: Scene, image: Image) -> Array:
-    """``log p(image | scene)`` by a full render (report eq. 3, colour parameters integrated out)."""
+    """``log p(image | scene)`` by a full render (report eq. 3, colour parameters integrated out), raised to
+    the prior's likelihood power."""
     shape = image.shape[:2]
     owner = owner_map(prior, scene, shape)
     stats = component_statistics(owner, image, scene.active.shape[0] + 1, prior.centre)

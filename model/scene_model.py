@@ -13,6 +13,7 @@ object iff ``i < num_objects``)::
         depth ~ U(0, 1)                   the occlusion key
     factor "intensity" = sum_j [log w(x_j, y_j) - log |B|_w + log(H W)]   (inhomogeneous prior only)
     factor "pixels"    = log p(image | scene)                               report eq. 3, collapsed
+                         (raised to ``prior.likelihood_power``, 1 unless coarsened: model.render)
 
 so ``numpyro.infer.util.log_density`` equals ``model.prior.log_prior + model.render.log_likelihood``
 (the uniform location sites give ``-log(H W)``; the intensity factor turns that into the

@@ -58,7 +58,7 @@ from jax.scipy.special import gammaln
 from model.appearance import LOG_2PI, NormalInverseGamma, log_likelihood_known_gaussian
 from model.prior import ScenePrior, circumradius
 from model.render import (ComponentStatistics, as_channels, component_log_likelihood, component_statistics,
-                          coverage, owner_map, pixel_centres)
+                          coverage, owner_map, pixel_centres, powered_statistics)
 from model.scene import Scene
 from model.types import Array, Image, OwnerMap
 
@@ -323,7 +323,13 @@ def nig_log_marginal_change(n: Array, s1: Array, s2: Array, dn: Array, ds1: Arra
 
 def component_log_likelihood_change(prior: ScenePrior, stats: ComponentStatistics, dn: Array, ds1: Array,
                                     ds2: Array) -> Array:
-    """``(C + 1,)`` change of each component's log marginal when its statistics change by ``(dn, ds1, ds2)``."""
+    """``(C + 1,)`` change of each component's log marginal when its statistics change by ``(dn, ds1, ds2)``,
+    under the prior's likelihood power (``model.render.powered_statistics``: statistics and changes scale
+    alike)."""
+    power = prior.likelihood_power
+    if power != 1.0:
+        stats = powered_statistics(prior, stats)
+        dn, ds1, ds2 = dn * power, ds1 * power, ds2 * power
     n, ddn = stats.n[:, None], dn[:, None]
     obj = nig_log_marginal_change(n[:-1], stats.s1[:-1], stats.s2[:-1], ddn[:-1], ds1[:-1], ds2[:-1],
                                   prior.appearance, prior.centre)

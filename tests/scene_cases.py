@@ -162,17 +162,19 @@ def assert_deltas_match(delta, ref, log_lik, labels) -> None:
 
 
 def reference_log_likelihood(prior: ScenePrior, owner: np.ndarray, image: np.ndarray) -> float:
-    """Float64 log p(image | owner map): NIG marginal per component (known Gaussian background)."""
+    """Float64 log p(image | owner map): NIG marginal per component (known Gaussian background), under the
+    prior's likelihood power ``beta`` (every pixel counts ``beta`` times: statistics scaled by ``beta``)."""
     y = np.asarray(image, np.float64)
     y = y[..., None] if y.ndim == 2 else y
     owner = np.asarray(owner).reshape(-1)
     z = y.reshape(-1, y.shape[-1])
     comps = prior.capacity + 1
-    n = np.bincount(owner, minlength=comps).astype(np.float64)
+    power = prior.likelihood_power
+    n = power * np.bincount(owner, minlength=comps).astype(np.float64)
     total = 0.0
     for ch in range(z.shape[1]):
-        s1 = np.bincount(owner, weights=z[:, ch], minlength=comps)
-        s2 = np.bincount(owner, weights=z[:, ch] ** 2, minlength=comps)
+        s1 = power * np.bincount(owner, weights=z[:, ch], minlength=comps)
+        s2 = power * np.bincount(owner, weights=z[:, ch] ** 2, minlength=comps)
         total += float(np.sum(_nig64(n[:-1], s1[:-1], s2[:-1], prior.appearance)))
         bg = prior.background
         if isinstance(bg, NormalInverseGamma):

@@ -73,3 +73,48 @@ def test_component_statistics():
     np.testing.assert_allclose(st.n, [1, 2, 1])
     np.testing.assert_allclose(st.s1[:, 0], [-0.3, 0.0, 0.4], atol=1e-6)
     np.testing.assert_allclose(st.s2[:, 0], [0.09, 0.02, 0.16], atol=1e-6)
+
+
+def test_power_likelihood_is_the_nig_integral_of_the_powered_gaussian():
+    """``log int prod_i N(y_i | mu, s2)^beta dNIG(mu, s2)`` by quadrature equals the engine's marginal of
+    ``beta (n, s1, s2)`` (model.render's power likelihood), for an object's pixels and for the background."""
+    from scipy import integrate, stats
+
+    from model.appearance import NormalInverseGamma
+    from model.render import ComponentStatistics, component_log_likelihood
+
+    beta = 0.3
+    nig = NormalInverseGamma(mean=0.4, kappa=0.5, alpha=3.0, beta=0.02)
+    prior = ScenePrior(types=(circle(1e-3, (2.0, 4.0)),), appearance=nig, background=nig, capacity=1,
+                       likelihood_power=beta)
+    y = np.array([0.61, 0.55, 0.70, 0.58, 0.66, 0.52])
+
+    def integrand(mu, s2):
+        log_lik = beta * np.sum(stats.norm.logpdf(y, mu, np.sqrt(s2)))
+        return np.exp(log_lik + stats.invgamma.logpdf(s2, nig.alpha, scale=nig.beta)
+                      + stats.norm.logpdf(mu, nig.mean, np.sqrt(s2 / nig.kappa)))
+
+    value, _ = integrate.dblquad(integrand, 1e-5, 0.5, -1.0, 2.0, epsabs=0, epsrel=1e-8)
+    z = y - prior.centre
+    n, s1, s2 = float(y.size), float(z.sum()), float((z * z).sum())
+    st = ComponentStatistics(jnp.array([n, n]), jnp.array([[s1], [s1]]), jnp.array([[s2], [s2]]))
+    got = np.asarray(component_log_likelihood(prior, st), np.float64)
+    np.testing.assert_allclose(got, np.log(value), atol=2e-4)
+
+
+def test_power_likelihood_of_a_known_gaussian_background_is_beta_times_the_likelihood():
+    from model.prior import KnownGaussian
+
+    types = (circle(1e-3, (2.0, 4.0)),)
+    image = jax.random.uniform(jax.random.PRNGKey(0), (12, 15))
+    # the objects' NIG part is not linear in beta, so an empty scene: background pixels only
+    empty = scene_from_lists(2, [], [], [], [])
+    bg = [log_likelihood(ScenePrior(types=types, capacity=2, background=KnownGaussian(0.5, 0.2),
+                                    likelihood_power=p), empty, image) for p in (1.0, 0.25)]
+    np.testing.assert_allclose(float(bg[1]), 0.25 * float(bg[0]), rtol=1e-5)
+
+
+@pytest.mark.parametrize("power", [0.0, 1.5, float("nan"), True])
+def test_likelihood_power_outside_the_unit_interval_is_rejected(power):
+    with pytest.raises(ValueError, match="likelihood_power"):
+        ScenePrior(types=(circle(1e-3, (2.0, 4.0)),), likelihood_power=power)

@@ -26,6 +26,8 @@ CASES = {
     # name: (prior, image shape, channels, states per edit kind)
     "grey_nig": (ScenePrior(types=SMALL_TYPES, capacity=12), (40, 52), 1, 100),
     "rgb_known": (ScenePrior(types=SMALL_TYPES, capacity=10, background=KnownGaussian(0.3, 0.05)), (33, 45), 3, 30),
+    # a power (coarsened) likelihood, beta = 0.1: statistics and their changes scale alike
+    "grey_power": (ScenePrior(types=SMALL_TYPES, capacity=8, likelihood_power=0.1), (36, 44), 1, 20),
     "largest": (ScenePrior(types=(circle(1e-3, (8.0, 14.0)), square(1e-3, (6.0, 10.0))), capacity=6), (24, 61), 1, 30),
 }
 
