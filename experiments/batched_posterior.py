@@ -17,12 +17,13 @@ between chunks a tqdm bar advances. A chunk keeps every ``thin``-th state's samp
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kernels.chain_restart import DEFAULT_GAP, restart_stuck_chains
 from kernels.rjmcmc import SceneRJMCMC, scene_sites
 from kernels.scene_state import MoveContext, init_state
 from model.prior import ScenePrior
@@ -37,7 +38,8 @@ RESYNC_EVERY = 1000
 def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Mapping[str, float], *, chains: int,
                  warmup: int, draws: int, thin: int = 1, chunk: int = 250, initial: Scene | None = None,
                  progress: bool = False, kernel_options: Mapping[str, Any] | None = None,
-                 sequential: bool = False) -> dict[str, np.ndarray]:
+                 sequential: bool = False, restart_at: Sequence[int] = (), restart_gap: float = DEFAULT_GAP
+                 ) -> dict[str, np.ndarray]:
     """Posterior draws for every image: sites of shape ``(B, chains, draws, ...)``.
 
     Parameters
@@ -55,6 +57,9 @@ def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Map
     sequential : run the images and chains one after another (``lax.map``) inside each iteration instead
         of ``vmap``-ing them (see the module docstring: under ``vmap`` the window engine's branches and
         bounded loops run for every chain at the cost of the slowest).
+    restart_at, restart_gap : warm-up iterations (multiples of ``chunk``, below ``warmup``) after which every
+        chain more than ``restart_gap`` nats of log joint below the best chain of its image continues from a
+        copy of the best one's scene (``kernels.chain_restart``; warm-up only, so the kept draws are exact).
     """
     images = np.asarray(images, np.float32)
     num_images = images.shape[0]
@@ -62,6 +67,10 @@ def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Map
     kernel = SceneRJMCMC(None, moves=tuple(moves), weights=dict(moves), target_accept=TARGET_ACCEPT,
                          **dict(kernel_options or {}))
     chunk = max(thin, (chunk // thin) * thin)
+    restart_at = sorted({int(t) for t in restart_at})
+    if any(t <= 0 or t >= warmup or t % chunk for t in restart_at):
+        raise ValueError(f"restart_at: iterations must be multiples of chunk={chunk} in (0, warmup={warmup}), "
+                         f"got {restart_at}")
 
     k_init, k_select = jax.random.split(key)
     chain_keys = jax.random.split(k_init, num_images * chains).reshape((num_images, chains) + k_init.shape)
@@ -116,6 +125,9 @@ def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Map
         if keep.any():
             collected.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], sites))
         t += chunk
+        if t in restart_at:
+            z, _ = restart_stuck_chains(states.z, states.z.log_prior + states.z.log_likelihood, restart_gap)
+            states = states._replace(z=z)
         bar.update(min(chunk, total - (t - chunk)))
     bar.close()
     out = {name: np.concatenate([c[name] for c in collected], axis=0) for name in collected[0]}

@@ -37,7 +37,7 @@ def mixture_step(select_key: PRNGKey, move_key: PRNGKey, state: SceneState, move
 
     def apply(mv: Move):
         if isinstance(mv, ProposalMove):
-            return lambda k, s, c: accept_proposal(mv.ctx, s, mv.propose(k, s, c), beta, count_penalty)
+            return lambda k, s, c: mv(k, s, c, beta, count_penalty)
         return lambda k, s, c: mv(k, s, c)
 
     move_id = jax.random.categorical(select_key, log_weights)

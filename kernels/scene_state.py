@@ -111,8 +111,11 @@ class ProposalMove:
                           log_proposal_ratio=jnp.asarray(p.log_proposal_ratio, jnp.float32),
                           valid=jnp.asarray(p.valid, bool))
 
-    def __call__(self, key: PRNGKey, state: SceneState, scale: Array) -> tuple[SceneState, MoveInfo]:
-        return accept_proposal(self.ctx, state, self.propose(key, state, scale))
+    def __call__(self, key: PRNGKey, state: SceneState, scale: Array, beta: float | Array = 1.0,
+                 count_penalty: float | Array = 0.0) -> tuple[SceneState, MoveInfo]:
+        """Propose, then accept or reject for the target of ``beta``, ``count_penalty``
+        (``metropolis_hastings_step``; the defaults are the posterior)."""
+        return accept_proposal(self.ctx, state, self.propose(key, state, scale), beta, count_penalty)
 
 
 def accept_proposal(ctx: MoveContext, state: SceneState, proposal: Proposal, beta: float | Array = 1.0,
