@@ -11,8 +11,10 @@ blocks, ``kernels.local_resampling``; ``sir``: ``kernels.bootstrap_flight``) it 
 * ``heading_rms_deg`` / ``heading_max_deg``: heading error (degrees);
 * ``map_f1``: F1 of the map (detections with probability >= 0.5) against the true objects whose centre
   some frame saw, predictions restricted to centres inside some true footprint (IoU >= 0.5 matches,
-  ``experiments.detection_metrics``); ``map_f1_distinct`` leaves out true objects whose colour is within
-  3 noise sd of the background (no detector can see them) and the predictions matched to them;
+  ``experiments.detection_metrics``, against all the world's objects: a prediction matched to an object
+  whose centre no frame saw, one overlapping the flight's edge, counts neither way); ``map_f1_distinct``
+  also leaves out true objects whose colour is within 3 noise sd of the background (no detector can see
+  them) and the predictions matched to them;
 * ``min_ess_frac``: the smallest ESS/N over frames 1..T-1 (per frame, the ESS of its last stage's
   weights, ``b = 1``, before resampling: track.json's ``ess``); ``min_stage_ess_frac``: the smallest
   over all stages;
@@ -41,31 +43,36 @@ import numpy as np
 
 
 def _footprint_contains(poses: np.ndarray, shape, x: float, y: float) -> bool:
-    h, w = shape
-    for px, py, a in poses:
-        c, s = math.cos(a), math.sin(a)
-        dx, dy = x - px, y - py
-        fx, fy = w / 2 + c * dx + s * dy, h / 2 - s * dx + c * dy
-        if 0 <= fx < w and 0 <= fy < h:
-            return True
-    return False
+    """Whether some frame (``poses`` ``(T, 3)``) sees the world point ``(x, y)`` (``model.flight.in_frame``)."""
+    from model.flight import Pose, in_frame
+
+    pose = Pose(*(np.asarray(poses[:, i], np.float32) for i in range(3)))
+    return bool(np.any(np.asarray(in_frame(pose, tuple(shape), np.float32(x), np.float32(y)))))
 
 
 def map_scores(objects: list[dict], truth_objects: list[dict], poses: np.ndarray, shape, background: float,
                noise_sd: float) -> tuple[float, float]:
-    """``(F1 over objects seen, F1 over distinguishable objects seen)`` (module docstring)."""
+    """``(F1 over objects seen, F1 over distinguishable objects seen)`` (module docstring).
+
+    Seen means the centre lies in some frame, for true objects and predictions alike. A prediction is
+    matched against every true object of the world, and one matched to a true object whose centre no
+    frame saw (an object overlapping the flight's edge, part of it in view) counts neither way -- a
+    don't-care object, as the faint ones in the second score: its centre can be anywhere the pixels
+    allow, and a map that places it correctly must not be charged a false positive."""
     from experiments.detection_metrics import iou_matrix, match_objects
 
-    truth = [o for o in truth_objects if o["visible_frames"]]
+    truth = list(truth_objects)
+    seen = [bool(o["visible_frames"]) for o in truth]
     pred = [o for o in objects if o["probability"] >= 0.5 and _footprint_contains(poses, shape, o["x"], o["y"])]
     matches = match_objects(pred, truth, iou=iou_matrix(pred, truth)) if pred and truth else []
-    tp = len(matches)
-    f1 = 2 * tp / max(2 * tp + (len(pred) - tp) + (len(truth) - tp), 1)
-    distinct = [abs(o["colour"][0] - background) >= 3 * noise_sd for o in truth]
+    tp = sum(seen[t] for _, t in matches)
+    fp = len(pred) - len(matches)
+    fn = sum(seen) - tp
+    f1 = 2 * tp / max(2 * tp + fp + fn, 1)
+    distinct = [s and abs(o["colour"][0] - background) >= 3 * noise_sd for s, o in zip(seen, truth)]
     tp_d = sum(distinct[t] for _, t in matches)
-    fp_d = len(pred) - tp  # unmatched predictions; those matched to faint objects count neither way
     fn_d = sum(distinct) - tp_d
-    f1_d = 2 * tp_d / max(2 * tp_d + fp_d + fn_d, 1)
+    f1_d = 2 * tp_d / max(2 * tp_d + fp + fn_d, 1)  # predictions matched to faint objects count neither way
     return f1, f1_d
 
 
