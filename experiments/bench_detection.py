@@ -18,7 +18,9 @@ Scores (``experiments.detection_metrics``), per noise level: precision, recall a
 detections with probability >= 0.5 against the identifiable true objects -- a true object whose visible pixels
 differ from their surroundings by under ``MIN_SNR`` standard errors, or with under half its area visible, is
 *difficult* and ignored (PASCAL VOC's rule; the simulation draws colours independently, so some objects have
-the background's colour) -- with the F1 against every true object beside it (``F1all``), skyscene's type accuracy over matched objects, mean absolute count
+the background's colour: the same test is made against the background's colour, since such an object
+touching others passes the ring test but is invisible where it meets the background) -- with the F1 against
+every true object beside it (``F1all``), skyscene's type accuracy over matched objects, mean absolute count
 error, and seconds per image (skyscene: wall time of the whole batch, compilation included, divided by the
 number of scenes). The calibration table bins all of skyscene's detections by probability and gives the
 fraction that match a true object; its largest gap to the diagonal is printed.
@@ -84,7 +86,8 @@ def simulate_scenes(seed: int, num_scenes: int) -> list[dict]:
             area = math.pi * obj["size"] ** 2 if obj["type"] == "circle" else 4 * obj["size"] ** 2
             shown = float(visible.sum()) / max(area * _inside_fraction(obj), 1.0)
             occluded += int(shown < 0.95)
-            obj["difficult"] = bool(shown < MIN_VISIBLE or _snr(grey, visible, noise) < MIN_SNR)
+            obj["difficult"] = bool(shown < MIN_VISIBLE or _snr(grey, visible, noise) < MIN_SNR
+                                    or _background_snr(grey, visible, owner == prior.capacity, noise) < MIN_SNR)
             truth.append(obj)
         scenes.append({"image": np.asarray(image, np.float32), "truth": truth, "noise": noise, "occluded": occluded})
     return scenes
@@ -100,6 +103,20 @@ def _snr(grey: np.ndarray, visible: np.ndarray, noise: float) -> float:
     if n == 0 or not ring.any():
         return 0.0
     return math.sqrt(n) * abs(float(grey[visible].mean() - grey[ring].mean())) / noise
+
+
+def _background_snr(grey: np.ndarray, visible: np.ndarray, background: np.ndarray, noise: float) -> float:
+    """``sqrt(n) |mean(visible) - median(background pixels)| / sigma``: the evidence of an object's ``n``
+    visible pixels against the background's colour. An object of the background's colour that touches
+    other objects passes the ring test (its ring is theirs) yet is invisible where it meets the background:
+    its pixels are explained as background showing through, and no detector can find it. Infinite when the
+    scene has no background pixels."""
+    n = int(visible.sum())
+    if n == 0:
+        return 0.0
+    if not background.any():
+        return math.inf
+    return math.sqrt(n) * abs(float(grey[visible].mean() - np.median(grey[background]))) / noise
 
 
 def _inside_fraction(obj: dict) -> float:
@@ -190,6 +207,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--moves", default=None, metavar="NAME:WEIGHT,...",
                         help="skyscene's move mixture (default: the detector's, as skyscene detect)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.add_argument("--details", default=None, metavar="PATH",
+                        help="also write every scene's true objects and skyscene's detections to this JSON file")
+    parser.add_argument("--errors", action="store_true",
+                        help="print skyscene's errors: each false positive, miss and type error of every scene")
     args = parser.parse_args(argv)
     if args.scenes < len(NOISE_LEVELS):
         parser.error(f"--scenes must be >= {len(NOISE_LEVELS)}")
@@ -215,11 +236,54 @@ def main(argv: list[str] | None = None) -> int:
         "detectors": {k: {kk: vv for kk, vv in v.items() if kk != "matches"} for k, v in results.items()},
         "calibration": table, "calibration_max_gap": gap,
     }
+    if args.details:
+        from experiments.cli_support import write_json
+
+        write_json(args.details, {"scenes": [{"noise": s["noise"], "truth": s["truth"], "skyscene": d}
+                                             for s, d in zip(scenes, sky_detections)]})
     if args.json:
         print(json.dumps(report, indent=2))
     else:
         print(format_report(report))
+    if args.errors:
+        print("\n".join(error_lines(scenes, sky_detections)))
     return 0
+
+
+def error_lines(scenes: list[dict], detections: list[list[dict]]) -> list[str]:
+    """One line per skyscene error (detections with probability >= 0.5 against the identifiable objects):
+    false positives with their best IoU to any true object (a copy of a real object, or a spurious one) and
+    their distance to the image border; misses with their visibility; type errors."""
+    from experiments.detection_metrics import PROBABILITY_THRESHOLD, iou_matrix, match_objects
+
+    lines = ["skyscene errors (scene, noise): kind, object, probability, best IoU with a true object, "
+             "distance to the border (px)"]
+    for i, (scene, found) in enumerate(zip(scenes, detections)):
+        shown = [d for d in found if d["probability"] >= PROBABILITY_THRESHOLD]
+        truth = scene["truth"]
+        pairs = match_objects(shown, truth)
+        matched_p = {p for p, _ in pairs}
+        matched_t = {t for _, t in pairs}
+        iou = iou_matrix(shown, truth) if shown and truth else np.zeros((len(shown), len(truth)))
+
+        def where(o):
+            border = min(o["x"], o["y"], SHAPE[1] - o["x"], SHAPE[0] - o["y"]) - o["size"]
+            return f"{o['type']:<6} x {o['x']:6.1f} y {o['y']:6.1f} size {o['size']:5.1f} border {border:6.1f}"
+
+        for p, d in enumerate(shown):
+            if p not in matched_p:
+                best = float(iou[p].max()) if truth else 0.0
+                lines.append(f"  scene {i:2d} ({scene['noise']}): FP   {where(d)} p {d['probability']:.2f} "
+                             f"best IoU {best:.2f}")
+        for t, o in enumerate(truth):
+            if t not in matched_t and not o["difficult"]:
+                best = float(iou[:, t].max()) if shown else 0.0
+                lines.append(f"  scene {i:2d} ({scene['noise']}): MISS {where(o)} best IoU {best:.2f}")
+        for p, t in pairs:
+            if shown[p]["type"] != truth[t]["type"] and not truth[t]["difficult"]:
+                lines.append(f"  scene {i:2d} ({scene['noise']}): TYPE {where(truth[t])} called "
+                             f"{shown[p]['type']} ({shown[p]['type_probabilities']})")
+    return lines
 
 
 def format_report(report: dict) -> str:

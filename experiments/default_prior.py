@@ -45,6 +45,22 @@ image passed to the sampler is
 the original with its background flattened at its typical level. On an image whose background is already
 flat, ``b`` is constant up to ~0.05 noise sd (each mesh has hundreds of pixels), so ``y' ~ y``.
 
+**Likelihood power: a correlated residual is not white noise.** The flattened coins photograph's
+background still varies with sd 0.045 (three times its pixel noise 0.016, from neighbour differences), and
+that residual texture is correlated over tens to hundreds of pixels. Under the iid pixel likelihood a
+background-coloured disc on a smooth patch then gains hundreds of nats (it explains its pixels with a
+smaller variance and a shifted mean), and the chains filled every slot with such discs. A finer mesh does
+not cure it: meshes of 16-24 px remove some large-scale residual but mask more of the texture as objects,
+and random discs still gained up to 50-75 nats. What is wrong is the iid assumption, so the default prior
+raises the likelihood to the power ``beta = 1 / tau`` (``ScenePrior.likelihood_power``, a coarsened
+posterior in the sense of Miller & Dunson 2019), ``tau`` the residual's correlation area at the largest
+smallest object's scale (``correlation_area``): then ``n`` correlated pixels count as ``n / tau``
+independent ones. White noise gives ``tau ~ 1`` and the exact likelihood (``likelihood_power``: below
+``CORRELATION_LIMIT`` nothing changes), so the synthetic benchmark is unaffected; the coins photograph gives
+``tau ~ 69`` (block side 9 px). (The residual is correlated further than that -- ``tau`` is ~185 at
+14 px -- but coarsening by the larger area made the weakest coins' evidence, ~13 nats left out one at a
+time, smaller than an object's prior cost, ~14 nats, and the chains kept 5-15 of the 24.)
+
 Why not model the background inside the likelihood? A background with a low-order polynomial mean would
 need per-component regression statistics (``sum x^a y^b z`` for every monomial) in the window engine and a
 normal-inverse-gamma regression marginal; the engine's components are constant-mean. Local background
@@ -85,6 +101,13 @@ MASK_DILATION = 2
 """Pixels by which the object mask is grown (objects' soft edges)."""
 MIN_MESH_FRACTION = 0.2
 """A mesh with fewer unmasked pixels than this fraction takes its neighbours' value."""
+MIN_BLOCKS = 100
+"""Fewest object-free blocks from which ``correlation_area`` measures a block variance (relative standard
+error of the robust variance ~ 0.17)."""
+CORRELATION_LIMIT = 3.0
+"""A residual correlation area below this is taken for white noise (``likelihood_power`` 1): the robust
+block variance from ``MIN_BLOCKS`` blocks has a relative standard error of ~0.25, and faint objects the
+mask misses add to it; on the detection benchmark's 40 white-noise scenes the estimate reaches 1.8."""
 
 
 class BackgroundEstimate(NamedTuple):
@@ -94,12 +117,14 @@ class BackgroundEstimate(NamedTuple):
     level : ``median_p b(p)``, the level the flattened image keeps.
     noise_sd : robust pixel-noise sd ``sigma``.
     mesh : the mesh side in pixels.
+    masked : (H, W) bool, the pixels the last pass left out as objects' (None if not estimated).
     """
 
     background: np.ndarray
     level: float
     noise_sd: float
     mesh: int
+    masked: np.ndarray | None = None
 
 
 def size_range(shape: tuple[int, int]) -> tuple[float, float]:
@@ -194,7 +219,7 @@ def estimate_background(image: np.ndarray, mesh: int | None = None) -> Backgroun
         spread = _clipped_sd(residual[~masked])
         masked = ndimage.binary_dilation(np.abs(residual) > CLIP_SIGMA * spread, iterations=MASK_DILATION)
     return BackgroundEstimate(background=background.astype(np.float32), level=float(np.median(background)),
-                              noise_sd=noise_sd(image), mesh=mesh)
+                              noise_sd=noise_sd(image), mesh=mesh, masked=masked)
 
 
 def _mesh_grid(grey: np.ndarray, masked: np.ndarray, row_edges: np.ndarray, col_edges: np.ndarray) -> np.ndarray:
@@ -251,6 +276,71 @@ def flatten_background(image: np.ndarray, estimate: BackgroundEstimate | None = 
     if image.ndim == 3:
         shift = shift[..., None]
     return (np.asarray(image, np.float32) - shift).astype(np.float32), estimate
+
+
+def correlation_area(image: np.ndarray, estimate: BackgroundEstimate | None = None) -> float:
+    """``tau``: how many pixels of the background residual count as one independent pixel, at the scale of
+    the smallest object.
+
+    With the residual ``r = y - b`` (grey mean of the channels) cut into ``k x k`` blocks,
+    ``k = round(2 r_lo)`` (the smallest object's diameter, ``size_range``), and the blocks holding a masked
+    (object) pixel left out,
+
+        tau = k^2 Var(block means of r) / Var(r),
+
+    both variances robust (``(1.4826 MAD)^2``, so residual objects the mask missed do not count). For iid
+    noise ``Var(mean of k^2 pixels) = Var(r) / k^2`` and ``tau = 1``; for a residual correlated over
+    ``A`` pixels ``tau`` grows with ``k`` up to ``~A``, and an object of ``k^2`` pixels carries the
+    evidence of ``k^2 / tau`` independent ones. Measured at the smallest object's scale, ``tau`` is what
+    every object's evidence is at least overcounted by (larger objects' more, if the correlation reaches
+    further), and it can be measured between the objects of a crowded image. 1 when fewer than
+    ``MIN_BLOCKS`` object-free blocks remain (nothing to measure).
+    """
+    grey = _as_channels(image).mean(axis=-1).astype(np.float64)
+    estimate = estimate_background(image) if estimate is None else estimate
+    h, w = grey.shape
+    k = max(2, int(round(2.0 * size_range((h, w))[0])))
+    rows, cols = h // k, w // k
+    if rows * cols < MIN_BLOCKS:
+        return 1.0
+    blocks = _blocks(grey - estimate.background, k, rows, cols)
+    if estimate.masked is not None:
+        blocks = blocks[~_blocks(estimate.masked, k, rows, cols).any(axis=1)]
+    pixel_var = _robust_variance(blocks.reshape(-1)) if blocks.shape[0] >= MIN_BLOCKS else 0.0
+    if pixel_var <= 0:
+        return 1.0
+    return float(max(k * k * _robust_variance(blocks.mean(axis=1)) / pixel_var, 1e-6))
+
+
+def background_and_power(image: np.ndarray) -> tuple[BackgroundEstimate, float]:
+    """The mesh background of ``image`` and the default prior's likelihood power
+    ``likelihood_power(correlation_area(image, estimate))`` (module docstring).
+
+    The mesh stays the default one even when the residual is correlated: on the coins photograph, meshes
+    half as wide (38 px) masked 46% of the image as objects (texture included) instead of 24%, and the
+    detector found 22 coins with 10 false positives instead of 24 with 3-6.
+    """
+    estimate = estimate_background(image)
+    return estimate, likelihood_power(correlation_area(image, estimate))
+
+
+def _blocks(values: np.ndarray, k: int, rows: int, cols: int) -> np.ndarray:
+    """``(rows * cols, k * k)``: the top-left ``rows x cols`` grid of ``k x k`` blocks of ``values``."""
+    cut = values[:rows * k, :cols * k]
+    return cut.reshape(rows, k, cols, k).transpose(0, 2, 1, 3).reshape(rows * cols, k * k)
+
+
+def likelihood_power(tau: float) -> float:
+    """The likelihood power ``beta`` of the default prior (``ScenePrior.likelihood_power``) for a residual
+    correlation area ``tau`` (``correlation_area``): ``1 / tau`` -- the iid pixel likelihood raised to
+    ``1 / tau`` counts each object's evidence once per independent pixel (a coarsened posterior, Miller &
+    Dunson 2019) -- when ``tau >= CORRELATION_LIMIT``, else 1 (white noise: the exact likelihood)."""
+    return 1.0 if not tau >= CORRELATION_LIMIT else float(1.0 / tau)
+
+
+def _robust_variance(values: np.ndarray) -> float:
+    """``(1.4826 MAD)^2``: a Gaussian's variance, robust to a minority of outliers."""
+    return float((1.4826 * np.median(np.abs(values - np.median(values)))) ** 2)
 
 
 def _clipped_mode(values: np.ndarray) -> float:

@@ -244,14 +244,22 @@ def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None
     """The image the sampler sees and the prior: ``(prepared_image, prior)``.
 
     With ``flatten`` the smooth background is subtracted (``experiments.default_prior``); without ``prior``
-    the default prior for ``types`` is built from the image. ``UserError`` if a given prior does not fit
+    the default prior for ``types`` is built from the image, its likelihood power from the background
+    residual's correlation area (``default_prior.likelihood_power``: 1 for white noise). ``UserError`` if a given prior does not fit
     the image (an intensity map of another shape).
     """
-    from experiments.default_prior import DEFAULT_TYPES, default_prior, flatten_background
+    import dataclasses
 
-    prepared = flatten_background(image)[0] if flatten else np.asarray(image, np.float32)
+    from experiments.default_prior import DEFAULT_TYPES, background_and_power, default_prior, flatten_background
+
+    estimate, power = background_and_power(image)
+    prepared = flatten_background(image, estimate)[0] if flatten else np.asarray(image, np.float32)
     if prior is None:
         prior = default_prior(image.shape[:2], types if types is not None else DEFAULT_TYPES)
+        # a photograph's residual texture is correlated over many pixels: the default prior coarsens the
+        # likelihood by its measured correlation area (1 for white noise: the exact likelihood)
+        if power != 1.0:
+            prior = dataclasses.replace(prior, likelihood_power=power)
     try:
         prior.check_shape(tuple(image.shape[:2]))
     except ValueError as err:
@@ -284,16 +292,21 @@ def initial_scene(image: np.ndarray, prior, init: str = KERNEL_INIT, proposal=No
     return segmentation_scene(image, prior, noise_sd(image))
 
 
-def build_kernel(seed: int = 0, moves: Mapping[str, float] | None = None, init="empty", proposal=None):
+def build_kernel(seed: int = 0, moves: Mapping[str, float] | None = None, init="empty", proposal=None,
+                 likelihood_power: float = 1.0):
     """The detector's ``SceneRJMCMC``: ``moves`` (default ``kernel_moves()``) with their weights, started
     from ``init`` (a ``Scene``, "empty" or "saturated"), its fitted moves drawing from ``proposal``
-    (default: fitted to the image by the kernel), with the annealed warm-up ``KERNEL_OPTIONS``."""
+    (default: fitted to the image by the kernel), with the annealed warm-up ``KERNEL_OPTIONS``; under a
+    prior with ``likelihood_power`` ``beta < 1`` the warm-up's per-object penalty is ``beta`` times as
+    large (it is measured against likelihood gains, which the power scales by ``beta``)."""
     from kernels.rjmcmc import SceneRJMCMC
     from model.scene_model import scene_model
 
     moves = kernel_moves() if moves is None else moves
+    options = dict(KERNEL_OPTIONS)
+    options["anneal_count_penalty"] = options["anneal_count_penalty"] * float(likelihood_power)
     return SceneRJMCMC(scene_model, moves=tuple(moves), weights=dict(moves), init=init, seed=seed,
-                       proposal=proposal, **KERNEL_OPTIONS)
+                       proposal=proposal, **options)
 
 
 def sample(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
@@ -304,7 +317,7 @@ def sample(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     import jax
     import numpyro
 
-    kernel = build_kernel(seed, moves, initial_scene(image, prior))
+    kernel = build_kernel(seed, moves, initial_scene(image, prior), likelihood_power=prior.likelihood_power)
     key = jax.random.PRNGKey(seed)
     if devices > 1:
         from kernels.sharding import device_mesh, shard_leading_axis
@@ -335,7 +348,8 @@ def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = 
     from model.scene import empty_scene
 
     proposal = fitted_proposal(image, prior)
-    kernel = build_kernel(seed, moves, KERNEL_INIT if KERNEL_INIT in ("empty", "saturated") else "empty", proposal)
+    kernel = build_kernel(seed, moves, KERNEL_INIT if KERNEL_INIT in ("empty", "saturated") else "empty", proposal,
+                          likelihood_power=prior.likelihood_power)
     sampler = SequentialSampler(kernel, prior, chains=chains, chunk=SEQUENTIAL_CHUNK)
     # the sampler compiles (most of a cold run) while the greedy start and the initial states are built
     sampler.precompile(image, warmup=warmup, initial=empty_scene(prior.capacity))
@@ -380,15 +394,18 @@ def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     shape = tuple(image.shape[:2])
     occupancy = occupancy_map(prior, samples, shape)
     seconds = time.perf_counter() - start
-    diagnostics = diagnostics_dict(idata, samples, extra, move_names, prior.capacity, warmup=warmup, seconds=seconds)
+    diagnostics = diagnostics_dict(idata, samples, extra, move_names, prior.capacity, warmup=warmup, seconds=seconds,
+                                   likelihood_power=prior.likelihood_power)
     document = detections_document(summary, shape, diagnostics)
     return DetectionResult(document, summary, samples, occupancy, idata, diagnostics, np.asarray(image), prior, seconds)
 
 
 def diagnostics_dict(idata, samples: Mapping[str, np.ndarray], extra: Mapping[str, np.ndarray],
-                     move_names: Sequence[str], capacity: int, *, warmup: int, seconds: float) -> dict:
+                     move_names: Sequence[str], capacity: int, *, warmup: int, seconds: float,
+                     likelihood_power: float = 1.0) -> dict:
     """R-hat and bulk ESS (ArviZ, rank-normalised) of the count and the log likelihood, acceptance per move
-    over the collected draws, each chain's most frequent count, capacity hits, and warnings."""
+    over the collected draws, each chain's most frequent count, capacity hits, the likelihood power the
+    posterior was sampled under, and warnings."""
     import arviz as az
 
     def stat(fn, var):
@@ -412,7 +429,7 @@ def diagnostics_dict(idata, samples: Mapping[str, np.ndarray], extra: Mapping[st
         "chain_count_modes": modes,
         "num_chains": int(chains), "num_draws": int(draws), "num_warmup": int(warmup),
         "capacity": int(capacity), "capacity_reached": bool(counts.max() >= capacity),
-        "seconds": float(seconds),
+        "seconds": float(seconds), "likelihood_power": float(likelihood_power),
     }
     if chains > 1 and all(np.all(c == c[0]) for c in counts) and len(set(modes)) == 1:
         # every chain sat at the same count: R-hat is undefined (no variance) but the chains agree
@@ -513,6 +530,9 @@ def diagnostics_text(diag: Mapping[str, Any], source: str = "image") -> str:
              f"log likelihood   R-hat {fmt(diag['rhat_log_lik'])}   ESS {fmt(diag['ess_log_lik'], 0)}",
              f"most frequent count per chain: {diag['chain_count_modes']}",
              f"capacity {diag['capacity']}" + (" (reached)" if diag["capacity_reached"] else " (not reached)"),
+             f"likelihood power {diag.get('likelihood_power', 1.0):.4g}"
+             + (" (coarsened: the background residual is spatially correlated)"
+                if diag.get("likelihood_power", 1.0) < 1.0 else " (exact likelihood)"),
              "",
              "acceptance rate per move (collected draws):"]
     for name, rate in diag["acceptance"].items():

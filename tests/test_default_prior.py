@@ -99,3 +99,47 @@ def test_colour_images_are_flattened_per_channel():
     for c in range(3):
         assert abs(np.polyfit(xx[0], flat[..., c].mean(axis=0), 1)[0]) < 2e-4
     assert flat[..., 2].mean() - flat[..., 0].mean() == pytest.approx(0.2, abs=0.01)
+
+
+def _with_discs(image: np.ndarray, value: float) -> np.ndarray:
+    """``image`` with four bright discs (objects the background mask must leave out)."""
+    h, w = image.shape
+    yy, xx = np.mgrid[:h, :w] + 0.5
+    out = image.copy()
+    for cx, cy, r in ((0.25, 0.3, 0.06), (0.7, 0.25, 0.08), (0.4, 0.75, 0.07), (0.8, 0.8, 0.05)):
+        out[(xx - cx * w) ** 2 + (yy - cy * h) ** 2 < (r * h) ** 2] = value
+    return out
+
+
+def test_white_noise_has_correlation_area_one_and_the_exact_likelihood():
+    rng = np.random.default_rng(5)
+    for sd in (0.02, 0.2):
+        image = _with_discs(0.4 + sd * rng.standard_normal((160, 192)), 0.4 + 8 * sd)
+        tau = dp.correlation_area(image)
+        # the robust block variance from >= MIN_BLOCKS blocks: relative standard error ~0.25
+        assert 0.5 < tau < 1.75, (sd, tau)
+        assert dp.likelihood_power(tau) == 1.0
+
+
+def test_smooth_texture_is_measured_and_coarsens_the_likelihood():
+    """Gaussian-smoothed white noise (kernel sd ``s``) is correlated over ``4 pi s^2`` pixels (50 here): the
+    block estimate measures a good part of that area (blocks of ``k = 8`` px weigh lags by
+    ``(1 - |d| / k)``: ~26; blocks with the texture's largest excursions are masked), far from white noise's
+    1, and the power is its inverse."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(6)
+    s = 2.0
+    field = ndimage.gaussian_filter(rng.standard_normal((256, 320)), s, mode="wrap")
+    texture = 0.03 * field / field.std()
+    image = _with_discs(0.4 + texture + 0.005 * rng.standard_normal(texture.shape), 0.8)
+    tau = dp.correlation_area(image)
+    area = 4 * math.pi * s * s
+    assert 0.3 * area < tau < 0.7 * area
+    assert dp.likelihood_power(tau) == pytest.approx(1.0 / tau)
+    # skyscene detect's default prior carries it; white noise keeps the exact likelihood
+    from experiments.detect import prepare
+
+    assert dp.background_and_power(image)[1] == pytest.approx(1.0 / tau)
+    assert prepare(image.astype(np.float32))[1].likelihood_power == pytest.approx(1.0 / tau, rel=1e-3)
+    assert prepare((0.4 + 0.05 * rng.standard_normal((96, 96))).astype(np.float32))[1].likelihood_power == 1.0
