@@ -76,9 +76,11 @@ def test_component_statistics():
 
 
 def test_power_likelihood_is_the_nig_integral_of_the_powered_gaussian():
-    """``log int prod_i N(y_i | mu, s2)^beta dNIG(mu, s2)`` by quadrature equals the engine's marginal of
-    ``beta (n, s1, s2)`` (model.render's power likelihood), for an object's pixels and for the background."""
-    from scipy import integrate, stats
+    """``log int prod_i N(y_i | mu, s2)^beta dNIG(mu, s2)`` by quadrature (a fine grid over ``mu`` and
+    ``log s2``) equals the engine's marginal of ``beta (n, s1, s2)`` (model.render's power likelihood), for
+    an object's pixels and for the background."""
+    from scipy import stats
+    from scipy.special import logsumexp
 
     from model.appearance import NormalInverseGamma
     from model.render import ComponentStatistics, component_log_likelihood
@@ -88,30 +90,34 @@ def test_power_likelihood_is_the_nig_integral_of_the_powered_gaussian():
     prior = ScenePrior(types=(circle(1e-3, (2.0, 4.0)),), appearance=nig, background=nig, capacity=1,
                        likelihood_power=beta)
     y = np.array([0.61, 0.55, 0.70, 0.58, 0.66, 0.52])
-
-    def integrand(mu, s2):
-        log_lik = beta * np.sum(stats.norm.logpdf(y, mu, np.sqrt(s2)))
-        return np.exp(log_lik + stats.invgamma.logpdf(s2, nig.alpha, scale=nig.beta)
-                      + stats.norm.logpdf(mu, nig.mean, np.sqrt(s2 / nig.kappa)))
-
-    value, _ = integrate.dblquad(integrand, 1e-5, 0.5, -1.0, 2.0, epsabs=0, epsrel=1e-8)
+    mu = np.linspace(-1.0, 2.0, 601)[:, None]
+    log_s2 = np.linspace(np.log(1e-5), np.log(2.0), 601)[None, :]
+    s2 = np.exp(log_s2)
+    log_lik = beta * (-0.5 * y.size * np.log(2 * np.pi * s2)
+                      - 0.5 * ((y[None, None, :] - mu[..., None]) ** 2).sum(-1) / s2)
+    log_density = (log_lik + stats.invgamma.logpdf(s2, nig.alpha, scale=nig.beta) + log_s2  # ds2 = s2 dlog s2
+                   + stats.norm.logpdf(mu, nig.mean, np.sqrt(s2 / nig.kappa)))
+    cell = (mu[1, 0] - mu[0, 0]) * (log_s2[0, 1] - log_s2[0, 0])
+    expected = logsumexp(log_density) + np.log(cell)
     z = y - prior.centre
-    n, s1, s2 = float(y.size), float(z.sum()), float((z * z).sum())
-    st = ComponentStatistics(jnp.array([n, n]), jnp.array([[s1], [s1]]), jnp.array([[s2], [s2]]))
+    n, s1, s2_sum = float(y.size), float(z.sum()), float((z * z).sum())
+    st = ComponentStatistics(jnp.array([n, n]), jnp.array([[s1], [s1]]), jnp.array([[s2_sum], [s2_sum]]))
     got = np.asarray(component_log_likelihood(prior, st), np.float64)
-    np.testing.assert_allclose(got, np.log(value), atol=2e-4)
+    np.testing.assert_allclose(got, expected, atol=1e-3)
+    exact = ScenePrior(types=prior.types, appearance=nig, background=nig, capacity=1)
+    assert np.all(np.abs(np.asarray(component_log_likelihood(exact, st)) - got) > 1.0)  # beta matters
 
 
 def test_power_likelihood_of_a_known_gaussian_background_is_beta_times_the_likelihood():
     from model.prior import KnownGaussian
+    from model.render import ComponentStatistics, component_log_likelihood
 
     types = (circle(1e-3, (2.0, 4.0)),)
-    image = jax.random.uniform(jax.random.PRNGKey(0), (12, 15))
-    # the objects' NIG part is not linear in beta, so an empty scene: background pixels only
-    empty = scene_from_lists(2, [], [], [], [])
-    bg = [log_likelihood(ScenePrior(types=types, capacity=2, background=KnownGaussian(0.5, 0.2),
-                                    likelihood_power=p), empty, image) for p in (1.0, 0.25)]
-    np.testing.assert_allclose(float(bg[1]), 0.25 * float(bg[0]), rtol=1e-5)
+    st = ComponentStatistics(jnp.array([0.0, 0.0, 180.0]), jnp.zeros((3, 1)), jnp.array([[0.0], [0.0], [3.1]]))
+    back = [float(component_log_likelihood(ScenePrior(types=types, capacity=2, likelihood_power=p,
+                                                      background=KnownGaussian(0.5, 0.2)), st)[-1])
+            for p in (1.0, 0.25)]
+    np.testing.assert_allclose(back[1], 0.25 * back[0], rtol=1e-5)
 
 
 @pytest.mark.parametrize("power", [0.0, 1.5, float("nan"), True])

@@ -26,8 +26,6 @@ CASES = {
     # name: (prior, image shape, channels, states per edit kind)
     "grey_nig": (ScenePrior(types=SMALL_TYPES, capacity=12), (40, 52), 1, 100),
     "rgb_known": (ScenePrior(types=SMALL_TYPES, capacity=10, background=KnownGaussian(0.3, 0.05)), (33, 45), 3, 30),
-    # a power (coarsened) likelihood, beta = 0.1: statistics and their changes scale alike
-    "grey_power": (ScenePrior(types=SMALL_TYPES, capacity=8, likelihood_power=0.1), (36, 44), 1, 20),
     "largest": (ScenePrior(types=(circle(1e-3, (8.0, 14.0)), square(1e-3, (6.0, 10.0))), capacity=6), (24, 61), 1, 30),
 }
 
@@ -138,3 +136,29 @@ def test_object_larger_than_prior_is_flagged_not_wrong():
     assert np.isnan(delta) and not bool(update.exact)
     after = window.commit(cache, update, True)
     np.testing.assert_array_equal(after.owner, cache.owner)
+
+
+@pytest.mark.parametrize("background", [None, KnownGaussian(0.3, 0.05)])
+def test_change_under_a_likelihood_power_is_the_difference_of_powered_marginals(background):
+    """The engine's per-component change (``component_log_likelihood_change``, all its windows use it) under
+    ``likelihood_power = 0.1`` equals the difference of the powered full marginals
+    (``render.component_log_likelihood``) of the statistics before and after: every pixel moved counts 0.1."""
+    kwargs = {} if background is None else {"background": background}
+    prior = ScenePrior(types=SMALL_TYPES, capacity=3, likelihood_power=0.1, **kwargs)
+    rng = np.random.default_rng(0)
+    n = np.array([40.0, 12.0, 0.0, 900.0])
+    z = [rng.normal(0.1 * c, 0.05, int(k)) for c, k in enumerate(n)]
+    stats = render.ComponentStatistics(jnp.asarray(n), jnp.asarray([[v.sum()] for v in z]),
+                                       jnp.asarray([[(v * v).sum()] for v in z]))
+    moved = rng.normal(0.0, 0.05, 7)  # 7 pixels move from the background to component 2
+    dn = jnp.asarray([0.0, 0.0, 7.0, -7.0])
+    ds1 = jnp.asarray([[0.0], [0.0], [moved.sum()], [-moved.sum()]])
+    ds2 = jnp.asarray([[0.0], [0.0], [(moved * moved).sum()], [-(moved * moved).sum()]])
+    after = render.ComponentStatistics(stats.n + dn, stats.s1 + ds1, stats.s2 + ds2)
+    change = np.asarray(window.component_log_likelihood_change(prior, stats, dn, ds1, ds2), np.float64)
+    expected = (np.asarray(render.component_log_likelihood(prior, after), np.float64)
+                - np.asarray(render.component_log_likelihood(prior, stats), np.float64))
+    np.testing.assert_allclose(change, expected, atol=2e-3)
+    exact = ScenePrior(types=SMALL_TYPES, capacity=3, **kwargs)
+    assert abs(float(np.sum(window.component_log_likelihood_change(exact, stats, dn, ds1, ds2)))
+               - float(np.sum(change))) > 0.5  # the power matters
