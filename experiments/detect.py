@@ -8,7 +8,10 @@ Pipeline
 2. **Prior and background.** Without ``--prior`` the defaults of ``experiments.default_prior`` are used
    (sizes and rates scaled to the image, appearance prior from the image's noise level). Unless
    ``--background raw``, a sigma-clipped mesh background is subtracted first (``flatten_background``), so a
-   slowly varying background in a photograph is not explained by spurious objects.
+   slowly varying background in a photograph is not explained by spurious objects. The default prior's
+   likelihood power is ``1 / tau``, ``tau`` the correlation area of the background residual
+   (``default_prior.background_and_power``): 1 for white noise, ~1/69 for the coins photograph, whose
+   residual texture would otherwise be explained by dozens of background-coloured discs.
 3. **Sampling.** The kernel (``SceneRJMCMC`` with the mixture ``kernel_moves()``, the kernel's default) runs
    its chains one after another in one compiled loop (``experiments.sequential_sampler``; vectorised chains
    would run every branch of the window engine for every chain), with one tqdm progress bar on stderr.
