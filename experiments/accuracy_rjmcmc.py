@@ -8,7 +8,9 @@ For each of ``--scenes`` simulated ``size x size`` images (circles and squares l
 Figure 4, drawn from the study's prior, with the true count spread evenly over 3..10 and flat colours
 plus ``N(0, noise_sd^2)`` noise, ``model.simulate``; every object identifiable: at least half of it
 visible and its colour ``MIN_CONTRAST`` away from the background's and its neighbours', see ``simulate``), run ``SceneRJMCMC`` from an EMPTY scene with
-``--chains`` vectorised chains of ``warmup + samples`` iterations (default 4 x 2,000), and report
+``--chains`` vectorised chains of ``warmup + samples`` iterations (default 4 x 2,000; warm-up annealed, and
+where the annealing ends every chain more than 10 nats below its scene's best continues from a copy of
+it, ``kernels.chain_restart``; the kept draws are the exact kernel's), and report
 
 * the posterior mode of the object count against the truth (the target: right in at least 9 of 10),
 * the posterior probability of the true count,
@@ -48,6 +50,19 @@ WEIGHTS = (3.0, 3.0, 4.0, 1.0, 0.5, 2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
 # warm-up kills copies that explain little beyond their twin while the slice moves polish the survivor
 # (on scene 6 of 10, P(true count) 0.39 -> 0.96); the kept draws are the posterior's either way.
 ANNEALING = {"anneal_warmup": 0.8, "anneal_count_penalty": 30.0}
+# Warm-up restart (kernels.chain_restart): when the annealing ends (80 % of warm-up) every chain more than
+# 10 nats below its scene's best chain continues from a copy of it. On seed 1 single chains sat 35-600 nats
+# below the best for the whole run, and the count's mode followed them. An earlier restart (at half of
+# warm-up) only cut the chains' diversity: the copies, still searching, spread out again by 80 nats.
+RESTART_FRACTIONS = (0.8,)
+CHUNK = 200
+"""Iterations per compiled call of the batch sampler; restarts happen at multiples of it."""
+
+
+def restart_iterations(warmup: int) -> tuple[int, ...]:
+    """``RESTART_FRACTIONS`` of ``warmup`` rounded to multiples of ``CHUNK`` (those inside the warm-up)."""
+    its = {int(round(f * warmup / CHUNK)) * CHUNK for f in RESTART_FRACTIONS}
+    return tuple(sorted(t for t in its if 0 < t < warmup))
 
 
 def study_prior(size: int, noise_sd: float):
@@ -125,7 +140,8 @@ def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, s
     from experiments.batched_posterior import sample_batch
 
     draws = sample_batch(jax.random.PRNGKey(seed), images, prior, dict(zip(MOVES, WEIGHTS)), chains=chains,
-                         warmup=warmup, draws=samples, progress=True, sequential=True, kernel_options=ANNEALING)
+                         warmup=warmup, draws=samples, chunk=CHUNK, progress=True, sequential=True,
+                         kernel_options=ANNEALING, restart_at=restart_iterations(warmup))
     out = []
     for b in range(images.shape[0]):
         counts = np.asarray(draws["num_objects"][b])

@@ -12,8 +12,11 @@ are the exact kernel's from wherever warm-up ends), so at a few warm-up iteratio
 joint ``log p(scene) + log p(y | scene)`` is more than ``gap`` nats below the best chain of its image
 continues from a copy of that chain's state (its own random key, scales and counters kept, so the copies
 diverge afterwards). A chain within ``gap`` of the best is left alone: the posterior's own spread of the
-log joint (sd ~ sqrt(d / 2) for d ~ 60 free coordinates: ~ 5.5 nats, a range of ~ 20 within a chain) is
-not mistaken for being stuck. A region of scenes ``gap`` nats below the best carries posterior mass
+log joint is small here (the likelihood is piecewise constant, objects sit on plateaus a few hundredths
+of a pixel wide: kept draws of a chain span 1-8 nats), so 10 nats separates "stuck" from "elsewhere in
+the same mode"; a chain restarted needlessly only loses diversity, never exactness (the kept draws are
+the exact kernel's whatever warm-up did). The stuck chains seen were 16-600 nats down (two copies of one
+object: 16-30). A region of scenes ``gap`` nats below the best carries posterior mass
 ``~ e^-gap`` times the best region's, times the ratio of their volumes; it is dropped, which is the
 approximation made here (a chain that never visits it would drop it too).
 
@@ -31,7 +34,7 @@ import jax.numpy as jnp
 
 from model.types import Array
 
-DEFAULT_GAP = 20.0
+DEFAULT_GAP = 10.0
 """Nats below the best chain beyond which a chain is restarted (module docstring)."""
 
 

@@ -85,10 +85,11 @@ def test_two_object_posteriors_are_calibrated(monkeypatch):
     prior = ScenePrior(types=(circle(rate=0.8 / area, radius=(2, 4)), square(rate=0.6 / area, half_side=(1.5, 3.5))),
                        appearance=nig, background=nig, capacity=2)
     proposal = synthetic_proposal(prior, shape, seed=33, rows=6, used=4)
-    names = ("split_merge_pair", "replace_local", "birth_death_fit", "slice_location", "resize")
+    # centres by the Metropolis location move: it joins the Metropolis-Hastings group of the mixture (one
+    # compiled likelihood evaluation), where slice sampling's loops compiled theirs apart, ~2/3 of the test's
+    # time (the statistics below are blind to hidden objects, which made slice sampling necessary before)
+    names = ("split_merge_pair", "replace_local", "birth_death_fit", "location", "resize")
     weights = (2.0, 1.0, 1.0, 2.0, 2.0)
-    # slice sampling of the centres: local Metropolis steps explore a partly hidden object's flat
-    # posterior too slowly for 9 x 100 steps (ranks came out U-shaped with the plain fitted moves as well)
     options = {"resize": {"step": 0.15}}
     reps, num_draws, thin, burn = 150, 9, 70, 400
 
