@@ -37,8 +37,11 @@ object, and a bicubic spline through the mesh centres gives the background ``b(p
 crowded photograph (the coins cover a third of the picture) clipping alone leaves the meshes biased
 towards the objects, so, as in SExtractor's second pass, pixels more than 3 clipped sd from the current
 background (either polarity), grown by 2 pixels, are masked and the meshes re-estimated from the rest
-(three passes; a mesh left with under 20% of its pixels takes its neighbours' mean). The
-image passed to the sampler is
+(three passes; a mesh left with under 20% of its pixels takes its neighbours' mean). A background
+whose spread over the image is within ``FLAT_SIGNIFICANCE`` sds of one mesh's own estimation noise is
+flat: it is taken as the constant level (the spline through noisy mesh values only adds structure, up to
+0.3 noise sd in a corner of a flat sd-0.2 benchmark scene, where the chains then kept a spurious object).
+The image passed to the sampler is
 
     y'(p) = y(p) - b(p) + median_p b(p),
 
@@ -101,6 +104,12 @@ MASK_DILATION = 2
 """Pixels by which the object mask is grown (objects' soft edges)."""
 MIN_MESH_FRACTION = 0.2
 """A mesh with fewer unmasked pixels than this fraction takes its neighbours' value."""
+MODE_SD_FACTOR = 2.14
+"""sd of a mesh's mode estimate ``2.5 median - 1.5 mean`` of ``n`` Gaussian pixels, in units of
+``sigma / sqrt(n)`` (``sqrt(6.25 pi/2 + 2.25 - 7.5)``: median and mean correlate by ``sqrt(2/pi)``)."""
+FLAT_SIGNIFICANCE = 3.0
+"""The background is taken as flat (constant) unless its spread over the image exceeds this many sds of a
+single mesh estimate, ``MODE_SD_FACTOR sigma / mesh``."""
 MIN_BLOCKS = 100
 """Fewest object-free blocks from which ``correlation_area`` measures a block variance (relative standard
 error of the robust variance ~ 0.17)."""
@@ -218,8 +227,14 @@ def estimate_background(image: np.ndarray, mesh: int | None = None) -> Backgroun
         # the next pass; the spread is the clipped sd of the residual, so background texture is not masked
         spread = _clipped_sd(residual[~masked])
         masked = ndimage.binary_dilation(np.abs(residual) > CLIP_SIGMA * spread, iterations=MASK_DILATION)
+    noise = noise_sd(image)
+    if np.std(background) < FLAT_SIGNIFICANCE * MODE_SD_FACTOR * noise / mesh:
+        # the meshes differ no more than their own estimation noise: the background is flat, and the
+        # spline through noisy mesh values would only add structure (worst at the corners, where its end
+        # segments continue the noise's gradients: 0.3 noise sd over 15 x 15 px on a flat sd-0.2 scene)
+        background = np.full_like(background, np.median(background))
     return BackgroundEstimate(background=background.astype(np.float32), level=float(np.median(background)),
-                              noise_sd=noise_sd(image), mesh=mesh, masked=masked)
+                              noise_sd=noise, mesh=mesh, masked=masked)
 
 
 def _mesh_grid(grey: np.ndarray, masked: np.ndarray, row_edges: np.ndarray, col_edges: np.ndarray) -> np.ndarray:

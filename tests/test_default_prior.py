@@ -143,3 +143,18 @@ def test_smooth_texture_is_measured_and_coarsens_the_likelihood():
     assert dp.background_and_power(image)[1] == pytest.approx(1.0 / tau)
     assert prepare(image.astype(np.float32))[1].likelihood_power == pytest.approx(1.0 / tau, rel=1e-3)
     assert prepare((0.4 + 0.05 * rng.standard_normal((96, 96))).astype(np.float32))[1].likelihood_power == 1.0
+
+
+def test_a_flat_background_under_strong_noise_is_estimated_constant():
+    """At noise sd 0.2 the mesh values scatter by their estimation noise; a spline through them would put
+    structure into the flattened image (largest at the corners). Within ``FLAT_SIGNIFICANCE`` mesh sds of
+    flat, the background is the constant level."""
+    rng = np.random.default_rng(7)
+    image = _with_discs(0.5 + 0.2 * rng.standard_normal((128, 128)), 0.9)
+    flat, estimate = dp.flatten_background(image)
+    assert np.ptp(estimate.background) == 0.0
+    np.testing.assert_allclose(flat, image, atol=1e-6)
+    # a gradient of one noise sd across the image is kept
+    xx = np.mgrid[:128, :128][1] + 0.5
+    tilted = _with_discs(0.4 + 0.2 * xx / 128 + 0.2 * rng.standard_normal((128, 128)), 0.9)
+    assert np.ptp(dp.estimate_background(tilted).background) > 0.1
