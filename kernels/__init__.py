@@ -1,6 +1,7 @@
 """skyscene's inference: reversible-jump moves, the NumPyro kernel, slice sampling, importance
 sampling, SMC with resampling and the exact Kalman reference, posterior summaries, ArviZ conversion."""
 
+from kernels.chain_restart import restart_sources, restart_stuck_chains
 from kernels.detection_summary import Detection, PosteriorSummary, detections_document, summarise_scene_posterior
 from kernels.ess import ess_from_log_weights, normalise_log_weights
 from kernels.importance_sampling import ImportanceResult, prior_importance_sampling
@@ -20,8 +21,8 @@ __all__ = [
     "detections_document", "device_mesh", "ess_from_log_weights", "get_scheme", "host_copy",
     "initialize_distributed", "kalman_filter", "landing_decision", "linear_gaussian_model", "move_acceptance",
     "multinomial", "normalise_log_weights", "occupancy_map", "particle_pixel_classes",
-    "prior_importance_sampling", "residual", "run_sharded_flight_filter", "run_smc", "shard_flight_state",
-    "slice_sample_1d", "stratified", "summarise_scene_posterior", "systematic", "to_inference_data",
+    "prior_importance_sampling", "residual", "restart_sources", "restart_stuck_chains", "run_sharded_flight_filter",
+    "run_smc", "shard_flight_state", "slice_sample_1d", "stratified", "summarise_scene_posterior", "systematic", "to_inference_data",
 ]
 
 
