@@ -240,7 +240,6 @@ class FlightFilterConfig:
         ``old_explore_steps`` that follow move every movable object and re-render all ``L``. So an object
         stays movable ``L`` frames after it enters the view (at 1.5-2.5 px/frame, ``L = 10`` sees a
         16-px object whole before it freezes) while most moves cost ``m`` renders. Capped at ``lag``.
-    merge_split : include the merge / split pair in the exploration (``_explore_step``).
     old_explore_steps : reversible-jump steps at ``b = 1`` per frame on all movable objects (after the
         young ones'; ``L`` renders each).
     max_visible : objects one frame may show (fixed-shape renderer).
@@ -300,7 +299,6 @@ class FlightFilterConfig:
     pose_budget: int | None = 12
     final_pose_steps: int = 4
     explore_steps: int = 8
-    merge_split: bool = True
     old_explore_steps: int = 1
     initial_explore_steps: int = 300
     initial_stage_explore_steps: int = 10
@@ -1146,10 +1144,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         d2 = (jx - world.x[kp]) ** 2 + (jy - world.y[kp]) ** 2
         return new_world, ok, _split_log_extra(log_rate, num_recent, d2, log_w[kp])
 
-    branches = [birth, death, location, resize, rotate, jump, morph, merge, split]
-    count = len(branches) if config.merge_split else MERGE  # without the pair, the others renormalised
-    move = jax.random.categorical(select_key, jnp.asarray(EXPLORE_LOG_WEIGHTS[:count]))
-    new_world, ok, extra = lax.switch(move, branches[:count])
+    move = jax.random.categorical(select_key, jnp.asarray(EXPLORE_LOG_WEIGHTS))
+    new_world, ok, extra = lax.switch(move, [birth, death, location, resize, rotate, jump, morph, merge, split])
     valid = _lag_valid(config, t)
     new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered, part.lag_stats)
     before, now = _split_lag(part.lag_stats, part.frozen_stats)
