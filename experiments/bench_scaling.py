@@ -22,8 +22,8 @@ resident memory its own. Printed per configuration:
   its standard error, for wall and for CPU time;
 * ``stages_per_frame`` (the adaptive tempering's stages, each a reweighting and a resampling of cached
   increments), ``pose_steps_per_frame`` (the pose moves' renders per particle: the filter's fixed
-  ``pose_budget``, so a frame renders ``N x (pose_budget + explore_steps x m + old_explore_steps x L)``
-  times, ``m = young_lag``, however many stages it takes) and ``us_per_particle_stage``, wall time / (stages x N);
+  ``pose_budget``, so a frame renders ``N x (pose_budget + explore_steps x L)`` times however many stages
+  it takes) and ``us_per_particle_stage``, wall time / (stages x N);
 * ``bytes_per_particle``: the particle state pytree's bytes / N (every leaf of ``FlightParticles`` plus
   the log weight), and ``peak_rss_mb``, the worker's peak resident set size (JAX runtime and compiled
   code included; its slope over ``N`` is the marginal memory per particle);

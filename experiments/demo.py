@@ -216,10 +216,7 @@ def run(args: argparse.Namespace) -> int:
 
     prior = simulate_flight.default_flight_prior()
     # All 64 particles in one vmapped batch: chunks (the filter's default, for large N) cost ~10% here.
-    # One exploration tier (lag 4, every movable object young): the second tier's loop is a second copy
-    # of the exploration program to compile, and the demo's minute is mostly compilation.
-    config = dataclasses.replace(track.filter_config(prior, SHAPE, CAPACITY), particle_chunk=NUM_PARTICLES, lag=4,
-                                 young_lag=4, explore_steps=12, old_explore_steps=0)
+    config = dataclasses.replace(track.filter_config(prior, SHAPE, CAPACITY), particle_chunk=NUM_PARTICLES)
     costs, levels = track.landing_costs_for(None, prior)
     pool = ThreadPoolExecutor(max_workers=3)
     layout = _compiled_layout(*_start_compiling(pool, config, prior, levels))

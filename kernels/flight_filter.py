@@ -89,20 +89,12 @@ The algorithm per frame (annealed resample-move)
    below); at ``b = 1`` (and at every stage where ``stage_explore_steps > 0``) also the
    reversible-jump *exploration* of newly visible pixels: births (data-driven: blob-detector
    candidates, contrast-weighted pixels, uniform), deaths, local moves (location, size, angle), an
-   independence "jump" of one object to a fresh proposal, an equal-area type morph, and a merge / split
-   pair (one object absorbs a neighbour, or buds one off, while it is perturbed), all on *movable*
+   independence "jump" of one object to a fresh proposal, and an equal-area type morph, all on *movable*
    objects -- those whose bounding disc meets a lag frame but misses frame ``t - L``, so their pixels
    are all in the lag frames, which are re-rendered (windowed renderer
    below, in frame coordinates: object at ``c + R(-heading)(w - (x, y))``, angle ``- heading``) to get
    the exact change of ``sum_c log m``. Older objects are frozen: moving them would need frames no
-   longer held. Two tiers: the ``explore_steps`` moves act on the *young* objects (disc missing frame
-   ``t - m``, ``m = young_lag``; births only there) and re-render the last ``m`` frames, the only ones
-   holding their pixels (the older lag frames keep their statistics); the ``old_explore_steps`` that
-   follow act on every movable object and re-render all ``L``. Each tier is the same reversible-jump
-   kernel on its own region (its counts ``K`` and birth region are those of its tier), invariant for
-   the stage's target, so their composition is too. The long lag (``L = 10``) keeps an object that
-   enters the view movable until it is seen whole (frozen at ``L = 4``, entering objects were often
-   still partly outside, and later frames explained the rest by fragments).
+   longer held.
 5. ESS (of the last stage's weights: the particle approximation of ``pi_t``), the evidence increment
    and the weighted pose moments are reported.
 6. *Optional local resampling* (``local_resampling``, off by default): on an equally weighted
@@ -140,7 +132,7 @@ Options weighed
 Approximations, stated
 ----------------------
 * ``D_t`` is the set of objects whose bounding disc meets some frame; an object whose disc misses
-  frame ``t - L`` (for the young tier, ``t - m``) is taken to miss every earlier frame too (exact for straight flight: footprints are convex, so one lying between two
+  frame ``t - L`` is taken to miss every earlier frame too (exact for straight flight: footprints are convex, so one lying between two
   others contains their intersection; a turn of a few milliradians per frame changes nothing visible).
 * The void probability ``exp(-Lambda |D_t|)`` depends on the current pose through ``|D_t|``; pose moves
   ignore it (a 0.05 px move changes it by ``~Lambda * 0.05 * 2 (W + H) ~ 1e-2`` nats, against likelihood
@@ -158,10 +150,10 @@ dearer per particle-stage at ``N = 1024`` than at 32, ``experiments.bench_scalin
 
 Cost per frame and the stage count
 ----------------------------------
-A frame costs ``N x (B + explore_steps x m + old_explore_steps x L)`` renders plus, per stage, an ``O(N)`` reweighting (the
+A frame costs ``N x (B + explore_steps x L)`` renders plus, per stage, an ``O(N)`` reweighting (the
 increments ``l^i`` are cached: every move that changes a particle updates its ``l^i``, so a stage's
 reweighting renders nothing) and a resampling gather: the pose moves have a fixed per-frame budget
-``B = pose_budget`` and the exploration (``m`` or ``L`` lag frames re-rendered per step) runs once at ``b = 1``.
+``B = pose_budget`` and the exploration (``L`` lag frames re-rendered per step) runs once at ``b = 1``.
 So the rendering work per frame is linear in ``N`` whatever the stage count. The stage count itself rises
 slowly with ``N``, and that is the algorithm, not an estimator's artefact to correct: the increments
 ``l^i`` are clustered by map lineage (a few particles that found an object the others lack sit hundreds
@@ -211,16 +203,8 @@ FRAME_ZERO_KEY = 2**30
 """``fold_in`` index of the key that prepares frame 0 (frames use ``0 .. T-1``)."""
 
 # Exploration move schedule (indices into the switch in ``_explore_step``).
-BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH, MERGE, SPLIT = range(9)
-# merge and split must be equally likely (their ratios assume it, ``_merge_log_extra``)
-EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.18, 0.18, 0.2, 0.1, 0.08, 0.1, 0.06, 0.05, 0.05))
-MERGE_PARTNER_SD = 3.0
-"""Scale (world px) of a merge's partner choice, ``w(k | j) propto exp(-|c_k - c_j|^2 / (2 s^2))``."""
-SPLIT_CENTRE_SD = 3.0
-"""Sd (world px) of a split's new centre around the object it splits from."""
-MERGE_SHIFT_SD = 0.5
-MERGE_SIZE_SD = 0.4
-"""Sd of the symmetric perturbation of the partner's centre (px) and sizes in a merge or split."""
+BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH = range(7)
+EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08))
 
 
 @dataclass(frozen=True, eq=False)
@@ -233,15 +217,10 @@ class FlightFilterConfig:
     dynamics : the motion model's noise scales.
     initial_speed_sd, initial_turn_sd : prior sd of frame 0's velocity (px/frame) and turn rate (rad/frame).
     lag : ``L``, frames over which recent objects stay movable. An object entering the view at 1-3 px
-        per frame is frozen ``L`` frames later: with ``L = 4`` often still partly outside, its frozen
-        part then explained by fragments born later (bench_flight's per-object diagnosis, see the report).
-    young_lag : ``m <= L``: the exploration's ``explore_steps`` move the *young* objects, those whose disc
-        misses frame ``t - m``, and re-render only the last ``m`` frames (all their pixels are there); the
-        ``old_explore_steps`` that follow move every movable object and re-render all ``L``. So an object
-        stays movable ``L`` frames after it enters the view (at 1.5-2.5 px/frame, ``L = 10`` sees a
-        16-px object whole before it freezes) while most moves cost ``m`` renders. Capped at ``lag``.
-    old_explore_steps : reversible-jump steps at ``b = 1`` per frame on all movable objects (after the
-        young ones'; ``L`` renders each).
+        per frame is frozen ``L`` frames later, often still partly outside: on bench_flight's three
+        flights ``L = 4`` with 12 exploration steps (the same ``explore_steps x L`` renders as ``L = 3``
+        with 16) tracked and mapped better on every flight (pose RMSE 1.14 / 0.17 / 0.16 px against
+        1.44 / 0.31 / 0.21, map F1 0.50 / 0.67 / 0.55 against 0.46 / 0.62 / 0.48).
     max_visible : objects one frame may show (fixed-shape renderer).
     target_ess : ESS fraction each tempering stage aims at.
     resample_threshold : resample the last stage when ESS < this fraction of N.
@@ -289,8 +268,7 @@ class FlightFilterConfig:
     dynamics: FlightDynamics = field(default_factory=FlightDynamics)
     initial_speed_sd: float = 3.0
     initial_turn_sd: float = 0.01
-    lag: int = 10
-    young_lag: int = 4
+    lag: int = 4
     max_visible: int = 16
     target_ess: float = 0.3
     resample_threshold: float = 0.5
@@ -298,8 +276,7 @@ class FlightFilterConfig:
     pose_steps: int = 2
     pose_budget: int | None = 12
     final_pose_steps: int = 4
-    explore_steps: int = 8
-    old_explore_steps: int = 1
+    explore_steps: int = 12
     initial_explore_steps: int = 300
     initial_stage_explore_steps: int = 10
     initial_max_stages: int = 96
@@ -325,9 +302,6 @@ class FlightFilterConfig:
             raise ValueError("the flight filter needs a homogeneous prior (no intensity map)")
         if self.lag < 1 or self.capacity < 1 or self.max_visible < 1 or self.max_stages < 1:
             raise ValueError("lag, capacity, max_visible and max_stages must be >= 1")
-        if self.young_lag < 1 or self.old_explore_steps < 0:
-            raise ValueError("young_lag must be >= 1 and old_explore_steps >= 0")
-        object.__setattr__(self, "young_lag", min(int(self.young_lag), int(self.lag)))  # at most the lag
         if self.pose_budget is not None and not 0 <= self.final_pose_steps <= self.pose_budget:
             raise ValueError("final_pose_steps must lie in [0, pose_budget]")
         if self.particle_chunk < 0:
@@ -557,15 +531,14 @@ def _lag_valid(config: FlightFilterConfig, t: Array) -> Array:
 
 
 def _render_lag(config: FlightFilterConfig, world: Scene, lag_poses: Array, lag_frames: Array, valid: Array,
-                rendered: int, keep: ComponentStatistics) -> tuple[ComponentStatistics, Array]:
-    """Statistics of every lag frame (frames before 0 give zeros): only the last ``rendered`` (static)
-    are rendered, the others keep ``keep``'s (the particle's current lag statistics: frames before 0,
-    or older lag frames that a move of a young object cannot reach, ``_explore_step``)."""
+                rendered: int) -> tuple[ComponentStatistics, Array]:
+    """Statistics of every lag frame (frames before 0 give zeros); only the last ``rendered`` (static)
+    are rendered, the others are known to precede frame 0."""
     stats, overflow = jax.vmap(lambda pose, frame: render_frame_statistics(config, world, _pose_of(pose), frame)
                                )(lag_poses[-rendered:], lag_frames[-rendered:])
     skipped = config.lag - rendered
-    stats = jax.tree.map(lambda k, s: jnp.concatenate([k[:skipped], s * valid[skipped:].reshape((-1,) + (1,) * (s.ndim - 1))]),
-                         keep, stats)
+    stats = jax.tree.map(lambda s: jnp.concatenate([jnp.zeros((skipped,) + s.shape[1:], s.dtype), s])
+                         * valid.reshape((-1,) + (1,) * (s.ndim - 1)), stats)
     return stats, jnp.any(overflow & valid[-rendered:])
 
 
@@ -588,33 +561,28 @@ def disc_meets_frame(config: FlightFilterConfig, pose: Pose, wx: Array, wy: Arra
 
 
 def _recent(config: FlightFilterConfig, particle: FlightParticles, t: Array, wx: Array, wy: Array,
-            radius: Array, depth: int | None = None) -> Array:
-    """The object's disc misses frame ``t - m`` (``m = depth``, default ``L``). With ``_relevant`` (it
-    meets one of the last ``m`` frames) this makes it movable by a move that re-renders those frames:
-    by convexity of the swept footprints it then misses every earlier frame too, so its pixels all lie
-    in them. Everything is recent before frame ``m``."""
-    m = config.lag if depth is None else depth
-    old = disc_meets_frame(config, _pose_of(particle.lag_poses[config.lag - m]), wx, wy, radius)
-    return ~old | (t - m < 0)
+            radius: Array) -> Array:
+    """The object's disc misses frame ``t - L``. With ``_relevant`` (it meets a lag frame) this makes
+    it movable: by convexity of the swept footprints it then misses every earlier frame too, so its
+    pixels all lie in the lag frames. Everything is recent before frame L."""
+    old = disc_meets_frame(config, _pose_of(particle.lag_poses[0]), wx, wy, radius)
+    return ~old | (t - config.lag < 0)
 
 
 def _relevant(config: FlightFilterConfig, particle: FlightParticles, t: Array, wx: Array, wy: Array,
-              radius: Array, depth: int | None = None) -> Array:
-    """The object's disc meets one of the last ``m`` lag frames (``m = depth``, default ``L``: the part of
-    ``D_t`` recent objects may occupy)."""
-    m = config.lag if depth is None else depth
-    valid = _lag_valid(config, t)[config.lag - m:]
-    meets = jax.vmap(lambda pose: disc_meets_frame(config, _pose_of(pose), wx, wy, radius))(particle.lag_poses[config.lag + 1 - m:])
+              radius: Array) -> Array:
+    """The object's disc meets some lag frame (the part of ``D_t`` recent objects may occupy)."""
+    valid = _lag_valid(config, t)
+    meets = jax.vmap(lambda pose: disc_meets_frame(config, _pose_of(pose), wx, wy, radius))(particle.lag_poses[1:])
     return jnp.any(meets & valid.reshape((-1,) + (1,) * (meets.ndim - 1)), axis=0)
 
 
 def _movable(config: FlightFilterConfig, particle: FlightParticles, t: Array, wx: Array, wy: Array,
-             radius: Array, depth: int | None = None) -> Array:
+             radius: Array) -> Array:
     """Recent and relevant: the objects the exploration may move. An object left behind (seen in old
-    frames only) misses frame ``t - m`` too, but its pixels are all frozen: moving it would change no
+    frames only) misses frame ``t - L`` too, but its pixels are all frozen: moving it would change no
     lag statistic, so the moves would see only its prior (a rotation would always be accepted)."""
-    return (_recent(config, particle, t, wx, wy, radius, depth)
-            & _relevant(config, particle, t, wx, wy, radius, depth))
+    return _recent(config, particle, t, wx, wy, radius) & _relevant(config, particle, t, wx, wy, radius)
 
 
 def _radius(config: FlightFilterConfig, world: Scene) -> Array:
@@ -882,34 +850,8 @@ def draw_birth_object(key: PRNGKey, config: FlightFilterConfig, proposal: BirthP
     return tuple(jnp.where(from_fit, a, b) for a, b in zip(fitted_obj, obj))
 
 
-def _partner_log_weights(recent: Array, x: Array, y: Array, j: Array) -> Array:
-    """``log w(k | j)``: a merge's partner ``k`` among the recent objects other than ``j``, with
-    probability ``propto exp(-|c_k - c_j|^2 / (2 s^2))`` (``s = MERGE_PARTNER_SD``); ``-inf`` elsewhere."""
-    d2 = (x - x[j]) ** 2 + (y - y[j]) ** 2
-    others = recent & (jnp.arange(recent.shape[0]) != j)
-    logits = jnp.where(others, -0.5 * d2 / MERGE_PARTNER_SD ** 2, -jnp.inf)
-    return logits - jax.nn.logsumexp(jnp.where(jnp.any(others), logits, 0.0))
-
-
-def _merge_log_extra(log_rate: float, num_recent: Array, d2_new: Array, log_partner: Array) -> Array:
-    """Non-likelihood part of a merge's log ratio (module docstring of ``_explore_step``):
-    ``- log Lambda + log N_2(c_j; c_k', s^2 I) + log K - log(K - 1) - log w(k | j)``, with ``K`` the recent
-    objects before the merge and ``d2_new = |c_j - c_k'|^2``. A split from the merged state is its
-    exact reverse: its extra is this with the sign flipped (``_split_log_extra``)."""
-    log_centre = -0.5 * d2_new / SPLIT_CENTRE_SD ** 2 - math.log(2 * math.pi * SPLIT_CENTRE_SD ** 2)
-    return (-log_rate + log_centre + jnp.log(num_recent) - jnp.log(jnp.maximum(num_recent - 1.0, 1.0))
-            - log_partner)
-
-
-def _split_log_extra(log_rate: float, num_recent: Array, d2_new: Array, log_partner: Array) -> Array:
-    """A split from ``K'`` recent objects to ``K = K' + 1``: minus the merge's extra from the split
-    state (``num_recent`` is ``K'``, ``log_partner`` is ``log w(k | j)`` in the split state)."""
-    return -_merge_log_extra(log_rate, num_recent + 1.0, d2_new, log_partner)
-
-
 def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array,
-                  beta: Array, lag_frames: Array, proposal: BirthProposal, rendered: int,
-                  reach: int | None = None) -> tuple[_Work, Array]:
+                  beta: Array, lag_frames: Array, proposal: BirthProposal, rendered: int) -> tuple[_Work, Array]:
     """One reversible-jump move on recent objects; the move type comes from the shared ``select_key``.
 
     Target (tempered): ``(1 - b) log pi_{t-1} + b log pi_t`` in the objects, i.e. the change
@@ -928,20 +870,6 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     Location / size / angle moves are symmetric random walks (scale ``0.7 / 0.4 / 0.15`` times one of
     ``LOCAL_SCALE_FACTORS``) on one uniformly chosen recent object (for the angle, one with an angle):
     ``log r = dL`` when the result stays in the prior's support and the recent region.
-
-    Merge and split, a reversible pair (chosen equally often) for two objects explaining one (a copy
-    hidden behind the other owning a sliver of its pixels: a death alone would hand the sliver to the
-    background, so it is rejected): *merge* picks a recent ``j`` uniformly (``1/K``), a partner ``k``
-    among the other recent objects with ``w(k | j) propto exp(-|c_k - c_j|^2 / (2 s_w^2))``, deletes
-    ``j`` and moves ``k`` by a symmetric perturbation ``g`` of its centre and sizes (type, angle and
-    depth kept) to ``k'``; *split* picks a recent ``k'`` uniformly (``1/(K - 1)``), perturbs it by the
-    same ``g`` to ``k`` and adds ``j`` with centre ``N(c_k', s^2 I)`` and type, sizes, angle and depth
-    from the prior. With the Poisson density ``Lambda^K prod f(nu_i)`` (sizes uniform: ``f(k') = f(k)``)
-
-        merge:  log r = dL - log Lambda + log N_2(c_j; c_k', s^2 I) + log K - log(K - 1) - log w(k | j),
-
-    ``w`` evaluated in the state with ``j`` (before the merge, after the split); ``g`` and ``j``'s prior
-    marks cancel. The split's ratio is its negative (``_merge_log_extra``, ``_split_log_extra``).
     """
     prior = config.prior
     part = work.particle
@@ -950,7 +878,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     pose_t = _pose_of(part.lag_poses[-1])
     ks = jax.random.split(key, 10)
     radius = _radius(config, world)
-    recent = world.active & _movable(config, part, t, world.x, world.y, radius, reach)
+    recent = world.active & _movable(config, part, t, world.x, world.y, radius)
     num_recent = jnp.sum(recent)
     log_rate = math.log(prior.total_rate)
     h, w = config.shape
@@ -989,8 +917,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
                             (("kind", kind), ("x", wx), ("y", wy), ("size", size), ("size2", size2),
                              ("angle", angle), ("depth", depth), ("active", True))))
         r_new = circumradius(prior, kind, size, size2)
-        ok = (has_free & in_support(kind, size, size2) & _recent(config, part, t, wx, wy, r_new, reach)
-              & _relevant(config, part, t, wx, wy, r_new, reach))
+        ok = (has_free & in_support(kind, size, size2) & _recent(config, part, t, wx, wy, r_new)
+              & _relevant(config, part, t, wx, wy, r_new))
         extra = (log_rate - _log_birth_density(config, proposal, fx, fy, kind, size, size2, fangle)
                  - jnp.log(num_recent + 1.0))
         return new_world, ok, extra
@@ -1009,8 +937,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         r_new = circumradius(prior, kind, size, size2)
         ofx, ofy = world_to_frame(pose_t, (h, w), world.x[slot], world.y[slot])
         okind = world.kind[slot]
-        ok = ((num_recent > 0) & in_support(kind, size, size2) & _recent(config, part, t, wx, wy, r_new, reach)
-              & _relevant(config, part, t, wx, wy, r_new, reach))
+        ok = ((num_recent > 0) & in_support(kind, size, size2) & _recent(config, part, t, wx, wy, r_new)
+              & _relevant(config, part, t, wx, wy, r_new))
         extra = (_log_birth_density(config, proposal, ofx, ofy, okind, world.size[slot], world.size2[slot],
                                     frame_angle(okind, world.angle[slot]))
                  - _log_birth_density(config, proposal, fx, fy, kind, size, size2, fangle))
@@ -1037,7 +965,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         nx, ny = world.x[slot] + d[0], world.y[slot] + d[1]
         new_world = world._replace(x=world.x.at[slot].set(nx), y=world.y.at[slot].set(ny))
         r = radius[slot]
-        ok = (num_recent > 0) & _recent(config, part, t, nx, ny, r, reach) & _relevant(config, part, t, nx, ny, r, reach)
+        ok = (num_recent > 0) & _recent(config, part, t, nx, ny, r) & _relevant(config, part, t, nx, ny, r)
         return new_world, ok, jnp.float32(0.0)
 
     def resize():
@@ -1051,7 +979,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         x, y = world.x[slot], world.y[slot]
         ok = ((num_recent > 0) & (s >= tab["size_lo"][kind]) & (s <= tab["size_hi"][kind])
               & (s2 >= tab["size2_lo"][kind]) & (s2 <= tab["size2_hi"][kind])
-              & _recent(config, part, t, x, y, r, reach) & _relevant(config, part, t, x, y, r, reach))
+              & _recent(config, part, t, x, y, r) & _relevant(config, part, t, x, y, r))
         return new_world, ok, jnp.float32(0.0)
 
     def rotate():
@@ -1085,69 +1013,15 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
               & (s_new >= lo[new_kind]) & (s_new <= hi[new_kind]))
         r_new = circumradius(prior, new_kind, s_new, s_new)
         x, y = world.x[slot], world.y[slot]
-        ok = ok & _recent(config, part, t, x, y, r_new, reach) & _relevant(config, part, t, x, y, r_new, reach)
+        ok = ok & _recent(config, part, t, x, y, r_new) & _relevant(config, part, t, x, y, r_new)
         extra = (tab["log_type_prob"][new_kind] - tab["log_type_prob"][kind] - jnp.log(hi[new_kind] - lo[new_kind])
                  + jnp.log(hi[kind] - lo[kind]) + jnp.log(ratio))
         return new_world, ok, extra
 
-    def perturb_partner(slot, k_pert):
-        """The partner's symmetric random-walk perturbation (type, angle and depth kept)."""
-        kind = world.kind[slot]
-        dc = MERGE_SHIFT_SD * jax.random.normal(k_pert, (2,))
-        ds = MERGE_SIZE_SD * jax.random.normal(jax.random.fold_in(k_pert, 1), (2,))
-        s = world.size[slot] + ds[0]
-        s2 = jnp.where(tab["has_size2"][kind], world.size2[slot] + ds[1], s)
-        return kind, world.x[slot] + dc[0], world.y[slot] + dc[1], s, s2
-
-    def merge():
-        """Death of a recent object ``j`` while its partner ``k`` (``_partner_log_weights``) takes a
-        symmetric perturbation: the exact reverse of ``split``; extra ``_merge_log_extra``."""
-        j = pick_recent(ks[0])
-        log_w = _partner_log_weights(recent, world.x, world.y, j)
-        k = jax.random.categorical(ks[2], log_w)
-        kind, nx, ny, s, s2 = perturb_partner(k, ks[3])
-        new_world = world._replace(x=world.x.at[k].set(nx), y=world.y.at[k].set(ny), size=world.size.at[k].set(s),
-                                   size2=world.size2.at[k].set(s2), active=world.active.at[j].set(False))
-        r = circumradius(prior, kind, s, s2)
-        ok = ((num_recent > 1) & in_support(kind, s, s2) & _recent(config, part, t, nx, ny, r, reach)
-              & _relevant(config, part, t, nx, ny, r, reach))
-        d2 = (world.x[j] - nx) ** 2 + (world.y[j] - ny) ** 2
-        return new_world, ok, _merge_log_extra(log_rate, num_recent, d2, log_w[k])
-
-    def split():
-        """A recent object ``k'`` takes a symmetric perturbation (to ``k``) and a new object ``j`` is born
-        around it: centre ``N(c_k', s^2 I)`` (world px), type, sizes, angle and depth from the prior."""
-        slot = jnp.argmin(world.active.astype(jnp.int32))
-        has_free = ~world.active[slot]
-        kp = pick_recent(ks[0])
-        kind, nx, ny, s, s2 = perturb_partner(kp, ks[3])
-        kj = jax.random.categorical(ks[4], jnp.log(jnp.asarray(prior.type_probabilities, jnp.float32))).astype(jnp.int32)
-        jx = world.x[kp] + SPLIT_CENTRE_SD * jax.random.normal(ks[5])
-        jy = world.y[kp] + SPLIT_CENTRE_SD * jax.random.normal(ks[6])
-        js = jax.random.uniform(ks[7], minval=tab["size_lo"][kj], maxval=tab["size_hi"][kj])
-        js2 = jnp.where(tab["has_size2"][kj], jax.random.uniform(ks[8], minval=tab["size2_lo"][kj],
-                                                                  maxval=tab["size2_hi"][kj]), js)
-        ja = jax.random.uniform(jax.random.fold_in(ks[8], 1)) * tab["angle_period"][kj]
-        jd = jax.random.uniform(jax.random.fold_in(ks[8], 2))
-        new_world = world._replace(x=world.x.at[kp].set(nx), y=world.y.at[kp].set(ny), size=world.size.at[kp].set(s),
-                                   size2=world.size2.at[kp].set(s2))
-        new_world = Scene(*(getattr(new_world, name).at[slot].set(value) for name, value in
-                            (("kind", kj), ("x", jx), ("y", jy), ("size", js), ("size2", js2),
-                             ("angle", ja), ("depth", jd), ("active", True))))
-        r_k, r_j = circumradius(prior, kind, s, s2), circumradius(prior, kj, js, js2)
-        ok = (has_free & (num_recent > 0) & in_support(kind, s, s2)
-              & _recent(config, part, t, nx, ny, r_k, reach) & _relevant(config, part, t, nx, ny, r_k, reach)
-              & _recent(config, part, t, jx, jy, r_j, reach) & _relevant(config, part, t, jx, jy, r_j, reach))
-        # the reverse merge's partner weight, in the split state (j and the perturbed k both recent there)
-        recent_new = recent.at[slot].set(True)
-        log_w = _partner_log_weights(recent_new, new_world.x, new_world.y, slot)
-        d2 = (jx - world.x[kp]) ** 2 + (jy - world.y[kp]) ** 2
-        return new_world, ok, _split_log_extra(log_rate, num_recent, d2, log_w[kp])
-
     move = jax.random.categorical(select_key, jnp.asarray(EXPLORE_LOG_WEIGHTS))
-    new_world, ok, extra = lax.switch(move, [birth, death, location, resize, rotate, jump, morph, merge, split])
+    new_world, ok, extra = lax.switch(move, [birth, death, location, resize, rotate, jump, morph])
     valid = _lag_valid(config, t)
-    new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered, part.lag_stats)
+    new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
     before, now = _split_lag(part.lag_stats, part.frozen_stats)
     new_before, new_now = _split_lag(new_lag, part.frozen_stats)
     # a sum of per-frame differences, not a difference of sums: no large cancellation
@@ -1214,15 +1088,14 @@ def pose_step_schedule(config: FlightFilterConfig, used: Array, final: Array) ->
 def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weights: Array, t: Array,
                 lag_frames: Array, new_pixels: Array, pose_moves: bool, rendered: int, stage_explore_steps: int,
                 final_explore_steps: int, max_stages: int, bridge: tuple[Array, Array] | None = None,
-                frame_zero: bool = False, ramp: bool = False, fitted: ObjectProposal | None = None,
-                old_explore_steps: int = 0) -> tuple[_Work, Array, FrameInfo]:
+                frame_zero: bool = False, ramp: bool = False, fitted: ObjectProposal | None = None
+                ) -> tuple[_Work, Array, FrameInfo]:
     """Tempered reweighting, resampling and MCMC for frame ``t`` (module docstring, steps 3-5).
 
     The tempered quantity is ``l_t - c`` (``c = work.log_bridge``, 0 except on frame 1's proposal
     bridge), so stage ``b`` targets ``pi_{t-1} p(x_t | x_{t-1}) exp((1 - b) c + b l_t)``. Exploration
     runs ``stage_explore_steps`` reversible-jump steps after every intermediate stage and
-    ``final_explore_steps`` at ``b = 1`` on the young objects (``config.young_lag``) and then
-    ``old_explore_steps`` on every movable one; at most ``max_stages`` stages (the last jumps to ``b = 1``).
+    ``final_explore_steps`` at ``b = 1``; at most ``max_stages`` stages (the last jumps to ``b = 1``).
     ``fitted`` (frame 0) adds the image-fitted object proposal to the births (``birth_proposal``)."""
     num = log_weights.shape[0]
     scheme = get_scheme(config.scheme)
@@ -1233,8 +1106,8 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
     def pose_stepper(keys, w, b, s, v):
         return map_particles(lambda k, wk: _pose_step(k, config, wk, t, b, s, v, lag_frames, bridge), chunk, keys, w)
 
-    def explore_stepper(k_sel, keys, w, b, frames, reach):
-        return map_particles(lambda k, wk: _explore_step(k_sel, k, config, wk, t, b, lag_frames, proposal, frames, reach),
+    def explore_stepper(k_sel, keys, w, b):
+        return map_particles(lambda k, wk: _explore_step(k_sel, k, config, wk, t, b, lag_frames, proposal, rendered),
                              chunk, keys, w)
 
     def tempered(w):
@@ -1246,31 +1119,21 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
 
     one_step_ess = ess_from_log_weights(log_weights + tempered(work) - jnp.max(tempered(work)))
 
-    def explore(k, w, beta, steps, old_steps):
-        """``steps`` (traced) reversible-jump steps on the young objects (those of the last
-        ``young_lag`` frames, which is all the frames they re-render), then ``old_steps`` on every movable
-        object (re-rendering all ``L`` lag frames): one loop body each whatever the count, so frame 0's
+    def explore(k, w, beta, steps):
+        """``steps`` (traced) reversible-jump steps: one loop body whatever the count, so frame 0's
         stage and final counts compile it once."""
-        young = min(rendered, config.young_lag)
 
-        def loop(k, w, count, frames, reach):
-            def body(i, carry):
-                w, acc = carry
-                k_sel, k_run = jax.random.split(jax.random.fold_in(k, i))
-                b = beta
-                if ramp:  # frame 0 as independent chains: the likelihood annealed up over 60% of the steps
-                    b = beta * jnp.minimum(config.initial_anneal + (1.0 - config.initial_anneal) * i / (0.6 * count), 1.0)
-                w, a = explore_stepper(k_sel, jax.random.split(k_run, num), w, b, frames, reach)
-                return w, acc + jnp.mean(a)
+        def body(i, carry):
+            w, acc = carry
+            k_sel, k_run = jax.random.split(jax.random.fold_in(k, i))
+            b = beta
+            if ramp:  # frame 0 as independent chains: the likelihood annealed up over 60% of the steps
+                b = beta * jnp.minimum(config.initial_anneal + (1.0 - config.initial_anneal) * i / (0.6 * steps), 1.0)
+            w, a = explore_stepper(k_sel, jax.random.split(k_run, num), w, b)
+            return w, acc + jnp.mean(a)
 
-            return lax.fori_loop(0, count, body, (w, jnp.float32(0.0)))
-
-        w, acc = loop(k, w, steps, young, config.young_lag)
-        total = steps
-        if old_explore_steps > 0:
-            w, acc_old = loop(jax.random.fold_in(k, 2**20), w, old_steps, rendered, config.lag)
-            acc, total = acc + acc_old, steps + old_steps
-        return w, acc / jnp.maximum(total, 1)
+        w, acc = lax.fori_loop(0, steps, body, (w, jnp.float32(0.0)))
+        return w, acc / jnp.maximum(steps, 1)
 
     def mcmc(k, work, beta, log_weights, final, pose_count):
         mean, sd = _weighted_pose_moments(log_weights, work.particle.lag_poses)
@@ -1300,8 +1163,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
             explore_acc = jnp.float32(0.0)
         else:
             steps = jnp.where(final, final_explore_steps, stage_explore_steps).astype(jnp.int32)
-            old_steps = jnp.where(final, old_explore_steps, 0).astype(jnp.int32)
-            moved, explore_acc = explore(k_explore, moved, beta, steps, old_steps)
+            moved, explore_acc = explore(k_explore, moved, beta, steps)
         return moved, pose_acc, explore_acc
 
     pose_enabled = pose_moves and config.move_pose and config.pose_steps + (config.pose_budget or 0) > 0
@@ -1372,15 +1234,15 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
 
 
 def _new_pixels(config: FlightFilterConfig, particles: FlightParticles, log_weights: Array, t: Array) -> Array:
-    """(H, W) frame-t pixels outside frame ``t - young_lag``'s footprint under the weighted mean poses (the
+    """(H, W) frame-t pixels outside frame ``t - L``'s footprint under the weighted mean poses (the
     birth proposal's emphasis; a function of the population before the moves, so a valid proposal)."""
     from model.flight import newly_visible_pixels
 
     wts = jnp.exp(log_weights)
-    old = _pose_of(wts @ particles.lag_poses[:, config.lag - config.young_lag])
+    old = _pose_of(wts @ particles.lag_poses[:, 0])
     now = _pose_of(wts @ particles.lag_poses[:, -1])
     fresh = newly_visible_pixels(old, now, config.shape)
-    return fresh | (t - config.young_lag < 0)
+    return fresh | (t - config.lag < 0)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1553,8 +1415,7 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
     fresh = _new_pixels(config, moved, log_weights, t)
     bridge = (centre, on) if config.first_shift_proposal else None
     work, log_w, info = _assimilate(k_run, config, work, log_weights, t, lag_frames, fresh, True, config.lag,
-                                    config.stage_explore_steps, config.explore_steps, config.max_stages, bridge,
-                                    old_explore_steps=config.old_explore_steps)
+                                    config.stage_explore_steps, config.explore_steps, config.max_stages, bridge)
     particles = work.particle
     if config.local_resampling:
         # only on an equally weighted population (the last stage resampled): the exchange replaces the

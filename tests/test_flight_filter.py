@@ -209,33 +209,3 @@ def test_pose_step_schedule_spends_the_budget_whatever_the_stage_count():
         assert counts[-1] >= 4 and all(0 <= n <= 2 for n in counts[:-1]), (stages, counts)
     unbudgeted = dataclasses.replace(config, pose_budget=None)
     assert int(pose_step_schedule(unbudgeted, jnp.int32(40), jnp.bool_(True))) == 2
-
-
-def test_merge_and_split_ratios_are_exact_reverses():
-    """A merge from K recent objects (``j`` deleted, partner ``k`` perturbed to ``k'``) and the split that
-    undoes it (``k'`` back to ``k``, ``j`` born around ``k'``) have opposite non-likelihood log ratios,
-    with the partner weight of the split's reverse read in the split state; the partner weights are a
-    distribution over the other recent objects."""
-    from kernels.flight_filter import _merge_log_extra, _partner_log_weights, _split_log_extra
-
-    rng = np.random.default_rng(4)
-    log_rate = math.log(PRIOR.total_rate)
-    for trial in range(5):
-        cap = 12
-        recent = jnp.asarray(rng.random(cap) < 0.7).at[:2].set(True)
-        x = jnp.asarray(rng.uniform(0, 30, cap), jnp.float32)
-        y = jnp.asarray(rng.uniform(0, 30, cap), jnp.float32)
-        j, k = 0, 1
-        log_w = _partner_log_weights(recent, x, y, j)
-        assert not np.isfinite(float(log_w[j]))
-        np.testing.assert_allclose(float(jax.nn.logsumexp(log_w)), 0.0, atol=1e-5)
-        kx, ky = x[k] + rng.normal(0, 0.5), y[k] + rng.normal(0, 0.5)  # k'
-        num = jnp.sum(recent).astype(jnp.float32)
-        d2 = (x[j] - kx) ** 2 + (y[j] - ky) ** 2
-        merge = _merge_log_extra(log_rate, num, d2, log_w[k])
-        split = _split_log_extra(log_rate, num - 1.0, d2, log_w[k])  # from the merged state, K - 1 recent
-        np.testing.assert_allclose(float(merge + split), 0.0, atol=1e-4)
-        # the merge gains the rate's inverse and the new centre's density, and pays for the partner choice
-        expected = (-log_rate - 0.5 * float(d2) / 9.0 - math.log(2 * math.pi * 9.0) + math.log(float(num))
-                    - math.log(float(num) - 1.0) - float(log_w[k]))
-        np.testing.assert_allclose(float(merge), expected, rtol=1e-5, atol=1e-4)
