@@ -53,10 +53,11 @@ background still varies with sd 0.045 (three times its pixel noise 0.016, from n
 that residual texture is correlated over tens to hundreds of pixels. Under the iid pixel likelihood a
 background-coloured disc on a smooth patch then gains hundreds of nats (it explains its pixels with a
 smaller variance and a shifted mean), and the chains filled every slot with such discs. A finer mesh does
-not cure it: meshes of 16-24 px remove some large-scale residual but mask more of the texture as objects,
-and random discs still gained up to 50-75 nats. What is wrong is the iid assumption, so the default prior
-raises the likelihood to the power ``beta = 1 / tau`` (``ScenePrior.likelihood_power``, a coarsened
-posterior in the sense of Miller & Dunson 2019), ``tau`` the residual's correlation area at the largest
+not cure it: meshes half as wide (38 px) masked 46% of the coins image as objects (texture included)
+instead of 24% and found 22 coins with 10 false positives; meshes of 16-24 px remove some large-scale
+residual but mask more of the texture as objects, and random discs still gained up to 50-75 nats.
+What is wrong is the iid assumption, so the default prior raises the likelihood to the power ``beta = 1 / tau`` (``ScenePrior.likelihood_power``, a coarsened
+posterior in the sense of Miller & Dunson 2019), ``tau`` the residual's correlation area at the
 smallest object's scale (``correlation_area``): then ``n`` correlated pixels count as ``n / tau``
 independent ones. White noise gives ``tau ~ 1`` and the exact likelihood (``likelihood_power``: below
 ``CORRELATION_LIMIT`` nothing changes), so the synthetic benchmark is unaffected; the coins photograph gives
@@ -325,18 +326,6 @@ def correlation_area(image: np.ndarray, estimate: BackgroundEstimate | None = No
     if pixel_var <= 0:
         return 1.0
     return float(max(k * k * _robust_variance(blocks.mean(axis=1)) / pixel_var, 1e-6))
-
-
-def background_and_power(image: np.ndarray) -> tuple[BackgroundEstimate, float]:
-    """The mesh background of ``image`` and the default prior's likelihood power
-    ``likelihood_power(correlation_area(image, estimate))`` (module docstring).
-
-    The mesh stays the default one even when the residual is correlated: on the coins photograph, meshes
-    half as wide (38 px) masked 46% of the image as objects (texture included) instead of 24%, and the
-    detector found 22 coins with 10 false positives instead of 24 with 3-6.
-    """
-    estimate = estimate_background(image)
-    return estimate, likelihood_power(correlation_area(image, estimate))
 
 
 def _blocks(values: np.ndarray, k: int, rows: int, cols: int) -> np.ndarray:

@@ -10,7 +10,7 @@ Pipeline
    ``--background raw``, a sigma-clipped mesh background is subtracted first (``flatten_background``), so a
    slowly varying background in a photograph is not explained by spurious objects. The default prior's
    likelihood power is ``1 / tau``, ``tau`` the correlation area of the background residual
-   (``default_prior.background_and_power``): 1 for white noise, ~1/69 for the coins photograph, whose
+   (``default_prior.correlation_area``): 1 for white noise, ~1/69 for the coins photograph, whose
    residual texture would otherwise be explained by dozens of background-coloured discs.
 3. **Sampling.** The kernel (``SceneRJMCMC`` with the mixture ``kernel_moves()``, the kernel's default) runs
    its chains one after another in one compiled loop (``experiments.sequential_sampler``; vectorised chains
@@ -248,21 +248,22 @@ def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None
 
     With ``flatten`` the smooth background is subtracted (``experiments.default_prior``); without ``prior``
     the default prior for ``types`` is built from the image, its likelihood power from the background
-    residual's correlation area (``default_prior.likelihood_power``: 1 for white noise). ``UserError`` if a given prior does not fit
-    the image (an intensity map of another shape).
+    residual's correlation area (``default_prior.likelihood_power``: 1 for white noise). ``UserError`` if a
+    given prior does not fit the image (an intensity map of another shape).
     """
     import dataclasses
 
-    from experiments.default_prior import DEFAULT_TYPES, background_and_power, default_prior, flatten_background
+    from experiments.default_prior import (DEFAULT_TYPES, correlation_area, default_prior, estimate_background,
+                                           flatten_background, likelihood_power)
 
-    estimate, power = background_and_power(image)
+    # the mesh background serves both the flattening and the correlation area: estimated once, only if used
+    estimate = estimate_background(image) if flatten or prior is None else None
     prepared = flatten_background(image, estimate)[0] if flatten else np.asarray(image, np.float32)
     if prior is None:
-        prior = default_prior(image.shape[:2], types if types is not None else DEFAULT_TYPES)
         # a photograph's residual texture is correlated over many pixels: the default prior coarsens the
         # likelihood by its measured correlation area (1 for white noise: the exact likelihood)
-        if power != 1.0:
-            prior = dataclasses.replace(prior, likelihood_power=power)
+        prior = dataclasses.replace(default_prior(image.shape[:2], types if types is not None else DEFAULT_TYPES),
+                                    likelihood_power=likelihood_power(correlation_area(image, estimate)))
     try:
         prior.check_shape(tuple(image.shape[:2]))
     except ValueError as err:

@@ -22,7 +22,8 @@ __all__ = [
     "initialize_distributed", "kalman_filter", "landing_decision", "linear_gaussian_model", "move_acceptance",
     "multinomial", "normalise_log_weights", "occupancy_map", "particle_pixel_classes",
     "prior_importance_sampling", "residual", "restart_sources", "restart_stuck_chains", "run_sharded_flight_filter",
-    "run_smc", "shard_flight_state", "slice_sample_1d", "stratified", "summarise_scene_posterior", "systematic", "to_inference_data",
+    "run_smc", "shard_flight_state", "slice_sample_1d", "stratified", "summarise_scene_posterior", "systematic",
+    "to_inference_data",
 ]
 
 

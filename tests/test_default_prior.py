@@ -140,7 +140,7 @@ def test_smooth_texture_is_measured_and_coarsens_the_likelihood():
     # skyscene detect's default prior carries it; white noise keeps the exact likelihood
     from experiments.detect import prepare
 
-    assert dp.background_and_power(image)[1] == pytest.approx(1.0 / tau)
+    assert dp.likelihood_power(dp.correlation_area(image, dp.estimate_background(image))) == pytest.approx(1.0 / tau)
     assert prepare(image.astype(np.float32))[1].likelihood_power == pytest.approx(1.0 / tau, rel=1e-3)
     assert prepare((0.4 + 0.05 * rng.standard_normal((96, 96))).astype(np.float32))[1].likelihood_power == 1.0
 
