@@ -57,8 +57,8 @@ not cure it: meshes half as wide (38 px) masked 46% of the coins image as object
 instead of 24% and found 22 coins with 10 false positives; meshes of 16-24 px remove some large-scale
 residual but mask more of the texture as objects, and random discs still gained up to 50-75 nats.
 What is wrong is the iid assumption, so the default prior raises the likelihood to the power
-``beta = 1 / tau`` (``ScenePrior.likelihood_power``, a coarsened posterior in the sense of Miller & Dunson 2019), ``tau``
-the residual's correlation area at the smallest object's scale (``correlation_area``): then ``n`` correlated
+``beta = 1 / tau`` (``ScenePrior.likelihood_power``, a coarsened posterior in the sense of Miller & Dunson 2019),
+``tau`` the residual's correlation area at the smallest object's scale (``correlation_area``): then ``n`` correlated
 pixels count as ``n / tau`` independent ones. White noise gives ``tau ~ 1`` and the exact likelihood
 (``likelihood_power``: below ``CORRELATION_LIMIT`` nothing changes), so the synthetic benchmark is unaffected;
 the coins photograph gives ``tau ~ 69`` (block side 9 px). (The residual is correlated further than that --
