@@ -128,8 +128,10 @@ def _inside_fraction(obj: dict) -> float:
 
 
 def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, draws: int, thin: int,
-                 progress: bool, moves: dict[str, float] | None = None) -> tuple[list[list[dict]], float]:
-    """Detections of every scene (one compiled sampler for all scenes) and the wall time per image."""
+                 progress: bool, moves: dict[str, float] | None = None,
+                 restart: bool = True) -> tuple[list[list[dict]], float, int]:
+    """Detections of every scene (one compiled sampler for all scenes), the wall time per image and the
+    number of warm-up restarts of stuck chains made (``restart``: as ``skyscene detect`` does)."""
     import jax
 
     from experiments import detect
@@ -141,14 +143,16 @@ def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, dra
     prior = prepared[0][1]  # the default prior depends on the image shape only: the same for every scene
     sampler = SequentialSampler(detect.build_kernel(seed, moves), prior, chains=chains, thin=thin,
                                 chunk=detect.SEQUENTIAL_CHUNK)
-    detections = []
+    detections, restarted = [], 0
     for b, (image, _) in enumerate(prepared):
         run = sampler.run(jax.random.fold_in(jax.random.PRNGKey(seed), b), image, warmup=warmup, draws=draws,
                           initial=detect.initial_scene(image, prior), progress=progress,
-                          description=f"scene {b + 1}/{len(scenes)}")
+                          description=f"scene {b + 1}/{len(scenes)}",
+                          restart_at=detect.restart_schedule(warmup) if restart else ())
+        restarted += run.num_restarted
         summary = summarise_scene_posterior(run.samples, prior, min_probability=detect.MIN_REPORTED_PROBABILITY)
         detections.append([detection_record(d) for d in summary.detections])
-    return detections, (time.perf_counter() - start) / len(scenes)
+    return detections, (time.perf_counter() - start) / len(scenes), restarted
 
 
 def run_classical(scenes: list[dict]) -> dict[str, tuple[list[list[dict]], float]]:
@@ -206,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--moves", default=None, metavar="NAME:WEIGHT,...",
                         help="skyscene's move mixture (default: the detector's, as skyscene detect)")
+    parser.add_argument("--no-restart", action="store_true",
+                        help="no warm-up restarts of stuck chains (skyscene detect restarts them by default)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--details", default=None, metavar="PATH",
                         help="also write every scene's true objects and skyscene's detections to this JSON file")
@@ -220,9 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     classical = run_classical(scenes)
     with py_warnings.catch_warnings():
         py_warnings.simplefilter("ignore")
-        sky_detections, sky_seconds = run_skyscene(scenes, seed=args.seed, chains=args.chains, warmup=args.warmup,
-                                                   draws=args.draws // args.thin, thin=args.thin,
-                                                   progress=not args.json, moves=moves)
+        sky_detections, sky_seconds, restarted = run_skyscene(
+            scenes, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws // args.thin,
+            thin=args.thin, progress=not args.json, moves=moves, restart=not args.no_restart)
     results = {"skyscene": score(scenes, sky_detections, sky_seconds, typed=True)}
     for name, (found, seconds) in classical.items():
         results[name] = score(scenes, found, seconds, typed=False)
@@ -232,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
         "occluded_objects": sum(s["occluded"] for s in scenes),
         "difficult_objects": sum(t["difficult"] for s in scenes for t in s["truth"]),
         "settings": {"chains": args.chains, "warmup": args.warmup, "draws": args.draws, "thin": args.thin,
-                     "seed": args.seed, "moves": moves or detect.kernel_moves()},
+                     "seed": args.seed, "moves": moves or detect.kernel_moves(),
+                     "restarts": [] if args.no_restart else list(detect.restart_schedule(args.warmup))},
+        "chains_restarted": restarted,
         "detectors": {k: {kk: vv for kk, vv in v.items() if kk != "matches"} for k, v in results.items()},
         "calibration": table, "calibration_max_gap": gap,
     }
@@ -306,6 +314,8 @@ def format_report(report: dict) -> str:
         lines.append(f"  [{row['bin_lo']:.1f}, {row['bin_hi']:.1f})  {row['count']:>4}  "
                      f"{f(row['mean_probability'])}  {f(row['fraction_real'])}")
     lines.append(f"largest gap to the diagonal: {report['calibration_max_gap']:.3f}")
+    lines.append(f"warm-up restarts at {report['settings']['restarts']}: {report['chains_restarted']} chains "
+                 f"restarted over {report['scenes']} scenes")
     return "\n".join(lines)
 
 

@@ -79,6 +79,14 @@ CACHE_ENV = "SKYSCENE_COMPILATION_CACHE"
 """Environment variable naming the compilation cache folder (``compilation_cache_dir``)."""
 SEQUENTIAL_CHUNK = 250
 """Iterations per compiled call of the sequential sampler (the progress bar advances between calls)."""
+RESTART_FRACTIONS = (0.8,)
+"""Warm-up restarts of stuck chains (``kernels.chain_restart``) at these fractions of warm-up, rounded to the
+sequential sampler's chunk ends (``restart_schedule``; 1250 of the default 1500): where the annealed
+warm-up's penalty has reached 0 (``KERNEL_OPTIONS``), so the chains' log joints compare the posterior's own
+density, with a fifth of warm-up left for the copies to decorrelate. A chain that held its own description
+of a crowded cluster or part of an object for its whole run (more than 10 nats below the best chain) made
+a detection of probability ~1/chains that was rarely real: the calibration bin [0.2, 0.3) held 61
+detections, 5% real, over 40 benchmark scenes."""
 KERNEL_INIT = "greedy"
 """Chains start from ``experiments.greedy_start`` (greedy selection of the fitted object candidates);
 "segmentation" (one object per blob, ``experiments.segmentation_start``), "empty" and "saturated" are the
@@ -129,6 +137,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: the detector's tuned mixture)")
     parser.add_argument("--background", choices=("flatten", "raw"), default="flatten",
                         help="subtract a smooth sigma-clipped mesh background first (default) or not")
+    parser.add_argument("--no-restart", action="store_true",
+                        help="do not restart stuck chains from the best chain during warm-up (restarts are "
+                             "on by default; one-device runs only)")
     parser.add_argument("--devices", type=positive_int, default=1, metavar="K",
                         help="lay the chains over K local devices (default 1; --chains must be a multiple of K)")
     add_common_options(parser, default_out="detect_out")
@@ -150,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
 
     enable_compilation_cache()
     result = detect(prepared, prior, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws,
-                    moves=moves, progress=True, devices=args.devices)
+                    moves=moves, progress=True, devices=args.devices, restart=not args.no_restart)
     write_outputs(out, image, result, source=str(args.image))
     count = sum(1 for o in result.document["objects"] if o["probability"] >= 0.5)
     print(f"{count} objects with probability >= 0.5 (posterior mean count {result.document['count_mean']:.2f}); "
@@ -341,11 +352,20 @@ def sample(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     return mcmc
 
 
+def restart_schedule(warmup: int, chunk: int = SEQUENTIAL_CHUNK) -> tuple[int, ...]:
+    """The warm-up iterations at which stuck chains restart (``RESTART_FRACTIONS`` of ``warmup`` at the
+    nearest chunk ends inside the warm-up; none for a warm-up of under about a chunk)."""
+    from experiments.sequential_sampler import restart_iterations
+
+    return restart_iterations(warmup, chunk, RESTART_FRACTIONS)
+
+
 def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS,
                       warmup: int = DEFAULT_WARMUP, draws: int = DEFAULT_DRAWS,
-                      moves: Mapping[str, float] | None = None, progress: bool = False):
+                      moves: Mapping[str, float] | None = None, progress: bool = False, restart: bool = True):
     """Run the kernel's chains one after another in one compiled loop (``experiments.sequential_sampler``):
-    a ``ChainRun`` with ``get_samples``/``get_extra_fields`` like a finished ``numpyro.infer.MCMC``."""
+    a ``ChainRun`` with ``get_samples``/``get_extra_fields`` like a finished ``numpyro.infer.MCMC``; with
+    ``restart``, stuck chains restart from the best one at ``restart_schedule(warmup)``."""
     import jax
 
     from experiments.sequential_sampler import SequentialSampler
@@ -360,7 +380,8 @@ def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = 
     start = initial_scene(image, prior, proposal=proposal)
     _import_summary_modules()  # 1-2 s of imports, also while the compiler works
     return sampler.run(jax.random.PRNGKey(seed), image, warmup=warmup, draws=draws,
-                       initial=None if isinstance(start, str) else start, progress=progress)
+                       initial=None if isinstance(start, str) else start, progress=progress,
+                       restart_at=restart_schedule(warmup) if restart else ())
 
 
 def _import_summary_modules() -> None:
@@ -376,15 +397,16 @@ def _import_summary_modules() -> None:
 
 def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
            draws: int = DEFAULT_DRAWS, moves: Mapping[str, float] | None = None,
-           progress: bool = False, devices: int = 1) -> DetectionResult:
-    """Sample the posterior of ``image`` under ``prior`` and summarise it (module docstring, steps 3-4)."""
+           progress: bool = False, devices: int = 1, restart: bool = True) -> DetectionResult:
+    """Sample the posterior of ``image`` under ``prior`` and summarise it (module docstring, steps 3-4);
+    ``restart``: warm-up restarts of stuck chains (``RESTART_FRACTIONS``; the one-device sampler only)."""
     start = time.perf_counter()
     if devices > 1:
         mcmc = sample(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
                       progress=progress, devices=devices)
     else:
         mcmc = sample_sequential(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
-                                 progress=progress)
+                                 progress=progress, restart=restart)
     from kernels.arviz_conversion import to_inference_data
     from kernels.detection_summary import detections_document, summarise_scene_posterior
     from kernels.occupancy import occupancy_map
@@ -399,17 +421,19 @@ def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     occupancy = occupancy_map(prior, samples, shape)
     seconds = time.perf_counter() - start
     diagnostics = diagnostics_dict(idata, samples, extra, move_names, prior.capacity, warmup=warmup, seconds=seconds,
-                                   likelihood_power=prior.likelihood_power)
+                                   likelihood_power=prior.likelihood_power,
+                                   restarts={int(t): src.tolist() for t, src in getattr(mcmc, "restarts", {}).items()})
     document = detections_document(summary, shape, diagnostics)
     return DetectionResult(document, summary, samples, occupancy, idata, diagnostics, np.asarray(image), prior, seconds)
 
 
 def diagnostics_dict(idata, samples: Mapping[str, np.ndarray], extra: Mapping[str, np.ndarray],
                      move_names: Sequence[str], capacity: int, *, warmup: int, seconds: float,
-                     likelihood_power: float = 1.0) -> dict:
+                     likelihood_power: float = 1.0, restarts: Mapping[int, Sequence[int]] | None = None) -> dict:
     """R-hat and bulk ESS (ArviZ, rank-normalised) of the count and the log likelihood, acceptance per move
     over the collected draws, each chain's most frequent count, capacity hits, the likelihood power the
-    posterior was sampled under, and warnings."""
+    posterior was sampled under, the warm-up restarts (``{iteration: source chain of each chain}``), and
+    warnings."""
     import arviz as az
 
     def stat(fn, var):
@@ -434,6 +458,7 @@ def diagnostics_dict(idata, samples: Mapping[str, np.ndarray], extra: Mapping[st
         "num_chains": int(chains), "num_draws": int(draws), "num_warmup": int(warmup),
         "capacity": int(capacity), "capacity_reached": bool(counts.max() >= capacity),
         "seconds": float(seconds), "likelihood_power": float(likelihood_power),
+        "restarts": {str(t): [int(c) for c in src] for t, src in (restarts or {}).items()},
     }
     if chains > 1 and all(np.all(c == c[0]) for c in counts) and len(set(modes)) == 1:
         # every chain sat at the same count: R-hat is undefined (no variance) but the chains agree
@@ -520,6 +545,17 @@ def plot_trace(idata, path: Path) -> None:
     save_figure(fig, path, dpi=100)
 
 
+def restart_text(restarts: Mapping[str, Sequence[int]]) -> str:
+    """One line on the warm-up restarts: which chains continued from which, at which iteration."""
+    if not restarts:
+        return "warm-up restarts of stuck chains: none scheduled (off, or a warm-up of under a chunk)"
+    parts = []
+    for t, src in restarts.items():
+        moved = [f"{c}<-{s}" for c, s in enumerate(src) if s != c]
+        parts.append(f"iteration {t}: " + (", ".join(moved) + " (chain<-best chain)" if moved else "none stuck"))
+    return "warm-up restarts of stuck chains: " + "; ".join(parts)
+
+
 def diagnostics_text(diag: Mapping[str, Any], source: str = "image") -> str:
     """The ``diagnostics.txt`` report."""
 
@@ -537,6 +573,7 @@ def diagnostics_text(diag: Mapping[str, Any], source: str = "image") -> str:
              f"likelihood power {diag.get('likelihood_power', 1.0):.4g}"
              + (" (coarsened: the background residual is spatially correlated)"
                 if diag.get("likelihood_power", 1.0) < 1.0 else " (exact likelihood)"),
+             restart_text(diag.get("restarts", {})),
              "",
              "acceptance rate per move (collected draws):"]
     for name, rate in diag["acceptance"].items():

@@ -16,7 +16,12 @@ branches and its own move schedule), with the image and the run's tables as trac
   GIL while it compiles), so a one-image caller (``skyscene detect``) overlaps it with the work that
   precedes sampling (the greedy start, the chains' initial states) instead of waiting for it after;
 - every ``thin``-th state's sample sites (``kernels.rjmcmc.scene_sites``) and its move id, acceptance and
-  log acceptance ratio are kept after warm-up, as ``MCMC.get_samples``/``get_extra_fields`` would give.
+  log acceptance ratio are kept after warm-up, as ``MCMC.get_samples``/``get_extra_fields`` would give;
+- warm-up restarts (``run(restart_at=...)``, ``kernels.chain_restart``): since every chunk holds all the
+  chains of the image, at a restart iteration each chain whose log joint is more than ``restart_gap``
+  nats below the best chain's continues from a copy of that chain's scene and likelihood cache
+  (``states.z``; its own key, scales and counters kept). The copy is the first operation of the chunk
+  program, behind a traced flag, so it adds no compilation and no dispatch of its own.
 
 Every chain is a mixture-kernel chain for ``p(scene | image)``: its move schedule is drawn from a key
 independent of its state (``fold_in(fold_in(select_key, chain), iteration)``), each move is invariant, and
@@ -28,12 +33,14 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any, Callable, Mapping, NamedTuple
+from types import MappingProxyType
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kernels.chain_restart import DEFAULT_GAP, restart_stuck_chains
 from kernels.rjmcmc import SceneRJMCMC, scene_sites
 from kernels.scene_state import MoveContext, init_state
 from model.prior import ScenePrior
@@ -52,12 +59,20 @@ class ChainRun(NamedTuple):
     samples : sample sites, arrays of shape ``(chains, draws, ...)``.
     extra : ``move_id``, ``accepted``, ``log_accept_ratio`` per kept draw, ``(chains, draws)``.
     seconds : wall time of the run (initial states, compilation if it happened now, sampling).
+    restarts : ``{iteration: (chains,) source chain of every chain}`` of the warm-up restarts made (a chain
+        whose source is itself was left alone).
     """
 
     sampler: SceneRJMCMC
     samples: dict
     extra: dict
     seconds: float
+    restarts: Mapping[int, np.ndarray] = MappingProxyType({})
+
+    @property
+    def num_restarted(self) -> int:
+        """How many chain restarts the run made (over all restart iterations)."""
+        return int(sum(int(np.sum(src != np.arange(src.size))) for src in self.restarts.values()))
 
     def get_samples(self, group_by_chain: bool = True) -> dict:
         """The sample sites (``group_by_chain=False`` merges chains and draws)."""
@@ -82,20 +97,33 @@ class SequentialSampler:
     chains : chains per image.
     chunk : iterations per compiled call (rounded to a multiple of ``thin``).
     thin : keep every ``thin``-th draw.
+    restart_gap : nats of log joint below the best chain beyond which a chain is restarted at the
+        ``restart_at`` iterations of ``run`` (``kernels.chain_restart.DEFAULT_GAP``).
     """
 
-    def __init__(self, kernel: SceneRJMCMC, prior: ScenePrior, *, chains: int, chunk: int = 250, thin: int = 1):
+    def __init__(self, kernel: SceneRJMCMC, prior: ScenePrior, *, chains: int, chunk: int = 250, thin: int = 1,
+                 restart_gap: float = DEFAULT_GAP):
         self.kernel = kernel
         self.prior = prior
         self.chains = int(chains)
+        self.restart_gap = float(restart_gap)
         self.thin = max(1, int(thin))
         self.chunk = max(self.thin, (int(chunk) // self.thin) * self.thin)
         self._run_chunk = jax.jit(self._chunk)
         self._pending: tuple[Any, threading.Thread, dict] | None = None
 
-    def _chunk(self, states, image, select_key, t0):
-        """``chunk`` iterations of every chain, one chain after another; the kept blocks' sites."""
+    def _chunk(self, states, image, select_key, t0, restart):
+        """First, where ``restart``, the warm-up restart of stuck chains; then ``chunk`` iterations of every
+        chain, one chain after another. Returns the states, the kept blocks' sites and the ``(chains,)``
+        restart sources (each chain itself where nothing was restarted)."""
         prior, kernel = self.prior, self.kernel
+        own = jnp.arange(self.chains)
+
+        def restarted(s):
+            z, src = restart_stuck_chains(s.z, s.z.log_prior + s.z.log_likelihood, self.restart_gap)
+            return s._replace(z=z), src
+
+        states, sources = jax.lax.cond(restart, restarted, lambda s: (s, own), states)
         shape = tuple(image.shape[:2])
         tables = jax.tree_util.tree_map(lambda a: a[0], states.tables)  # the same in every chain
         ctx, step = kernel.step_for(MoveContext(prior, image, shape), tables)
@@ -119,7 +147,8 @@ class SequentialSampler:
 
             return jax.lax.scan(block, state, jnp.arange(self.chunk // self.thin))
 
-        return jax.lax.map(one_chain, (jnp.arange(self.chains), states))
+        states, sites = jax.lax.map(one_chain, (own, states))
+        return states, sites, sources
 
     def _initial_params(self, initial: Scene | None):
         if initial is None:
@@ -142,7 +171,8 @@ class SequentialSampler:
             states = jax.eval_shape(init, keys, params, image_spec)
         except jax.errors.TracerArrayConversionError:
             return False  # the kernel fits its proposal to the concrete image in init
-        args = (states, image_spec, select_key, jax.ShapeDtypeStruct((), jnp.int32))
+        args = (states, image_spec, select_key, jax.ShapeDtypeStruct((), jnp.int32),
+                jax.ShapeDtypeStruct((), jnp.bool_))
         result: dict = {}
 
         def compile_chunk():
@@ -156,12 +186,12 @@ class SequentialSampler:
         self._pending = (jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), args), thread, result)
         return True
 
-    def _chunk_program(self, states, image, select_key, t0) -> Callable:
+    def _chunk_program(self, states, image, select_key, t0, restart) -> Callable:
         """The precompiled chunk program if one was started for these shapes, else the jitted one."""
         if self._pending is None:
             return self._run_chunk
         spec, thread, result = self._pending
-        args = (states, image, select_key, t0)
+        args = (states, image, select_key, t0, restart)
         if jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), args) != spec:
             return self._run_chunk
         thread.join()
@@ -171,10 +201,13 @@ class SequentialSampler:
         return result["compiled"]
 
     def run(self, key: PRNGKey, image: np.ndarray, *, warmup: int, draws: int, initial: Scene | None = None,
-            progress: bool = False, description: str = "sampling") -> ChainRun:
+            progress: bool = False, description: str = "sampling", restart_at: Sequence[int] = ()) -> ChainRun:
         """Sample ``p(scene | image)``: ``warmup`` iterations (scales adapted, nothing kept), then ``draws``
         kept draws per chain, one every ``thin`` iterations; chains start at ``initial`` (default: the
-        kernel's ``init``)."""
+        kernel's ``init``). After each warm-up iteration in ``restart_at`` (multiples of ``chunk`` inside
+        the warm-up: the copy happens between chunks) the chains more than ``restart_gap`` nats below the
+        best continue from it (module docstring); the kept draws are the exact kernel's either way."""
+        restart_at = check_restart_iterations(restart_at, warmup=warmup, chunk=self.chunk)
         start = time.perf_counter()
         image = jnp.asarray(image, jnp.float32)
         k_init, k_select = jax.random.split(key)
@@ -184,10 +217,13 @@ class SequentialSampler:
         total = warmup + draws * self.thin
         kept = []
         bar = _progress(total * self.chains, progress, description)
-        run_chunk = self._chunk_program(states, image, k_select, jnp.int32(0))
+        run_chunk = self._chunk_program(states, image, k_select, jnp.int32(0), jnp.bool_(False))
+        restarts = {}
         t = 0
         while t < total:
-            states, sites = run_chunk(states, image, k_select, jnp.int32(t))
+            states, sites, sources = run_chunk(states, image, k_select, jnp.int32(t), jnp.bool_(t in restart_at))
+            if t in restart_at:
+                restarts[t] = np.asarray(sources)
             # sites: (chains, blocks, ...) for iterations t + thin - 1, t + 2 thin - 1, ...
             ends = t + self.thin * (np.arange(self.chunk // self.thin) + 1)
             keep = (ends > warmup) & (ends <= total)
@@ -198,7 +234,24 @@ class SequentialSampler:
         bar.close()
         merged = {k: np.concatenate([c[k] for c in kept], axis=1)[:, :draws] for k in kept[0]}
         extra = {k: merged.pop(k) for k in EXTRA_FIELDS}
-        return ChainRun(self.kernel, merged, extra, time.perf_counter() - start)
+        return ChainRun(self.kernel, merged, extra, time.perf_counter() - start, restarts)
+
+
+def check_restart_iterations(restart_at: Sequence[int], *, warmup: int, chunk: int) -> tuple[int, ...]:
+    """The sorted distinct restart iterations; ``ValueError`` unless each is a multiple of ``chunk`` in
+    ``(0, warmup)`` (a restart is a warm-up operation between chunks)."""
+    its = tuple(sorted({int(t) for t in restart_at}))
+    if any(t <= 0 or t >= warmup or t % chunk for t in its):
+        raise ValueError(f"restart_at: iterations must be multiples of chunk={chunk} in (0, warmup={warmup}), "
+                         f"got {list(its)}")
+    return its
+
+
+def restart_iterations(warmup: int, chunk: int, fractions: Sequence[float]) -> tuple[int, ...]:
+    """``fractions`` of ``warmup`` rounded to the nearest multiples of ``chunk``, those inside the warm-up
+    (none when the warm-up is shorter than a chunk or two)."""
+    its = {int(round(f * warmup / chunk)) * chunk for f in fractions}
+    return tuple(sorted(t for t in its if 0 < t < warmup))
 
 
 def _progress(total: int, enabled: bool, description: str):

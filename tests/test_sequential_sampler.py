@@ -1,0 +1,80 @@
+"""The detector's sequential sampler (``experiments.sequential_sampler``): warm-up restarts of stuck chains."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import detect
+from experiments.sequential_sampler import SequentialSampler, restart_iterations
+from model.scene import empty_scene, scene_from_lists, scene_to_sites
+from scene_cases import disc_and_square_image
+
+DISC = (10.0, 11.0, 3.5)
+SQUARE = (22.0, 21.0, 3.0)
+
+
+@functools.lru_cache(maxsize=None)
+def _sampler_and_image():
+    """One sampler for the module's tests: its chunk program compiles once."""
+    # location moves only: they never change the count, so a chain's count tells where its scene came from
+    prepared, prior = detect.prepare(disc_and_square_image(32, disc=DISC, square=SQUARE))
+    kernel = detect.build_kernel(0, {"location": 1.0})
+    return SequentialSampler(kernel, prior, chains=3, chunk=10), prepared, prior
+
+
+def test_restart_copies_the_best_chain_into_chains_far_below_it():
+    """At a restart, a chain far below the best (empty, against the true two objects) continues from the
+    best chain's scene; a chain within the gap (here: tied with the best) keeps its own; without the flag nothing is copied. The
+    copied chain then moves on its own (its own key)."""
+    sampler, image, prior = _sampler_and_image()
+    names = [t.name for t in prior.types]
+    truth = scene_from_lists(prior.capacity, [names.index("circle"), names.index("square")],
+                             [DISC[0], SQUARE[0]], [DISC[1], SQUARE[1]], [DISC[2], SQUARE[2]])
+    starts = [truth, empty_scene(prior.capacity), truth]  # chain 2 ties the best: within the gap
+    params = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[scene_to_sites(s) for s in starts])
+    states = sampler.kernel.init(jax.random.split(jax.random.PRNGKey(1), 3), 20, params, (jnp.asarray(image), prior),
+                                 {})
+    log_joint = np.asarray(states.z.log_prior + states.z.log_likelihood)
+    assert log_joint[0] - log_joint[1] > 100.0 and log_joint[2] == log_joint[0]
+    key = jax.random.PRNGKey(2)
+    image = jnp.asarray(image)
+
+    kept, _, sources = sampler._run_chunk(states, image, key, jnp.int32(0), jnp.bool_(False))
+    np.testing.assert_array_equal(np.asarray(sources), [0, 1, 2])
+    np.testing.assert_array_equal(np.asarray(kept.z.scene.active.sum(-1)), [2, 0, 2])
+
+    moved, _, sources = sampler._run_chunk(states, image, key, jnp.int32(0), jnp.bool_(True))
+    np.testing.assert_array_equal(np.asarray(sources), [0, 0, 2])
+    np.testing.assert_array_equal(np.asarray(moved.z.scene.active.sum(-1)), [2, 2, 2])
+    # chains 0 and 2 are untouched by the restart: the same iterations as without it
+    for c in (0, 2):
+        np.testing.assert_array_equal(np.asarray(moved.z.scene.x[c]), np.asarray(kept.z.scene.x[c]))
+    # chain 1 started from chain 0's scene but took its own moves
+    assert not np.array_equal(np.asarray(moved.z.scene.x[1]), np.asarray(moved.z.scene.x[0]))
+    # its densities came with the scene (the whole chain state ``z``): it sits with chain 0, not the empty start
+    after = np.asarray(moved.z.log_prior + moved.z.log_likelihood)
+    assert abs(after[1] - after[0]) < 10.0 and after[1] - log_joint[1] > 100.0
+
+
+def test_run_restarts_at_chunk_ends_inside_warm_up_only():
+    sampler, image, _ = _sampler_and_image()
+    for bad in ((20,), (15,), (0,), (30,)):  # the warm-up's end, not a chunk end, the start, after warm-up
+        with pytest.raises(ValueError, match="restart_at"):
+            sampler.run(jax.random.PRNGKey(0), image, warmup=20, draws=5, restart_at=bad)
+    run = sampler.run(jax.random.PRNGKey(0), image, warmup=20, draws=5, restart_at=(10,))
+    assert list(run.restarts) == [10]
+    # every chain started empty and moves no object: equal log joints, nobody is stuck
+    np.testing.assert_array_equal(run.restarts[10], [0, 1, 2])
+    assert run.num_restarted == 0
+    assert run.samples["num_objects"].shape == (3, 5)
+
+
+def test_restart_schedule_rounds_to_chunk_ends_inside_warm_up():
+    assert restart_iterations(1500, 250, (0.8,)) == (1250,)
+    assert restart_iterations(1000, 200, (0.5, 0.8)) == (400, 800)
+    assert restart_iterations(100, 250, (0.8,)) == ()  # a warm-up shorter than a chunk: no restart
+    assert restart_iterations(1500, 250, (0.99,)) == ()  # rounded onto the warm-up's end
+    assert detect.restart_schedule(detect.DEFAULT_WARMUP) == (1250,)
