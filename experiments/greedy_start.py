@@ -11,8 +11,8 @@ most objects, one per region and type, so the start is built from them directly:
    their centre, sizes and angle);
 2. starting from the empty scene, every candidate is scored added in front of and behind all current
    objects, by the change of the log joint ``log p(scene) + log p(image | scene)`` (the likelihood's on
-   one fixed-size window around the edit, ``_window_delta``); the best addition is kept while it raises
-   the log joint;
+   one fixed-size window around the edit, ``model.window.fixed_window_change``); the best addition is
+   kept while it raises the log joint;
 3. then every current object is scored removed, and the best removal is made while it raises the log
    joint (a candidate added early can be made redundant by later, better ones);
 4. a candidate that is a copy of a current object -- within ``kernels.detection_summary.DEFAULT_GATE``
@@ -38,9 +38,9 @@ from kernels.detection_summary import DEFAULT_GATE
 from kernels.moves.object_proposal import ObjectProposal, default_num_candidates, fit_object_proposal
 from kernels.scene_state import MoveContext, init_state, replace_slot
 from model.prior import ScenePrior, log_prior
-from model.render import as_channels, coverage, owner_from_coverage, pixel_centres
+from model.render import coverage, owner_from_coverage
 from model.scene import Scene, empty_scene
-from model.window import bounding_boxes, component_log_likelihood_change, window_shape
+from model.window import bounding_boxes, fixed_window_change
 
 MIN_GAIN = 1e-3
 """An addition or removal must raise the log joint by more than this (nats)."""
@@ -60,43 +60,12 @@ def candidate_table(image: np.ndarray, prior: ScenePrior, proposal: ObjectPropos
     return {name: value[first] for name, value in fields.items()}
 
 
-def _window_delta(prior: ScenePrior, image, state, new_owner_fn, box, shape: tuple[int, int]):
-    """``log p(image | new) - log p(image | old)`` for an edit whose pixels all lie in ``box``.
-
-    One fixed-size window (``model.window.window_shape``, which holds the box of any object the prior
-    allows) is cut out around ``box``; its old owners come from the chain's cached owner map and its new
-    ones from ``new_owner_fn(px, py, old_owner)``. Owners outside ``box`` do not change, so
-
-        delta = sum_c [log m(stats_c + d_c) - log m(stats_c)],
-        d_c = sum_{pixels p of the window} (1[new_p = c] - 1[old_p = c]) (1, z_p, z_p^2),
-
-    with ``model.window.component_log_likelihood_change`` (no float32 cancellation). Unlike the window
-    engine (a ``lax.switch`` over window sizes and culled candidate loops, costly to compile), this is one
-    window size and plain reductions: it compiles in about a second. NaN if ``box`` does not fit.
-    """
-    img = as_channels(image)
-    h, w = shape
-    lh, lw = window_shape(prior, shape)
-    r0, r1, c0, c1 = box[0], box[1], box[2], box[3]
-    fits = (r1 - r0 < lh) & (c1 - c0 < lw)
-    row0, col0 = jnp.clip(r0, 0, h - lh), jnp.clip(c0, 0, w - lw)
-    old = jax.lax.dynamic_slice(state.cache.owner, (row0, col0), (lh, lw)).reshape(-1)
-    px, py = pixel_centres((lh, lw), row0, col0)
-    new = new_owner_fn(px, py, old.reshape(lh, lw)).reshape(-1)
-    z = jax.lax.dynamic_slice(img, (row0, col0, 0), (lh, lw, img.shape[-1])).reshape(lh * lw, -1) - prior.centre
-    components = state.cache.stats.n.shape[0]
-    moved = (jax.nn.one_hot(new, components, dtype=jnp.float32) - jax.nn.one_hot(old, components, dtype=jnp.float32)).T
-    change = component_log_likelihood_change(prior, state.cache.stats, jnp.sum(moved, axis=1), moved @ z,
-                                             moved @ (z * z))
-    return jnp.where(fits, jnp.sum(change), jnp.nan)
-
-
 def _scorers(prior: ScenePrior, shape: tuple[int, int]):
     """Compiled pieces of the search: ``render(image, scene) -> SceneState`` (full render);
     ``additions(image, state, slot, table, depth)``, the log joint change of putting each candidate of
     ``table`` into the free ``slot`` at ``depth``; ``removals(image, state)``, that of removing each object;
     ``place(scene, slot, table, c, depth)``, the scene with candidate ``c`` put in. The likelihood changes
-    come from ``_window_delta``; invalid rows (padding, inactive slots, windows that do not fit) are
+    come from ``model.window.fixed_window_change``; invalid rows (padding, inactive slots, windows that do not fit) are
     ``-inf``."""
     cap = prior.capacity
 
@@ -122,7 +91,8 @@ def _scorers(prior: ScenePrior, shape: tuple[int, int]):
                 front = (depth < depths[old]) | ((depth == depths[old]) & (slot < old))
                 return jnp.where(covers & front, slot, old)
 
-            delta = _window_delta(prior, image, state, new_owner, bounding_boxes(prior, obj, shape), shape)
+            box = bounding_boxes(prior, obj, shape)
+            delta = fixed_window_change(prior, image, state.cache, new_owner, box, shape)
             value = delta + log_prior(prior, new, shape) - state.log_prior
             return jnp.where(jnp.isnan(value), -jnp.inf, value)
 
@@ -139,7 +109,7 @@ def _scorers(prior: ScenePrior, shape: tuple[int, int]):
             def new_owner(px, py, old):
                 return owner_from_coverage(coverage(prior, new, px, py), new.depth)
 
-            delta = _window_delta(prior, image, state, new_owner, boxes[j], shape)
+            delta = fixed_window_change(prior, image, state.cache, new_owner, boxes[j], shape)
             value = delta + log_prior(prior, new, shape) - state.log_prior
             return jnp.where(jnp.isnan(value), -jnp.inf, value)
 

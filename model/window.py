@@ -8,6 +8,8 @@ API (stable; moves in ``kernels/`` call only this):
   slot for a one-object change). ``delta = log p(image | new_scene) - log p(image | scene)``.
 - ``commit(cache, update, accept) -> LikelihoodCache`` -- the cache of ``new_scene`` where ``accept``,
   else ``cache`` unchanged.
+- ``fixed_window_change(prior, image, cache, new_owner_fn, box, shape)`` -- the same delta on one
+  fixed-size window for an edit given by its new owners (cheap to compile; no cache update).
 
 How a change is evaluated (report §5, "economizing log likelihood calculations proved vital")
 -----------------------------------------------------------------------------------------------
@@ -340,6 +342,39 @@ def component_log_likelihood_change(prior: ScenePrior, stats: ComponentStatistic
         # The known-Gaussian log likelihood is linear in the statistics: its change is its value at the change.
         back = log_likelihood_known_gaussian(ddn[-1], ds1[-1], ds2[-1], bg.mean, bg.sd, prior.centre)
     return jnp.concatenate([jnp.sum(obj, axis=-1), jnp.sum(back, axis=-1, keepdims=True)])
+
+
+def fixed_window_change(prior: ScenePrior, image: Image, cache: LikelihoodCache, new_owner_fn, box: Array,
+                        shape: tuple[int, int]) -> Array:
+    """``log p(image | new) - log p(image | old)`` for an edit whose pixels all lie in ``box``, on one window.
+
+    One fixed-size window (``window_shape``, which holds the box of any object the prior allows) is cut
+    out around ``box`` (``(4,)`` int32 ``r0, r1, c0, c1``); its old owners come from ``cache.owner`` and its
+    new ones from ``new_owner_fn(px, py, old_owner)`` (pixel centres and old owners of the window, each
+    ``(Lh, Lw)``). Owners outside ``box`` must not change, so
+
+        delta = sum_c [log m(stats_c + d_c) - log m(stats_c)],
+        d_c = sum_{pixels p of the window} (1[new_p = c] - 1[old_p = c]) (1, z_p, z_p^2),
+
+    with ``component_log_likelihood_change`` (no float32 cancellation). Unlike ``evaluate_change`` (a
+    ``lax.switch`` over window sizes and culled candidate loops, costly to compile) this is one window size
+    and plain reductions over a one-hot of all components: it compiles in about a second, for callers that
+    score many edits of one scene (``experiments.greedy_start``). NaN if ``box`` does not fit the window.
+    """
+    img = as_channels(image)
+    h, w = shape
+    lh, lw = window_shape(prior, shape)
+    r0, r1, c0, c1 = box[0], box[1], box[2], box[3]
+    fits = (r1 - r0 < lh) & (c1 - c0 < lw)
+    row0, col0 = jnp.clip(r0, 0, h - lh), jnp.clip(c0, 0, w - lw)
+    old = lax.dynamic_slice(cache.owner, (row0, col0), (lh, lw)).reshape(-1)
+    px, py = pixel_centres((lh, lw), row0, col0)
+    new = new_owner_fn(px, py, old.reshape(lh, lw)).reshape(-1)
+    z = lax.dynamic_slice(img, (row0, col0, 0), (lh, lw, img.shape[-1])).reshape(lh * lw, -1) - prior.centre
+    components = cache.stats.n.shape[0]
+    moved = (jax.nn.one_hot(new, components, dtype=jnp.float32) - jax.nn.one_hot(old, components, dtype=jnp.float32)).T
+    change = component_log_likelihood_change(prior, cache.stats, jnp.sum(moved, axis=1), moved @ z, moved @ (z * z))
+    return jnp.where(fits, jnp.sum(change), jnp.nan)
 
 
 def init_cache(prior: ScenePrior, scene: Scene, image: Image) -> LikelihoodCache:

@@ -201,7 +201,7 @@ def test_greedy_start_is_a_better_subset_of_the_candidates():
 
 
 def test_greedy_window_gains_match_full_renders():
-    """The greedy search's window scores (``experiments.greedy_start._window_delta``) equal the change of
+    """The greedy search's window scores (``model.window.fixed_window_change``) equal the change of
     the full-render log joint, for every candidate added (in front and behind) and every object removed."""
     import jax.numpy as jnp
 

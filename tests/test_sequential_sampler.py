@@ -27,8 +27,8 @@ def _sampler_and_image():
 
 def test_restart_copies_the_best_chain_into_chains_far_below_it():
     """At a restart, a chain far below the best (empty, against the true two objects) continues from the
-    best chain's scene; a chain within the gap (here: tied with the best) keeps its own; without the flag nothing is copied. The
-    copied chain then moves on its own (its own key)."""
+    best chain's scene; a chain within the gap (here: tied with the best) keeps its own; without the flag
+    nothing is copied. The copied chain then moves on its own (its own key)."""
     sampler, image, prior = _sampler_and_image()
     names = [t.name for t in prior.types]
     truth = scene_from_lists(prior.capacity, [names.index("circle"), names.index("square")],
