@@ -70,6 +70,12 @@ def test_warnings_flag_rhat_and_disagreeing_chains():
                                     "num_warmup": 5, "seconds": 1.0, "acceptance": {"location": 0.3},
                                     "warnings": found})
     assert text.count("WARNING:") == len(found) == 2
+    assert "restarts of stuck chains: none scheduled" in text
+    restarted = detect.diagnostics_text({**bad, "ess_count": 50.0, "ess_log_lik": 40.0, "num_draws": 10,
+                                         "num_warmup": 5, "seconds": 1.0, "acceptance": {}, "warnings": [],
+                                         "restarts": {"1250": [2, 1, 2, 2]}})
+    assert "iteration 1250: 0<-2, 3<-2" in restarted
+    assert "none stuck" in detect.restart_text({"1250": [0, 1, 2, 3]})
 
 
 def _bad_inputs(tmp_path):
