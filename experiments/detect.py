@@ -17,7 +17,9 @@ Pipeline
    would run every branch of the window engine for every chain), with one tqdm progress bar on stderr.
    Every chain starts from the greedy scene of the fitted object candidates (``KERNEL_INIT``,
    ``experiments.greedy_start``; the proposal is fitted once and shared with the kernel) and warms up
-   annealed (``KERNEL_OPTIONS``). The sampler's program compiles in a background thread while the start
+   annealed (``KERNEL_OPTIONS``); where the annealing ends, chains stuck more than 10 nats of log joint below
+   the best chain continue from a copy of it (``RESTART_FRACTIONS``, ``kernels.chain_restart``; warm-up
+   only, ``--no-restart`` turns it off). The sampler's program compiles in a background thread while the start
    and the chains' initial states are built (``SequentialSampler.precompile``). The command line keeps
    compiled programs in a persistent cache
    (``enable_compilation_cache``), so a second image of the same shape skips compilation. With
