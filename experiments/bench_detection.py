@@ -9,9 +9,9 @@ are common; their number is reported.
 skyscene runs as ``skyscene detect`` does -- background flattening, the default prior for the image size
 (it does not know the simulation prior), the greedy start, the detector's move mixture and annealed
 warm-up (``detect.build_kernel``), its warm-up restarts of stuck chains (``detect.restart_schedule``;
-``--no-restart`` leaves them out), chains, warm-up and draws -- through
-``experiments.sequential_sampler`` (chains one after another) so that all scenes share one compilation. Its detections are the
-posterior summary's clusters with their existence probabilities. The classical detectors
+``--no-restart`` leaves them out), chains, warm-up and draws -- through ``experiments.sequential_sampler``
+(chains one after another) so that all scenes share one compilation. Its detections are the posterior
+summary's clusters with their existence probabilities. The classical detectors
 (``experiments.classical_detectors``) get the true radius range (4-12 px, squares included) and are
 type-blind: they are scored on detection only.
 
