@@ -371,19 +371,25 @@ def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = 
     import jax
 
     from experiments.sequential_sampler import SequentialSampler
+    from kernels.moves.object_proposal import default_num_candidates, prior_only_proposal
     from model.scene import empty_scene
 
-    proposal = fitted_proposal(image, prior)
-    kernel = build_kernel(seed, moves, KERNEL_INIT if KERNEL_INIT in ("empty", "saturated") else "empty", proposal,
-                          likelihood_power=prior.likelihood_power)
-    sampler = SequentialSampler(kernel, prior, chains=chains, chunk=SEQUENTIAL_CHUNK)
-    # the sampler compiles (most of a cold run) while the greedy start and the initial states are built
+    init = KERNEL_INIT if KERNEL_INIT in ("empty", "saturated") else "empty"
+    power = prior.likelihood_power
+    # the compiled program reads the proposal from the chains' states, so it depends on the proposal's
+    # shapes only: it compiles (most of a cold run) from a stand-in of the same shapes while the image's
+    # proposal is fitted, the greedy start and the initial states are built
+    shapes_only = prior_only_proposal(default_num_candidates(prior))
+    stand_in = build_kernel(seed, moves, init, shapes_only, likelihood_power=power)
+    sampler = SequentialSampler(stand_in, prior, chains=chains, chunk=SEQUENTIAL_CHUNK)
     sampler.precompile(image, warmup=warmup, initial=empty_scene(prior.capacity))
+    proposal = fitted_proposal(image, prior)
+    kernel = build_kernel(seed, moves, init, proposal, likelihood_power=power)
     start = initial_scene(image, prior, proposal=proposal)
     _import_summary_modules()  # 1-2 s of imports, also while the compiler works
     return sampler.run(jax.random.PRNGKey(seed), image, warmup=warmup, draws=draws,
                        initial=None if isinstance(start, str) else start, progress=progress,
-                       restart_at=restart_schedule(warmup) if restart else ())
+                       restart_at=restart_schedule(warmup) if restart else (), init_kernel=kernel)
 
 
 def _import_summary_modules() -> None:

@@ -201,19 +201,26 @@ class SequentialSampler:
         return result["compiled"]
 
     def run(self, key: PRNGKey, image: np.ndarray, *, warmup: int, draws: int, initial: Scene | None = None,
-            progress: bool = False, description: str = "sampling", restart_at: Sequence[int] = ()) -> ChainRun:
+            progress: bool = False, description: str = "sampling", restart_at: Sequence[int] = (),
+            init_kernel: SceneRJMCMC | None = None) -> ChainRun:
         """Sample ``p(scene | image)``: ``warmup`` iterations (scales adapted, nothing kept), then ``draws``
         kept draws per chain, one every ``thin`` iterations; chains start at ``initial`` (default: the
         kernel's ``init``). After each warm-up iteration in ``restart_at`` (multiples of ``chunk`` inside
         the warm-up: the copy happens between chunks) the chains more than ``restart_gap`` nats below the
-        best continue from it (module docstring); the kept draws are the exact kernel's either way."""
+        best continue from it (module docstring); the kept draws are the exact kernel's either way.
+
+        ``init_kernel`` (default ``self.kernel``) builds the chains' states and image tables: a kernel with
+        ``self.kernel``'s moves, weights and options -- the compiled program is ``self.kernel``'s, which
+        reads the tables (the object proposal) from the states -- e.g. one given the image's fitted
+        proposal when ``self.kernel`` holds a stand-in of the same shapes to ``precompile`` with."""
         restart_at = check_restart_iterations(restart_at, warmup=warmup, chunk=self.chunk)
         start = time.perf_counter()
         image = jnp.asarray(image, jnp.float32)
         k_init, k_select = jax.random.split(key)
         params = self._initial_params(initial)
+        kernel = self.kernel if init_kernel is None else init_kernel
         # eager: the image tables (the fitted proposal is NumPy) once, the chains' initial states
-        states = self.kernel.init(jax.random.split(k_init, self.chains), warmup, params, (image, self.prior), {})
+        states = kernel.init(jax.random.split(k_init, self.chains), warmup, params, (image, self.prior), {})
         total = warmup + draws * self.thin
         kept = []
         bar = _progress(total * self.chains, progress, description)
@@ -234,7 +241,7 @@ class SequentialSampler:
         bar.close()
         merged = {k: np.concatenate([c[k] for c in kept], axis=1)[:, :draws] for k in kept[0]}
         extra = {k: merged.pop(k) for k in EXTRA_FIELDS}
-        return ChainRun(self.kernel, merged, extra, time.perf_counter() - start, restarts)
+        return ChainRun(kernel, merged, extra, time.perf_counter() - start, restarts)
 
 
 def check_restart_iterations(restart_at: Sequence[int], *, warmup: int, chunk: int) -> tuple[int, ...]:
