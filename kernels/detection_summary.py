@@ -17,6 +17,16 @@ most one per draw, that describe the same physical object. We find the clusters 
    way (new clusters open for unmatched objects), drop empty clusters, and recompute the centres.
    Stop when the assignment no longer changes (at most ``max_iterations`` passes).
 
+0. Before that, within each draw, an object that is a *copy* of another object of the same draw -- within
+   ``COPY_GATE`` of it, the cost above measured in units of the larger one's size -- is merged
+   into it (``merge_copies``; the one in front is kept, as it is the one seen). The model can stack two
+   objects of nearly one shape: the one behind claims a few edge pixels the front one misses (a front
+   copy slightly off its plateau, a neighbour of similar colour), which can outweigh an object's prior
+   cost at low noise, and every chain started from or restarted to such a scene keeps the pair. Two
+   objects that close are one physical object by this summary's own rule (across draws they would form
+   one cluster), so within a draw they count once: the detection then says "an object is here" with
+   the probability of at least one copy. The count distribution stays the model's (copies included).
+
 Because a draw contributes at most one object to a cluster, the detection's existence probability is
 
     probability_k = #(draws with an object in cluster k) / S,
@@ -48,6 +58,12 @@ from model.prior import ScenePrior
 
 DEFAULT_GATE = 0.5
 """Largest matching distance, in units of the cluster's size (half a radius)."""
+COPY_GATE = 0.25
+"""Largest distance, in units of the larger object's size, at which an object of a draw is a copy of
+another object of that draw (step 0). Tighter than ``DEFAULT_GATE``: the stacked copies on the detection
+benchmark sat 0.05-0.18 from their twins. The price: a real object seen only as a thin ring behind a
+smaller one of another colour is merged into it when the ring is narrower than a quarter of its size
+(a 2 px ring around a radius-8 disc, 0.2; 3 px or more is kept apart)."""
 
 
 class Detection(NamedTuple):
@@ -97,7 +113,8 @@ class PosteriorSummary(NamedTuple):
 
 def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence[str],
                          angle_periods: Sequence[float], *, gate: float = DEFAULT_GATE,
-                         max_iterations: int = 20, min_probability: float = 0.0) -> PosteriorSummary:
+                         max_iterations: int = 20, min_probability: float = 0.0,
+                         merge_copies: bool = True, copy_gate: float = COPY_GATE) -> PosteriorSummary:
     """Cluster posterior object samples into detections (see the module docstring for the method).
 
     Parameters
@@ -109,6 +126,8 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
     gate : largest matching distance in units of the cluster size.
     max_iterations : bound on the refinement passes.
     min_probability : detections less probable than this are left out of the list (not of the counts).
+    merge_copies : merge an object into another of the same draw within ``copy_gate`` (step 0; the one with
+        the smaller ``depth`` -- in front -- is kept; without a ``depth`` sample, the lower slot).
     """
     if gate <= 0:
         raise ValueError(f"gate must be positive, got {gate!r}")
@@ -124,11 +143,16 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
     fields["size2"] = (np.asarray(samples["size2"]).reshape(num_draws, capacity) if "size2" in samples
                        else fields["size"])
     active = np.arange(capacity)[None, :] < counts[:, None]
+    if merge_copies:
+        depth = (np.asarray(samples["depth"]).reshape(num_draws, capacity) if "depth" in samples
+                 else np.broadcast_to(np.arange(capacity, dtype=np.float64), (num_draws, capacity)))
+        active = active & ~_copies_behind(fields, depth, active, copy_gate)
+    counts_kept = active.sum(axis=1)
     draw_of, slot_of = np.nonzero(active)
     objects = {name: values[draw_of, slot_of].astype(np.float64) for name, values in fields.items()}
     objects["kind"] = objects["kind"].astype(np.int64)
     # objects of draw d are rows starts[d]:starts[d+1] (np.nonzero returns them in row-major order)
-    starts = np.concatenate([[0], np.cumsum(counts)])
+    starts = np.concatenate([[0], np.cumsum(counts_kept)])
 
     labels = _initial_assignment(objects, starts, gate)
     for _ in range(max_iterations):
@@ -173,6 +197,29 @@ def detection_record(detection: Detection) -> dict:
         "type_probabilities": dict(detection.type_probabilities),
         "x_sd": detection.x_sd, "y_sd": detection.y_sd, "size_sd": detection.size_sd,
     }
+
+
+def _copies_behind(fields: Mapping[str, np.ndarray], depth: np.ndarray, active: np.ndarray,
+                   gate: float) -> np.ndarray:
+    """``(S, C)`` bool: active objects with an active object of the same draw in front of them (smaller
+    depth, ties to the lower slot) within the gate, ``[(dx^2 + dy^2 + ds^2) / max(s_i, s_j)^2] <= gate^2``.
+    Every object with a copy in front of it is dropped, so a stack of copies keeps its front-most member."""
+    k = int(active.sum(axis=1).max()) if active.size else 0  # slots are compacted: the rest are inactive
+    out = np.zeros(active.shape, bool)
+    if k < 2:
+        return out
+    x, y, size = fields["x"][:, :k], fields["y"][:, :k], fields["size"][:, :k]
+    depth, active = depth[:, :k], active[:, :k]
+    d2 = ((x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2
+          + (size[:, :, None] - size[:, None, :]) ** 2)
+    scale = np.maximum(np.maximum(size[:, :, None], size[:, None, :]), 1e-6) ** 2
+    slot = np.arange(depth.shape[1])
+    # in_front[d, i, j]: object j is in front of object i in draw d
+    in_front = (depth[:, None, :] < depth[:, :, None]) | ((depth[:, None, :] == depth[:, :, None])
+                                                          & (slot[None, None, :] < slot[None, :, None]))
+    pair = active[:, :, None] & active[:, None, :] & in_front & (d2 <= gate * gate * scale)
+    out[:, :k] = pair.any(axis=2)
+    return out
 
 
 def _match_cost(objects: Mapping[str, np.ndarray], rows: slice, centres: np.ndarray) -> np.ndarray:

@@ -129,6 +129,38 @@ def test_overlapping_objects_of_different_size_stay_apart():
     assert len(sizes) == 2 and sizes[0] == pytest.approx(3.0) and sizes[1] == pytest.approx(15.0)
 
 
+def test_stacked_copies_within_a_draw_count_once():
+    """A copy stacked behind an object of the same draw (within ``COPY_GATE``) merges into it -- one detection
+    that exists in every draw, with the front copy's size -- while an object seen as a wide ring behind a
+    smaller one, and the same copies with ``merge_copies=False``, stay two detections."""
+    draws, depths = [], []
+    for d in range(40):
+        objs = [(0, 50.0, 50.0, 8.0, 0.0), (0, 20.0, 20.0, 8.0, 0.0), (0, 20.0, 20.0, 12.0, 0.0)]
+        depth = [0.2, 0.3, 0.6]
+        if d % 4:  # a copy behind the first object in 3 of 4 draws
+            objs.append((1, 50.4, 50.3, 8.6, 0.0))
+            depth.append(0.5)
+        draws.append(objs)
+        depths.append(depth)
+    samples = pack(draws, np.random.default_rng(6))
+    # pack shuffles the slots: put each draw's depths where its objects went
+    for i, objs in enumerate(draws):
+        for slot in range(len(objs)):
+            j = next(k for k, o in enumerate(objs) if (o[1], o[2], o[3]) == (samples["x"][i, slot],
+                                                                             samples["y"][i, slot],
+                                                                             samples["size"][i, slot]))
+            samples["depth"][i, slot] = depths[i][j]
+    merged = summarise_detections(samples, TYPES, PERIODS)
+    assert len(merged.detections) == 3
+    here = find(merged, 50, 50)
+    assert here.probability == 1.0 and here.size == pytest.approx(8.0) and here.type == "circle"
+    assert sorted(d.size for d in merged.detections if d.x < 30) == pytest.approx([8.0, 12.0])
+    assert merged.count_mean == pytest.approx(3.75)  # the count stays the model's, copies included
+    apart = summarise_detections(samples, TYPES, PERIODS, merge_copies=False)
+    assert len(apart.detections) == 4
+    assert sorted(d.probability for d in apart.detections if d.x > 30) == pytest.approx([0.75, 1.0])
+
+
 def test_min_probability_and_empty_posterior():
     rng = np.random.default_rng(5)
     samples = pack(known_posterior(), rng)
