@@ -11,22 +11,38 @@ would run at the slowest chain's cost) and returns their last scenes; the flight
 particles from them (``flight_filter_init(..., start=...)``) and keeps exploring the frame's dilated
 region, where the kernel's prior (centres inside the image) does not reach.
 
+Restarts of stuck chains (``kernels.chain_restart``). After ``RESTART_FRACTIONS`` of the run, every chain
+more than ``gap`` (10) nats of log joint below the best chain continues from a copy of the best one's
+scene (its own key and scales kept, so the copies diverge). Measured on the benchmark's three first
+frames (8 chains, seed 7; true objects with centres in the frame 6 / 9 / 5): without restarts the chains
+ended 0-312 / 0-1,028 / 0-315 nats below their best with 3-7 / 1-10 / 5-9 false positives; with
+restarts at 25/50/75% of 2,000 iterations 0-52 / 0-141 / 0-60 nats and 4-5 / 1-3 / 6-7, and of 6,000
+iterations 0-23 / 0-44 / 0-61 nats and 3-4 / 1 / 5-6 (flight 2's are mostly border objects whose centre
+lies outside the frame, which the kernel's prior cannot place: the filter's exploration can).
+
 What this is: an MCMC *initialisation* of the filter (report §3.2), as frame 0's independent chains
-always were -- the chains' end states are not weighted draws from ``pi_0``; later frames' weights choose
-between the maps.
+always were -- the chains' end states are not weighted draws from ``pi_0``, restarted or not; the
+filter's particles start from them equally weighted, and from frame 1 on every weight is the exact
+incremental importance weight of the filter's own proposal (``kernels.flight_filter``), so what frame 0
+changes is only how close the initial population is to ``pi_0``, never how later frames reweight it.
+The restarts cost the maps' independence (restarted chains share a start); later frames' weights choose
+between them as before.
 """
 
 from __future__ import annotations
 
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kernels.chain_restart import DEFAULT_GAP, restart_stuck_chains
 from model.prior import ScenePrior
 from model.scene import Scene
-from model.types import Image, PRNGKey
+from model.types import Array, Image, PRNGKey
+
+RESTART_FRACTIONS = (0.25, 0.5, 0.75)
 
 
 def frame_zero_weights() -> dict[str, float]:
@@ -41,10 +57,23 @@ def frame_zero_weights() -> dict[str, float]:
 
 
 def frame_zero_maps(key: PRNGKey, prior: ScenePrior, frame: Image, chains: int, iterations: int,
-                    capacity: int, weights: Mapping[str, float] | None = None) -> Scene:
-    """``chains`` scenes (fields ``(chains, capacity)``): the last states of independent ``SceneRJMCMC``
-    chains (``weights``, default ``frame_zero_weights()``; scales adapted over the first half) on ``frame``, started empty, with their
+                    capacity: int, weights: Mapping[str, float] | None = None,
+                    restart_fractions: Sequence[float] = RESTART_FRACTIONS, restart_gap: float = DEFAULT_GAP) -> Scene:
+    """``chains`` scenes (fields ``(chains, capacity)``): the last states of ``SceneRJMCMC`` chains
+    (``weights``, default ``frame_zero_weights()``; scales adapted over the first half) on ``frame``, started
+    empty, with restarts of stuck chains after ``restart_fractions`` of the run (module docstring), their
     objects packed into the first ``capacity`` slots (the kernel's own capacity is the prior's)."""
+    scenes, _, _ = frame_zero_chains(key, prior, frame, chains, iterations, weights, restart_fractions, restart_gap)
+    return _pack(scenes, capacity)
+
+
+def frame_zero_chains(key: PRNGKey, prior: ScenePrior, frame: Image, chains: int, iterations: int,
+                      weights: Mapping[str, float] | None = None,
+                      restart_fractions: Sequence[float] = RESTART_FRACTIONS, restart_gap: float = DEFAULT_GAP,
+                      warmup: int | None = None) -> tuple[Scene, Array, Array]:
+    """The chains' last scenes (``(chains, prior.capacity)``, unpacked), their log joints
+    ``log p(scene) + log p(y_0 | scene)``, and ``(R, chains)`` whether each chain was restarted at each of
+    the ``R`` restarts (``frame_zero_maps``). ``warmup``: iterations of scale adaptation (default half)."""
     from kernels.rjmcmc import SceneRJMCMC
 
     image = np.asarray(frame, np.float32)
@@ -52,33 +81,46 @@ def frame_zero_maps(key: PRNGKey, prior: ScenePrior, frame: Image, chains: int, 
     weights = dict(frame_zero_weights() if weights is None else weights)
     kernel = SceneRJMCMC(None, moves=tuple(weights), weights=weights)
     k_init, k_select = jax.random.split(key)
-    states = kernel.init(jax.random.split(k_init, chains), iterations // 2, None, (image, prior), {})
-    run = _runner(kernel, prior, shape, iterations)
-    scenes = run(states, jnp.asarray(image), k_select)
-    return _pack(scenes, capacity)
+    warmup = iterations // 2 if warmup is None else warmup
+    states = kernel.init(jax.random.split(k_init, chains), warmup, None, (image, prior), {})
+    run = _runner(kernel, prior, shape)
+    bounds = sorted({int(round(f * iterations)) for f in restart_fractions if 0 < f < 1} | {iterations})
+    start, pixels, restarted = 0, jnp.asarray(image), []
+    for stop in bounds:
+        states = run(states, pixels, k_select, jnp.int32(start), jnp.int32(stop))
+        if stop < iterations:
+            z, source = _restart(states.z, jnp.float32(restart_gap))
+            states = states._replace(z=z)
+            restarted.append(source != jnp.arange(chains))
+        start = stop
+    restarted = jnp.stack(restarted) if restarted else jnp.zeros((0, chains), bool)
+    return states.z.scene, states.z.log_prior + states.z.log_likelihood, restarted
+
+
+@jax.jit
+def _restart(z, gap):
+    return restart_stuck_chains(z, z.log_prior + z.log_likelihood, gap)
 
 
 _RUNNERS: dict = {}
 
 
-def _runner(kernel, prior: ScenePrior, shape: tuple[int, int], iterations: int):
-    """One compiled ``(states, image, select_key) -> scenes`` per prior, shape and length."""
+def _runner(kernel, prior: ScenePrior, shape: tuple[int, int]):
+    """One compiled ``(states, image, select_key, start, stop) -> states`` per prior and shape: iterations
+    ``start .. stop - 1`` of every chain (traced bounds, so every segment between restarts reuses it)."""
     from kernels.scene_state import MoveContext
 
-    cache_key = (id(prior), shape, iterations, kernel.move_names, tuple(kernel.move_weights))
+    cache_key = (id(prior), shape, kernel.move_names, tuple(kernel.move_weights))
     if cache_key in _RUNNERS:
         return _RUNNERS[cache_key]
 
     @jax.jit
-    def run(states, image, select_key):
+    def run(states, image, select_key, start, stop):
         tables = jax.tree_util.tree_map(lambda a: a[0], states.tables)
         _, step = kernel.step_for(MoveContext(prior, image, shape), tables)
 
         def one(state):
-            def body(s, t):
-                return step(jax.random.fold_in(select_key, t), s), None
-
-            return jax.lax.scan(body, state, jnp.arange(iterations))[0].z.scene
+            return jax.lax.fori_loop(start, stop, lambda t, s: step(jax.random.fold_in(select_key, t), s), state)
 
         return jax.lax.map(one, states)
 
