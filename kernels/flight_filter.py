@@ -327,6 +327,7 @@ class FlightFilterConfig:
     initial_anneal: float = INITIAL_ANNEAL
     fitted_candidates: int = 64
     merge_split_fraction: float = 0.0
+    initial_drop_border: bool = False
 
     def __post_init__(self) -> None:
         if self.prior.intensity is not None:
@@ -1481,6 +1482,12 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
         world = jax.vmap(lambda k: _prior_world(k, config))(jax.random.split(jax.random.fold_in(key, 2), num_particles))
     elif worlds is not None:
         world = jax.tree.map(lambda leaf: leaf[jnp.arange(num_particles) % leaf.shape[0]], worlds)
+        if config.initial_drop_border:
+            # the kernel's prior keeps centres inside the image, so an object crossing the border is often
+            # a stack of fragments there; the filter's exploration, which reaches the dilated border, refits it
+            r = _radius(config, world)
+            whole = (world.x - r >= 0) & (world.x + r <= w) & (world.y - r >= 0) & (world.y + r <= h)
+            world = world._replace(active=world.active & whole)
         world = world._replace(active=world.active & (jnp.cumsum(world.active, axis=-1) <= config.max_visible))
     elif candidates is not None:
         # each chain starts from its own non-overlapping draw of the fitted candidates (frame 0's pixel

@@ -31,7 +31,7 @@ between them as before.
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -84,17 +84,29 @@ def frame_zero_chains(key: PRNGKey, prior: ScenePrior, frame: Image, chains: int
     warmup = iterations // 2 if warmup is None else warmup
     states = kernel.init(jax.random.split(k_init, chains), warmup, None, (image, prior), {})
     run = _runner(kernel, prior, shape)
+    pixels = jnp.asarray(image)
+    states, restarted = run_with_restarts(lambda st, a, b: run(st, pixels, k_select, jnp.int32(a), jnp.int32(b)),
+                                          states, iterations, restart_fractions, restart_gap)
+    return states.z.scene, states.z.log_prior + states.z.log_likelihood, restarted
+
+
+def run_with_restarts(run: Callable, states, iterations: int, restart_fractions: Sequence[float], gap: float):
+    """``run(states, start, stop)`` over ``0 .. iterations`` in segments; after each segment that ends at one
+    of ``restart_fractions`` of the run, every chain whose log joint (``states.z.log_prior +
+    states.z.log_likelihood``, one per chain) lies more than ``gap`` below the best continues from a copy of
+    the best chain's ``z`` (``kernels.chain_restart.restart_stuck_chains``). Returns the states and the
+    ``(R, chains)`` restarted flags."""
+    chains = states.z.log_likelihood.shape[0]
     bounds = sorted({int(round(f * iterations)) for f in restart_fractions if 0 < f < 1} | {iterations})
-    start, pixels, restarted = 0, jnp.asarray(image), []
+    start, restarted = 0, []
     for stop in bounds:
-        states = run(states, pixels, k_select, jnp.int32(start), jnp.int32(stop))
+        states = run(states, start, stop)
         if stop < iterations:
-            z, source = _restart(states.z, jnp.float32(restart_gap))
+            z, source = _restart(states.z, jnp.float32(gap))
             states = states._replace(z=z)
             restarted.append(source != jnp.arange(chains))
         start = stop
-    restarted = jnp.stack(restarted) if restarted else jnp.zeros((0, chains), bool)
-    return states.z.scene, states.z.log_prior + states.z.log_likelihood, restarted
+    return states, (jnp.stack(restarted) if restarted else jnp.zeros((0, chains), bool))
 
 
 @jax.jit

@@ -236,8 +236,8 @@ def test_refitting_merge_ratio_counts_choices_and_fits_the_pair():
     """The merge's non-likelihood ratio (the split's is its negative) on a frame-0 particle: the pair fit is
     the centroid and largest area of the pair's pixels in the owner map, and the choice terms are
     ``log K + log P - log K'`` (3 movable objects, 1 partner of the dying one, 2 left)."""
-    from kernels.flight_filter import (REFIT_SD, SPLIT_SD, FlightParticles, _lag_valid, _log_birth_density,
-                                       birth_proposal, merge_log_extra, pair_fit)
+    from kernels.flight_filter import (REFIT_SD, SPLIT_SD, BirthProposal, FlightParticles, _lag_valid,
+                                       _log_birth_density, merge_log_extra, pair_fit)
 
     config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=8, max_visible=8)
     h, w = SHAPE
@@ -250,9 +250,11 @@ def test_refitting_merge_ratio_counts_choices_and_fits_the_pair():
     part = FlightParticles(None, world, lag_poses, None, None)
     t = jnp.int32(0)
     valid = _lag_valid(config, t)
-    rng = np.random.default_rng(2)
-    frame = jnp.asarray(rng.random(SHAPE), jnp.float32)
-    proposal = jax.jit(lambda f: birth_proposal(config, pad_frame(config, f), jnp.ones(SHAPE, bool)))(frame)
+    # a hand-made birth proposal (uniform pixels, one candidate): the ratio reads it through
+    # _log_birth_density, whatever it holds, and building one from an image would compile the blob detector
+    e = 14 + h
+    proposal = BirthProposal(pixel_cdf=jnp.linspace(1.0 / (h * w), 1.0, h * w), log_box=jnp.full((e, e + w - h), -5.0),
+                             centres=jnp.asarray([[20.0, 18.0]]), radii=jnp.asarray([4.0]), log_cand=jnp.zeros(1))
     # one compiled program each (op by op, these would cost hundreds of small compiles)
     fit, ok = jax.jit(lambda wd: pair_fit(config, part, wd, 0, 1, valid, 1))(world)
     extra_of = jax.jit(lambda a, b, i, j: merge_log_extra(config, part, t, proposal, a, b, i, j, valid, 1))

@@ -1,34 +1,47 @@
-"""Frame 0's maps from the scene kernel: the warm-up restarts of stuck chains are wired as stated."""
+"""Frame 0's maps from the scene kernel: the restarts of stuck chains happen where and as stated
+(``kernels.frame_zero_map.run_with_restarts``, on a stand-in for the kernel's runner: no compile)."""
 
 from __future__ import annotations
 
-import jax
+from typing import NamedTuple
+
+import jax.numpy as jnp
 import numpy as np
 
-from kernels.frame_zero_map import frame_zero_chains
-from model.prior import ScenePrior
-from model.shapes import circle, square
-from model.simulate import simulate_scene
-
-PRIOR = ScenePrior(types=(circle(rate=2e-3, radius=(2.0, 5.0)), square(rate=1e-3, half_side=(2.0, 4.0))), capacity=12)
-SHAPE = (32, 32)
-# the cheapest mixture that still changes the count: one compile of two moves
-WEIGHTS = {"birth_death": 1.0, "location": 1.0}
+from kernels.frame_zero_map import run_with_restarts
 
 
-def test_restart_copies_exactly_the_chains_far_below_the_best():
-    """A run restarted halfway equals, up to the restart, the unrestarted half-length run (same keys, same
-    schedule); the chains it restarts are exactly those more than ``gap`` nats of log joint below that
-    run's best, and a run without restarts restarts none."""
-    image = np.asarray(simulate_scene(jax.random.PRNGKey(3), PRIOR, SHAPE, noise_sd=0.05)[0])
-    key, chains, gap = jax.random.PRNGKey(4), 6, 10.0
-    _, half, none = frame_zero_chains(key, PRIOR, image, chains, 40, WEIGHTS, restart_fractions=(), restart_gap=gap,
-                                    warmup=40)
-    assert none.shape == (0, chains)
-    _, log_joint, restarted = frame_zero_chains(key, PRIOR, image, chains, 80, WEIGHTS, restart_fractions=(0.5,),
-                                                restart_gap=gap, warmup=40)
-    half = np.asarray(half)
-    expected = half < half.max() - gap
-    assert expected.any() and not expected.all()  # the case is informative: some chains are stuck, not all
-    np.testing.assert_array_equal(np.asarray(restarted)[0], expected)
-    assert np.all(np.isfinite(np.asarray(log_joint)))
+class _Z(NamedTuple):
+    scene: jnp.ndarray
+    log_prior: jnp.ndarray
+    log_likelihood: jnp.ndarray
+
+
+class _States(NamedTuple):
+    z: _Z
+    key: jnp.ndarray
+
+
+def test_restarts_copy_the_best_chain_into_the_stuck_ones_at_the_stated_iterations():
+    """Segments end at 25/50/75% of the run; after each, chains more than ``gap`` below the best take the
+    best's ``z`` (not its key); the rest is untouched; no fractions, no restarts."""
+    gains = jnp.asarray([0.0, -30.0, -5.0, -12.0])  # log likelihood gained per iteration by each chain
+    calls = []
+
+    def run(states, start, stop):
+        calls.append((start, stop))
+        z = states.z
+        return states._replace(z=z._replace(log_likelihood=z.log_likelihood + (stop - start) * gains,
+                                            scene=z.scene + (stop - start)))
+
+    start = _States(_Z(jnp.arange(4.0), jnp.zeros(4), jnp.zeros(4)), jnp.arange(4) + 100)
+    states, restarted = run_with_restarts(run, start, 8, (0.25, 0.5, 0.75), gap=10.0)
+    assert calls == [(0, 2), (2, 4), (4, 6), (6, 8)]
+    # after 2 iterations chain 1 is 60 below (restarted), chain 3 24 below (restarted), chain 2 10 (kept)
+    np.testing.assert_array_equal(np.asarray(restarted[0]), [False, True, False, True])
+    np.testing.assert_array_equal(np.asarray(states.key), [100, 101, 102, 103])  # keys are never copied
+    # every restart copies chain 0's scene; chain 2 falls behind by 10 per segment and is copied from the 2nd on
+    np.testing.assert_array_equal(np.asarray(restarted[1]), [False, True, True, True])
+    np.testing.assert_allclose(np.asarray(states.z.scene), [8.0, 8.0, 8.0, 8.0])
+    _, none = run_with_restarts(run, start, 8, (), gap=10.0)
+    assert none.shape == (0, 4)
