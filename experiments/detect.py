@@ -88,7 +88,10 @@ warm-up's penalty has reached 0 (``KERNEL_OPTIONS``), so the chains' log joints 
 density, with a fifth of warm-up left for the copies to decorrelate. A chain that held its own description
 of a crowded cluster or part of an object for its whole run (more than 10 nats below the best chain) made
 a detection of probability ~1/chains that was rarely real: the calibration bin [0.2, 0.3) held 61
-detections, 5% real, over 40 benchmark scenes."""
+detections, 5% real, over 40 benchmark scenes; with the restart 21, 10% real (F1 0.917 -> 0.934 on 16 of
+the scenes, paired). On the coins photograph the best chain of the coarsened posterior holds more
+background discs than the others, and copying it raised the false positives from 5 to 10 (all 24 coins
+found either way): that posterior itself prefers them."""
 KERNEL_INIT = "greedy"
 """Chains start from ``experiments.greedy_start`` (greedy selection of the fitted object candidates);
 "segmentation" (one object per blob, ``experiments.segmentation_start``), "empty" and "saturated" are the
