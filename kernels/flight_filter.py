@@ -283,6 +283,13 @@ class FlightFilterConfig:
     initial_anneal : frame 0's chains start with the likelihood raised to this power (1: no annealing).
     initial_kernel_restarts : fractions of those chains' run after which stuck chains restart from the best
         (``kernels.frame_zero_map``; empty: none).
+    initial_drop_border : start frame 0's particles from the kernel's maps without the objects whose disc
+        crosses the image border (the kernel's prior keeps centres inside the image, so such an object is
+        often a stack of fragments); the filter's frame-0 exploration, which reaches the dilated border,
+        explains those pixels again. Any start is a valid initialisation ("Frame 0"). Off by default:
+        measured once on bench_flight's flights (seed 0, with the restarts), map F1 0.37 / 0.72 / 0.72 and
+        pose RMSE 1.02 / 0.09 / 0.16 px against 0.39-0.57 / 0.62-0.71 / 0.64-0.67 and 0.36-1.43 / 0.08 /
+        0.09-0.10 px in two runs without it: better maps on flights 1-2, flight 0 lost 0.4 px from frame 1.
     merge_split_fraction : share of the exploration's moves that are the refitting merge / split pair
         (``_explore_step``; half each); 0 (the default) leaves the pair out of the compiled step. Measured
         at 0.1 on bench_flight's three flights, two seeds each (with frame 0's restarts): map F1 0.60 /
