@@ -146,10 +146,13 @@ def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, dra
                                 chunk=detect.SEQUENTIAL_CHUNK)
     detections, restarted = [], 0
     for b, (image, _) in enumerate(prepared):
+        # the object proposal is fitted once per image and shared by the greedy start and the chains' tables
+        proposal = detect.fitted_proposal(image, prior)
         run = sampler.run(jax.random.fold_in(jax.random.PRNGKey(seed), b), image, warmup=warmup, draws=draws,
-                          initial=detect.initial_scene(image, prior), progress=progress,
+                          initial=detect.initial_scene(image, prior, proposal=proposal), progress=progress,
                           description=f"scene {b + 1}/{len(scenes)}",
-                          restart_at=detect.restart_schedule(warmup) if restart else ())
+                          restart_at=detect.restart_schedule(warmup) if restart else (),
+                          init_kernel=detect.build_kernel(seed, moves, proposal=proposal))
         restarted += run.num_restarted
         summary = summarise_scene_posterior(run.samples, prior, min_probability=detect.MIN_REPORTED_PROBABILITY)
         detections.append([detection_record(d) for d in summary.detections])
@@ -177,7 +180,7 @@ def score(scenes: list[dict], detections: list[list[dict]], seconds: float, type
     matches = [evaluate_image(d, s["truth"]) for s, d in zip(scenes, detections)]
     every = [evaluate_image(d, [dict(t, difficult=False) for t in s["truth"]]) for s, d in zip(scenes, detections)]
     table = {}
-    for level in (*NOISE_LEVELS, "all"):
+    for level in (*sorted({s["noise"] for s in scenes}), "all"):
         chosen = [i for i, s in enumerate(scenes) if level == "all" or s["noise"] == level]
         scores = aggregate([matches[i] for i in chosen])
         table[str(level)] = {"precision": scores.precision, "recall": scores.recall, "f1": scores.f1,
@@ -213,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="skyscene's move mixture (default: the detector's, as skyscene detect)")
     parser.add_argument("--no-restart", action="store_true",
                         help="no warm-up restarts of stuck chains (skyscene detect restarts them by default)")
+    parser.add_argument("--levels", default=None, metavar="SD,...",
+                        help="score only the scenes at these noise levels (the same scenes as in the full run)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--details", default=None, metavar="PATH",
                         help="also write every scene's true objects and skyscene's detections to this JSON file")
@@ -224,6 +229,14 @@ def main(argv: list[str] | None = None) -> int:
 
     moves = detect.parse_moves(args.moves) if args.moves else None
     scenes = simulate_scenes(args.seed, args.scenes)
+    if args.levels:
+        try:
+            levels = {float(v) for v in args.levels.split(",")}
+        except ValueError:
+            parser.error(f"--levels: expected noise levels like 0.02,0.05, got {args.levels!r}")
+        scenes = [s for s in scenes if s["noise"] in levels]
+        if not scenes:
+            parser.error(f"--levels: no scene has noise sd in {sorted(levels)} (levels: {NOISE_LEVELS})")
     classical = run_classical(scenes)
     with py_warnings.catch_warnings():
         py_warnings.simplefilter("ignore")
@@ -235,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = score(scenes, found, seconds, typed=False)
     table, gap = calibration(results["skyscene"]["matches"])
     report = {
-        "scenes": args.scenes, "shape": list(SHAPE), "objects": sum(len(s["truth"]) for s in scenes),
+        "scenes": len(scenes), "shape": list(SHAPE), "objects": sum(len(s["truth"]) for s in scenes),
         "occluded_objects": sum(s["occluded"] for s in scenes),
         "difficult_objects": sum(t["difficult"] for s in scenes for t in s["truth"]),
         "settings": {"chains": args.chains, "warmup": args.warmup, "draws": args.draws, "thin": args.thin,
@@ -310,11 +323,18 @@ def format_report(report: dict) -> str:
             lines.append(f"{name:<9} {level:>5} {f(row['precision']):>6} {f(row['recall']):>6} {f(row['f1']):>6} {f(row['f1_all']):>6} "
                          f"{f(row['type_accuracy']):>6} {f(row['count_error'], 2):>6} "
                          f"{res['seconds_per_image']:>7.2f}")
-    lines += ["", "calibration (skyscene, all detections): bin, count, mean probability, fraction real"]
+    lines += ["", "calibration (skyscene, all detections): bin, count, mean probability, fraction real, gap, "
+                  "its standard error if calibrated (se_cal = sqrt(sum p(1-p))/n), the measured fraction's "
+                  "binomial se, gap beyond 2 se_cal"]
     for row in report["calibration"]:
+        gap = None if not row["count"] else row["fraction_real"] - row["mean_probability"]
+        flag = "" if not row["count"] else ("  BEYOND 2 SE" if row["beyond_2se"] else "  within 2 SE")
         lines.append(f"  [{row['bin_lo']:.1f}, {row['bin_hi']:.1f})  {row['count']:>4}  "
-                     f"{f(row['mean_probability'])}  {f(row['fraction_real'])}")
-    lines.append(f"largest gap to the diagonal: {report['calibration_max_gap']:.3f}")
+                     f"{f(row['mean_probability'])}  {f(row['fraction_real'])}  {f(gap):>6}  "
+                     f"{f(row['se_calibrated'])}  {f(row['se_observed'])}{flag}")
+    beyond = [f"[{r['bin_lo']:.1f}, {r['bin_hi']:.1f})" for r in report["calibration"] if r["beyond_2se"]]
+    lines.append(f"largest gap to the diagonal: {report['calibration_max_gap']:.3f}; bins beyond 2 se_cal: "
+                 f"{', '.join(beyond) or 'none'}")
     lines.append(f"warm-up restarts at {report['settings']['restarts']}: {report['chains_restarted']} chains "
                  f"restarted over {report['scenes']} scenes")
     return "\n".join(lines)

@@ -182,9 +182,18 @@ def aggregate(matches: Iterable[ImageMatch]) -> Scores:
 
 
 def calibration_table(probabilities: np.ndarray, real: np.ndarray, num_bins: int = 10) -> list[dict]:
-    """Per probability bin ``[lo, hi)`` (the last bin closed): count, mean probability, fraction real.
+    """Per probability bin ``[lo, hi)`` (the last bin closed): count, mean probability, fraction real, and the
+    gap's binomial standard error.
 
-    Bins with no predictions are listed with ``count = 0`` and ``None`` for the two fractions.
+    If the ``n`` detections of a bin with probabilities ``p_i`` were calibrated, each would be real with
+    probability ``p_i`` independently, so the fraction real ``f`` would have mean ``pbar`` and standard error
+
+        se = sqrt(sum_i p_i (1 - p_i)) / n          (``se_calibrated``),
+
+    and a gap ``|f - pbar|`` beyond ``2 se`` is evidence of miscalibration rather than of a small bin
+    (``beyond_2se``). ``se_observed = sqrt(f (1 - f) / n)`` is the usual binomial error of the measured
+    fraction. (A bin whose probabilities are all 1 has ``se_calibrated = 0``: any false positive there is
+    beyond it.) Bins with no predictions are listed with ``count = 0`` and ``None`` for the other fields.
     """
     probabilities = np.asarray(probabilities, float).reshape(-1)
     real = np.asarray(real, bool).reshape(-1)
@@ -196,9 +205,16 @@ def calibration_table(probabilities: np.ndarray, real: np.ndarray, num_bins: int
     for b in range(num_bins):
         mask = which == b
         n = int(mask.sum())
-        rows.append({"bin_lo": float(edges[b]), "bin_hi": float(edges[b + 1]), "count": n,
-                     "mean_probability": float(probabilities[mask].mean()) if n else None,
-                     "fraction_real": float(real[mask].mean()) if n else None})
+        row = {"bin_lo": float(edges[b]), "bin_hi": float(edges[b + 1]), "count": n, "mean_probability": None,
+               "fraction_real": None, "se_calibrated": None, "se_observed": None, "beyond_2se": None}
+        if n:
+            p, f = probabilities[mask], float(real[mask].mean())
+            se = float(math.sqrt(np.sum(p * (1.0 - p)))) / n
+            gap = abs(f - float(p.mean()))
+            row.update(mean_probability=float(p.mean()), fraction_real=f, se_calibrated=se,
+                       se_observed=float(math.sqrt(f * (1.0 - f) / n)),
+                       beyond_2se=bool(gap > 2.0 * se + 1e-12))
+        rows.append(row)
     return rows
 
 

@@ -89,5 +89,25 @@ def test_calibration_table_bins_and_fractions():
     assert table[2]["fraction_real"] is None
     assert table[9]["fraction_real"] == 0.75 and table[9]["mean_probability"] == pytest.approx(0.9625)
     assert calibration_error(table) == pytest.approx(0.45)
+    # standard errors under calibration: sqrt(sum p (1 - p)) / n
+    assert table[1]["se_calibrated"] == pytest.approx(np.sqrt(2 * 0.15 * 0.85) / 2)
+    assert table[1]["se_observed"] == pytest.approx(np.sqrt(0.25 / 2))
+    assert table[9]["se_calibrated"] == pytest.approx(np.sqrt(3 * 0.95 * 0.05) / 4)
+    assert [r["beyond_2se"] for r in table] == [False, False, None, None, None, False, None, None, None, True]
     with pytest.raises(ValueError):
         calibration_table(probs, real[:-1])
+
+
+def test_calibration_standard_error_matches_calibrated_spread():
+    """Detections that are real with exactly their probability: the gap over its standard error is ~N(0, 1)
+    per bin (sd within 4 MCSE of 1; a gap beyond 2 se in ~4.6% of bins)."""
+    rng = np.random.default_rng(0)
+    z = []
+    for _ in range(200):
+        probs = rng.uniform(size=400)
+        table = calibration_table(probs, rng.uniform(size=400) < probs, num_bins=10)
+        z += [(r["fraction_real"] - r["mean_probability"]) / r["se_calibrated"] for r in table if r["count"] > 20]
+    z = np.asarray(z)
+    assert abs(z.std() - 1.0) < 4 / np.sqrt(2 * z.size)
+    beyond = np.mean(np.abs(z) > 2)
+    assert abs(beyond - 0.0455) < 4 * np.sqrt(0.0455 * 0.9545 / z.size)
