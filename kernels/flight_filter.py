@@ -91,12 +91,7 @@ The algorithm per frame (annealed resample-move)
    below); at ``b = 1`` (and at every stage where ``stage_explore_steps > 0``) also the
    reversible-jump *exploration* of newly visible pixels: births (data-driven: blob-detector
    candidates, contrast-weighted pixels, uniform), deaths, local moves (location, size, angle), an
-   independence "jump" of one object to a fresh proposal, an equal-area type morph, and a *refitting
-   merge* with its reverse split (``merge_log_extra``: one of two overlapping objects dies and the other
-   is refitted to the centroid and area of the pair's pixels in the lag frames, plus ``REFIT_SD`` noise;
-   the split walks an object by ``SPLIT_SD`` and births a partner from the birth proposal, so both
-   densities are explicit and each ratio is the other's negative; off by default,
-   ``merge_split_fraction``), all on *movable*
+   independence "jump" of one object to a fresh proposal, and an equal-area type morph, all on *movable*
    objects -- those whose bounding disc meets a lag frame but misses frame ``t - L``, so their pixels
    are all in the lag frames, which are re-rendered (windowed renderer
    below, in frame coordinates: object at ``c + R(-heading)(w - (x, y))``, angle ``- heading``) to get
@@ -211,21 +206,8 @@ FRAME_ZERO_KEY = 2**30
 """``fold_in`` index of the key that prepares frame 0 (frames use ``0 .. T-1``)."""
 
 # Exploration move schedule (indices into the switch in ``_explore_step``).
-BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH, MERGE, SPLIT = range(9)
+BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH = range(7)
 EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08))
-REFIT_SD = (0.1, 0.1, 0.05)
-"""Sd of the refitting merge's ``(x, y, size)`` around the pair's fit (world px; ``_explore_step``)."""
-SPLIT_SD = (0.5, 0.5, 0.3)
-"""Sd of the split's random walk of the kept object's ``(x, y, size)`` (the merge's reverse)."""
-
-
-def explore_log_weights(config: FlightFilterConfig) -> tuple[float, ...]:
-    """Log probabilities of the exploration's move types: ``EXPLORE_LOG_WEIGHTS`` scaled by ``1 - e`` and
-    ``e / 2`` each for merge and split (``e = config.merge_split_fraction``; without them when 0)."""
-    e = config.merge_split_fraction
-    if e == 0:
-        return EXPLORE_LOG_WEIGHTS
-    return tuple(lw + math.log1p(-e) for lw in EXPLORE_LOG_WEIGHTS) + (math.log(e / 2),) * 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -283,19 +265,6 @@ class FlightFilterConfig:
     initial_anneal : frame 0's chains start with the likelihood raised to this power (1: no annealing).
     initial_kernel_restarts : fractions of those chains' run after which stuck chains restart from the best
         (``kernels.frame_zero_map``; empty: none).
-    initial_drop_border : start frame 0's particles from the kernel's maps without the objects whose disc
-        crosses the image border (the kernel's prior keeps centres inside the image, so such an object is
-        often a stack of fragments); the filter's frame-0 exploration, which reaches the dilated border,
-        explains those pixels again. Any start is a valid initialisation ("Frame 0"). Off by default:
-        measured once on bench_flight's flights (seed 0, with the restarts), map F1 0.37 / 0.72 / 0.72 and
-        pose RMSE 1.02 / 0.09 / 0.16 px against 0.39-0.57 / 0.62-0.71 / 0.64-0.67 and 0.36-1.43 / 0.08 /
-        0.09-0.10 px in two runs without it: better maps on flights 1-2, flight 0 lost 0.4 px from frame 1.
-    merge_split_fraction : share of the exploration's moves that are the refitting merge / split pair
-        (``_explore_step``; half each); 0 (the default) leaves the pair out of the compiled step. Measured
-        at 0.1 on bench_flight's three flights, two seeds each (with frame 0's restarts): map F1 0.60 /
-        0.73 / 0.52 and 0.60 / 0.60 / 0.55 against 0.57 / 0.62 / 0.67 and 0.50 / 0.62 / 0.60 without it
-        (means 0.600 and 0.597: no measurable gain), pose RMSE 0.82 / 0.10 / 0.14 and 0.28 / 0.13 / 0.17
-        against 0.36 / 0.08 / 0.10 and 0.41 / 0.05 / 0.12, and frame 0 compiled longer.
     """
 
     prior: ScenePrior
@@ -333,8 +302,6 @@ class FlightFilterConfig:
     initial_kernel_restarts: tuple[float, ...] = RESTART_FRACTIONS
     initial_anneal: float = INITIAL_ANNEAL
     fitted_candidates: int = 64
-    merge_split_fraction: float = 0.0
-    initial_drop_border: bool = False
 
     def __post_init__(self) -> None:
         if self.prior.intensity is not None:
@@ -347,8 +314,6 @@ class FlightFilterConfig:
             raise ValueError("particle_chunk must be >= 0")
         if not 0 < self.fitted_birth_fraction < 1:
             raise ValueError("fitted_birth_fraction must lie in (0, 1)")
-        if not 0 <= self.merge_split_fraction < 1:
-            raise ValueError("merge_split_fraction must lie in [0, 1)")
         if not 0 < self.target_ess < 1 or not 0 < self.resample_threshold <= 1:
             raise ValueError("target_ess must lie in (0, 1) and resample_threshold in (0, 1]")
         object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
@@ -587,22 +552,6 @@ def _sub(a: ComponentStatistics, b: ComponentStatistics) -> ComponentStatistics:
     return ComponentStatistics(a.n - b.n, a.s1 - b.s1, a.s2 - b.s2)
 
 
-def owned_pixel_moments(config: FlightFilterConfig, world: Scene, pose: Pose) -> tuple[Array, Array]:
-    """``(n, m)``: per world slot, the number of pixels of one frame it owns and the sum of their centres
-    in world coordinates, ``(C,)`` and ``(C, 2)`` (a frame point ``p`` sits at ``(x, y) + R(heading)(p - c)``,
-    a linear map, so the sum maps as ``n (x, y) + R(heading)(sum p - n c)``)."""
-    (h, w) = config.shape
-    cap = world.active.shape[0]
-    own = frame_ownership(config, world, pose)
-    ownf = own.own.astype(jnp.float32)
-    n = jnp.sum(ownf, axis=(1, 2))
-    dx = jnp.einsum("vab,vb->v", ownf, own.cols.astype(jnp.float32) + 0.5) - n * (w / 2)
-    dy = jnp.einsum("vab,va->v", ownf, own.rows.astype(jnp.float32) + 0.5) - n * (h / 2)
-    ca, sa = jnp.cos(pose.heading), jnp.sin(pose.heading)
-    m = jnp.stack([n * pose.x + ca * dx - sa * dy, n * pose.y + sa * dx + ca * dy], axis=-1)
-    return jnp.zeros((cap,), jnp.float32).at[own.order].set(n), jnp.zeros((cap, 2), jnp.float32).at[own.order].set(m)
-
-
 def log_marginal_change(prior: ScenePrior, stats: ComponentStatistics, change: ComponentStatistics) -> Array:
     """``sum_c [log m(S_c + dS_c) - log m(S_c)]`` (cancellation-free, ``model.window``)."""
     return jnp.sum(component_log_likelihood_change(prior, stats, change.n, change.s1, change.s2))
@@ -623,15 +572,6 @@ def _render_lag(config: FlightFilterConfig, world: Scene, lag_poses: Array, lag_
     stats = jax.tree.map(lambda s: jnp.concatenate([jnp.zeros((skipped,) + s.shape[1:], s.dtype), s])
                          * valid.reshape((-1,) + (1,) * (s.ndim - 1)), stats)
     return stats, jnp.any(overflow & valid[-rendered:])
-
-
-def _lag_moments(config: FlightFilterConfig, world: Scene, lag_poses: Array, valid: Array, rendered: int
-                 ) -> tuple[Array, Array]:
-    """``owned_pixel_moments`` of the last ``rendered`` lag frames, ``(rendered, C)`` and ``(rendered, C, 2)``,
-    zero for frames before frame 0."""
-    n, m = jax.vmap(lambda pose: owned_pixel_moments(config, world, _pose_of(pose)))(lag_poses[-rendered:])
-    on = valid[-rendered:].astype(jnp.float32)
-    return n * on[:, None], m * on[:, None, None]
 
 
 def _split_lag(stats: ComponentStatistics, frozen: ComponentStatistics) -> tuple[ComponentStatistics, ComponentStatistics]:
@@ -942,75 +882,6 @@ def draw_birth_object(key: PRNGKey, config: FlightFilterConfig, proposal: BirthP
     return tuple(jnp.where(from_fit, a, b) for a, b in zip(fitted_obj, obj))
 
 
-def merge_partners(config: FlightFilterConfig, part: FlightParticles, t: Array, world: Scene, i: Array) -> Array:
-    """(C,) the movable objects other than ``i`` whose bounding disc meets ``i``'s: the refitting merge's
-    choices of the object that stays (``merge_log_extra``)."""
-    radii = _radius(config, world)
-    movable = world.active & _movable(config, part, t, world.x, world.y, radii)
-    near = jnp.hypot(world.x - world.x[i], world.y - world.y[i]) < radii + radii[i]
-    return movable & near & (jnp.arange(movable.shape[0]) != i)
-
-
-def pair_fit(config: FlightFilterConfig, part: FlightParticles, world: Scene, i: Array, j: Array, valid: Array,
-             rendered: int) -> tuple[Array, Array]:
-    """``(x, y, size)`` of one object of ``j``'s type fitted to the pixels ``i`` and ``j`` own in the lag frames
-    (world coordinates): the centroid of those pixels, every lag frame's counted, and the size whose area is
-    the most pixels they own in one frame (``_equal_area_factors``); and whether they own any pixel. A
-    function of the state, so ``N(fit, REFIT_SD^2)`` is a proposal with a density."""
-    n, m = _lag_moments(config, world, part.lag_poses, valid, rendered)
-    count = jnp.sum(n[:, i] + n[:, j])
-    centre = jnp.sum(m[:, i] + m[:, j], axis=0) / jnp.maximum(count, 1.0)
-    area = jnp.max(n[:, i] + n[:, j])
-    size = _equal_area_factors(config)[world.kind[j]] * jnp.sqrt(area / math.pi)
-    return jnp.stack([centre[0], centre[1], size]), count >= 1
-
-
-def _log_normal3(z: Array, mean: Array, sd: Array) -> Array:
-    return jnp.sum(-0.5 * ((z - mean) / sd) ** 2 - jnp.log(sd * math.sqrt(2 * math.pi)))
-
-
-def merge_log_extra(config: FlightFilterConfig, part: FlightParticles, t: Array, proposal: BirthProposal,
-                    world: Scene, merged: Scene, i: Array, j: Array, valid: Array, rendered: int
-                    ) -> tuple[Array, Array]:
-    """The non-likelihood log ratio of the refitting merge from ``world`` (with ``i`` and ``j``) to ``merged``
-    (``i`` gone, ``j`` now ``j'``), and whether the merge can propose it (``j`` a partner of ``i``, the pair
-    owns pixels, ``j'`` movable). The split from ``merged`` back to ``world`` has minus this ratio.
-
-    The merge picks ``i`` uniformly among the ``K`` movable objects, ``j`` uniformly among its ``P`` partners
-    (``merge_partners``) and draws ``j' ~ N(fit(world), diag REFIT_SD^2)`` on ``(x, y, size)`` (``pair_fit``;
-    type, angle and depth kept). The split picks ``j'`` uniformly among the ``K'`` movable objects of
-    ``merged``, draws ``i`` from the birth proposal ``q`` and ``j ~ N(j', diag SPLIT_SD^2)``. The Poisson
-    prior's ratio is ``f(j') / (Lambda f(i) f(j))`` with ``f(j') = f(j)`` (same type and angle, uniform sizes),
-    so with the proposal ratio
-
-        log r - dL = -log Lambda + log[q(i)/f(i)] + log N(j; j', SPLIT_SD) - log N(j'; fit, REFIT_SD)
-                     + log K + log P - log K'.
-    """
-    prior = config.prior
-    h, w = config.shape
-    pose_t = _pose_of(part.lag_poses[-1])
-    radii = _radius(config, world)
-    movable = world.active & _movable(config, part, t, world.x, world.y, radii)
-    radii_m = _radius(config, merged)
-    movable_m = merged.active & _movable(config, part, t, merged.x, merged.y, radii_m)
-    k, k_m = jnp.sum(movable), jnp.sum(movable_m)
-    mask = merge_partners(config, part, t, world, i)
-    p = jnp.sum(mask)
-    fit, fit_ok = pair_fit(config, part, world, i, j, valid, rendered)
-    old = jnp.stack([world.x[j], world.y[j], world.size[j]])
-    new = jnp.stack([merged.x[j], merged.y[j], merged.size[j]])
-    fx, fy = world_to_frame(pose_t, (h, w), world.x[i], world.y[i])
-    kind = world.kind[i]
-    period = jnp.asarray(type_table(prior)["angle_period"])[kind]
-    fangle = jnp.where(period > 0, jnp.mod(world.angle[i] - pose_t.heading, jnp.where(period > 0, period, 1.0)), 0.0)
-    log_q = _log_birth_density(config, proposal, fx, fy, kind, world.size[i], world.size2[i], fangle)
-    extra = (-math.log(prior.total_rate) + log_q + _log_normal3(old, new, jnp.asarray(SPLIT_SD, jnp.float32))
-             - _log_normal3(new, fit, jnp.asarray(REFIT_SD, jnp.float32))
-             + jnp.log(jnp.maximum(k, 1.0)) + jnp.log(jnp.maximum(p, 1.0)) - jnp.log(jnp.maximum(k_m, 1.0)))
-    possible = mask[j] & fit_ok & movable[i] & movable_m[j] & (k_m >= 1)
-    return extra, possible
-
-
 def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array,
                   beta: Array, lag_frames: Array, proposal: BirthProposal, rendered: int) -> tuple[_Work, Array]:
     """One reversible-jump move on recent objects; the move type comes from the shared ``select_key``.
@@ -1180,56 +1051,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         return new_world, ok, extra
 
     valid = _lag_valid(config, t)
-    refit_sd, split_sd = jnp.asarray(REFIT_SD, jnp.float32), jnp.asarray(SPLIT_SD, jnp.float32)
-
-    def merge():
-        """Refitting merge of a movable ``i`` into a movable partner ``j`` (``merge_log_extra``)."""
-        i = pick_recent(ks[0])
-        mask = merge_partners(config, part, t, world, i)
-        j = jax.random.categorical(ks[2], jnp.where(mask, 0.0, -jnp.inf))
-        kind = world.kind[j]
-        fit, fit_ok = pair_fit(config, part, world, i, j, valid, rendered)
-        new = fit + refit_sd * jax.random.normal(ks[3], (3,))
-        new_world = world._replace(x=world.x.at[j].set(new[0]), y=world.y.at[j].set(new[1]),
-                                   size=world.size.at[j].set(new[2]), size2=world.size2.at[j].set(new[2]),
-                                   active=world.active.at[i].set(False))
-        r_new = circumradius(prior, kind, new[2], new[2])
-        extra, possible = merge_log_extra(config, part, t, proposal, world, new_world, i, j, valid, rendered)
-        ok = ((num_recent >= 2) & jnp.any(mask) & fit_ok & possible & ~tab["has_size2"][kind]
-              & in_support(kind, new[2], new[2]) & _recent(config, part, t, new[0], new[1], r_new)
-              & _relevant(config, part, t, new[0], new[1], r_new))
-        return new_world, ok, extra
-
-    def split():
-        """The merge's reverse: a movable ``j'`` (uniform) walks to ``j ~ N(j', SPLIT_SD)`` and ``i`` is
-        born from ``q``; ``log r = dL - merge_log_extra(x = split state, x' = this state)``, and the split is
-        rejected unless ``(i, j)`` is a merge pair of the split state (discs meeting)."""
-        slot = jnp.argmin(world.active.astype(jnp.int32))
-        has_free = ~world.active[slot]
-        jp = pick_recent(ks[0])
-        kind = world.kind[jp]
-        old = jnp.stack([world.x[jp], world.y[jp], world.size[jp]])
-        moved = old + split_sd * jax.random.normal(ks[3], (3,))
-        kind_i, fx, fy, size_i, size2_i, fangle, depth_i = propose_object()
-        wx, wy, angle_i = to_world(kind_i, fx, fy, fangle)
-        new_world = world._replace(x=world.x.at[jp].set(moved[0]), y=world.y.at[jp].set(moved[1]),
-                                   size=world.size.at[jp].set(moved[2]), size2=world.size2.at[jp].set(moved[2]))
-        new_world = Scene(*(getattr(new_world, name).at[slot].set(value) for name, value in
-                            (("kind", kind_i), ("x", wx), ("y", wy), ("size", size_i), ("size2", size2_i),
-                             ("angle", angle_i), ("depth", depth_i), ("active", True))))
-        radii = _radius(config, new_world)
-        r_i, r_j = radii[slot], radii[jp]
-        merge_extra, possible = merge_log_extra(config, part, t, proposal, new_world, world, slot, jp, valid, rendered)
-        ok = (has_free & (num_recent >= 1) & possible & ~tab["has_size2"][kind]
-              & in_support(kind, moved[2], moved[2]) & in_support(kind_i, size_i, size2_i)
-              & _recent(config, part, t, wx, wy, r_i) & _relevant(config, part, t, wx, wy, r_i)
-              & _recent(config, part, t, moved[0], moved[1], r_j) & _relevant(config, part, t, moved[0], moved[1], r_j))
-        return new_world, ok, -merge_extra
-
     branches = [birth, death, location, resize, rotate, jump, morph]
-    if config.merge_split_fraction > 0:
-        branches += [merge, split]
-    move = jax.random.categorical(select_key, jnp.asarray(explore_log_weights(config)))
+    move = jax.random.categorical(select_key, jnp.asarray(EXPLORE_LOG_WEIGHTS))
     new_world, ok, extra = lax.switch(move, branches)
     new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
     before, now = _split_lag(part.lag_stats, part.frozen_stats)
@@ -1489,12 +1312,6 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
         world = jax.vmap(lambda k: _prior_world(k, config))(jax.random.split(jax.random.fold_in(key, 2), num_particles))
     elif worlds is not None:
         world = jax.tree.map(lambda leaf: leaf[jnp.arange(num_particles) % leaf.shape[0]], worlds)
-        if config.initial_drop_border:
-            # the kernel's prior keeps centres inside the image, so an object crossing the border is often
-            # a stack of fragments there; the filter's exploration, which reaches the dilated border, refits it
-            r = _radius(config, world)
-            whole = (world.x - r >= 0) & (world.x + r <= w) & (world.y - r >= 0) & (world.y + r <= h)
-            world = world._replace(active=world.active & whole)
         world = world._replace(active=world.active & (jnp.cumsum(world.active, axis=-1) <= config.max_visible))
     elif candidates is not None:
         # each chain starts from its own non-overlapping draw of the fitted candidates (frame 0's pixel

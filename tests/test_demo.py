@@ -1,8 +1,8 @@
 """``skyscene demo`` (the README's first command): flies, tracks, decides and animates, end to end.
 
 The run is shrunk (frames, particles, frame size: the same code path) so the test costs little more than
-the flight filter's compilation; its shapes match ``test_track``'s, so a process that ran those tests
-reuses their compiled filter.
+the compilation of the demo's own programs (its configuration is not ``track``'s: one chunk of all
+particles), made cheaper by ``quick_compile``.
 """
 
 from __future__ import annotations
@@ -15,6 +15,9 @@ from PIL import Image
 
 from experiments import demo
 from experiments.cli import main
+from quick_compile import quick_compile
+
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
 
 @pytest.fixture

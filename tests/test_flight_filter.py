@@ -8,6 +8,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy.special import gammaln
 
 from kernels.flight_filter import (FlightFilterConfig, flight_filter_init, flight_filter_step, log_marginal_change,
@@ -17,7 +18,9 @@ from model.render import component_statistics
 from model.scene import Scene
 from model.shapes import circle, square
 from model.prior import ScenePrior
+from quick_compile import quick_compile
 
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 PRIOR = ScenePrior(types=(circle(rate=4e-4, radius=(3.0, 8.0)), square(rate=2.5e-4, half_side=(3.0, 6.0))), capacity=16)
 SHAPE = (40, 48)
 
@@ -209,75 +212,3 @@ def test_pose_step_schedule_spends_the_budget_whatever_the_stage_count():
         assert counts[-1] >= 4 and all(0 <= n <= 2 for n in counts[:-1]), (stages, counts)
     unbudgeted = dataclasses.replace(config, pose_budget=None)
     assert int(pose_step_schedule(unbudgeted, jnp.int32(40), jnp.bool_(True))) == 2
-
-
-def test_owned_pixel_moments_match_the_full_owner_map():
-    """Per slot, the pixels a frame's objects own and the sum of their world centres equal the full
-    render's owner map (``model.flight.frame_owner_map``) at rotated poses."""
-    from kernels.flight_filter import owned_pixel_moments
-    from model.flight import frame_pixel_world_points
-
-    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16)
-    rng = np.random.default_rng(1)
-    moments = jax.jit(lambda w, p: owned_pixel_moments(config, w, p))
-    for trial in range(3):
-        world = _random_world(rng)
-        pose = Pose(*(jnp.float32(v) for v in (24 + rng.normal(0, 3), 20 + rng.normal(0, 3), rng.normal(0, 0.5))))
-        n, m = moments(world, pose)
-        owner = np.asarray(frame_owner_map(PRIOR, world, pose, SHAPE)).reshape(-1)
-        wx, wy = (np.asarray(a, np.float64).reshape(-1) for a in frame_pixel_world_points(pose, SHAPE))
-        ref_n = np.bincount(owner, minlength=17)[:16]
-        np.testing.assert_array_equal(np.asarray(n), ref_n)
-        ref_m = np.stack([np.bincount(owner, wx, 17)[:16], np.bincount(owner, wy, 17)[:16]], axis=-1)
-        np.testing.assert_allclose(np.asarray(m), ref_m, rtol=1e-5, atol=2e-2)
-
-
-def test_refitting_merge_ratio_counts_choices_and_fits_the_pair():
-    """The merge's non-likelihood ratio (the split's is its negative) on a frame-0 particle: the pair fit is
-    the centroid and largest area of the pair's pixels in the owner map, and the choice terms are
-    ``log K + log P - log K'`` (3 movable objects, 1 partner of the dying one, 2 left)."""
-    from kernels.flight_filter import (REFIT_SD, SPLIT_SD, BirthProposal, FlightParticles, _lag_valid,
-                                       _log_birth_density, merge_log_extra, pair_fit)
-
-    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=8, max_visible=8)
-    h, w = SHAPE
-    world = Scene(kind=jnp.zeros(8, jnp.int32), x=jnp.asarray([20.0, 22.5, 38, 0, 0, 0, 0, 0], jnp.float32),
-                  y=jnp.asarray([18.0, 19.0, 30, 0, 0, 0, 0, 0], jnp.float32),
-                  size=jnp.asarray([4.0, 4.5, 3.0, 3, 3, 3, 3, 3], jnp.float32),
-                  size2=jnp.asarray([4.0, 4.5, 3.0, 3, 3, 3, 3, 3], jnp.float32), angle=jnp.zeros(8, jnp.float32),
-                  depth=jnp.asarray([0.2, 0.6, 0.5, 0, 0, 0, 0, 0], jnp.float32), active=jnp.arange(8) < 3)
-    lag_poses = jnp.broadcast_to(jnp.asarray([w / 2, h / 2, 0.0], jnp.float32), (config.lag + 1, 3))
-    part = FlightParticles(None, world, lag_poses, None, None)
-    t = jnp.int32(0)
-    valid = _lag_valid(config, t)
-    # a hand-made birth proposal (uniform pixels, one candidate): the ratio reads it through
-    # _log_birth_density, whatever it holds, and building one from an image would compile the blob detector
-    e = 14 + h
-    proposal = BirthProposal(pixel_cdf=jnp.linspace(1.0 / (h * w), 1.0, h * w), log_box=jnp.full((e, e + w - h), -5.0),
-                             centres=jnp.asarray([[20.0, 18.0]]), radii=jnp.asarray([4.0]), log_cand=jnp.zeros(1))
-    # one compiled program each (op by op, these would cost hundreds of small compiles)
-    fit, ok = jax.jit(lambda wd: pair_fit(config, part, wd, 0, 1, valid, 1))(world)
-    extra_of = jax.jit(lambda a, b, i, j: merge_log_extra(config, part, t, proposal, a, b, i, j, valid, 1))
-    owner = np.asarray(frame_owner_map(PRIOR, world, Pose(*lag_poses[-1]), SHAPE))
-    rows, cols = np.nonzero((owner == 0) | (owner == 1))
-    area = rows.size
-    np.testing.assert_allclose(np.asarray(fit), [np.mean(cols + 0.5), np.mean(rows + 0.5), math.sqrt(area / math.pi)],
-                               rtol=1e-5)
-    assert bool(ok)
-    new = np.array([21.0, 18.5, 4.7], np.float32)
-    merged = world._replace(x=world.x.at[1].set(new[0]), y=world.y.at[1].set(new[1]), size=world.size.at[1].set(new[2]),
-                            size2=world.size2.at[1].set(new[2]), active=world.active.at[0].set(False))
-    extra, possible = extra_of(world, merged, 0, 1)
-    assert bool(possible)
-
-    def log_n(z, mean, sd):
-        return float(np.sum(-0.5 * ((z - mean) / sd) ** 2 - np.log(np.asarray(sd) * math.sqrt(2 * math.pi))))
-
-    old = np.array([22.5, 19.0, 4.5])
-    log_q = float(jax.jit(lambda wd: _log_birth_density(config, proposal, wd.x[0], wd.y[0], wd.kind[0], wd.size[0],
-                                                        wd.size2[0], wd.angle[0]))(world))
-    expected = (-math.log(PRIOR.total_rate) + log_q + log_n(old, new, SPLIT_SD) - log_n(new, np.asarray(fit), REFIT_SD)
-                + math.log(3) + math.log(1) - math.log(2))
-    np.testing.assert_allclose(float(extra), expected, rtol=1e-5, atol=1e-3)
-    # an object far from the dying one is no partner: the merge cannot keep it
-    assert not bool(extra_of(world, merged, 0, 2)[1])

@@ -16,6 +16,9 @@ import pytest
 from PIL import Image
 
 from experiments.cli import main
+from quick_compile import quick_compile
+
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
 PARTICLES = "8"
 FRAME_KEYS = {"index", "x", "y", "heading", "x_sd", "y_sd", "heading_sd", "ess", "log_evidence_increment", "resampled"}
