@@ -175,7 +175,9 @@ def test_birth_proposal_density_matches_its_sampler():
     lo = jnp.asarray([t.size_range[0] for t in PRIOR.types])
     hi = jnp.asarray([t.size_range[1] for t in PRIOR.types])
     for fitted in (candidates,):
-        proposal = birth_proposal(config, pad_frame(config, frame), jnp.ones(SHAPE, bool), fitted)
+        # one compiled program (op by op, the blob detector costs seconds of small compiles)
+        proposal = jax.jit(lambda f, c: birth_proposal(config, pad_frame(config, f), jnp.ones(SHAPE, bool), c)
+                           )(frame, fitted)
 
         @jax.jit
         def weights(keys):
