@@ -92,6 +92,15 @@ detections, 5% real, over 40 benchmark scenes; with the restart 21, 10% real (F1
 the scenes, paired). On the coins photograph the best chain of the coarsened posterior holds more
 background discs than the others, and copying it raised the false positives from 5 to 10 (all 24 coins
 found either way): that posterior itself prefers them."""
+OPTIMIZATION_LEVEL = 0
+"""XLA backend optimisation level of the one-image sampler's program (``SequentialSampler``'s
+``optimization_level``). One image pays the whole compilation, which is most of a cold run; at level 0 it
+is ~2-3x shorter and the sampling up to ~2x longer. The program computes the same kernel (only float32
+rounding of the fused arithmetic may differ). Measured on the cold-start scene (``skyscene simulate scene
+--noise-sd 0.05 --seed 3``, 128 x 128, ``SKYSCENE_COMPILATION_CACHE=off``, load ~4 on the shared 2 cores):
+the wait for the compiler after the start was built 22.9 s -> 9.8 s, the whole command 49.4 s -> 40.7 s,
+the same detections (the log likelihood's R-hat 1.663 -> 1.620 from its rounding). (The benchmark, whose
+40 images share one compilation, keeps XLA's default.)"""
 KERNEL_INIT = "greedy"
 """Chains start from ``experiments.greedy_start`` (greedy selection of the fitted object candidates);
 "segmentation" (one object per blob, ``experiments.segmentation_start``), "empty" and "saturated" are the
@@ -384,7 +393,8 @@ def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = 
     # proposal is fitted, the greedy start and the initial states are built
     shapes_only = prior_only_proposal(default_num_candidates(prior))
     stand_in = build_kernel(seed, moves, init, shapes_only, likelihood_power=power)
-    sampler = SequentialSampler(stand_in, prior, chains=chains, chunk=SEQUENTIAL_CHUNK)
+    sampler = SequentialSampler(stand_in, prior, chains=chains, chunk=SEQUENTIAL_CHUNK,
+                                optimization_level=OPTIMIZATION_LEVEL)
     sampler.precompile(image, warmup=warmup, initial=empty_scene(prior.capacity))
     proposal = fitted_proposal(image, prior)
     kernel = build_kernel(seed, moves, init, proposal, likelihood_power=power)

@@ -99,18 +99,31 @@ class SequentialSampler:
     thin : keep every ``thin``-th draw.
     restart_gap : nats of log joint below the best chain beyond which a chain is restarted at the
         ``restart_at`` iterations of ``run`` (``kernels.chain_restart.DEFAULT_GAP``).
+    optimization_level : XLA's backend optimisation level for the chunk program (``None``: XLA's default,
+        2). The level changes how long compiling takes and how fast the program runs, not the kernel it
+        computes (only float32 rounding of fused arithmetic may differ): level 0 compiles a 128 x 128
+        detector program ~2-3x faster and samples up to ~2x slower (``experiments.detect.OPTIMIZATION_LEVEL``),
+        a gain where one image pays the compilation.
     """
 
     def __init__(self, kernel: SceneRJMCMC, prior: ScenePrior, *, chains: int, chunk: int = 250, thin: int = 1,
-                 restart_gap: float = DEFAULT_GAP):
+                 restart_gap: float = DEFAULT_GAP, optimization_level: int | None = None):
         self.kernel = kernel
         self.prior = prior
         self.chains = int(chains)
         self.restart_gap = float(restart_gap)
         self.thin = max(1, int(thin))
         self.chunk = max(self.thin, (int(chunk) // self.thin) * self.thin)
+        self.optimization_level = None if optimization_level is None else int(optimization_level)
         self._run_chunk = jax.jit(self._chunk)
+        self._compiled: dict[Any, Callable] = {}
         self._pending: tuple[Any, threading.Thread, dict] | None = None
+
+    def _compile(self, *args) -> Callable:
+        """The chunk program compiled for ``args`` (arrays or shape specs) at ``optimization_level``."""
+        options = None if self.optimization_level is None else {
+            "xla_backend_optimization_level": self.optimization_level}
+        return self._run_chunk.lower(*args).compile(compiler_options=options)
 
     def _chunk(self, states, image, select_key, t0, restart):
         """First, where ``restart``, the warm-up restart of stuck chains; then ``chunk`` iterations of every
@@ -177,7 +190,7 @@ class SequentialSampler:
 
         def compile_chunk():
             try:
-                result["compiled"] = self._run_chunk.lower(*args).compile()
+                result["compiled"] = self._compile(*args)
             except Exception as err:  # noqa: BLE001 -- reported when run needs the program
                 result["error"] = err
 
@@ -187,18 +200,24 @@ class SequentialSampler:
         return True
 
     def _chunk_program(self, states, image, select_key, t0, restart) -> Callable:
-        """The precompiled chunk program if one was started for these shapes, else the jitted one."""
-        if self._pending is None:
-            return self._run_chunk
-        spec, thread, result = self._pending
+        """The precompiled chunk program if one was started for these shapes, else the jitted one (at the
+        default level) or the one compiled for these shapes at ``optimization_level``."""
         args = (states, image, select_key, t0, restart)
-        if jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), args) != spec:
+        spec = jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), args)
+        key = jax.tree_util.tree_structure(spec), tuple(jax.tree_util.tree_leaves(spec))
+        if self._pending is not None and spec == self._pending[0]:
+            _, thread, result = self._pending
+            thread.join()
+            self._pending = None
+            if "error" in result:
+                raise result["error"]
+            self._compiled[key] = result["compiled"]
+        if key in self._compiled:
+            return self._compiled[key]
+        if self.optimization_level is None:
             return self._run_chunk
-        thread.join()
-        self._pending = None
-        if "error" in result:
-            raise result["error"]
-        return result["compiled"]
+        self._compiled[key] = self._compile(*args)
+        return self._compiled[key]
 
     def run(self, key: PRNGKey, image: np.ndarray, *, warmup: int, draws: int, initial: Scene | None = None,
             progress: bool = False, description: str = "sampling", restart_at: Sequence[int] = (),

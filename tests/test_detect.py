@@ -178,6 +178,7 @@ def test_greedy_start_is_a_better_subset_of_the_candidates():
     """The greedy start (``experiments.greedy_start``) under the end-to-end test's prior (the same compiled
     search): two objects, each one of the fitted candidates, the square where it is, and a log joint above
     the empty scene's and every single candidate's."""
+    import jax
     import jax.numpy as jnp
 
     from experiments.greedy_start import candidate_table, greedy_scene
@@ -187,17 +188,19 @@ def test_greedy_start_is_a_better_subset_of_the_candidates():
     # sizes inside the default prior's range for 32 x 32 ([2.5, 4] px)
     image = disc_and_square_image(32, disc=(10, 11, 3.5), square=(22, 21, 3))
     prepared, prior = detect.prepare(image)
-    scene = greedy_scene(prepared, prior)
+    table = candidate_table(prepared, prior)
+    scene = greedy_scene(prepared, prior, table)
     active = np.asarray(scene.active)
     assert active.sum() == 2 and np.all(active[:2])
-    table = candidate_table(prepared, prior)
     for i in range(2):
         assert np.any(np.isclose(table["x"], float(scene.x[i])) & np.isclose(table["y"], float(scene.y[i])))
     squares = [(float(scene.x[i]), float(scene.y[i]), float(scene.size[i])) for i in range(2)
                if prior.types[int(scene.kind[i])].name == "square"]
     assert any(np.allclose(sq, (22, 21, 3), atol=0.5) for sq in squares)
     ctx = MoveContext(prior, jnp.asarray(prepared), prepared.shape)
-    joint = lambda sc: float(init_state(ctx, sc).log_prior + init_state(ctx, sc).log_likelihood)  # noqa: E731
+    # one compiled full render for every scene (all have the prior's slot shapes)
+    render_joint = jax.jit(lambda sc: (lambda z: (z.log_prior, z.log_likelihood))(init_state(ctx, sc)))
+    joint = lambda sc: sum(float(v) for v in render_joint(sc))  # noqa: E731
     best = joint(scene)
     singles = [scene_from_lists(prior.capacity, kind=[int(table["kind"][c])], x=[float(table["x"][c])],
                                 y=[float(table["y"][c])], size=[float(table["size"][c])],

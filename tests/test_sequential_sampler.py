@@ -78,3 +78,19 @@ def test_restart_schedule_rounds_to_chunk_ends_inside_warm_up():
     assert restart_iterations(100, 250, (0.8,)) == ()  # a warm-up shorter than a chunk: no restart
     assert restart_iterations(1500, 250, (0.99,)) == ()  # rounded onto the warm-up's end
     assert detect.restart_schedule(detect.DEFAULT_WARMUP) == (1250,)
+
+
+def test_optimization_level_changes_compilation_not_the_chains():
+    """At XLA optimisation level 0 (``skyscene detect``'s one-image setting) the chunk program moves the
+    chains as the default level's does, and it is compiled once per shape."""
+    sampler, image, prior = _sampler_and_image()
+    fast = SequentialSampler(sampler.kernel, prior, chains=3, chunk=10, optimization_level=0)
+    start = scene_from_lists(prior.capacity, [0], [DISC[0] + 1.0], [DISC[1] - 1.0], [DISC[2]])
+    params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (3,) + a.shape), scene_to_sites(start))
+    states = sampler.kernel.init(jax.random.split(jax.random.PRNGKey(1), 3), 20, params, (jnp.asarray(image), prior),
+                                 {})
+    args = (states, jnp.asarray(image), jax.random.PRNGKey(3), jnp.int32(0), jnp.bool_(False))
+    default, level0 = sampler._run_chunk(*args), fast._chunk_program(*args)(*args)
+    for a, b in zip(jax.tree_util.tree_leaves(default[1]), jax.tree_util.tree_leaves(level0[1])):
+        np.testing.assert_allclose(np.asarray(b, np.float64), np.asarray(a, np.float64), rtol=1e-5, atol=1e-3)
+    assert fast._chunk_program(*args) is fast._chunk_program(*args) and len(fast._compiled) == 1
