@@ -130,6 +130,13 @@ Options weighed
   evidence estimate, serial in the chain (our vmapped particles would idle), and the mixture
   prediction costs ``N`` terms per evaluation. Rejected, though its varying-number-of-targets
   reversible-jump moves are what step 4's births/deaths are.
+* A refitting merge with its reverse split in the exploration (one of two overlapping movable objects
+  dies, the other is refitted to the centroid and area of the pair's owned pixels, plus noise) and
+  starting frame 0 without the kernel's border-crossing objects were both measured on bench_flight's
+  three flights and removed: map F1 means 0.600 / 0.597 with / without the pair, no pose gain, a
+  longer compile; the border drop helped flights 1-2 and lost 0.4 px on flight 0. Of 29 near-duplicate
+  pairs in session 7's trace, the true object in the pair's place gained in 24, a pixel-moment refit in
+  2: a merge needs a likelihood-driven refit (to ~0.05 px).
 
 Approximations, stated
 ----------------------
@@ -486,7 +493,7 @@ def frame_ownership(config: FlightFilterConfig, world: Scene, pose: Pose) -> Fra
     front-most owner of each pixel (ties to the lower slot, as ``model.render.owner_from_coverage``).
     """
     prior, (h, w), p = config.prior, config.shape, config.window
-    cap, vmax = world.active.shape[0], min(config.max_visible, world.active.shape[0])
+    vmax = min(config.max_visible, world.active.shape[0])
     fx, fy = world_to_frame(pose, (h, w), world.x, world.y)
     radius = circumradius(prior, world.kind, world.size, world.size2)
     visible = world.active & (fx + radius >= 0) & (fx - radius <= w) & (fy + radius >= 0) & (fy - radius <= h)
