@@ -92,15 +92,17 @@ detections, 5% real, over 40 benchmark scenes; with the restart 21, 10% real (F1
 the scenes, paired). On the coins photograph the best chain of the coarsened posterior holds more
 background discs than the others, and copying it raised the false positives from 5 to 10 (all 24 coins
 found either way): that posterior itself prefers them."""
-OPTIMIZATION_LEVEL = 0
-"""XLA backend optimisation level of the one-image sampler's program (``SequentialSampler``'s
-``optimization_level``). One image pays the whole compilation, which is most of a cold run; at level 0 it
-is ~2-3x shorter and the sampling up to ~2x longer. The program computes the same kernel (only float32
-rounding of the fused arithmetic may differ). Measured on the cold-start scene (``skyscene simulate scene
---noise-sd 0.05 --seed 3``, 128 x 128, ``SKYSCENE_COMPILATION_CACHE=off``, load ~4 on the shared 2 cores):
-the wait for the compiler after the start was built 22.9 s -> 9.8 s, the whole command 49.4 s -> 40.7 s,
-the same detections (the log likelihood's R-hat 1.663 -> 1.620 from its rounding). (The benchmark, whose
-40 images share one compilation, keeps XLA's default.)"""
+LEVEL0_MAX_WORK = 30e6
+"""The one-image sampler's program compiles at XLA optimisation level 0 (``SequentialSampler``'s
+``optimization_level``) when its sampling work -- ``chains (warmup + draws) (2 R)^2`` pixel-iterations,
+``R`` the prior's largest circumradius (the side of the likelihood windows scales with it) -- is below this;
+else at XLA's default (2). Level 0 compiles ~2-3x faster and samples up to ~2x slower, computing the same
+kernel (only float32 rounding of fused arithmetic may differ), so it pays where compilation dominates, as
+on a small image. Measured cold (``SKYSCENE_COMPILATION_CACHE=off``, load ~4-5 on the shared 2 cores),
+level 0 against 2: the 128 x 128 cold-start scene (work 20.5e6) 49.4 s -> 40.7 s for the whole command
+(the wait for the compiler 22.9 s -> 9.8 s), the same detections; the coins photograph (work 57e6)
+114 s -> 142 s. The line through the two savings (+8.7 s, -28 s) crosses zero at ~30e6. (The benchmark,
+whose 40 images share one compilation, keeps the default.)"""
 KERNEL_INIT = "greedy"
 """Chains start from ``experiments.greedy_start`` (greedy selection of the fitted object candidates);
 "segmentation" (one object per blob, ``experiments.segmentation_start``), "empty" and "saturated" are the
@@ -374,6 +376,13 @@ def restart_schedule(warmup: int, chunk: int = SEQUENTIAL_CHUNK) -> tuple[int, .
     return restart_iterations(warmup, chunk, RESTART_FRACTIONS)
 
 
+def optimization_level(prior, chains: int, warmup: int, draws: int) -> int | None:
+    """0 when the sampling work ``chains (warmup + draws) (2 R)^2`` is below ``LEVEL0_MAX_WORK``, else
+    ``None`` (XLA's default level)."""
+    work = chains * (warmup + draws) * (2.0 * prior.max_circumradius()) ** 2
+    return 0 if work < LEVEL0_MAX_WORK else None
+
+
 def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS,
                       warmup: int = DEFAULT_WARMUP, draws: int = DEFAULT_DRAWS,
                       moves: Mapping[str, float] | None = None, progress: bool = False, restart: bool = True):
@@ -394,7 +403,7 @@ def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = 
     shapes_only = prior_only_proposal(default_num_candidates(prior))
     stand_in = build_kernel(seed, moves, init, shapes_only, likelihood_power=power)
     sampler = SequentialSampler(stand_in, prior, chains=chains, chunk=SEQUENTIAL_CHUNK,
-                                optimization_level=OPTIMIZATION_LEVEL)
+                                optimization_level=optimization_level(prior, chains, warmup, draws))
     sampler.precompile(image, warmup=warmup, initial=empty_scene(prior.capacity))
     proposal = fitted_proposal(image, prior)
     kernel = build_kernel(seed, moves, init, proposal, likelihood_power=power)

@@ -102,7 +102,7 @@ class SequentialSampler:
     optimization_level : XLA's backend optimisation level for the chunk program (``None``: XLA's default,
         2). The level changes how long compiling takes and how fast the program runs, not the kernel it
         computes (only float32 rounding of fused arithmetic may differ): level 0 compiles a 128 x 128
-        detector program ~2-3x faster and samples up to ~2x slower (``experiments.detect.OPTIMIZATION_LEVEL``),
+        detector program ~2-3x faster and samples up to ~2x slower (``experiments.detect.LEVEL0_MAX_WORK``),
         a gain where one image pays the compilation.
     """
 

@@ -174,6 +174,18 @@ def test_compilation_cache_folder(tmp_path):
     assert detect.compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "skyscene" / "jax"
 
 
+def test_optimization_level_follows_the_sampling_work():
+    """Level 0 (fast compilation) for a 128 x 128 image's default run, XLA's default for a photograph the
+    size of the coins image (303 x 384, circles) or a longer run, where sampling dominates."""
+    from experiments.default_prior import default_prior
+
+    small = default_prior((128, 128))
+    assert detect.optimization_level(small, 4, detect.DEFAULT_WARMUP, detect.DEFAULT_DRAWS) == 0
+    assert detect.optimization_level(small, 4, 4 * detect.DEFAULT_WARMUP, detect.DEFAULT_DRAWS) is None
+    assert detect.optimization_level(default_prior((303, 384), ("circle",)), 4, detect.DEFAULT_WARMUP,
+                                     detect.DEFAULT_DRAWS) is None
+
+
 def test_greedy_start_is_a_better_subset_of_the_candidates():
     """The greedy start (``experiments.greedy_start``) under the end-to-end test's prior (the same compiled
     search): two objects, each one of the fitted candidates, the square where it is, and a log joint above
