@@ -90,7 +90,8 @@ def simulate_scenes(seed: int, num_scenes: int) -> list[dict]:
             obj["difficult"] = bool(shown < MIN_VISIBLE or _snr(grey, visible, noise) < MIN_SNR
                                     or _background_snr(grey, visible, owner == prior.capacity, noise) < MIN_SNR)
             truth.append(obj)
-        scenes.append({"image": np.asarray(image, np.float32), "truth": truth, "noise": noise, "occluded": occluded})
+        scenes.append({"image": np.asarray(image, np.float32), "truth": truth, "noise": noise, "occluded": occluded,
+                       "index": i})
     return scenes
 
 
@@ -145,10 +146,12 @@ def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, dra
     sampler = SequentialSampler(detect.build_kernel(seed, moves), prior, chains=chains, thin=thin,
                                 chunk=detect.SEQUENTIAL_CHUNK)
     detections, restarted = [], 0
-    for b, (image, _) in enumerate(prepared):
+    for b, ((image, _), scene) in enumerate(zip(prepared, scenes)):
         # the object proposal is fitted once per image and shared by the greedy start and the chains' tables
         proposal = detect.fitted_proposal(image, prior)
-        run = sampler.run(jax.random.fold_in(jax.random.PRNGKey(seed), b), image, warmup=warmup, draws=draws,
+        # keyed by the scene's index in the full set, so a --levels subset reruns the full run's chains
+        run = sampler.run(jax.random.fold_in(jax.random.PRNGKey(seed), scene.get("index", b)), image, warmup=warmup,
+                          draws=draws,
                           initial=detect.initial_scene(image, prior, proposal=proposal), progress=progress,
                           description=f"scene {b + 1}/{len(scenes)}",
                           restart_at=detect.restart_schedule(warmup) if restart else (),
@@ -217,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-restart", action="store_true",
                         help="no warm-up restarts of stuck chains (skyscene detect restarts them by default)")
     parser.add_argument("--levels", default=None, metavar="SD,...",
-                        help="score only the scenes at these noise levels (the same scenes as in the full run)")
+                        help="run and score only the scenes at these noise levels (the full run's scenes and chains)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--details", default=None, metavar="PATH",
                         help="also write every scene's true objects and skyscene's detections to this JSON file")
