@@ -17,6 +17,9 @@ from model.prior import ScenePrior
 from model.render import owner_map, pixel_centres
 from model.scene import scene_from_lists
 from model.shapes import circle, square
+from quick_compile import quick_compile
+
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
 PRIOR = ScenePrior(types=(circle(rate=1e-3, radius=(3.0, 6.0)), square(rate=1e-3, half_side=(3.0, 5.0))), capacity=8)
 SHAPE = (40, 48)

@@ -22,6 +22,9 @@ from model.prior import ScenePrior, log_object_density
 from model.render import owner_map
 from model.scene import Scene
 from model.shapes import circle, square
+from quick_compile import quick_compile
+
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
 CAP = 24
 N = 32
