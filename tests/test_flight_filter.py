@@ -1,5 +1,7 @@
 """The flight filter: its windowed renderer against the full render, its collapsed increments against a
-float64 reference, the phase-correlation shift, and one short run of the whole filter."""
+float64 reference, the phase-correlation shift, the birth proposal's density and the pose budget. The
+short run of the whole filter is in ``test_track.py`` (``test_the_track_filter_keeps_healthy_weights``),
+where it shares the programs the ``track`` runs compile."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.special import gammaln
 
-from kernels.flight_filter import (FlightFilterConfig, flight_filter_init, flight_filter_step, log_marginal_change,
+from kernels.flight_filter import (FlightFilterConfig, log_marginal_change,
                                    map_particles, pad_frame, phase_correlation_shift, render_frame_statistics)
 from model.flight import Pose, frame_owner_map, simulate_flight
 from model.render import component_statistics
@@ -103,41 +105,6 @@ def test_phase_correlation_recovers_the_shift():
     a, b = big[10:58, 10:58], big[13:61, 8:56]  # b(p) = a(p + (dx, dy)) with (dx, dy) = (-2, 3)
     d = np.asarray(phase_correlation_shift(config, pad_frame(config, a), pad_frame(config, b)))
     np.testing.assert_allclose(d, [-2.0, 3.0], atol=0.3)
-
-
-def test_short_flight_tracks_with_healthy_weights():
-    """Four frames of a simulated flight: the pose is not lost, weights stay healthy, the
-    evidence is finite, and the same key gives the same result."""
-    from experiments.simulate_flight import default_flight_prior
-    from experiments.track import filter_config
-
-    prior = default_flight_prior()
-    config = filter_config(prior, (48, 48), 48)  # the track command's configuration (shared compile)
-    flight = simulate_flight(jax.random.PRNGKey(2), prior, (48, 48), 4)
-    key = jax.random.PRNGKey(11)
-    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, 8, jnp.asarray(flight.frames[0]))
-    infos = [info]
-    for t in range(1, 4):
-        state, info = flight_filter_step(jax.random.fold_in(key, t), config, state, jnp.asarray(flight.frames[t]))
-        infos.append(info)
-    for t, info in enumerate(infos):
-        assert 1.0 <= float(info.ess) <= 8.0 + 1e-4
-        assert np.isfinite(float(info.log_evidence_increment))
-        bound = config.initial_max_stages if t == 0 else config.max_stages
-        if int(info.num_stages) < bound:
-            # tempering keeps the last stage's ESS (the frame's) at >= target_ess * N, frame 1's bridge
-            # from its registration proposal included (up to the bisection's resolution)
-            assert float(info.ess) >= config.target_ess * 8 - 0.5, (t, float(info.ess))
-        # the pose budget: a fixed number of pose steps per frame whatever its stage count (frame 0 has none)
-        assert int(info.pose_steps) == (0 if t == 0 else config.pose_budget), (t, int(info.pose_steps))
-        err = np.hypot(*(np.asarray(info.pose_mean)[:2] - flight.poses[t][:2]))
-        # 8 particles on a 48 x 48 frame: a smoke test against losing the track (frames move 1.5-2.5 px);
-        # accuracy is what bench_flight measures (and falls short of 0.5 px, see the report)
-        assert err < 5.0, (t, err)
-    np.testing.assert_allclose(float(state.log_evidence), sum(float(i.log_evidence_increment) for i in infos),
-                               rtol=1e-5)
-    again, _ = flight_filter_init(jax.random.fold_in(key, 0), config, 8, jnp.asarray(flight.frames[0]))
-    assert float(again.log_evidence) == float(infos[0].log_evidence_increment)
 
 
 def test_blob_blur_matches_scipy_on_images_smaller_than_its_kernel():

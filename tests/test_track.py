@@ -1,4 +1,5 @@
-"""``skyscene track``: contract fields, determinism, checkpoint/resume, bad inputs.
+"""``skyscene track``: contract fields, determinism, checkpoint/resume, bad inputs; and the flight filter
+it runs, frame by frame (``kernels.flight_filter``: healthy weights, the pose budget, the evidence).
 
 One tiny simulated flight (4 frames of 48 x 48) and 8 particles; every run happens in this process, so
 the filter compiles once (``experiments.track.filter_config`` shares its configuration object). Frame 0
@@ -99,6 +100,49 @@ def test_resume_equals_uninterrupted(first_run, flight, tmp_path):
     # a checkpoint from other options is refused with one line
     assert main(["track", str(flight / "frames.npy"), "--particles", "9", "--frame0-chains", "0", "--seed", "5",
                  "--resume", str(crashed), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_the_track_filter_keeps_healthy_weights(flight, first_run):
+    """``kernels.flight_filter`` step by step on the same frames with ``track``'s configuration (the same
+    compiled programs as the runs above): the pose is not lost, weights stay healthy, the evidence is
+    finite and sums, the pose budget is spent, and the same key gives the same frame 0."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.simulate_flight import default_flight_prior
+    from experiments.track import filter_config, read_frames
+    from kernels.flight_filter import FRAME_ZERO_KEY, flight_filter_init, flight_filter_step, prepare_frame_zero
+
+    frames = read_frames([str(flight / "frames.npy")])
+    poses = np.array([[p["x"], p["y"]] for p in json.loads((flight / "truth.json").read_text())["poses"]])
+    config = filter_config(default_flight_prior(), frames.shape[1:3], 48, 0)
+    key = jax.random.PRNGKey(11)
+    first = jnp.asarray(frames[0])
+    start = prepare_frame_zero(jax.random.fold_in(key, FRAME_ZERO_KEY), config, first)
+    num = int(PARTICLES)
+    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num, first, start=start)
+    infos = [info]
+    for t in range(1, len(frames)):
+        state, info = flight_filter_step(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
+        infos.append(info)
+    for t, info in enumerate(infos):
+        assert 1.0 <= float(info.ess) <= num + 1e-4
+        assert np.isfinite(float(info.log_evidence_increment))
+        bound = config.initial_max_stages if t == 0 else config.max_stages
+        if int(info.num_stages) < bound:
+            # tempering keeps the last stage's ESS (the frame's) at >= target_ess * N, frame 1's bridge
+            # from its registration proposal included (up to the bisection's resolution)
+            assert float(info.ess) >= config.target_ess * num - 0.5, (t, float(info.ess))
+        # the pose budget: a fixed number of pose steps per frame whatever its stage count (frame 0 has none)
+        assert int(info.pose_steps) == (0 if t == 0 else config.pose_budget), (t, int(info.pose_steps))
+        err = np.hypot(*(np.asarray(info.pose_mean)[:2] - poses[t]))
+        # 8 particles on a 48 x 48 frame: a smoke test against losing the track (frames move 1.5-2.5 px);
+        # accuracy is what bench_flight measures (and falls short of 0.5 px, see the report)
+        assert err < 5.0, (t, err)
+    np.testing.assert_allclose(float(state.log_evidence), sum(float(i.log_evidence_increment) for i in infos),
+                               rtol=1e-5)
+    again, _ = flight_filter_init(jax.random.fold_in(key, 0), config, num, first, start=start)
+    assert float(again.log_evidence) == float(infos[0].log_evidence_increment)
 
 
 def _one_error_line(capsys) -> str:
