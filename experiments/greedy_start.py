@@ -25,7 +25,8 @@ local optimum of that restricted problem: a candidate-free object (one the propo
 chains' births. Cost per addition: ``2 N`` window evaluations (``N`` candidates, one after another in a
 ``lax.map``), one per removal candidate, and one full render. It runs before the sampler, on the
 start-up path of ``skyscene detect``, so it avoids a second compiled copy of the window engine (12 s of a
-cold run on a loaded 2-core CPU): its four small programs compile in about 1.5 s, once per prior and shape.
+cold run on a loaded 2-core CPU): its four small programs compile once per prior and shape, with most XLA
+optimisations off (``QUICK_COMPILE``).
 """
 
 from __future__ import annotations
@@ -116,7 +117,31 @@ def _scorers(prior: ScenePrior, shape: tuple[int, int]):
         one = lambda j: jax.lax.cond(state.scene.active[j], gain, lambda _: jnp.float32(-jnp.inf), j)  # noqa: E731
         return jax.lax.map(one, jnp.arange(cap, dtype=jnp.int32))
 
-    return jax.jit(render), jax.jit(additions), jax.jit(removals), jax.jit(place)
+    return tuple(_QuickProgram(jax.jit(f)) for f in (render, additions, removals, place))
+
+
+QUICK_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+"""XLA options of the search's programs: most optimisations off (``jax_disable_most_optimizations``'s
+settings). The search runs for well under a second but its programs take 4-5 s to compile at the default
+level on the start-up path of ``skyscene detect``, 2.5-3 s with these (measured alternately in one process,
+128 x 128 benchmark scene, load ~4); the scores are the same functions (``tests/test_detect.py`` checks
+them against full renders) and the start on that scene came out bit for bit the same."""
+
+
+class _QuickProgram:
+    """A jitted function compiled with ``QUICK_COMPILE``, once per argument signature (tree structure, shapes
+    and dtypes; the search's own calls have one: its table has a fixed length)."""
+
+    def __init__(self, fn):
+        self._fn = fn
+        self._compiled = {}
+
+    def __call__(self, *args):
+        leaves, tree = jax.tree.flatten(args)
+        key = (tree, tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
+        if key not in self._compiled:
+            self._compiled[key] = self._fn.lower(*args).compile(compiler_options=QUICK_COMPILE)
+        return self._compiled[key](*args)
 
 
 def _copies(cand: dict[str, np.ndarray], c: int) -> np.ndarray:
