@@ -224,6 +224,7 @@ def test_greedy_start_is_a_better_subset_of_the_candidates():
 def test_greedy_window_gains_match_full_renders():
     """The greedy search's window scores (``model.window.fixed_window_change``) equal the change of
     the full-render log joint, for every candidate added (in front and behind) and every object removed."""
+    import jax
     import jax.numpy as jnp
 
     from experiments.greedy_start import _scorer, candidate_table
@@ -239,7 +240,9 @@ def test_greedy_window_gains_match_full_renders():
              *(jnp.asarray(table_np[f], jnp.float32) for f in ("x", "y", "size", "size2", "angle")),
              jnp.ones(n, bool))
     ctx = MoveContext(prior, jnp.asarray(prepared), prepared.shape)
-    joint = lambda sc: float(init_state(ctx, sc).log_prior) + float(init_state(ctx, sc).log_likelihood)  # noqa: E731
+    # the reference: one compiled full render for every scene (op by op it cost ~8 s of the test)
+    render_joint = jax.jit(lambda sc: (lambda z: z.log_prior + z.log_likelihood)(init_state(ctx, sc)))
+    joint = lambda sc: float(render_joint(sc))  # noqa: E731
     # two overlapping objects: the disc and a square over its edge, so occlusion matters
     scene = scene_from_lists(prior.capacity, kind=[0, 1], x=[10.0, 13.0], y=[11.0, 12.0], size=[3.5, 3.0],
                              depth=[0.3, 0.6])
