@@ -1,8 +1,8 @@
 """Posterior accuracy of the reversible-jump sampler on simulated scenes (issue 4).
 
     python -m experiments.accuracy_rjmcmc [--scenes 10] [--scene-ids 5,6,7] [--chains 4] [--warmup 1000]
-                                          [--samples 1000] [--size 128] [--noise-sd 0.05] [--seed 0] [--json]
-                                          [--out DIR]
+                                          [--samples 1000] [--size 128] [--noise-sd 0.05] [--seed 0]
+                                          [--chain-seed S] [--close-pair-weight W] [--json] [--out DIR]
 
 For each of ``--scenes`` simulated ``size x size`` images (circles and squares like the report's
 Figure 4, drawn from the study's prior, with the true count spread evenly over 3..10 and flat colours
@@ -20,7 +20,9 @@ it, ``kernels.chain_restart``; the kept draws are the exact kernel's), and repor
   compilation and the per-scene figure is the total over the number of scenes.
 
 ``--scene-ids`` runs only those scenes of the ``--scenes`` layout (each scene's image depends only on its
-number and ``--scenes``; the chains' random numbers depend on the subset). Prints a table (or one JSON
+number and ``--scenes``; the chains' random numbers depend on the subset and on ``--chain-seed``, so a
+failing scene can be rerun with other chains). ``--close-pair-weight W`` adds the close-pair merge/split
+(``CLOSE_PAIR_MOVE``) to the mixture at weight ``W``. Prints a table (or one JSON
 line with ``--json``) and writes ``accuracy.json`` into ``--out``.
 """
 
@@ -55,6 +57,13 @@ ANNEALING = {"anneal_warmup": 0.8, "anneal_count_penalty": 30.0}
 # below the best for the whole run, and the count's mode followed them. An earlier restart (at half of
 # warm-up) only cut the chains' diversity: the copies, still searching, spread out again by 80 nats.
 RESTART_FRACTIONS = (0.8,)
+# split_merge_close (kernels.moves.local_refit) aims the merge at near-duplicate pairs: split_merge_pair picks
+# the pair's first object uniformly among ~9, so on seed 2's scene 6 the gainful merge (~15 nats) was proposed
+# ~0.003 times per iteration. Added at weight 3 (--close-pair-weight 3) it gave 9/8/8 of 10 on seeds 0/1/2
+# (fixing seed 2's scenes 6 or 8 in turn) against 10/9/7 without; on seeds 0 and 1 its splits left chains
+# with a small circle hidden inside a slightly-off copy of a true one (16 nats below the truth), so it is
+# off by default until that trap is closed.
+CLOSE_PAIR_MOVE = "split_merge_close"
 CHUNK = 200
 """Iterations per compiled call of the batch sampler; restarts happen at multiples of it."""
 
@@ -131,7 +140,16 @@ def simulate(seed: int, prior, size: int, noise_sd: float, count: int):
     return paint(k_noise, prior, scene, appearance, (size, size), noise_sd), scene
 
 
-def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, samples: int) -> list[dict]:
+def move_weights(close_pair_weight: float = 0.0) -> dict[str, float]:
+    """``{move: weight}`` of the study: ``MOVES``/``WEIGHTS``, plus ``CLOSE_PAIR_MOVE`` when its weight is > 0."""
+    weights = dict(zip(MOVES, WEIGHTS))
+    if close_pair_weight > 0:
+        weights[CLOSE_PAIR_MOVE] = float(close_pair_weight)
+    return weights
+
+
+def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, samples: int,
+               close_pair_weight: float = 0.0) -> list[dict]:
     """Empty-start runs of every scene in one compiled batch (``experiments.batched_posterior``: the images
     are traced arguments of one compilation): per scene the count posterior and R-hats."""
     import arviz as az
@@ -139,7 +157,7 @@ def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, s
 
     from experiments.batched_posterior import sample_batch
 
-    draws = sample_batch(jax.random.PRNGKey(seed), images, prior, dict(zip(MOVES, WEIGHTS)), chains=chains,
+    draws = sample_batch(jax.random.PRNGKey(seed), images, prior, move_weights(close_pair_weight), chains=chains,
                          warmup=warmup, draws=samples, chunk=CHUNK, progress=True, sequential=True,
                          kernel_options=ANNEALING, restart_at=restart_iterations(warmup))
     out = []
@@ -173,6 +191,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=positive_int, default=1000, help="kept iterations (default 1000)")
     parser.add_argument("--size", type=positive_int, default=128, help="image side in pixels (default 128)")
     parser.add_argument("--noise-sd", type=positive_float, default=0.05, help="pixel noise sd (default 0.05)")
+    parser.add_argument("--chain-seed", type=int, default=None,
+                        help="seed of the chains' random numbers (default 1000 * --seed + 500); the images follow "
+                             "--seed alone, so repeats of a scene with other chains differ only here")
+    parser.add_argument("--close-pair-weight", type=float, default=0.0,
+                        help=f"weight of the {CLOSE_PAIR_MOVE} move in the mixture (default 0: not used)")
     parser.add_argument("--json", action="store_true", help="print one JSON line instead of the table")
     add_common_options(parser, default_out="accuracy")
 
@@ -181,6 +204,8 @@ def run(args: argparse.Namespace) -> int:
     """Run the study; print the table or JSON; write ``accuracy.json``."""
     if args.size < 32:
         raise UserError(f"--size must be at least 32, got {args.size}")
+    if args.close_pair_weight < 0 or not np.isfinite(args.close_pair_weight):
+        raise UserError(f"--close-pair-weight must be a finite number >= 0, got {args.close_pair_weight}")
     if args.chains < 2:
         raise UserError("--chains must be at least 2 (R-hat needs several chains)")
     ids = args.scene_ids if args.scene_ids is not None else list(range(args.scenes))
@@ -194,7 +219,8 @@ def run(args: argparse.Namespace) -> int:
     images = np.stack([np.asarray(simulate(args.seed * 1000 + i, prior, args.size, args.noise_sd, count)[0])
                        for i, count in zip(ids, counts)])
     start = time.perf_counter()
-    results = run_scenes(args.seed * 1000 + 500, images, prior, args.chains, args.warmup, args.samples)
+    chain_seed = args.seed * 1000 + 500 if args.chain_seed is None else args.chain_seed
+    results = run_scenes(chain_seed, images, prior, args.chains, args.warmup, args.samples, args.close_pair_weight)
     wall = time.perf_counter() - start
     rows = []
     for i, count, res in zip(ids, counts, results):
@@ -210,7 +236,8 @@ def run(args: argparse.Namespace) -> int:
     summary = {
         "num_scenes": len(rows), "num_correct": int(sum(r["correct"] for r in rows)),
         "chains": args.chains, "iterations_per_chain": args.warmup + args.samples, "size": args.size,
-        "noise_sd": args.noise_sd, "total_wall_seconds": wall,
+        "noise_sd": args.noise_sd, "chain_seed": chain_seed, "close_pair_weight": args.close_pair_weight,
+        "total_wall_seconds": wall,
         "max_rhat_count": max(rhat_k) if rhat_k else None, "max_rhat_log_lik": max(rhat_ll) if rhat_ll else None,
         "scenes": rows,
     }

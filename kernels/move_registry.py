@@ -44,6 +44,7 @@ MOVES: dict[str, MoveSpec] = {
     "split_merge_fit": MoveSpec("fitted_objects", "build_fitted_split_merge_move", False),
     "replace_local": MoveSpec("local_refit", "build_local_replace_move", False),
     "split_merge_pair": MoveSpec("local_refit", "build_pair_split_merge_move", False),
+    "split_merge_close": MoveSpec("local_refit", "build_close_pair_split_merge_move", False),
     "split_merge": MoveSpec("split_merge", "build_split_merge_move", False),
     "morph": MoveSpec("morph", "build_morph_move", False),
 }

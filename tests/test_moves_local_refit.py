@@ -1,4 +1,4 @@
-"""Local replace and pair split/merge (``kernels.moves.local_refit``): the prior left invariant by the two
+"""Local replace and pair split/merges (``kernels.moves.local_refit``): the prior left invariant by the three
 moves alone (from exact prior draws: count, types, location, sizes, angle, depth), the local proposal's
 density against its draws, and simulation-based calibration of two-object posteriors on a 16x16 image.
 Their Geweke joint-distribution test is test_geweke.py's (all registered moves together)."""
@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from kernels.moves.birth_death import build_birth_death_move
-from kernels.moves.local_refit import build_local_replace_move, build_pair_split_merge_move, log_local_density
+from kernels.moves.local_refit import (build_close_pair_split_merge_move, build_local_replace_move,
+                                       build_pair_split_merge_move, log_local_density)
 from kernels.scene_state import MoveContext
 from model.scene import scene_from_lists
 from rjmcmc_checks import assert_consistent_state, assert_recovered, prior_recovery_pvalues, run_chains
@@ -26,13 +27,14 @@ def _ctx(seed: int) -> MoveContext:
 
 
 @pytest.mark.slow
-def test_local_replace_and_pair_split_merge_leave_the_prior_invariant():
-    # exact prior draws (birth/death chains), then the two local moves only: an error in either ratio moves
-    # the count law, the type proportions or the location/size marginals away from the prior
+def test_local_replace_and_pair_split_merges_leave_the_prior_invariant():
+    # exact prior draws (birth/death chains), then the three local moves only (one compiled mixture: the
+    # uniform-pair and the close-pair split/merge, and the local replace): an error in any ratio moves the
+    # count law, the type proportions or the location/size marginals away from the prior
     ctx = _ctx(seed=21)
     start = run_chains(ctx, [(build_birth_death_move, 1.0)], num_chains=2500, num_steps=200, seed=22)
-    final = run_chains(ctx, [(build_pair_split_merge_move, 0.6), (build_local_replace_move, 0.4)],
-                       num_chains=2500, num_steps=120, seed=23, init=start)
+    final = run_chains(ctx, [(build_pair_split_merge_move, 0.35), (build_close_pair_split_merge_move, 0.35),
+                             (build_local_replace_move, 0.3)], num_chains=2500, num_steps=140, seed=23, init=start)
     assert_consistent_state(ctx, final)
     assert_recovered(prior_recovery_pvalues(ctx.prior, SHAPE, final.scene))
 
@@ -88,8 +90,8 @@ def test_two_object_posteriors_are_calibrated(monkeypatch):
     # centres by the Metropolis location move: it joins the Metropolis-Hastings group of the mixture (one
     # compiled likelihood evaluation), where slice sampling's loops compiled theirs apart, ~2/3 of the test's
     # time (the statistics below are blind to hidden objects, which made slice sampling necessary before)
-    names = ("split_merge_pair", "replace_local", "birth_death_fit", "location", "resize")
-    weights = (2.0, 1.0, 1.0, 2.0, 2.0)
+    names = ("split_merge_pair", "split_merge_close", "replace_local", "birth_death_fit", "location", "resize")
+    weights = (1.0, 1.0, 1.0, 1.0, 2.0, 2.0)
     options = {"resize": {"step": 0.15}}
     reps, num_draws, thin, burn = 150, 9, 70, 400
 

@@ -118,3 +118,25 @@ def test_refit_reaches_the_true_shapes_score():
         refit = _refine(t, score, px, py, *start)
         reached += _shape_scores(t, score, px, py, np.array([refit]), 0.0, 100.0)[0] >= best - 1e-6
     assert reached >= 17, reached
+
+
+def test_border_refit_recovers_the_angle_of_a_clipped_square():
+    """``_refit`` of a square cut by the image border (pixels right of x = 36 off the image, score 0), started
+    0.5 rad off in angle (as the clipped region's moments put it), 1 px in and 0.5 px small: its score ``S``
+    reaches the true shape's in at least 8 of 10 cases (``_refine`` from that angle alone: 5 of 10)."""
+    from kernels.moves.object_proposal import _refit, _shape_mask, _shape_scores
+
+    rng = np.random.default_rng(1)
+    t = square(rate=1e-3, half_side=(3, 10))
+    gy, gx = np.mgrid[0:40, 0:40]
+    px, py = gx + 0.5, gy + 0.5
+    reached = 0
+    for _ in range(10):
+        cx, cy, size = rng.uniform(34, 37), rng.uniform(17, 23), rng.uniform(6, 9)
+        angle = rng.uniform(0, np.pi / 2)
+        inside = _shape_mask(t, size, angle, px - cx, py - cy)
+        score = np.where(px < 36.0, np.where(inside, 4.5, -4.5) + rng.normal(0, 0.3, px.shape), 0.0)
+        best = _shape_scores(t, score, px, py, np.array([[cx, cy, size, angle]]), 0.0, 100.0)[0]
+        fit = _refit(t, score, px, py, cx - 1.0, cy, size - 0.5, float(np.mod(angle + 0.5, np.pi / 2)), True)
+        reached += _shape_scores(t, score, px, py, np.array([fit]), 0.0, 100.0)[0] >= best - 1e-6
+    assert reached >= 8, reached

@@ -68,6 +68,39 @@ it. ``metropolis_hastings_step`` adds the prior change; the move passes, for a s
 merge its negative. A split at ``K = 0`` or ``K = C``, or a merge with ``b_j = 0``, is rejected outright; a
 split whose ``nu_i`` leaves the image has ``f = 0`` (NaN/-inf ratio: rejected).
 
+Close-pair merge/split (``"split_merge_close"``)
+-----------------------------------------------
+The pair move above picks the merge's ``j`` uniformly among all ``K + 1`` objects, so a chain with one pair
+of near-duplicate copies among ``K + 1 ~ 9`` objects proposes merging THAT pair rarely (measured ~0.003 per
+iteration on the accuracy study's scene 6 of seed 2, where the merge into the right candidate gains ~15
+nats). This variant aims the merge at close pairs. Merge (``K+1 -> K``): draw the ORDERED pair ``(j, i)``
+with probability ``w_ji / W`` among the ordered pairs of distinct objects with ``i`` centred in ``box_j``,
+
+    w_ji = exp(-d_ji^2 / (2 (s r_j)^2)),        W = sum_{(j, i) valid} w_ji,        s = PAIR_SCALE,
+
+``d_ji`` the centres' distance, ``r_j`` the circumradius of ``j`` (rejected when no pair is valid); delete
+``nu_i`` and replace ``nu_j`` by ``nu' ~ Q(. | nu_j, nu_i)``. Split (``K -> K+1``, ``1 <= K < C``): pick ``j``
+uniformly among the ``K``, replace its ``nu'`` by ``nu_j ~ Q(. | nu')``, and add ``nu_i`` with type, sizes,
+angle and depth from the prior (``f_0``) and centre ``c_j + s r_j (t_x, t_y)``, ``t`` iid standard normals
+truncated to ``[-1/s, 1/s]`` (so ``nu_i`` is centred in the new ``box_j``; offset density
+``h(o) = prod_k phi(o_k / (s r_j)) / (s r_j (Phi(1/s) - Phi(-1/s)))``), in the first free slot. The merge
+from the split's result can pick the same ``(j, i)`` and regenerate ``nu'`` from ``Q(. | nu_j, nu_i)``, so
+every merge path is the reverse of exactly one split path. Path densities (fair coin; the split inserts
+``nu_i`` at one of ``K + 1`` tuple positions; ``w~``, ``W~`` in the state with ``K + 1`` objects):
+
+    split:  P_s * (1/K) * Q(nu_j | nu') * f_0(nu_i) h(o) * 1/(K+1)
+    merge:  P_m * (w~_ji / W~) * Q(nu' | nu_j, nu_i)
+
+so
+
+    A_split = L'/L * T(K+1)/T(K) * [f(nu_j) f(nu_i) / f(nu')]
+              * K (K+1) (w~_ji / W~) Q(nu' | nu_j, nu_i) / (f_0(nu_i) h(o) Q(nu_j | nu')),
+
+and ``A_merge = 1 / A_split`` with ``K`` the count AFTER the merge and ``w~``, ``W~``, ``h(o)`` from the state
+before it. (With equal weights on all ``(K+1) K`` ordered pairs, ``K (K+1) w~/W~ = 1``, as the uniform pair
+choice's ``K / b~_j`` with ``b~_j = K``.) The move passes, for a split, ``log K + log(K+1) + log w~_ji -
+log W~ - log f_0(nu_i) - log h(o) + log Q(nu' | nu_j, nu_i) - log Q(nu_j | nu')``, for a merge its negative.
+
 Compared with ``split_merge_fit`` (the same path structure with ``q`` in place of both ``Q``), a merge of
 two copies of one object now lands on that object's candidate with probability ``~e_N / |N|`` instead of
 ``~1 / rows``.
@@ -104,6 +137,10 @@ JITTER = (0.15, 0.15, 0.03)
 """``(s_l, s_s, s_a)``: the jitter's centre (px), size (px) and angle (rad) sds. The reverse of a merge
 regenerates the surviving copy by this jitter around the merged object, and a copy that is right sits within
 ~0.2 px of it: at (0.3, 0.3, 0.05) the accuracy study got 6/10 scenes, at these widths 7/10."""
+PAIR_SCALE = 0.35
+"""``s``: the close-pair merge's pair weights fall off over ``s r_j`` px (``r_j`` the first object's
+circumradius): copies of one object ~1 px apart get ~``e^0`` each, a neighbour whose centre is at the box's
+edge ``~e^{-4}`` -- and the split's offsets are drawn at this scale."""
 
 
 def _log_normal(v: Array, m: Array, s: float | Array) -> Array:
@@ -274,5 +311,89 @@ def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | Non
         return split_or_merge(k_acc, is_split, (split, jnp.stack([j, free]), log_ratio_split,
                                                 (count >= 1) & (count < capacity) & (b_split >= 1)),
                               (merged, jnp.stack([j, i]), log_ratio_merge, b_merge >= 1))
+
+    return ProposalMove(ctx, propose)
+
+
+def close_pair_log_weights(prior: ScenePrior, scene: Scene) -> Array:
+    """``(C, C)`` ``log w_ji`` (row ``j``, column ``i``) of the close-pair merge: ``-(d_ji / (s r_j))^2 / 2``
+    for distinct active objects with ``i`` centred in ``box_j``, ``-inf`` elsewhere (module docstring)."""
+    r = circumradius(prior, scene.kind, scene.size, scene.size2)  # (C,)
+    dx = scene.x[None, :] - scene.x[:, None]
+    dy = scene.y[None, :] - scene.y[:, None]
+    capacity = capacity_of(scene)
+    valid = (scene.active[:, None] & scene.active[None, :] & ~jnp.eye(capacity, dtype=bool)
+             & (jnp.abs(dx) <= r[:, None]) & (jnp.abs(dy) <= r[:, None]))
+    scale = PAIR_SCALE * jnp.where(scene.active, r, 1.0)[:, None]
+    return jnp.where(valid, -0.5 * (dx ** 2 + dy ** 2) / scale ** 2, -jnp.inf)
+
+
+def _log_offset_density(offset: Array, radius: Array) -> Array:
+    """``log h(o)``: the split's centre offset, iid normals of sd ``s r`` truncated to ``[-r, r]``."""
+    s = PAIR_SCALE * radius
+    mass = math.erf(1.0 / (PAIR_SCALE * math.sqrt(2.0)))  # Phi(1/s) - Phi(-1/s)
+    inside = jnp.all(jnp.abs(offset) <= radius)
+    log_h = jnp.sum(_log_normal(offset, 0.0, s)) - 2.0 * math.log(mass)
+    return jnp.where(inside, log_h, -jnp.inf)
+
+
+def build_close_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | None = None,
+                                      p_prior: float = 0.2) -> Move:
+    """Merge a close pair (drawn by proximity) into one object drawn from the candidates near it, or the reverse
+    split with the new object's centre near the old one's (module docstring, "Close-pair merge/split")."""
+    prior, shape = ctx.prior, ctx.shape
+    prop = context_proposal(ctx, proposal, p_prior)
+    one = jnp.ones((1,), bool)
+    both = jnp.ones((2,), bool)
+
+    def log_f0(scene: Scene, slot) -> Array:
+        return log_density_without_location(prior, scene, slot, shape)
+
+    def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
+        del scale  # no tunable width
+        k_dir, k_j, k_pair, k_rest = jax.random.split(key, 4)
+        k_split_j, k_new, k_loc, k_merge, k_acc = jax.random.split(k_rest, 5)
+        is_split = jax.random.uniform(k_dir) < 0.5
+        scene = state.scene
+        count = num_objects(scene)
+        capacity = capacity_of(scene)
+        k_f = count.astype(jnp.float32)
+
+        # split: nu_j ~ Q(. | nu') replaces nu' = scene[j]; nu_i from f_0, centred at a truncated-normal offset
+        j, _ = choose_slot(k_j, scene.active)
+        refit = replace_slot(scene, j, **draw_local(k_split_j, prior, prop, scene, j[None], one, shape))
+        r_new = circumradius(prior, refit.kind[j], refit.size[j], refit.size2[j])
+        free = first_free_slot(scene.active)
+        t = jax.random.truncated_normal(k_loc, -1.0 / PAIR_SCALE, 1.0 / PAIR_SCALE, (2,))
+        offset = PAIR_SCALE * r_new * t
+        split = replace_slot(refit, free, x=refit.x[j] + offset[0], y=refit.y[j] + offset[1], active=True,
+                             **draw_object_parameters(k_new, prior))
+        lw_split = close_pair_log_weights(prior, split)
+        log_w_split = lw_split[j, free] - jax.nn.logsumexp(lw_split)
+        pair_after = jnp.stack([j, free])
+        log_ratio_split = (jnp.log(k_f) + jnp.log(k_f + 1.0) + log_w_split - log_f0(split, free)
+                           - _log_offset_density(offset, r_new)
+                           + log_local_density(prior, prop, split, pair_after, both, scene, j, shape)
+                           - log_local_density(prior, prop, scene, j[None], one, split, j, shape))
+
+        # merge: (j, i) ~ w_ji / W; nu' ~ Q(. | nu_j, nu_i) replaces nu_j, nu_i deleted
+        lw = close_pair_log_weights(prior, scene)
+        log_total = jax.nn.logsumexp(lw)
+        has_pair = jnp.isfinite(log_total)
+        flat = jax.random.categorical(k_pair, jnp.where(has_pair, lw, 0.0).reshape(-1))
+        mj, mi = (flat // capacity).astype(jnp.int32), (flat % capacity).astype(jnp.int32)
+        pair = jnp.stack([mj, mi])
+        merged = replace_slot(scene, mj, **draw_local(k_merge, prior, prop, scene, pair, both, shape))
+        merged = replace_slot(merged, mi, active=False)
+        r_old = circumradius(prior, scene.kind[mj], scene.size[mj], scene.size2[mj])
+        old_offset = jnp.stack([scene.x[mi] - scene.x[mj], scene.y[mi] - scene.y[mj]])
+        log_ratio_merge = -(jnp.log(k_f - 1.0) + jnp.log(k_f) + lw[mj, mi] - log_total - log_f0(scene, mi)
+                            - _log_offset_density(old_offset, r_old)
+                            + log_local_density(prior, prop, scene, pair, both, merged, mj, shape)
+                            - log_local_density(prior, prop, merged, mj[None], one, scene, mj, shape))
+
+        return split_or_merge(k_acc, is_split, (split, pair_after, log_ratio_split,
+                                                (count >= 1) & (count < capacity) & jnp.isfinite(log_w_split)),
+                              (merged, pair, log_ratio_merge, has_pair & (count >= 2)))
 
     return ProposalMove(ctx, propose)

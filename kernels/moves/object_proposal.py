@@ -41,10 +41,10 @@ of the region's ``n``-th harmonic moment ``sum (dx + i dy)^n`` (``n = 2 pi / P``
 drawn at angle 0, then refitted to the pixels by coordinate ascent and a joint pattern search
 (``_refine``: moments of a region clipped by an occluder, the image border or the watershed are off by a
 pixel or more, and a one-pixel error along an edge costs tens of nats, so only sub-pixel candidates get
-accepted). Every region has the
-same total weight, shared among its types' candidates in proportion to ``IoU^4``, the overlap of the region
-(with its edge pixels) and the refitted shape, so a round region proposes mostly circles and a square one
-squares. Every candidate comes in the two widths of ``CANDIDATE_WIDTHS``.
+accepted; a rotatable type cut by the image border is refitted from several angles, ``_refit``). Every
+region has the same total weight, shared among its types' candidates in proportion to ``IoU^4``, the overlap
+of the region (with its edge pixels) and the refitted shape, so a round region proposes mostly circles and a
+square one squares. Every candidate comes in the two widths of ``CANDIDATE_WIDTHS``.
 """
 
 from __future__ import annotations
@@ -283,7 +283,7 @@ def _shape_scores(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, p
 
 
 def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: float, cy: float, size: float,
-            angle: float, at_border: bool = False) -> tuple[float, float, float, float]:
+            angle: float, at_border: bool = False, pattern: bool = True) -> tuple[float, float, float, float]:
     """A candidate refitted to its region: ascent of ``S(theta) = sum_{p in shape(theta)} score_p`` over
     ``theta = (centre, size, angle)``: ``REFIT_SWEEPS`` coarse coordinate sweeps, a joint pattern search,
     then a fine coordinate sweep (each coordinate step moves to the middle of the best plateau).
@@ -304,7 +304,7 @@ def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: flo
     partly hidden object needs). The moments of a region clipped by an occluder or by the image border
     are biased; this fit is what makes the candidate's centre and size accurate to a fraction of a pixel
     (a one-pixel error on an object's edge costs tens of nats, so rougher candidates are never accepted).
-    Image-only, like the rest of the table.
+    Image-only, like the rest of the table. ``pattern=False``: the coarse sweeps only (a cheap first fit).
     """
     lo, hi = obj_type.size_range
     period = obj_type.angle_period
@@ -327,6 +327,8 @@ def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: flo
 
     for _ in range(REFIT_SWEEPS):
         params = sweep(params, coarse, coarse_angle)
+    if not pattern:
+        return tuple(float(v) for v in params)
     directions = np.array([e for e in itertools.product((-1.0, 0.0, 1.0), repeat=dims) if any(e)])
     directions = np.pad(directions, ((0, 0), (0, 4 - dims)))
     current = float(_shape_scores(obj_type, score, px, py, params[None], lo, hi)[0])
@@ -344,6 +346,30 @@ def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: flo
         params[3] = float(np.mod(params[3], period))
         params[3] = 0.0 if params[3] >= period else params[3]
     return params[0], params[1], params[2], params[3]
+
+
+BORDER_ANGLE_STARTS = 3
+"""Angle starts of a candidate cut by the image border: its moments' angle is biased by the cut (0.75 rad
+for a square at 1.25 rad on scene 9 of the accuracy study's seed 2, where the refit from 0.75 stopped at a
+worse plateau), so it is refitted from ``angle + k P / BORDER_ANGLE_STARTS`` and the best score is kept."""
+
+
+def _refit(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: float, cy: float, size: float,
+           angle: float, at_border: bool) -> tuple[float, float, float, float]:
+    """``_refine`` from the moments' angle; for a rotatable type cut by the border, also from the best
+    (highest score ``S``) of the coarse sweeps' fits from the other ``BORDER_ANGLE_STARTS - 1`` angles, and
+    the better of the two full refits (the pattern search, most of a refit's cost, runs at most twice)."""
+    fit = _refine(obj_type, score, px, py, cx, cy, size, angle, at_border)
+    period = obj_type.angle_period
+    if not (at_border and period > 0 and BORDER_ANGLE_STARTS > 1):
+        return fit
+    lo, hi = obj_type.size_range
+    starts = [float(np.mod(angle + k * period / BORDER_ANGLE_STARTS, period)) for k in range(1, BORDER_ANGLE_STARTS)]
+    coarse = [_refine(obj_type, score, px, py, cx, cy, size, a, at_border, pattern=False) for a in starts]
+    values = _shape_scores(obj_type, score, px, py, np.asarray(coarse, np.float64), lo, hi)
+    other = _refine(obj_type, score, px, py, *coarse[int(np.argmax(values))], at_border)
+    both = _shape_scores(obj_type, score, px, py, np.asarray([fit, other], np.float64), lo, hi)
+    return other if both[1] > both[0] else fit
 
 
 def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | None = None,
@@ -440,7 +466,7 @@ def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_s
                 score = np.where(on, np.where(region | like_in | bg, llr, -0.05), 0.0)
                 reach = t.max_circumradius() + 2.0
                 at_border = min(cx, cy, grey.shape[1] - cx, grey.shape[0] - cy) < reach
-                cx, cy, size, angle = _refine(t, score, gx + 0.5, gy + 0.5, cx, cy, size, angle, at_border)
+                cx, cy, size, angle = _refit(t, score, gx + 0.5, gy + 0.5, cx, cy, size, angle, at_border)
                 shape_mask = _shape_mask(t, size, angle, gx + 0.5 - cx, gy + 0.5 - cy)
                 own = region | (like_in & bg)  # the region with its edge pixels
                 shape_mask = shape_mask & on
