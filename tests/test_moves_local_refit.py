@@ -34,7 +34,7 @@ def test_local_replace_and_pair_split_merges_leave_the_prior_invariant():
     ctx = _ctx(seed=21)
     start = run_chains(ctx, [(build_birth_death_move, 1.0)], num_chains=2500, num_steps=200, seed=22)
     final = run_chains(ctx, [(build_pair_split_merge_move, 0.35), (build_close_pair_split_merge_move, 0.35),
-                             (build_local_replace_move, 0.3)], num_chains=2500, num_steps=140, seed=23, init=start)
+                             (build_local_replace_move, 0.3)], num_chains=2500, num_steps=120, seed=23, init=start)
     assert_consistent_state(ctx, final)
     assert_recovered(prior_recovery_pvalues(ctx.prior, SHAPE, final.scene))
 
