@@ -7,6 +7,8 @@ the prior allows (windows as tall as the image). The reference is a float64 NumP
 likelihood from full-render owner maps; the float32 full render is checked against it as well.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,8 +18,15 @@ from model import render, window
 from model.prior import KnownGaussian, ScenePrior
 from model.shapes import circle, ellipse, rectangle, square
 from model.simulate import paint, sample_appearance
+from quick_compile import quick_compile
 from scene_cases import (EDITS, assert_deltas_match, edit_trial, random_edit, random_state, reference_deltas,
                          reference_log_likelihood)
+
+# compiling the engine (every window layout and size class) is ~95% of this module's time: grey_nig's
+# 1,000 trials compile in ~43 s and run in 2 s at the default level, 25 s + 11 s with most optimisations
+# off; the comparisons are with float64 references within float32 rounding tolerances, which XLA's
+# optimisation level does not change (it reorders and fuses operations, each still in float32)
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
 SMALL_TYPES = (circle(2e-3, (2.0, 6.0)), square(1e-3, (2.0, 5.0)), rectangle(1e-3, (1.5, 4.0), (2.0, 5.0)),
                ellipse(1e-3, (2.0, 5.0), (1.5, 4.0)))
@@ -96,45 +105,55 @@ def test_committed_cache_equals_fresh_render(case):
     assert out["kept_same"].all()
 
 
-def test_long_chain_of_commits_stays_exact():
-    """300 random edits accepted at random: the cache never drifts from a fresh render."""
+@functools.lru_cache(maxsize=None)
+def _grey_programs():
+    """The ``grey_nig`` case's image and its compiled engine pieces, shared by the tests below (the
+    engine's program takes ~15-20 s to compile; op by op it took as long): ``edit(key, scene)``, a random
+    edit of a random kind; ``evaluate(scene, new, cache, slots)``; ``commit(cache, update, accept)``;
+    ``fresh(scene)``, the full render's cache."""
     prior, shape, channels, _ = CASES["grey_nig"]
     image = _image(jax.random.PRNGKey(2), prior, shape, channels)
 
     @jax.jit
-    def chain(key):
-        scene0 = random_state(jax.random.PRNGKey(5), prior, shape)
+    def edit(key, scene):
+        k_e, k_kind = jax.random.split(key)
+        return random_edit(k_e, prior, shape, scene, jax.random.randint(k_kind, (), 0, len(EDITS)))
 
-        def step(carry, k):
-            scene, cache = carry
-            k_e, k_kind, k_acc = jax.random.split(k, 3)
-            new, slots = random_edit(k_e, prior, shape, scene, jax.random.randint(k_kind, (), 0, len(EDITS)))
-            delta, update = window.evaluate_change(prior, image, scene, new, cache, slots)
-            accept = jax.random.uniform(k_acc) < 0.5
-            scene = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, scene)
-            return (scene, window.commit(cache, update, accept)), delta
+    evaluate = jax.jit(lambda scene, new, cache, slots: window.evaluate_change(prior, image, scene, new, cache, slots))
+    return (image, edit, evaluate, jax.jit(window.commit),
+            jax.jit(lambda scene: window.init_cache(prior, scene, image)))
 
-        (scene, cache), _ = jax.lax.scan(step, (scene0, window.init_cache(prior, scene0, image)),
-                                         jax.random.split(key, 300))
-        return scene, cache, window.init_cache(prior, scene, image)
 
-    scene, cache, fresh = jax.device_get(chain(jax.random.PRNGKey(3)))
+def test_long_chain_of_commits_stays_exact():
+    """300 random edits accepted at random: the cache never drifts from a fresh render."""
+    prior, shape, _, _ = CASES["grey_nig"]
+    image, edit, evaluate, commit, fresh_cache = _grey_programs()
+    scene = random_state(jax.random.PRNGKey(5), prior, shape)
+    cache = fresh_cache(scene)
+    for k in jax.random.split(jax.random.PRNGKey(3), 300):
+        k_e, k_acc = jax.random.split(k)
+        new, slots = edit(k_e, scene)
+        _, update = evaluate(scene, new, cache, slots)
+        accept = jax.random.uniform(k_acc) < 0.5
+        scene = new if bool(accept) else scene
+        cache = commit(cache, update, accept)
+    fresh = jax.device_get(fresh_cache(scene))
     np.testing.assert_array_equal(cache.owner, fresh.owner)
     ref = reference_log_likelihood(prior, fresh.owner, np.asarray(image))
     assert abs(float(cache.log_likelihood) - ref) < 5e-2
 
 
 def test_object_larger_than_prior_is_flagged_not_wrong():
-    prior, shape, channels, _ = CASES["grey_nig"]
-    image = _image(jax.random.PRNGKey(2), prior, shape, channels)
+    prior, shape, _, _ = CASES["grey_nig"]
+    image, _, evaluate, commit, fresh_cache = _grey_programs()
     scene = random_state(jax.random.PRNGKey(4), prior, shape)
     slot = int(np.argmax(np.asarray(scene.active))) if bool(np.any(scene.active)) else 0
     new = scene._replace(size=scene.size.at[slot].set(30.0), size2=scene.size2.at[slot].set(30.0),
                          active=scene.active.at[slot].set(True))
-    cache = window.init_cache(prior, scene, image)
-    delta, update = window.evaluate_change(prior, image, scene, new, cache, jnp.array([slot, slot]))
+    cache = fresh_cache(scene)
+    delta, update = evaluate(scene, new, cache, jnp.array([slot, slot], jnp.int32))
     assert np.isnan(delta) and not bool(update.exact)
-    after = window.commit(cache, update, True)
+    after = commit(cache, update, jnp.bool_(True))
     np.testing.assert_array_equal(after.owner, cache.owner)
 
 
