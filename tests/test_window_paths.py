@@ -9,12 +9,19 @@ render, and each layout and most size classes must actually have been used.
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from model import window
 from model.prior import ScenePrior
 from model.shapes import circle, square
 from model.simulate import paint, sample_appearance
+from quick_compile import quick_compile
 from scene_cases import EDITS, assert_deltas_match, edit_trial, random_state, reference_deltas
+
+# compiling the engine is most of this test (as in tests/test_window.py): most XLA optimisations off;
+# the deltas are compared with float64 references within float32 rounding tolerances, which the
+# optimisation level does not change
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
 PRIOR = ScenePrior(types=(circle(3e-4, (3.0, 15.0)), square(2e-4, (3.0, 12.0))), capacity=12)
 SHAPE = (84, 100)
