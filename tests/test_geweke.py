@@ -14,6 +14,9 @@ ESS over the independent chains.
 
 The likelihood is evaluated by the full-render reference engine (``rjmcmc_checks.use_full_render_engine``):
 at 16x16 it is cheap and compiles fast; the window engine is tested against it in its own tests.
+Compiling the all-moves program is ~97% of the test (~75 s of XLA time against under a second of running,
+load ~5), so the module compiles with most XLA optimisations off (``quick_compile``: ~25% less compile
+time; the level-0 code runs ~3x slower, which costs ~2 s here).
 ``p(y | theta)`` is the collapsed model's likelihood: every component (each object and the background)
 has its own mean and variance drawn from its normal-inverse-gamma prior, pixels are Gaussian given
 them. The image is redrawn every outer step, so the moves are built inside the traced step from a
@@ -37,12 +40,15 @@ from model.render import log_likelihood, owner_map
 from model.scene import Scene, counts_by_type, num_objects
 from model.shapes import circle, rectangle, square
 from model.simulate import sample_scene
+from quick_compile import quick_compile
 from rjmcmc_checks import use_full_render_engine
 from test_moves_object_proposal import synthetic_proposal
 
 SHAPE = (16, 16)
 NUM_CHAINS, NUM_OUTER, STEPS_PER_IMAGE = 64, 50, 3
 NUM_MARGINAL = 8192
+
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
 
 def _prior() -> ScenePrior:
