@@ -5,6 +5,8 @@ Their Geweke joint-distribution test is test_geweke.py's (all registered moves t
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,6 +17,7 @@ from kernels.moves.local_refit import (build_close_pair_split_merge_move, build_
                                        build_pair_split_merge_move, log_local_density)
 from kernels.scene_state import MoveContext
 from model.scene import scene_from_lists
+from quick_compile import quick_compile
 from rjmcmc_checks import assert_consistent_state, assert_recovered, prior_recovery_pvalues, run_chains
 from test_moves_object_proposal import synthetic_proposal
 from test_moves_split_merge import SHAPE, _prior
@@ -106,6 +109,9 @@ def test_two_object_posteriors_are_calibrated(monkeypatch):
         return jnp.stack([jnp.sum(scene.active).astype(jnp.float32), area,
                           jnp.where(area > 0, jnp.sum(covered * cols) / jnp.maximum(area, 1.0), -1.0)])
 
-    assert_sbc_ranks_uniform(jax.random.PRNGKey(34), prior, shape, proposal, names, weights, options, simulate_image,
-                             statistics, ("count", "covered_area", "covered_mean_x"), reps=reps, num_draws=num_draws,
-                             thin=thin, burn=burn)
+    # compiling the six-move program is ~95% of the test (~50 s against ~1.5 s of running, load ~5): most XLA
+    # optimisations off cut the compile by ~40% and cost ~2 s of slower running
+    with contextlib.contextmanager(quick_compile)():
+        assert_sbc_ranks_uniform(jax.random.PRNGKey(34), prior, shape, proposal, names, weights, options,
+                                 simulate_image, statistics, ("count", "covered_area", "covered_mean_x"), reps=reps,
+                                 num_draws=num_draws, thin=thin, burn=burn)

@@ -19,6 +19,7 @@ import pytest
 from model.appearance import NormalInverseGamma
 from model.prior import ScenePrior
 from model.shapes import circle, square
+from quick_compile import quick_compile
 from rjmcmc_checks import assert_sbc_ranks_uniform, use_full_render_engine
 from test_geweke import simulate_image
 from test_moves_object_proposal import synthetic_proposal
@@ -31,6 +32,9 @@ WEIGHTS = (2.0, 2.0, 1.0, 1.0, 1.0, 2.0, 2.0)
 # pattern's edges, so its posterior in x/size is a plateau well under a pixel wide: small local steps mix
 # it (the default 2-pixel box rarely lands on it, and SBC would flag the stuck chains, not a wrong ratio).
 OPTIONS = {"location": {"local_width": 0.3}, "resize": {"step": 0.15}}
+
+# compiling the seven-move program dominates the test: most XLA optimisations off while this module runs
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
 
 def _prior() -> ScenePrior:
