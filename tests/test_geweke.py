@@ -45,7 +45,10 @@ from rjmcmc_checks import use_full_render_engine
 from test_moves_object_proposal import synthetic_proposal
 
 SHAPE = (16, 16)
-NUM_CHAINS, NUM_OUTER, STEPS_PER_IMAGE = 64, 50, 3
+# 12 mixture steps per image (was 3): running is ~3 s of the test, compiling ~50 s, so more steps cost almost
+# nothing and lift the count's ESS from ~90 to ~165; with them a birth/death ratio wrong by exp(0.5) fails the
+# test (count z = -4.4; at 3 steps only exp(1.0) was caught), checked by patching birth_death's log q
+NUM_CHAINS, NUM_OUTER, STEPS_PER_IMAGE = 64, 50, 12
 NUM_MARGINAL = 8192
 
 quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
