@@ -13,11 +13,16 @@ from kernels.occupancy import occupancy_map
 from kernels.rjmcmc import SceneRJMCMC
 from model.render import owner_map
 from model.scene import sites_to_scene
+from quick_compile import quick_compile
 from rjmcmc_checks import use_full_render_engine
 from within_model_checks import SHAPE, fixed_k_scenes, simulate_images, tiny_prior
 
 matplotlib.use("Agg")
 MOVES = ("birth_death", "location", "resize")
+
+# two chains of 90 steps: compiling the kernel is nearly all of the module's time, so it compiles with
+# most XLA optimisations off
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
 
 @pytest.fixture(scope="module")
