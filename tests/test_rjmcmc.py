@@ -1,5 +1,7 @@
 """SceneRJMCMC: the NumPyro kernel -- prior recovery with births/deaths, chains, samples, adaptation."""
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +14,7 @@ from kernels.rjmcmc import Annealing, SceneRJMCMC, annealed_target
 from model.prior import log_prior
 from model.render import log_likelihood
 from model.scene import sites_to_scene
+from quick_compile import quick_compile
 from rjmcmc_checks import assert_recovered, prior_recovery_pvalues
 from within_model_checks import SHAPE, fixed_k_scenes, simulate_images, tiny_prior
 
@@ -32,7 +35,10 @@ def posterior_run():
     kernel = SceneRJMCMC(None, moves=MOVE_SET, init="saturated", resync_every=50)
     mcmc = numpyro.infer.MCMC(kernel, num_warmup=100, num_samples=100, num_chains=3, chain_method="vectorized",
                               progress_bar=False)
-    mcmc.run(jax.random.PRNGKey(1), image, prior)
+    # 3 chains x 200 steps: compiling the window-engine kernel is nearly all of it, so most XLA optimisations
+    # are off while it compiles (the module's prior-recovery runs, where running counts, keep the default)
+    with contextlib.contextmanager(quick_compile)():
+        mcmc.run(jax.random.PRNGKey(1), image, prior)
     return mcmc, image, prior
 
 
