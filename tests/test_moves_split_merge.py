@@ -3,6 +3,8 @@ prior under split/merge alone (from exact prior draws), and the selection rules 
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,6 +17,7 @@ from kernels.scene_state import MoveContext, init_state
 from model.prior import ScenePrior
 from model.scene import num_objects, scene_from_lists
 from model.shapes import circle, rectangle, square
+from quick_compile import quick_compile
 from rjmcmc_checks import assert_consistent_state, assert_recovered, prior_recovery_pvalues, run_chains
 
 SHAPE = (24, 32)
@@ -93,8 +96,10 @@ def test_transdimensional_moves_keep_the_window_cache_exact():
         st, info = mixture_step(k_sel, k_mv, st, moves, log_w, scales)
         return st, (info.move_id, info.accepted)
 
-    state, (ids, acc) = jax.jit(lambda s: jax.lax.scan(step, s, jax.random.split(jax.random.PRNGKey(9), 300)))(
-        init_state(ctx, empty_scene(prior.capacity)))
+    # one chain of 300 steps: compiling the window engine's moves is nearly all of it (most optimisations off)
+    with contextlib.contextmanager(quick_compile)():
+        state, (ids, acc) = jax.jit(lambda s: jax.lax.scan(step, s, jax.random.split(jax.random.PRNGKey(9), 300)))(
+            init_state(ctx, empty_scene(prior.capacity)))
     ids, acc = np.asarray(ids), np.asarray(acc)
     assert all(acc[ids == m].any() for m in range(4)), "every move should have been accepted at least once"
     np.testing.assert_allclose(float(state.log_likelihood), float(log_likelihood(prior, state.scene, ctx.image)),
