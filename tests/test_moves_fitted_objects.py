@@ -3,6 +3,8 @@ image (their Geweke and SBC checks are in test_geweke.py and test_sbc_transdimen
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,6 +16,7 @@ from kernels.moves.location import build_location_move
 from kernels.scene_state import MoveContext, init_state
 from model.render import log_likelihood
 from model.scene import empty_scene, num_objects
+from quick_compile import quick_compile
 from rjmcmc_checks import (assert_consistent_state, assert_recovered, prior_recovery_pvalues, run_chains,
                            use_full_render_engine)
 from test_moves_birth_death import SHAPE, _prior
@@ -60,7 +63,9 @@ def test_fitted_moves_find_an_object_and_keep_the_state_consistent(monkeypatch):
         new, info = jax.lax.switch(jax.random.bernoulli(k_sel).astype(jnp.int32), moves, k_mv, st, jnp.float32(1.0))
         return new, info.accepted
 
-    state, accepted = jax.jit(lambda s: jax.lax.scan(step, s, jax.random.split(jax.random.PRNGKey(0), 100)))(state)
+    # one chain of 100 steps: compiling is nearly all of it, so most XLA optimisations are off
+    with contextlib.contextmanager(quick_compile)():
+        state, accepted = jax.jit(lambda s: jax.lax.scan(step, s, jax.random.split(jax.random.PRNGKey(0), 100)))(state)
     assert 0 < int(accepted.sum())
     sc = state.scene
     assert int(num_objects(sc)) >= 1
