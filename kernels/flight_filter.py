@@ -572,15 +572,9 @@ def _lag_valid(config: FlightFilterConfig, t: Array) -> Array:
 def _render_lag(config: FlightFilterConfig, world: Scene, lag_poses: Array, lag_frames: Array, valid: Array,
                 rendered: int) -> tuple[ComponentStatistics, Array]:
     """Statistics of every lag frame (frames before 0 give zeros); only the last ``rendered`` (static)
-    are rendered, the others are known to precede frame 0.
-
-    The frames are rendered one after another (unrolled), not ``vmap``-ed over the frame axis: a
-    ``vmap`` turns each frame's window scatter-min and gathers into batched scatters and gathers, which
-    XLA's CPU backend runs several times slower than ``rendered`` plain ones (measured at 96x96, 128
-    particles: 52-85 ms against 20-26 ms for the four lag frames; the same statistics bit for bit)."""
-    outs = [render_frame_statistics(config, world, _pose_of(lag_poses[j + 1]), lag_frames[j])
-            for j in range(config.lag - rendered, config.lag)]
-    stats, overflow = jax.tree.map(lambda *leaves: jnp.stack(leaves), *outs)
+    are rendered, the others are known to precede frame 0."""
+    stats, overflow = jax.vmap(lambda pose, frame: render_frame_statistics(config, world, _pose_of(pose), frame)
+                               )(lag_poses[-rendered:], lag_frames[-rendered:])
     skipped = config.lag - rendered
     stats = jax.tree.map(lambda s: jnp.concatenate([jnp.zeros((skipped,) + s.shape[1:], s.dtype), s])
                          * valid.reshape((-1,) + (1,) * (s.ndim - 1)), stats)
