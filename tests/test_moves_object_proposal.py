@@ -123,7 +123,8 @@ def test_refit_reaches_the_true_shapes_score():
 def test_border_refit_recovers_the_angle_of_a_clipped_square():
     """``_refit`` of a square cut by the image border (pixels right of x = 36 off the image, score 0), started
     0.5 rad off in angle (as the clipped region's moments put it), 1 px in and 0.5 px small: its score ``S``
-    reaches the true shape's in at least 8 of 10 cases (``_refine`` from that angle alone: 5 of 10)."""
+    reaches the true shape's in at least 8 of 10 cases with 3 angle starts (``_refine`` from that angle alone:
+    5 of 10; the default is 1 start, ``BORDER_ANGLE_STARTS``)."""
     from kernels.moves.object_proposal import _refit, _shape_mask, _shape_scores
 
     rng = np.random.default_rng(1)
@@ -137,6 +138,7 @@ def test_border_refit_recovers_the_angle_of_a_clipped_square():
         inside = _shape_mask(t, size, angle, px - cx, py - cy)
         score = np.where(px < 36.0, np.where(inside, 4.5, -4.5) + rng.normal(0, 0.3, px.shape), 0.0)
         best = _shape_scores(t, score, px, py, np.array([[cx, cy, size, angle]]), 0.0, 100.0)[0]
-        fit = _refit(t, score, px, py, cx - 1.0, cy, size - 0.5, float(np.mod(angle + 0.5, np.pi / 2)), True)
+        fit = _refit(t, score, px, py, cx - 1.0, cy, size - 0.5, float(np.mod(angle + 0.5, np.pi / 2)), True,
+                     angle_starts=3)
         reached += _shape_scores(t, score, px, py, np.array([fit]), 0.0, 100.0)[0] >= best - 1e-6
     assert reached >= 8, reached

@@ -41,7 +41,7 @@ of the region's ``n``-th harmonic moment ``sum (dx + i dy)^n`` (``n = 2 pi / P``
 drawn at angle 0, then refitted to the pixels by coordinate ascent and a joint pattern search
 (``_refine``: moments of a region clipped by an occluder, the image border or the watershed are off by a
 pixel or more, and a one-pixel error along an edge costs tens of nats, so only sub-pixel candidates get
-accepted; a rotatable type cut by the image border is refitted from several angles, ``_refit``). Every
+accepted; ``_refit`` can also refit a border-cut rotatable type from several angles, off by default). Every
 region has the same total weight, shared among its types' candidates in proportion to ``IoU^4``, the overlap
 of the region (with its edge pixels) and the refitted shape, so a round region proposes mostly circles and a
 square one squares. Every candidate comes in the two widths of ``CANDIDATE_WIDTHS``.
@@ -348,23 +348,29 @@ def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: flo
     return params[0], params[1], params[2], params[3]
 
 
-BORDER_ANGLE_STARTS = 3
-"""Angle starts of a candidate cut by the image border: its moments' angle is biased by the cut (0.75 rad
-for a square at 1.25 rad on scene 9 of the accuracy study's seed 2, where the refit from 0.75 stopped at a
-worse plateau), so it is refitted from ``angle + k P / BORDER_ANGLE_STARTS`` and the best score is kept."""
+BORDER_ANGLE_STARTS = 1
+"""Angle starts of a candidate cut by the image border (``_refit``; 1: the moments' angle only). The moments'
+angle is biased by the cut (0.75 rad for a square at 1.25 rad on scene 9 of the accuracy study's seed 2,
+where the refit from 0.75 stops at a worse plateau); with 3 starts that candidate came out at 1.26 rad, but
+measured downstream it did not pay: the accuracy study's seed 2 stayed at 7/10 (scene 9 right, scene 8
+wrong), and on the flight benchmark (``bench_flight --flights 3 --seed 0``, 96 x 96 frames with many
+border objects) map F1 fell 0.588/0.815/0.643 -> 0.514/0.667/0.640 and pose RMSE rose on all three
+flights. The pixel score the refit maximises counts clipped and occluded pixels wrongly, so a better
+score at the border is not a better candidate; off until the score handles them."""
 
 
 def _refit(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: float, cy: float, size: float,
-           angle: float, at_border: bool) -> tuple[float, float, float, float]:
+           angle: float, at_border: bool,
+           angle_starts: int = BORDER_ANGLE_STARTS) -> tuple[float, float, float, float]:
     """``_refine`` from the moments' angle; for a rotatable type cut by the border, also from the best
-    (highest score ``S``) of the coarse sweeps' fits from the other ``BORDER_ANGLE_STARTS - 1`` angles, and
+    (highest score ``S``) of the coarse sweeps' fits from the other ``angle_starts - 1`` angles, and
     the better of the two full refits (the pattern search, most of a refit's cost, runs at most twice)."""
     fit = _refine(obj_type, score, px, py, cx, cy, size, angle, at_border)
     period = obj_type.angle_period
-    if not (at_border and period > 0 and BORDER_ANGLE_STARTS > 1):
+    if not (at_border and period > 0 and angle_starts > 1):
         return fit
     lo, hi = obj_type.size_range
-    starts = [float(np.mod(angle + k * period / BORDER_ANGLE_STARTS, period)) for k in range(1, BORDER_ANGLE_STARTS)]
+    starts = [float(np.mod(angle + k * period / angle_starts, period)) for k in range(1, angle_starts)]
     coarse = [_refine(obj_type, score, px, py, cx, cy, size, a, at_border, pattern=False) for a in starts]
     values = _shape_scores(obj_type, score, px, py, np.asarray(coarse, np.float64), lo, hi)
     other = _refine(obj_type, score, px, py, *coarse[int(np.argmax(values))], at_border)
