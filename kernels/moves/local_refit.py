@@ -259,6 +259,22 @@ def build_local_replace_move(ctx: MoveContext, proposal: ObjectProposal | None =
     return ProposalMove(ctx, propose)
 
 
+def _split_slot(k_refit: PRNGKey, k_new: PRNGKey, prior: ScenePrior, prop: ObjectProposal, scene: Scene,
+                j: Array, unit_offset: Array, shape) -> tuple[Scene, Scene, Array, Array, Array]:
+    """The split side shared by the pair moves: ``nu_j ~ Q(. | nu')`` replaces ``nu' = scene[j]`` (``refit``),
+    then a new object from ``f_0`` goes into the first free slot, centred at ``offset = unit_offset r_new``
+    from ``nu_j``'s centre (``r_new``: ``nu_j``'s circumradius). Returns ``(refit, split, free, r_new,
+    offset)``."""
+    one = jnp.ones((1,), bool)
+    refit = replace_slot(scene, j, **draw_local(k_refit, prior, prop, scene, j[None], one, shape))
+    r_new = circumradius(prior, refit.kind[j], refit.size[j], refit.size2[j])
+    free = first_free_slot(scene.active)
+    offset = unit_offset * r_new
+    split = replace_slot(refit, free, x=refit.x[j] + offset[0], y=refit.y[j] + offset[1], active=True,
+                         **draw_object_parameters(k_new, prior))
+    return refit, split, free, r_new, offset
+
+
 def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | None = None,
                                 p_prior: float = 0.2) -> Move:
     """Merge a pair into one object drawn from the candidates near the pair, or the reverse split (module
@@ -283,12 +299,8 @@ def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | Non
         j, _ = choose_slot(k_j, scene.active)
 
         # split: nu_j ~ Q(. | nu') replaces nu' = scene[j]; nu_i from f_0, centred uniformly in the new box_j
-        refit = replace_slot(scene, j, **draw_local(k_split_j, prior, prop, scene, j[None], one, shape))
-        r_new = circumradius(prior, refit.kind[j], refit.size[j], refit.size2[j])
-        free = first_free_slot(scene.active)
-        offset = jax.random.uniform(k_loc, (2,), minval=-1.0, maxval=1.0) * r_new
-        split = replace_slot(refit, free, x=refit.x[j] + offset[0], y=refit.y[j] + offset[1], active=True,
-                             **draw_object_parameters(k_new, prior))
+        unit = jax.random.uniform(k_loc, (2,), minval=-1.0, maxval=1.0)
+        refit, split, free, r_new, _ = _split_slot(k_split_j, k_new, prior, prop, scene, j, unit, shape)
         b_split = jnp.sum(centred_in_box(split, refit.x[j], refit.y[j], r_new) & (slot_ids != j))
         pair_after = jnp.stack([j, free])
         log_ratio_split = (jnp.log(count.astype(jnp.float32)) - jnp.log(b_split.astype(jnp.float32))
@@ -361,13 +373,8 @@ def build_close_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal
 
         # split: nu_j ~ Q(. | nu') replaces nu' = scene[j]; nu_i from f_0, centred at a truncated-normal offset
         j, _ = choose_slot(k_j, scene.active)
-        refit = replace_slot(scene, j, **draw_local(k_split_j, prior, prop, scene, j[None], one, shape))
-        r_new = circumradius(prior, refit.kind[j], refit.size[j], refit.size2[j])
-        free = first_free_slot(scene.active)
-        t = jax.random.truncated_normal(k_loc, -1.0 / PAIR_SCALE, 1.0 / PAIR_SCALE, (2,))
-        offset = PAIR_SCALE * r_new * t
-        split = replace_slot(refit, free, x=refit.x[j] + offset[0], y=refit.y[j] + offset[1], active=True,
-                             **draw_object_parameters(k_new, prior))
+        unit = PAIR_SCALE * jax.random.truncated_normal(k_loc, -1.0 / PAIR_SCALE, 1.0 / PAIR_SCALE, (2,))
+        _, split, free, r_new, offset = _split_slot(k_split_j, k_new, prior, prop, scene, j, unit, shape)
         lw_split = close_pair_log_weights(prior, split)
         log_w_split = lw_split[j, free] - jax.nn.logsumexp(lw_split)
         pair_after = jnp.stack([j, free])
