@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.compiled_program import CompiledProgram
 from kernels.detection_summary import DEFAULT_GATE
 from kernels.moves.object_proposal import ObjectProposal, default_num_candidates, fit_object_proposal
 from kernels.scene_state import MoveContext, init_state, replace_slot
@@ -117,7 +118,7 @@ def _scorers(prior: ScenePrior, shape: tuple[int, int]):
         one = lambda j: jax.lax.cond(state.scene.active[j], gain, lambda _: jnp.float32(-jnp.inf), j)  # noqa: E731
         return jax.lax.map(one, jnp.arange(cap, dtype=jnp.int32))
 
-    return tuple(_QuickProgram(jax.jit(f)) for f in (render, additions, removals, place))
+    return tuple(CompiledProgram(f, QUICK_COMPILE) for f in (render, additions, removals, place))
 
 
 QUICK_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
@@ -126,22 +127,6 @@ settings). The search runs for well under a second but its programs take 4-5 s t
 level on the start-up path of ``skyscene detect``, 2.5-3 s with these (measured alternately in one process,
 128 x 128 benchmark scene, load ~4); the scores are the same functions (``tests/test_detect.py`` checks
 them against full renders) and the start on that scene came out bit for bit the same."""
-
-
-class _QuickProgram:
-    """A jitted function compiled with ``QUICK_COMPILE``, once per argument signature (tree structure, shapes
-    and dtypes; the search's own calls have one: its table has a fixed length)."""
-
-    def __init__(self, fn):
-        self._fn = fn
-        self._compiled = {}
-
-    def __call__(self, *args):
-        leaves, tree = jax.tree.flatten(args)
-        key = (tree, tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
-        if key not in self._compiled:
-            self._compiled[key] = self._fn.lower(*args).compile(compiler_options=QUICK_COMPILE)
-        return self._compiled[key](*args)
 
 
 def _copies(cand: dict[str, np.ndarray], c: int) -> np.ndarray:

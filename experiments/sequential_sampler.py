@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.compiled_program import CompiledProgram, signature
 from kernels.chain_restart import DEFAULT_GAP, restart_stuck_chains
 from kernels.rjmcmc import SceneRJMCMC, scene_sites
 from kernels.scene_state import MoveContext, init_state
@@ -115,15 +116,10 @@ class SequentialSampler:
         self.thin = max(1, int(thin))
         self.chunk = max(self.thin, (int(chunk) // self.thin) * self.thin)
         self.optimization_level = None if optimization_level is None else int(optimization_level)
-        self._run_chunk = jax.jit(self._chunk)
-        self._compiled: dict[Any, Callable] = {}
+        self._program = CompiledProgram(self._chunk, None if self.optimization_level is None else {
+            "xla_backend_optimization_level": self.optimization_level})
+        self._run_chunk = self._program.jitted
         self._pending: tuple[Any, threading.Thread, dict] | None = None
-
-    def _compile(self, *args) -> Callable:
-        """The chunk program compiled for ``args`` (arrays or shape specs) at ``optimization_level``."""
-        options = None if self.optimization_level is None else {
-            "xla_backend_optimization_level": self.optimization_level}
-        return self._run_chunk.lower(*args).compile(compiler_options=options)
 
     def _chunk(self, states, image, select_key, t0, restart):
         """First, where ``restart``, the warm-up restart of stuck chains; then ``chunk`` iterations of every
@@ -190,34 +186,31 @@ class SequentialSampler:
 
         def compile_chunk():
             try:
-                result["compiled"] = self._compile(*args)
+                self._program.compile(*args)
             except Exception as err:  # noqa: BLE001 -- reported when run needs the program
                 result["error"] = err
 
         thread = threading.Thread(target=compile_chunk, name="skyscene-compile", daemon=True)
         thread.start()
-        self._pending = (jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), args), thread, result)
+        self._pending = (signature(args), thread, result)
         return True
 
     def _chunk_program(self, states, image, select_key, t0, restart) -> Callable:
         """The precompiled chunk program if one was started for these shapes, else the jitted one (at the
         default level) or the one compiled for these shapes at ``optimization_level``."""
         args = (states, image, select_key, t0, restart)
-        spec = jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), args)
-        key = jax.tree_util.tree_structure(spec), tuple(jax.tree_util.tree_leaves(spec))
-        if self._pending is not None and spec == self._pending[0]:
+        if self._pending is not None and signature(args) == self._pending[0]:
             _, thread, result = self._pending
             thread.join()
             self._pending = None
             if "error" in result:
                 raise result["error"]
-            self._compiled[key] = result["compiled"]
-        if key in self._compiled:
-            return self._compiled[key]
+        compiled = self._program.compiled_for(*args)
+        if compiled is not None:
+            return compiled
         if self.optimization_level is None:
             return self._run_chunk
-        self._compiled[key] = self._compile(*args)
-        return self._compiled[key]
+        return self._program.compile(*args)
 
     def run(self, key: PRNGKey, image: np.ndarray, *, warmup: int, draws: int, initial: Scene | None = None,
             progress: bool = False, description: str = "sampling", restart_at: Sequence[int] = (),

@@ -93,4 +93,4 @@ def test_optimization_level_changes_compilation_not_the_chains():
     default, level0 = sampler._run_chunk(*args), fast._chunk_program(*args)(*args)
     for a, b in zip(jax.tree_util.tree_leaves(default[1]), jax.tree_util.tree_leaves(level0[1])):
         np.testing.assert_allclose(np.asarray(b, np.float64), np.asarray(a, np.float64), rtol=1e-5, atol=1e-3)
-    assert fast._chunk_program(*args) is fast._chunk_program(*args) and len(fast._compiled) == 1
+    assert fast._chunk_program(*args) is fast._chunk_program(*args) and len(fast._program._compiled) == 1
