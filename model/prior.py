@@ -78,6 +78,12 @@ class ScenePrior:
         posterior is ``p(scene) p(y | scene)^beta`` (a coarsened / power posterior, Miller & Dunson 2019),
         for images whose residuals are spatially correlated, where the iid pixel likelihood counts each
         patch of ``1 / beta`` correlated pixels as that many independent ones. 1: the exact likelihood.
+    background_tile : side ``s`` (pixels) of the background tiles; 0 (the default): one background for
+        the whole image. With ``s > 0`` the image is cut into a fixed grid of ``s x s`` tiles (tile
+        ``(r // s, c // s)`` holds pixel ``(r, c)``; the last row and column of tiles may be smaller) and
+        the background pixels of each tile are their own component with the ``background`` prior, so
+        a slowly varying background is fitted by a piecewise-constant mean and variance
+        (``model.render.background_tiles``). TOML: ``tile_size`` in the ``[background]`` table.
     """
 
     types: tuple[ObjectType, ...]
@@ -87,6 +93,7 @@ class ScenePrior:
     intensity: np.ndarray | None = None
     centre: float = 0.5
     likelihood_power: float = 1.0
+    background_tile: int = 0
 
     def __post_init__(self) -> None:
         types = tuple(self.types)
@@ -109,6 +116,10 @@ class ScenePrior:
                 and math.isfinite(power) and 0.0 < power <= 1.0):
             raise ValueError(f"likelihood_power must be a number in (0, 1], got {power!r}")
         object.__setattr__(self, "likelihood_power", float(power))
+        tile = self.background_tile
+        if not isinstance(tile, (int, np.integer)) or isinstance(tile, bool) or tile < 0:
+            raise ValueError(f"background tile_size must be an integer >= 0 (0: one background), got {tile!r}")
+        object.__setattr__(self, "background_tile", int(tile))
         if self.intensity is not None:
             w = np.asarray(self.intensity, dtype=np.float64)
             if w.ndim != 2 or not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
@@ -200,8 +211,12 @@ class ScenePrior:
         if "appearance" in spec:
             kwargs["appearance"] = _build(NormalInverseGamma, spec["appearance"], "appearance")
         if "background" in spec:
+            if not isinstance(spec["background"], dict):
+                raise ValueError("background: expected a table of settings")
             bg = dict(spec["background"])
             model = bg.pop("model", "nig")
+            if "tile_size" in bg:
+                kwargs["background_tile"] = bg.pop("tile_size")
             if model == "nig":
                 kwargs["background"] = _build(NormalInverseGamma, bg, "background")
             elif model == "known":
@@ -239,6 +254,7 @@ class ScenePrior:
             model = "known"          # or "nig" (then NormalInverseGamma fields)
             mean = 0.2
             sd = 0.05
+            tile_size = 48           # optional: background tiles of 48 x 48 pixels (0: one background)
 
         A ``[landing]`` table (crash-landing costs) may sit in the same file; it is read by
         ``model.landing_costs.LandingCosts.from_toml``, not here.

@@ -20,6 +20,15 @@ exactly (and a known-Gaussian background's log likelihood, linear in its statist
 ``beta``). ``beta = 1`` is the model above. Component
 ``c < capacity`` is slot ``c``; component ``capacity`` is the background. A full render costs
 ``O(capacity * H * W)``: it is for initialisation and tests; moves use ``model.window``.
+
+**Background tiles.** With ``prior.background_tile = s > 0`` the image is cut into a fixed grid of
+``T = ceil(H / s) ceil(W / s)`` tiles and the background pixels of tile ``t`` form their own component
+``capacity + t`` with the background prior, so
+
+    log p(y | scene) = sum_{k < capacity} log m(stats_k) + sum_{t < T} log m(stats of background pixels in t).
+
+The owner map is unchanged (a background pixel's owner is ``capacity``); its component is
+``capacity + tile(pixel)`` (``background_segments``). ``s = 0`` is one tile: the model above.
 """
 
 from __future__ import annotations
@@ -89,6 +98,42 @@ def owner_map(prior: ScenePrior, scene: Scene, shape: tuple[int, int]) -> OwnerM
     return owner_from_coverage(coverage(prior, scene, px, py), scene.depth)
 
 
+def background_grid(prior: ScenePrior, shape: tuple[int, int]) -> tuple[int, int]:
+    """``(rows, cols)`` of the background tile grid: ``ceil(H / s), ceil(W / s)``, ``(1, 1)`` for ``s = 0``."""
+    s = prior.background_tile
+    if s <= 0:
+        return 1, 1
+    return -(-int(shape[0]) // s), -(-int(shape[1]) // s)
+
+
+def num_background_tiles(prior: ScenePrior, shape: tuple[int, int]) -> int:
+    """``T``, the number of background components (1 without tiles)."""
+    rows, cols = background_grid(prior, shape)
+    return rows * cols
+
+
+def tile_index(prior: ScenePrior, shape: tuple[int, int], rows: Array, cols: Array) -> Array:
+    """``(h, w)`` int32 background tile ``(r // s) * grid_cols + c // s`` of the pixels at ``rows`` (``(h,)``
+    int) and ``cols`` (``(w,)`` int) of an image of shape ``shape``; all 0 without tiles."""
+    rows, cols = jnp.asarray(rows, jnp.int32), jnp.asarray(cols, jnp.int32)
+    s = prior.background_tile
+    if s <= 0:
+        return jnp.zeros((rows.shape[0], cols.shape[0]), jnp.int32)
+    grid_cols = background_grid(prior, shape)[1]
+    return (rows // s)[:, None] * grid_cols + (cols // s)[None, :]
+
+
+def background_segments(prior: ScenePrior, owner: OwnerMap, capacity: int) -> Array:
+    """``(H, W)`` int32 component of every pixel: its owner for object pixels, ``capacity + tile`` for
+    background pixels (owner ``capacity``), so that ``component_statistics`` over ``capacity + T``
+    components gives every tile's background statistics."""
+    h, w = owner.shape
+    if prior.background_tile <= 0:
+        return owner
+    tiles = tile_index(prior, (h, w), jnp.arange(h), jnp.arange(w))
+    return jnp.where(owner >= capacity, owner + tiles, owner)
+
+
 def component_statistics(owner: OwnerMap, image: Image, num_components: int, centre: float) -> ComponentStatistics:
     """Per-owner ``(n, s1, s2)`` via segment sums over the flattened image."""
     y = as_channels(image)
@@ -109,24 +154,27 @@ def powered_statistics(prior: ScenePrior, stats: ComponentStatistics) -> Compone
     return ComponentStatistics(stats.n * power, stats.s1 * power, stats.s2 * power)
 
 
-def component_log_likelihood(prior: ScenePrior, stats: ComponentStatistics) -> Array:
-    """``(C + 1,)`` log marginal of each component's pixels (channels summed); background last; under the
-    prior's likelihood power (module docstring)."""
+def component_log_likelihood(prior: ScenePrior, stats: ComponentStatistics, background_rows: int = 1) -> Array:
+    """``(C + T,)`` log marginal of each component's pixels (channels summed); the ``T = background_rows``
+    background tiles last; under the prior's likelihood power (module docstring)."""
     stats = powered_statistics(prior, stats)
     n = stats.n[:, None]
-    obj = jnp.sum(log_marginal_nig(n[:-1], stats.s1[:-1], stats.s2[:-1], prior.appearance, prior.centre), axis=-1)
+    k = stats.n.shape[0] - int(background_rows)
+    obj = jnp.sum(log_marginal_nig(n[:k], stats.s1[:k], stats.s2[:k], prior.appearance, prior.centre), axis=-1)
     bg = prior.background
     if isinstance(bg, NormalInverseGamma):
-        back = log_marginal_nig(n[-1], stats.s1[-1], stats.s2[-1], bg, prior.centre)
+        back = log_marginal_nig(n[k:], stats.s1[k:], stats.s2[k:], bg, prior.centre)
     else:
-        back = log_likelihood_known_gaussian(n[-1], stats.s1[-1], stats.s2[-1], bg.mean, bg.sd, prior.centre)
-    return jnp.concatenate([obj, jnp.sum(back, axis=-1, keepdims=True)])
+        back = log_likelihood_known_gaussian(n[k:], stats.s1[k:], stats.s2[k:], bg.mean, bg.sd, prior.centre)
+    return jnp.concatenate([obj, jnp.sum(back, axis=-1)])
 
 
 def log_likelihood(prior: ScenePrior, scene: Scene, image: Image) -> Array:
     """``log p(image | scene)`` by a full render (report eq. 3, colour parameters integrated out), raised to
     the prior's likelihood power."""
     shape = image.shape[:2]
-    owner = owner_map(prior, scene, shape)
-    stats = component_statistics(owner, image, scene.active.shape[0] + 1, prior.centre)
-    return jnp.sum(component_log_likelihood(prior, stats))
+    capacity = scene.active.shape[0]
+    tiles = num_background_tiles(prior, shape)
+    owner = background_segments(prior, owner_map(prior, scene, shape), capacity)
+    stats = component_statistics(owner, image, capacity + tiles, prior.centre)
+    return jnp.sum(component_log_likelihood(prior, stats, tiles))

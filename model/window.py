@@ -36,7 +36,12 @@ Pixels whose owner changes move their statistics ``(1, z, z^2)`` (``z = y - cent
 to the new one. Every component that can gain or lose pixels is a candidate, a changed slot or the
 background, so the window sums ``sum (1[new = c] - 1[old = c]) (1, z, z^2)`` for each non-background
 component ``c`` of that list (the first ``STATS_COMPONENTS`` at once, the rest in a ``while_loop``);
-the background's change is minus their total (pixels and their sums are conserved). Each is a plain
+the background's change is minus their total (pixels and their sums are conserved). With background
+tiles (``prior.background_tile > 0``, ``model.render``) the background pixels' moves are summed per tile
+instead: the window's pixels are grouped by the tile they lie in (a window meets a few tiles: the
+grouping is two small one-hot products, rows then columns), and the sums go to components
+``capacity + tile``; the objects' changes are computed as before (``tests/test_window.py`` checks the
+committed per-tile statistics against a fresh render). Each is a plain
 reduction of a few window-sized arrays: no scatter, no one-hot over all components. The change of each
 component's log marginal is computed from the old statistics and their increments in a form that avoids
 float32 cancellation (``nig_log_marginal_change``), so the delta is more accurate than the difference of
@@ -59,8 +64,9 @@ from jax.scipy.special import gammaln
 
 from model.appearance import LOG_2PI, NormalInverseGamma, log_likelihood_known_gaussian
 from model.prior import ScenePrior, circumradius
-from model.render import (ComponentStatistics, as_channels, component_log_likelihood, component_statistics,
-                          coverage, owner_map, pixel_centres, powered_statistics)
+from model.render import (ComponentStatistics, as_channels, background_grid, background_segments,
+                          component_log_likelihood, component_statistics, coverage, num_background_tiles, owner_map,
+                          pixel_centres, powered_statistics, tile_index)
 from model.scene import Scene
 from model.types import Array, Image, OwnerMap
 
@@ -86,8 +92,9 @@ class LikelihoodCache(NamedTuple):
     """What a chain keeps to evaluate local changes.
 
     owner : (H, W) int32 owner map (slot index, ``capacity`` for background).
-    stats : per-component sufficient statistics.
-    component_log_lik : (C + 1,) log marginal per component.
+    stats : per-component sufficient statistics (``C + T`` components: slots, then the ``T`` background
+        tiles, ``T = 1`` without tiles).
+    component_log_lik : (C + T,) log marginal per component.
     log_likelihood : scalar, the sum of ``component_log_lik``.
     """
 
@@ -101,7 +108,7 @@ class CacheUpdate(NamedTuple):
     """What ``commit`` writes into the cache if the change is accepted.
 
     stats : per-component statistics of ``new_scene``.
-    component_log_lik : (C + 1,) log marginals of ``new_scene``.
+    component_log_lik : (C + T,) log marginals of ``new_scene``.
     log_likelihood : scalar log likelihood of ``new_scene``.
     starts : (4, 2) int32 top-left ``(row, col)`` of each window's block (blocks of the largest window
         size ``(Mh, Mw)`` of ``window_classes``, inside the image).
@@ -269,6 +276,33 @@ def _moved_statistics(ids: Array, old: Array, new: Array, z: Array) -> Array:
     return jnp.stack(rows)
 
 
+def _moved_background(prior: ScenePrior, shape: tuple[int, int], rows: Array, cols: Array, old: Array, new: Array,
+                      z: Array, capacity: int) -> Array:
+    """``(T, 1 + 2 Ch)``: ``sum (1[new = bg] - 1[old = bg]) (1, z, z^2)`` over the window's pixels of each
+    background tile (``rows``/``cols``: the window's ``(h,)``/``(w,)`` image rows and columns, consecutive).
+
+    A window of ``h`` rows meets at most ``(h - 1) // s + 2`` tile rows (``s`` the tile side), so the sums
+    are grouped by local tile row and column with two small one-hot products and scattered into the
+    ``T`` tiles (local tiles past the grid's edge are dropped).
+    """
+    s = prior.background_tile
+    grid_rows, grid_cols = background_grid(prior, shape)
+    tiles = grid_rows * grid_cols
+    kr = min((rows.shape[0] - 1) // s + 2, grid_rows)
+    kc = min((cols.shape[0] - 1) // s + 2, grid_cols)
+    tr0, tc0 = rows[0] // s, cols[0] // s
+    row_hot = jax.nn.one_hot(rows // s - tr0, kr, dtype=z.dtype)  # (h, kr)
+    col_hot = jax.nn.one_hot(cols // s - tc0, kc, dtype=z.dtype)  # (w, kc)
+    d = (new == capacity).astype(z.dtype) - (old == capacity).astype(z.dtype)
+    values = jnp.concatenate([d[None], jnp.moveaxis(d[..., None] * z, -1, 0),
+                              jnp.moveaxis(d[..., None] * z * z, -1, 0)])  # (1 + 2 Ch, h, w)
+    grouped = jnp.einsum("ra,src,cb->abs", row_hot, values, col_hot).reshape(kr * kc, -1)
+    tr = tr0 + jnp.arange(kr)[:, None]
+    tc = tc0 + jnp.arange(kc)[None, :]
+    ids = jnp.where((tr < grid_rows) & (tc < grid_cols), tr * grid_cols + tc, tiles).reshape(-1)
+    return jnp.zeros((tiles, grouped.shape[-1]), z.dtype).at[ids].add(grouped, mode="drop")
+
+
 def _gammaln_change(a: Array, h: Array) -> Array:
     """``lgamma(a + h) - lgamma(a)`` without float32 cancellation at large ``a``.
 
@@ -324,24 +358,25 @@ def nig_log_marginal_change(n: Array, s1: Array, s2: Array, dn: Array, ds1: Arra
 
 
 def component_log_likelihood_change(prior: ScenePrior, stats: ComponentStatistics, dn: Array, ds1: Array,
-                                    ds2: Array) -> Array:
-    """``(C + 1,)`` change of each component's log marginal when its statistics change by ``(dn, ds1, ds2)``,
-    under the prior's likelihood power (``model.render.powered_statistics``: statistics and changes scale
-    alike)."""
+                                    ds2: Array, background_rows: int = 1) -> Array:
+    """``(C + T,)`` change of each component's log marginal when its statistics change by ``(dn, ds1, ds2)``,
+    the last ``T = background_rows`` being background components, under the prior's likelihood power
+    (``model.render.powered_statistics``: statistics and changes scale alike)."""
     power = prior.likelihood_power
     if power != 1.0:
         stats = powered_statistics(prior, stats)
         dn, ds1, ds2 = dn * power, ds1 * power, ds2 * power
     n, ddn = stats.n[:, None], dn[:, None]
-    obj = nig_log_marginal_change(n[:-1], stats.s1[:-1], stats.s2[:-1], ddn[:-1], ds1[:-1], ds2[:-1],
+    k = stats.n.shape[0] - int(background_rows)
+    obj = nig_log_marginal_change(n[:k], stats.s1[:k], stats.s2[:k], ddn[:k], ds1[:k], ds2[:k],
                                   prior.appearance, prior.centre)
     bg = prior.background
     if isinstance(bg, NormalInverseGamma):
-        back = nig_log_marginal_change(n[-1], stats.s1[-1], stats.s2[-1], ddn[-1], ds1[-1], ds2[-1], bg, prior.centre)
+        back = nig_log_marginal_change(n[k:], stats.s1[k:], stats.s2[k:], ddn[k:], ds1[k:], ds2[k:], bg, prior.centre)
     else:
         # The known-Gaussian log likelihood is linear in the statistics: its change is its value at the change.
-        back = log_likelihood_known_gaussian(ddn[-1], ds1[-1], ds2[-1], bg.mean, bg.sd, prior.centre)
-    return jnp.concatenate([jnp.sum(obj, axis=-1), jnp.sum(back, axis=-1, keepdims=True)])
+        back = log_likelihood_known_gaussian(ddn[k:], ds1[k:], ds2[k:], bg.mean, bg.sd, prior.centre)
+    return jnp.concatenate([jnp.sum(obj, axis=-1), jnp.sum(back, axis=-1)])
 
 
 def fixed_window_change(prior: ScenePrior, image: Image, cache: LikelihoodCache, new_owner_fn, box: Array,
@@ -372,16 +407,25 @@ def fixed_window_change(prior: ScenePrior, image: Image, cache: LikelihoodCache,
     new = new_owner_fn(px, py, old.reshape(lh, lw)).reshape(-1)
     z = lax.dynamic_slice(img, (row0, col0, 0), (lh, lw, img.shape[-1])).reshape(lh * lw, -1) - prior.centre
     components = cache.stats.n.shape[0]
+    tiles = num_background_tiles(prior, shape)
+    if tiles > 1:  # background pixels belong to their tile's component
+        capacity = components - tiles
+        tile = tile_index(prior, shape, row0 + jnp.arange(lh), col0 + jnp.arange(lw)).reshape(-1)
+        old = jnp.where(old >= capacity, capacity + tile, old)
+        new = jnp.where(new >= capacity, capacity + tile, new)
     moved = (jax.nn.one_hot(new, components, dtype=jnp.float32) - jax.nn.one_hot(old, components, dtype=jnp.float32)).T
-    change = component_log_likelihood_change(prior, cache.stats, jnp.sum(moved, axis=1), moved @ z, moved @ (z * z))
+    change = component_log_likelihood_change(prior, cache.stats, jnp.sum(moved, axis=1), moved @ z, moved @ (z * z),
+                                             tiles)
     return jnp.where(fits, jnp.sum(change), jnp.nan)
 
 
 def init_cache(prior: ScenePrior, scene: Scene, image: Image) -> LikelihoodCache:
     """Render ``scene`` on ``image`` in full."""
-    owner = owner_map(prior, scene, image.shape[:2])
-    stats = component_statistics(owner, image, scene.active.shape[0] + 1, prior.centre)
-    comp = component_log_likelihood(prior, stats)
+    shape = image.shape[:2]
+    owner = owner_map(prior, scene, shape)
+    capacity, tiles = scene.active.shape[0], num_background_tiles(prior, shape)
+    stats = component_statistics(background_segments(prior, owner, capacity), image, capacity + tiles, prior.centre)
+    comp = component_log_likelihood(prior, stats, tiles)
     return LikelihoodCache(owner, stats, comp, jnp.sum(comp))
 
 
@@ -403,6 +447,7 @@ def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Sc
     mh, mw = classes[-1]
     capacity = scene.active.shape[0]
     num_components = capacity + 1
+    tiles = num_background_tiles(prior, shape)
     slots = jnp.asarray(slots, jnp.int32).reshape(2)
 
     new_boxes = bounding_boxes(prior, new_scene, shape)
@@ -468,15 +513,17 @@ def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Sc
 
         _, moved = lax.while_loop(lambda c: listed + c[0] * STATS_CHUNK < num_listed, more_components,
                                   (jnp.int32(0), moved))
+        moved_tiles = (_moved_background(prior, shape, rows, cols, cached, owner, z, capacity) if tiles > 1
+                       else jnp.zeros((tiles, num_stats), jnp.float32))
         # Store the window in a block of the largest size, placed inside the image.
         br, bc = jnp.minimum(r0, h - mh), jnp.minimum(c0, w - mw)
         block = lax.dynamic_update_slice(jnp.full((mh, mw), -1, jnp.int32), jnp.where(region, owner, -1),
                                          (r0 - br, c0 - bc))
-        return jnp.stack([br, bc]), block, moved
+        return jnp.stack([br, bc]), block, moved, moved_tiles
 
     def skipped():
         return (jnp.zeros((2,), jnp.int32), jnp.full((mh, mw), -1, jnp.int32),
-                jnp.zeros((num_components, num_stats), jnp.float32))
+                jnp.zeros((num_components, num_stats), jnp.float32), jnp.zeros((tiles, num_stats), jnp.float32))
 
     results = []
     for i in range(NUM_WINDOWS):  # unrolled at trace time; each window switches on its size class
@@ -489,10 +536,13 @@ def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Sc
     starts = jnp.stack([r[0] for r in results])
     owners = jnp.stack([r[1] for r in results])
     moved = sum(r[2] for r in results)
-    # The background gains what the objects lose: pixels and their sums are conserved.
-    moved = moved.at[capacity].set(-jnp.sum(moved[:capacity], axis=0))
+    if tiles > 1:
+        moved = jnp.concatenate([moved[:capacity], sum(r[3] for r in results)])
+    else:
+        # The background gains what the objects lose: pixels and their sums are conserved.
+        moved = moved.at[capacity].set(-jnp.sum(moved[:capacity], axis=0))
     dn, ds1, ds2 = moved[:, 0], moved[:, 1:1 + ch], moved[:, 1 + ch:]
-    comp_change = component_log_likelihood_change(prior, cache.stats, dn, ds1, ds2)
+    comp_change = component_log_likelihood_change(prior, cache.stats, dn, ds1, ds2, tiles)
     delta = jnp.where(exact, jnp.sum(comp_change), jnp.nan)
     stats = ComponentStatistics(cache.stats.n + dn, cache.stats.s1 + ds1, cache.stats.s2 + ds2)
     update = CacheUpdate(stats=stats, component_log_lik=cache.component_log_lik + comp_change,

@@ -163,25 +163,34 @@ def assert_deltas_match(delta, ref, log_lik, labels) -> None:
 
 def reference_log_likelihood(prior: ScenePrior, owner: np.ndarray, image: np.ndarray) -> float:
     """Float64 log p(image | owner map): NIG marginal per component (known Gaussian background), under the
-    prior's likelihood power ``beta`` (every pixel counts ``beta`` times: statistics scaled by ``beta``)."""
+    prior's likelihood power ``beta`` (every pixel counts ``beta`` times: statistics scaled by ``beta``).
+    With ``prior.background_tile = s > 0`` the background pixels of each ``s x s`` tile (pixel ``(r, c)`` in
+    tile ``(r // s, c // s)``) are a component of their own."""
     y = np.asarray(image, np.float64)
     y = y[..., None] if y.ndim == 2 else y
-    owner = np.asarray(owner).reshape(-1)
+    owner = np.asarray(owner)
+    cap = prior.capacity
+    s = prior.background_tile
+    if s > 0:
+        rows, cols = np.indices(owner.shape)
+        tile = (rows // s) * (-(-owner.shape[1] // s)) + cols // s
+        owner = np.where(owner == cap, cap + tile, owner)
+    owner = owner.reshape(-1)
     z = y.reshape(-1, y.shape[-1])
-    comps = prior.capacity + 1
+    comps = max(cap + 1, int(owner.max()) + 1)
     power = prior.likelihood_power
     n = power * np.bincount(owner, minlength=comps).astype(np.float64)
     total = 0.0
     for ch in range(z.shape[1]):
         s1 = power * np.bincount(owner, weights=z[:, ch], minlength=comps)
         s2 = power * np.bincount(owner, weights=z[:, ch] ** 2, minlength=comps)
-        total += float(np.sum(_nig64(n[:-1], s1[:-1], s2[:-1], prior.appearance)))
+        total += float(np.sum(_nig64(n[:cap], s1[:cap], s2[:cap], prior.appearance)))
         bg = prior.background
         if isinstance(bg, NormalInverseGamma):
-            total += float(_nig64(n[-1:], s1[-1:], s2[-1:], bg)[0])
+            total += float(np.sum(_nig64(n[cap:], s1[cap:], s2[cap:], bg)))
         else:
-            sq = s2[-1] - 2 * bg.mean * s1[-1] + n[-1] * bg.mean ** 2
-            total += -0.5 * n[-1] * np.log(2 * np.pi * bg.sd ** 2) - 0.5 * sq / bg.sd ** 2
+            sq = np.sum(s2[cap:] - 2 * bg.mean * s1[cap:] + n[cap:] * bg.mean ** 2)
+            total += -0.5 * np.sum(n[cap:]) * np.log(2 * np.pi * bg.sd ** 2) - 0.5 * sq / bg.sd ** 2
     return total
 
 

@@ -52,6 +52,11 @@ def test_toml_round_trip(tmp_path):
     prior = ScenePrior.from_toml(path)
     assert prior.capacity == 7 and prior.types[1].size2_range == (1.0, 3.0)
     assert prior.appearance == NormalInverseGamma(kappa=0.1) and prior.background == KnownGaussian(0.2, 0.05)
+    assert prior.background_tile == 0  # one background unless asked
+    path.write_text('[[types]]\nkind = "circle"\nrate = 2e-4\nradius = [3, 15]\n[background]\ntile_size = 48\n'
+                    'kappa = 0.1\n')
+    tiled = ScenePrior.from_toml(path)
+    assert tiled.background_tile == 48 and tiled.background == NormalInverseGamma(kappa=0.1)
 
 
 @pytest.mark.parametrize("text, field", [
@@ -61,6 +66,8 @@ def test_toml_round_trip(tmp_path):
     ('[[types]]\nkind = "blob"\nrate = 1e-3\n', "kind"),
     ('colour = 1\n[[types]]\nkind = "circle"\nrate = 1e-3\nradius = [1, 2]\n', "unknown"),
     ('[[types]\n', "TOML"),
+    ('[[types]]\nkind = "circle"\nrate = 1e-3\nradius = [1, 2]\n[background]\ntile_size = -4\n', "tile_size"),
+    ('[[types]]\nkind = "circle"\nrate = 1e-3\nradius = [1, 2]\n[background]\ntile_size = 4.5\n', "tile_size"),
 ])
 def test_bad_toml_raises_naming_the_field(tmp_path, text, field):
     path = tmp_path / "bad.toml"

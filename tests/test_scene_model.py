@@ -15,7 +15,8 @@ from model.scene import scene_to_sites, sites_to_scene
 from model.scene_model import scene_model
 from model.shapes import circle, ellipse, rectangle, square
 from model.simulate import paint, sample_appearance
-from scene_cases import random_state
+from model.window import init_cache
+from scene_cases import random_state, reference_log_likelihood
 
 TYPES = (circle(2e-3, (2.0, 6.0)), square(1e-3, (2.0, 5.0)), rectangle(1e-3, (1.5, 4.0), (2.0, 5.0)),
          ellipse(1e-3, (2.0, 5.0), (1.5, 4.0)))
@@ -48,6 +49,33 @@ def test_log_density_equals_log_prior_plus_log_likelihood(name):
     assert np.all(np.isfinite(reference))
     assert (count == 0).any() and (count == prior.capacity).any()
     np.testing.assert_allclose(model_value, reference, rtol=2e-6, atol=2e-3)
+
+
+def test_background_tiles_log_density_is_the_float64_tiled_likelihood():
+    """With background tiles (``background_tile = 8`` on a 30 x 38 image: 4 x 5 tiles, the last row and
+    column partial) ``log_density - log_prior`` and the window engine's cache (``init_cache``) both equal a
+    float64 reference that sums one NIG marginal per object and per tile's background pixels, and the
+    tiles change the likelihood of a background with a gradient (so the test can tell them apart)."""
+    prior = ScenePrior(types=TYPES, capacity=8, background_tile=8)
+    plain = ScenePrior(types=TYPES, capacity=8)
+    k_img, k_col, k_states = jax.random.split(jax.random.PRNGKey(3), 3)
+    ramp = jnp.asarray(0.3 * np.linspace(0.0, 1.0, SHAPE[1])[None, :] * np.ones(SHAPE), jnp.float32)
+    image = paint(k_img, prior, random_state(k_img, prior, SHAPE), sample_appearance(k_col, prior.capacity, 1),
+                  SHAPE, 0.05) + ramp
+
+    @jax.jit
+    @jax.vmap
+    def values(key):
+        scene = random_state(key, prior, SHAPE)
+        model_value = log_density(scene_model, (image, prior), {}, scene_to_sites(scene))[0]
+        return (model_value - log_prior(prior, scene, SHAPE), init_cache(prior, scene, image).log_likelihood,
+                render.log_likelihood(plain, scene, image), render.owner_map(prior, scene, SHAPE))
+
+    model_ll, cache_ll, plain_ll, owners = map(np.asarray, values(jax.random.split(k_states, 40)))
+    reference = np.array([reference_log_likelihood(prior, o, np.asarray(image)) for o in owners])
+    np.testing.assert_allclose(model_ll, reference, rtol=2e-6, atol=5e-3)
+    np.testing.assert_allclose(cache_ll, reference, rtol=2e-6, atol=5e-3)
+    assert np.all(np.abs(plain_ll - reference) > 10.0)
 
 
 def test_prior_predictive_samples_follow_the_count_prior():

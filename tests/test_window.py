@@ -36,6 +36,9 @@ CASES = {
     "grey_nig": (ScenePrior(types=SMALL_TYPES, capacity=12), (40, 52), 1, 100),
     "rgb_known": (ScenePrior(types=SMALL_TYPES, capacity=10, background=KnownGaussian(0.3, 0.05)), (33, 45), 3, 30),
     "largest": (ScenePrior(types=(circle(1e-3, (8.0, 14.0)), square(1e-3, (6.0, 10.0))), capacity=6), (24, 61), 1, 30),
+    # background tiles of 7 x 7 (partial last row and column), smaller than a window: a window meets up
+    # to 4 x 4 tiles
+    "grey_tiles": (ScenePrior(types=SMALL_TYPES, capacity=12, background_tile=7), (40, 52), 1, 30),
 }
 
 
