@@ -1,6 +1,6 @@
 """Benchmark: the Rao-Blackwellised flight filter against the plain SIR filter on simulated flights.
 
-    python -m experiments.bench_flight [--flights K] [--frames T] [--particles N] [--filters F,..] [--json]
+    python -m experiments.bench_flight [--flights K] [--frames T] [--particles N] [--filters F,..] [--json] [--trace]
 
 Each flight: 96 x 96 frames, ``T = 30``, speed ``U(1.5, 2.5)`` px/frame, turn rate ``N(0, 0.005^2)``
 rad/frame (``model.flight.simulate_flight`` with the default flight prior), noise sd 0.02. For each filter
@@ -26,6 +26,13 @@ blocks, ``kernels.local_resampling``; ``sir``: ``kernels.bootstrap_flight``) it 
   frame-1 times (``frame0_s``, ``frame1_s``: each includes its compilation when not cached; ``frame0_s``
   also holds frame 0's map from the scene kernel's chains, ``kernels.flight_filter.prepare_frame_zero``,
   which both filters start from).
+
+With ``--trace`` every row also holds ``trace`` (``map_trace``): the pose error per frame and, per true
+object seen and per false positive, where it is, its IoU with the nearest map detection or true object,
+the share of particles holding it (``probability``: 1.0 means every particle shares the error, so no
+summary of the map can drop it), the frames the true object is in view and first fully in view, and
+the first frame an object within 1.5 px of the false positive was in the best particle's map (that
+frame's best particle, not the final lineage: a guide to when the error was made).
 
 ``--json`` prints one line ``{"flights": [...], "summary": {"rbpf": {...}, "rbpf_local": {...}, "sir": {...}}}``.
 """
@@ -86,8 +93,65 @@ def distinct_maps(state) -> int:
     return len({tuple(sorted(zip(x[i][seen[i]], y[i][seen[i]]))) for i in range(seen.shape[0])})
 
 
-def run_filter(name: str, config, flight, truth_objects, num_particles: int, seed: int) -> dict:
-    """Filter one flight and score it."""
+def _fraction_in_view(pose, shape, obj: dict) -> float:
+    """Share of a true object's bounding disc (sampled on a 21 x 21 grid) inside the frame at ``pose``."""
+    from model.flight import Pose, in_frame
+
+    r = float(obj["size"]) * (math.sqrt(2.0) if obj["type"] == "square" else 1.0)
+    g = np.linspace(-1.0, 1.0, 21)
+    gx, gy = np.meshgrid(g, g)
+    disc = gx ** 2 + gy ** 2 <= 1.0
+    wx, wy = obj["x"] + r * gx[disc], obj["y"] + r * gy[disc]
+    inside = in_frame(Pose(*(np.float32(v) for v in pose)), tuple(shape), wx.astype(np.float32), wy.astype(np.float32))
+    return float(np.mean(np.asarray(inside)))
+
+
+def map_trace(objects: list[dict], truth_objects: list[dict], poses: np.ndarray, estimates: np.ndarray, shape,
+              best_maps: list) -> dict:
+    """The per-object error trace (module docstring): ``{"pose_error", "truth", "false_positives"}``.
+
+    ``best_maps[t - 1]`` is frame ``t``'s best particle's world scene (NumPy leaves)."""
+    from experiments.detection_metrics import iou_matrix, match_objects
+
+    seen = [bool(o["visible_frames"]) for o in truth_objects]
+    pred = [o for o in objects if o["probability"] >= 0.5 and _footprint_contains(poses, shape, o["x"], o["y"])]
+    iou = iou_matrix(pred, truth_objects) if pred and truth_objects else np.zeros((len(pred), len(truth_objects)))
+    matches = dict(match_objects(pred, truth_objects, iou=iou)) if pred and truth_objects else {}
+    matched_truth = {t: p for p, t in matches.items()}
+    view = np.array([[_fraction_in_view(p, shape, o) for p in poses] for o in truth_objects]).reshape(len(truth_objects), -1)
+    truth_rows = []
+    for j, o in enumerate(truth_objects):
+        if not seen[j]:
+            continue
+        full = np.flatnonzero(view[j] > 0.999)
+        best = int(np.argmax(iou[:, j])) if pred else -1
+        truth_rows.append({"index": j, "type": o["type"], "x": o["x"], "y": o["y"], "size": o["size"],
+                           "found": j in matched_truth, "iou": float(iou[best, j]) if best >= 0 else 0.0,
+                           "frames": [o["visible_frames"][0], o["visible_frames"][-1]],
+                           "fully_in_view_from": int(full[0]) if full.size else None})
+    false_rows = []
+    for i, q in enumerate(pred):
+        if i in matches and seen[matches[i]]:
+            continue
+        j = int(np.argmax(iou[i])) if truth_objects else -1
+        first = None
+        for t, world in enumerate(best_maps, start=1):
+            near = np.asarray(world.active) & (np.hypot(np.asarray(world.x) - q["x"], np.asarray(world.y) - q["y"]) < 1.5)
+            if near.any():
+                first = t
+                break
+        false_rows.append({"type": q["type"], "x": q["x"], "y": q["y"], "size": q["size"], "probability": q["probability"],
+                           "nearest_truth": j, "iou": float(iou[i, j]) if j >= 0 else 0.0,
+                           "nearest_truth_found": j in matched_truth, "first_frame_in_best_map": first,
+                           "truth_in_view_then": float(view[j, first]) if j >= 0 and first is not None else None})
+    error = np.hypot(estimates[:, 0] - poses[:, 0], estimates[:, 1] - poses[:, 1])
+    return {"pose_error": [round(float(e), 3) for e in error],
+            "heading_error_deg": [round(float(np.degrees(e)), 3) for e in estimates[:, 2] - poses[:, 2]],
+            "truth": truth_rows, "false_positives": false_rows}
+
+
+def run_filter(name: str, config, flight, truth_objects, num_particles: int, seed: int, trace: bool = False) -> dict:
+    """Filter one flight and score it (with ``trace``, also ``map_trace``'s per-object trace)."""
     import jax
     import jax.numpy as jnp
 
@@ -101,13 +165,16 @@ def run_filter(name: str, config, flight, truth_objects, num_particles: int, see
     state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]), start)
     infos = [jax.device_get(info)]
     frame0_s = time.perf_counter() - t0
-    wall, cpu = [], []
+    wall, cpu, best_maps = [], [], []
     for t in range(1, len(frames)):
         t0, c0 = time.perf_counter(), time.process_time()
         state, info = flight_filter_step(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
         infos.append(jax.device_get(info))
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
+        if trace:  # outside the timed span
+            best = int(np.argmax(np.asarray(state.log_weights)))
+            best_maps.append(jax.tree.map(lambda a: np.asarray(a)[best], jax.device_get(state.particles.world)))
     est = np.array([np.asarray(i.pose_mean, np.float64) for i in infos])
     true = flight.poses
     err = np.hypot(est[1:, 0] - true[1:, 0], est[1:, 1] - true[1:, 1])
@@ -117,7 +184,7 @@ def run_filter(name: str, config, flight, truth_objects, num_particles: int, see
                           float(np.asarray(flight.appearance.background)[0]), 0.02)
     ess = np.array([float(i.ess) for i in infos[1:]]) / num_particles
     stage_ess = np.array([float(i.ess_min_stage) for i in infos[1:]]) / num_particles
-    return {"filter": name, "pose_rmse": float(np.sqrt(np.mean(err ** 2))), "pose_max_error": float(err.max()),
+    row = {"filter": name, "pose_rmse": float(np.sqrt(np.mean(err ** 2))), "pose_max_error": float(err.max()),
             "heading_rms_deg": float(np.sqrt(np.mean(head ** 2))), "heading_max_deg": float(head.max()),
             "map_f1": f1, "map_f1_distinct": f1_d, "map_objects": len(objects),
             "min_ess_frac": float(ess.min()), "min_stage_ess_frac": float(stage_ess.min()),
@@ -127,6 +194,9 @@ def run_filter(name: str, config, flight, truth_objects, num_particles: int, see
             "frames_per_s": float((len(wall) - 1) / max(sum(wall[1:]), 1e-9)),
             "frames_per_cpu_s": float((len(cpu) - 1) / max(sum(cpu[1:]), 1e-9)),
             "frame0_s": frame0_s, "frame1_s": wall[0], "log_evidence": float(sum(float(i.log_evidence_increment) for i in infos))}
+    if trace:
+        row["trace"] = map_trace(objects, truth_objects, true, est, config.shape, best_maps)
+    return row
 
 
 def main(argv=None) -> int:
@@ -137,6 +207,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--filters", default="rbpf,rbpf_local,sir", help="comma-separated subset of rbpf,rbpf_local,sir")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--trace", action="store_true", help="add each flight's per-object error trace (map_trace)")
     args = parser.parse_args(argv)
 
     import jax
@@ -158,7 +229,7 @@ def main(argv=None) -> int:
         flight = simulate_flight(jax.random.PRNGKey(1000 + args.seed + k), prior, shape, args.frames)
         truth_objects = object_records(prior, flight, shape)
         for name, config in filters:
-            row = run_filter(name, config, flight, truth_objects, args.particles, args.seed + k)
+            row = run_filter(name, config, flight, truth_objects, args.particles, args.seed + k, args.trace)
             row["flight"] = k
             rows.append(row)
             if not args.json:
