@@ -137,6 +137,24 @@ Options weighed
   longer compile; the border drop helped flights 1-2 and lost 0.4 px on flight 0. Of 29 near-duplicate
   pairs in session 7's trace, the true object in the pair's place gained in 24, a pixel-moment refit in
   2: a merge needs a likelihood-driven refit (to ~0.05 px).
+* Measured in session 9 on the same three flights (seed 0; map F1 0.588 / 0.815 / 0.643, pose RMSE
+  1.13 / 0.08 / 0.16 px as it stands), each no gain and not kept: an anchored resize move (size and
+  centre shifted together along a frame axis, so a sliver at the frame edge can grow outwards; F1
+  0.595 / 0.714 / 0.552); whole-object birth candidates for objects cut by the frame edge (a circle
+  or square through each edge run's chord and depth, centre outside the frame; 0.486 / 0.786 / 0.600);
+  ``lag = 6`` with 8 exploration steps (the same renders; 0.571 / 0.769 / 0.696); frame 0's chains at
+  6,000 iterations (0.541 / 0.714 / 0.444); the pixel likelihood at power 0.5 (flight 0's pose RMSE
+  3.9 px). What the trace (``experiments.bench_flight --trace``) shows: every false positive is held by
+  all particles (probability 1.00: the old map has one lineage, so no summary of it and no exchange
+  between particles can drop it); they are stacks of two to four components on one true object: 9 of
+  the 22 on objects in view at frame 0 (in the best map by frame 4: frame 0's maps), 11 on objects
+  entering the view, 12-78% of them in view when the first fragment appeared, 2 on an object born
+  late at full view; the pixel values owned by many of those components spread 5-18 noise sd (object
+  and background pixels mixed: the geometry is wrong, not just duplicated). Flight 0's pose error grows from frame 22 on (0.1 px to 2.7 px, heading to
+  -1.7 deg): against the best particle's final map the drifted pose scores ~2,500 nats above the true
+  one, nearly all of it the background component (a handful of object-coloured pixels, ~300 nats each
+  at contrast / noise ~ 25, that the mis-fitted stacks leave in the background at the true pose),
+  while the true world prefers the true pose by 5,000-12,000 nats per frame.
 
 Approximations, stated
 ----------------------
