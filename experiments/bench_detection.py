@@ -6,9 +6,9 @@ squares (half side 4-10) on a 128 x 128 image (``model.simulate.simulate_scene``
 occlusion, Gaussian noise). The scene density gives ~6 objects per image, so overlapping (occluded) objects
 are common; their number is reported.
 
-skyscene runs as ``skyscene detect`` does -- background flattening, the default prior for the image size
-(it does not know the simulation prior), the greedy start, the detector's move mixture and annealed
-warm-up (``detect.build_kernel``), its warm-up restarts of stuck chains (``detect.restart_schedule``;
+skyscene runs as ``skyscene detect`` does -- background handling (flat here: one component), the default
+prior for the image size (it does not know the simulation prior), the greedy start, the detector's move
+mixture and annealed warm-up (``detect.build_kernel``), its warm-up restarts of stuck chains (``detect.restart_schedule``;
 ``--no-restart`` leaves them out), chains, warm-up and draws -- through ``experiments.sequential_sampler``
 (chains one after another) so that all scenes share one compilation. Its detections are the posterior
 summary's clusters with their existence probabilities. The classical detectors

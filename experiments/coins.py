@@ -2,9 +2,9 @@
 
 ``skimage.data.coins()`` (303 x 384 grey, bundled with scikit-image) shows 24 coins on a darker, unevenly
 lit background. The detector runs exactly as ``skyscene detect coins.png --types circle`` would: default
-prior scaled to the image, mesh background flattening, default chains, warm-up and draws -- no per-image
-tuning. Detections with probability >= 0.5 are matched to the 24 reference coins
-(``experiments.coins_truth``) at IoU >= 0.5 (``experiments.detection_metrics``).
+prior scaled to the image (its uneven background modelled by background tiles, ``--background auto``),
+default chains, warm-up and draws -- no per-image tuning. Detections with probability >= 0.5 are matched to
+the 24 reference coins (``experiments.coins_truth``) at IoU >= 0.5 (``experiments.detection_metrics``).
 
 Run ``python -m experiments.coins [--out DIR] [--json]``; it writes the detector's outputs
 (``detections.json``, ``overlay.png``, ``trace.png``, ``posterior.nc``, ``diagnostics.txt``) and

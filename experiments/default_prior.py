@@ -1,4 +1,4 @@
-"""Defaults for ``skyscene detect`` that work without tuning: a prior scaled to the image, and a flat background.
+"""Defaults for ``skyscene detect`` that work without tuning: a prior scaled to the image, and its background model.
 
 A user who runs ``skyscene detect photo.png`` gives no prior. The defaults here are chosen from the image's
 size and from two robust statistics of its pixels, never from its objects.
@@ -25,7 +25,8 @@ that matters), and at that variance an object's colour has a prior sd of 0.3 aro
 constants of the sampler, so every image of one shape gets the same compiled code (``noise_sd`` is still
 reported in the background estimate).
 
-**Background: a sigma-clipped mesh estimate, subtracted before inference.** Real photographs have slowly
+**Background: a sigma-clipped mesh estimate** (subtracted before inference with ``--background flatten``;
+it also decides whether the background is flat and measures ``tau``, below). Real photographs have slowly
 varying backgrounds (the coins photograph is lit unevenly); the collapsed likelihood's background component
 has one mean, so an uneven background would be explained by spurious objects. We estimate the smooth
 background as SExtractor does (Bertin & Arnouts 1996, §3.1): the image is cut into meshes of side
@@ -65,14 +66,28 @@ the coins photograph gives ``tau ~ 69`` (block side 9 px). (The residual is corr
 ``tau`` is ~185 at 14 px -- but coarsening by the larger area made the weakest coins' evidence, ~13 nats left
 out one at a time, smaller than an object's prior cost, ~14 nats, and the chains kept 5-15 of the 24.)
 
-Why not model the background inside the likelihood? A background with a low-order polynomial mean would
-need per-component regression statistics (``sum x^a y^b z`` for every monomial) in the window engine and a
-normal-inverse-gamma regression marginal; the engine's components are constant-mean. Local background
-components (many background "objects") would work in principle but cost slots and moves. Subtracting a
-robust smooth estimate first is the standard plug-in (empirical Bayes) step of astronomical source
-detection and keeps the model as it is. The background component itself is then a collapsed NIG with the
-objects' prior (its mean and variance are learnt, so residual texture is absorbed rather than fitted with
-objects).
+**Background tiles: the varying background inside the likelihood.** Flattening leaves real background
+structure behind (the coins photograph's false-positive discs sat on patches 0.03-0.12, 2-7 noise sd, off
+the flattened level), and one background component with one mean and variance for all of it is the model
+defect: any homogeneous dark patch gains by being split off as an "object". So where the mesh estimate
+finds a varying background (not ``flat``), ``skyscene detect``'s default prior cuts the image into a fixed
+grid of background tiles of side ``background_tile_size`` = ``ceil(r_hi)`` = ``s / 8`` (the largest
+object's radius), each tile's background pixels a collapsed NIG component of their own with this same
+prior (``ScenePrior.background_tile``, ``model.render``), and passes the image unflattened; the likelihood
+power is still ``1 / tau`` of the mesh residual. Measured on the coins photograph (23:00 UTC, load 3-5,
+default chains/warm-up/draws, seed 0 unless said; found / false positives at p >= 0.5):
+
+    one background, flattened (before)       23 / 8
+    tiles 38 px, flattened, tau of tiles 45  23 / 6
+    tiles 19 px, flattened, tau of tiles 22  22 / 6   (and 2.3x slower: ~340 tiles)
+    tiles 38 px, flattened, tau 69           23 / 2
+    tiles 38 px, not flattened, tau 69       23 / 1;  seed 1: 22 / 2
+
+A flat background (every synthetic benchmark scene: ``estimate_background`` finds all 40 flat) keeps one
+background component, whose flattening is the identity, so the benchmark and the cold start are unchanged.
+Not chosen: tiles always (on a flat background they only add parameters); a polynomial-mean background
+(NIG Bayesian regression: per-component statistics ``sum x^a y^b z`` in the window engine), which tiles
+made unnecessary to try within this session.
 """
 
 from __future__ import annotations
@@ -128,6 +143,8 @@ class BackgroundEstimate(NamedTuple):
     noise_sd : robust pixel-noise sd ``sigma``.
     mesh : the mesh side in pixels.
     masked : (H, W) bool, the pixels the last pass left out as objects' (None if not estimated).
+    flat : whether the meshes differ no more than their own estimation noise (``background`` is then the
+        constant level).
     """
 
     background: np.ndarray
@@ -135,6 +152,7 @@ class BackgroundEstimate(NamedTuple):
     noise_sd: float
     mesh: int
     masked: np.ndarray | None = None
+    flat: bool = False
 
 
 def size_range(shape: tuple[int, int]) -> tuple[float, float]:
@@ -202,6 +220,12 @@ def default_prior(shape: tuple[int, int], types: Sequence[str] = DEFAULT_TYPES) 
                       capacity=default_capacity(shape))
 
 
+def background_tile_size(shape: tuple[int, int]) -> int:
+    """Side of the default background tiles (``ScenePrior.background_tile``): ``ceil(r_hi)`` = ``s / 8``, the
+    largest object's radius (module docstring, "Background tiles")."""
+    return int(math.ceil(size_range(shape)[1]))
+
+
 def mesh_size(shape: tuple[int, int]) -> int:
     """Mesh side ``max(16, ceil(2 r_hi))`` = ``s / 4``: about four meshes along the short side, each as wide
     as the largest object the prior allows (typical objects are much smaller, so most meshes are mostly
@@ -229,13 +253,14 @@ def estimate_background(image: np.ndarray, mesh: int | None = None) -> Backgroun
         spread = _clipped_sd(residual[~masked])
         masked = ndimage.binary_dilation(np.abs(residual) > CLIP_SIGMA * spread, iterations=MASK_DILATION)
     noise = noise_sd(image)
-    if np.std(background) < FLAT_SIGNIFICANCE * MODE_SD_FACTOR * noise / mesh:
+    flat = bool(np.std(background) < FLAT_SIGNIFICANCE * MODE_SD_FACTOR * noise / mesh)
+    if flat:
         # the meshes differ no more than their own estimation noise: the background is flat, and the
         # spline through noisy mesh values would only add structure (worst at the corners, where its end
         # segments continue the noise's gradients: 0.3 noise sd over 15 x 15 px on a flat sd-0.2 scene)
         background = np.full_like(background, np.median(background))
     return BackgroundEstimate(background=background.astype(np.float32), level=float(np.median(background)),
-                              noise_sd=noise, mesh=mesh, masked=masked)
+                              noise_sd=noise, mesh=mesh, masked=masked, flat=flat)
 
 
 def _mesh_grid(grey: np.ndarray, masked: np.ndarray, row_edges: np.ndarray, col_edges: np.ndarray) -> np.ndarray:

@@ -6,9 +6,12 @@ Pipeline
    prior file (``load_prior_or_fail``), the prior against the image shape -- so a user's mistake ends in one
    line and no output folder is touched.
 2. **Prior and background.** Without ``--prior`` the defaults of ``experiments.default_prior`` are used
-   (sizes and rates scaled to the image, appearance prior from the image's noise level). Unless
-   ``--background raw``, a sigma-clipped mesh background is subtracted first (``flatten_background``), so a
-   slowly varying background in a photograph is not explained by spurious objects. The default prior's
+   (sizes and rates scaled to the image, appearance prior from the image's noise level). Where the
+   sigma-clipped mesh estimate finds a varying background, the default prior models it inside the
+   likelihood with background tiles (``ScenePrior.background_tile``, side = the largest object's radius;
+   ``--background auto``, the default), so a slowly varying background in a photograph is not explained by
+   spurious objects; ``--background flatten`` subtracts the mesh estimate instead (``flatten_background``,
+   also what ``auto`` does with ``--prior``). The default prior's
    likelihood power is ``1 / tau``, ``tau`` the correlation area of the background residual
    (``default_prior.correlation_area``): 1 for white noise, ~1/69 for the coins photograph, whose
    residual texture would otherwise be explained by dozens of background-coloured discs.
@@ -151,8 +154,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--moves", default=None, metavar="NAME:WEIGHT,...",
                         help="the move mixture, e.g. birth_death_data:3,location:3,resize:2 "
                              "(default: the detector's tuned mixture)")
-    parser.add_argument("--background", choices=("flatten", "raw"), default="flatten",
-                        help="subtract a smooth sigma-clipped mesh background first (default) or not")
+    parser.add_argument("--background", choices=BACKGROUND_MODES, default="auto",
+                        help="a varying background: modelled by background tiles (tiles), subtracted first as a "
+                             "smooth mesh estimate (flatten), neither (raw), or auto (default: tiles where the "
+                             "default prior sees a varying background, else flatten)")
     parser.add_argument("--no-restart", action="store_true",
                         help="do not restart stuck chains from the best chain during warm-up (restarts are "
                              "on by default; one-device runs only)")
@@ -173,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
     user_prior = load_prior_or_fail(args.prior) if args.prior is not None else None
     out = output_folder(args.out)
     check_devices(args.chains, args.devices)
-    prepared, prior = prepare(image, types=types, prior=user_prior, flatten=args.background == "flatten")
+    prepared, prior = prepare(image, types=types, prior=user_prior, background=args.background)
 
     enable_compilation_cache()
     result = detect(prepared, prior, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws,
@@ -270,27 +275,42 @@ def parse_moves(text: str) -> dict[str, float]:
     return moves
 
 
-def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None, flatten: bool = True):
+BACKGROUND_MODES = ("auto", "tiles", "flatten", "raw")
+"""``--background``: ``auto`` (default) -- for the default prior, background tiles where the mesh estimate
+finds a varying background, else as ``flatten`` (a flat background's flattening changes nothing); with
+``--prior``, as ``flatten``. ``tiles`` -- the default prior with background tiles of the largest object's
+radius (``default_prior.background_tile_size``), the image as it is. ``flatten`` -- the mesh background
+subtracted, one background component. ``raw`` -- neither."""
+
+
+def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None, background: str = "auto"):
     """The image the sampler sees and the prior: ``(prepared_image, prior)``.
 
-    With ``flatten`` the smooth background is subtracted (``experiments.default_prior``); without ``prior``
-    the default prior for ``types`` is built from the image, its likelihood power from the background
+    ``background`` (``BACKGROUND_MODES``) says how a varying background is handled: in the likelihood by
+    background tiles (the default prior's ``background_tile``; the image is not flattened), or by
+    subtracting the smooth mesh background first (``experiments.default_prior``). Without ``prior`` the
+    default prior for ``types`` is built from the image, its likelihood power from the mesh background
     residual's correlation area (``default_prior.likelihood_power``: 1 for white noise). ``UserError`` if a
     given prior does not fit the image (an intensity map of another shape).
     """
     import dataclasses
 
-    from experiments.default_prior import (DEFAULT_TYPES, correlation_area, default_prior, estimate_background,
-                                           flatten_background, likelihood_power)
+    from experiments.default_prior import (DEFAULT_TYPES, background_tile_size, correlation_area, default_prior,
+                                           estimate_background, flatten_background, likelihood_power)
 
-    # the mesh background serves both the flattening and the correlation area: estimated once, only if used
-    estimate = estimate_background(image) if flatten or prior is None else None
+    if background not in BACKGROUND_MODES:
+        raise ValueError(f"background must be one of {BACKGROUND_MODES}, got {background!r}")
+    # the mesh background serves the mode choice, the flattening and the correlation area: estimated once
+    estimate = estimate_background(image) if background != "raw" or prior is None else None
+    tiles = prior is None and (background == "tiles" or (background == "auto" and not estimate.flat))
+    flatten = background in ("auto", "flatten") and not tiles
     prepared = flatten_background(image, estimate)[0] if flatten else np.asarray(image, np.float32)
     if prior is None:
         # a photograph's residual texture is correlated over many pixels: the default prior coarsens the
         # likelihood by its measured correlation area (1 for white noise: the exact likelihood)
         prior = dataclasses.replace(default_prior(image.shape[:2], types if types is not None else DEFAULT_TYPES),
-                                    likelihood_power=likelihood_power(correlation_area(image, estimate)))
+                                    likelihood_power=likelihood_power(correlation_area(image, estimate)),
+                                    background_tile=background_tile_size(image.shape[:2]) if tiles else 0)
     try:
         prior.check_shape(tuple(image.shape[:2]))
     except ValueError as err:

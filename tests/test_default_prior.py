@@ -158,3 +158,32 @@ def test_a_flat_background_under_strong_noise_is_estimated_constant():
     xx = np.mgrid[:128, :128][1] + 0.5
     tilted = _with_discs(0.4 + 0.2 * xx / 128 + 0.2 * rng.standard_normal((128, 128)), 0.9)
     assert np.ptp(dp.estimate_background(tilted).background) > 0.1
+    assert estimate.flat and not dp.estimate_background(tilted).flat
+
+
+def test_detect_models_a_varying_background_with_tiles_and_leaves_a_flat_one_alone():
+    """``skyscene detect``'s default (``--background auto``): a gradient background gets the default prior's
+    background tiles (side = the largest radius) and is not flattened; a flat one keeps one background
+    component and its (identity) flattening; ``flatten`` and a user's prior subtract the mesh estimate."""
+    from experiments.detect import prepare
+    from model.prior import ScenePrior
+    from model.shapes import circle
+
+    rng = np.random.default_rng(8)
+    yy, xx = np.mgrid[:150, :200] + 0.5
+    image = _with_discs(0.15 + 0.25 * xx / 200 + 0.1 * yy / 150 + 0.02 * rng.standard_normal((150, 200)), 0.7)
+    image = image.astype(np.float32)
+    tile = dp.background_tile_size(image.shape)
+    assert tile == math.ceil(dp.size_range(image.shape)[1]) and tile >= 3
+    prepared, prior = prepare(image)
+    assert prior.background_tile == tile
+    np.testing.assert_array_equal(prepared, image)
+    prepared, prior = prepare(image, background="flatten")
+    assert prior.background_tile == 0 and np.abs(prepared - image).max() > 0.1
+    own = ScenePrior(types=(circle(1e-3, (3.0, 9.0)),), background_tile=20)
+    prepared, prior = prepare(image, prior=own)
+    assert prior is own and np.abs(prepared - image).max() > 0.1
+    flat_image = _with_discs(0.4 + 0.05 * rng.standard_normal((128, 128)), 0.9).astype(np.float32)
+    prepared, prior = prepare(flat_image)
+    assert prior.background_tile == 0
+    np.testing.assert_allclose(prepared, flat_image, atol=1e-6)
