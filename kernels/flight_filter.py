@@ -90,7 +90,8 @@ The algorithm per frame (annealed resample-move)
    while the budget lasts, the rest, at least ``final_pose_steps``, at ``b = 1``; "Cost per frame"
    below); at ``b = 1`` (and at every stage where ``stage_explore_steps > 0``) also the
    reversible-jump *exploration* of newly visible pixels: births (data-driven: blob-detector
-   candidates, contrast-weighted pixels, uniform), deaths, local moves (location, size, angle), an
+   candidates, whole-object candidates for objects cut by the frame's edge, contrast-weighted pixels,
+   uniform), deaths, local moves (location, size, angle), an
    independence "jump" of one object to a fresh proposal, and an equal-area type morph, all on *movable*
    objects -- those whose bounding disc meets a lag frame but misses frame ``t - L``, so their pixels
    are all in the lag frames, which are re-rendered (windowed renderer
@@ -137,24 +138,32 @@ Options weighed
   longer compile; the border drop helped flights 1-2 and lost 0.4 px on flight 0. Of 29 near-duplicate
   pairs in session 7's trace, the true object in the pair's place gained in 24, a pixel-moment refit in
   2: a merge needs a likelihood-driven refit (to ~0.05 px).
-* Measured in session 9 on the same three flights (seed 0; map F1 0.588 / 0.815 / 0.643, pose RMSE
-  1.13 / 0.08 / 0.16 px as it stands), each no gain and not kept: an anchored resize move (size and
-  centre shifted together along a frame axis, so a sliver at the frame edge can grow outwards; F1
-  0.595 / 0.714 / 0.552); whole-object birth candidates for objects cut by the frame edge (a circle
-  or square through each edge run's chord and depth, centre outside the frame; 0.486 / 0.786 / 0.600);
-  ``lag = 6`` with 8 exploration steps (the same renders; 0.571 / 0.769 / 0.696); frame 0's chains at
-  6,000 iterations (0.541 / 0.714 / 0.444); the pixel likelihood at power 0.5 (flight 0's pose RMSE
-  3.9 px). What the trace (``experiments.bench_flight --trace``) shows: every false positive is held by
+* Whole-object birth candidates for objects cut by the frame's edge (``edge_candidates``, kept):
+  measured in session 9 against the same commit in one clean tree, six flights (bench_flight seed 0
+  flights 0-2 and seed 3 flights 3-5): map F1 0.571 / 0.815 / 0.643 / 0.783 / 0.632 / 0.750 (mean
+  0.699) -> 0.649 / 0.880 / 0.643 / 0.667 / 0.636 / 0.857 (0.722), pose RMSE 1.04 / 0.08 / 0.16 /
+  0.13 / 0.09 / 0.22 -> 0.17 / 0.13 / 0.16 / 0.15 / 0.07 / 0.14 px, same speed. These single runs are
+  chaotic: a change of the frame-0 proposal's code elsewhere moved flight 0 from 1.13 to 0.40 px
+  and flight 1's F1 from 0.815 to 0.714 with this filter unchanged, and the candidates on that
+  other tree gave 0.486 / 0.786 / 0.600 -- a gain of this size is within one flight's run-to-run
+  spread and needs more flights (or seeds) to be sure of.
+* Also measured in session 9 (on the shared working tree, so against a moving base: no gain seen,
+  not kept): an anchored resize move (size and centre shifted together along a frame axis, so a
+  sliver at the frame edge can grow outwards; F1 0.595 / 0.714 / 0.552); ``lag = 6`` with 8
+  exploration steps (the same renders; 0.571 / 0.769 / 0.696); frame 0's chains at 6,000 iterations
+  (0.541 / 0.714 / 0.444); the pixel likelihood at power 0.5 (flight 0's pose RMSE 3.9 px).
+  What the trace (``experiments.bench_flight --trace``) shows: every false positive is held by
   all particles (probability 1.00: the old map has one lineage, so no summary of it and no exchange
   between particles can drop it); they are stacks of two to four components on one true object: 9 of
   the 22 on objects in view at frame 0 (in the best map by frame 4: frame 0's maps), 11 on objects
   entering the view, 12-78% of them in view when the first fragment appeared, 2 on an object born
   late at full view; the pixel values owned by many of those components spread 5-18 noise sd (object
-  and background pixels mixed: the geometry is wrong, not just duplicated). Flight 0's pose error grows from frame 22 on (0.1 px to 2.7 px, heading to
-  -1.7 deg): against the best particle's final map the drifted pose scores ~2,500 nats above the true
-  one, nearly all of it the background component (a handful of object-coloured pixels, ~300 nats each
-  at contrast / noise ~ 25, that the mis-fitted stacks leave in the background at the true pose),
-  while the true world prefers the true pose by 5,000-12,000 nats per frame.
+  and background pixels mixed: the geometry is wrong, not just duplicated). Flight 0's pose error
+  (before the edge candidates) grew from frame 22 on (0.1 px to 2.7 px, heading to -1.7 deg): against
+  the best particle's final map the drifted pose scores ~2,500 nats above the true one, nearly all of
+  it the background component (a handful of object-coloured pixels, ~300 nats each at contrast /
+  noise ~ 25, that the mis-fitted stacks leave in the background at the true pose), while the true
+  world prefers the true pose by 5,000-12,000 nats per frame.
 
 Approximations, stated
 ----------------------
@@ -770,6 +779,61 @@ def blob_candidates(config: FlightFilterConfig, contrast: Array, emphasis: Array
     return centres, jnp.asarray(radii, jnp.float32)[si], logw
 
 
+EDGE_RUNS = 3
+EDGE_CONTRAST = 0.1
+EDGE_SHARE = 0.5
+
+
+def edge_candidates(config: FlightFilterConfig, contrast: Array, emphasis: Array) -> tuple[Array, Array, Array]:
+    """Whole-object candidates for objects cut by the frame's edge: per edge, the ``EDGE_RUNS`` longest
+    runs of contrast ``> EDGE_CONTRAST`` along the edge's pixel row give a chord ``2a`` and, at the
+    run's middle, a depth ``h`` into the frame (the run of contrast inwards); a circle through the cap
+    has radius ``R = (a^2 + h^2) / (2h)`` and centre ``R - h`` outside the edge, an edge-aligned square
+    half-side ``a`` and centre ``a - h`` outside. Both are candidates (centre, equal-area radius), so an
+    object entering the view is proposed whole, its centre outside the frame, where a blob detector
+    places a small one inside (the fragment that later frames stack others on). The weights favour
+    ``emphasis`` pixels at the run's middle, like the blobs'. Data only: a fixed part of the proposal."""
+    h, w = config.shape
+    lo = min(t.size_range[0] for t in config.prior.types)
+    hi = max(t.size_range[1] for t in config.prior.types)
+    # (oriented contrast, oriented emphasis, map (along u, inward v) -> frame (x, y), outward sign)
+    edges = [(contrast, emphasis, lambda u, v: (u, v)),
+             (contrast[::-1], emphasis[::-1], lambda u, v: (u, h - v)),
+             (contrast.T, emphasis.T, lambda u, v: (v, u)),
+             (contrast.T[::-1], emphasis.T[::-1], lambda u, v: (w - v, u))]
+    centres, radii, logw = [], [], []
+    for a_img, e_img, to_frame in edges:
+        mask = a_img > EDGE_CONTRAST
+        row = mask[0]
+        m = row.shape[0]
+        idx = jnp.arange(m)
+        # next non-contrast pixel at or after i (a reverse running minimum): a run starting at i has
+        # length next_false[i] - i
+        next_false = lax.cummin(jnp.where(row, m, idx), axis=0, reverse=True)
+        start = row & ~jnp.concatenate([jnp.zeros((1,), bool), row[:-1]])
+        length, first = lax.top_k(jnp.where(start, next_false - idx, 0), EDGE_RUNS)
+        half = 0.5 * length.astype(jnp.float32)
+        mid = first.astype(jnp.float32) + half
+        col = jnp.clip(jnp.floor(mid).astype(jnp.int32), 0, m - 1)
+        depth_mask = mask[:, col]  # (D, K)
+        depth = jnp.where(jnp.all(depth_mask, axis=0), depth_mask.shape[0],
+                          jnp.argmin(depth_mask, axis=0)).astype(jnp.float32)
+        hh = jnp.maximum(depth, 1.0)
+        circle_r = jnp.clip((half * half + hh * hh) / (2.0 * hh), lo, hi)
+        square_s = jnp.clip(half, lo, hi)
+        ok = (length >= 2) & (depth >= 1)
+        weight = jnp.where(ok, jnp.log1p(30.0 * e_img[0, col].astype(jnp.float32)), -jnp.inf)
+        for v, r in ((hh - circle_r, circle_r), (hh - square_s, square_s * 2.0 / math.sqrt(math.pi))):
+            x, y = to_frame(mid, v)
+            centres.append(jnp.stack([jnp.broadcast_to(x, mid.shape), jnp.broadcast_to(y, mid.shape)], axis=-1))
+            radii.append(r)
+            logw.append(weight)
+    centres, radii, logw = jnp.concatenate(centres), jnp.concatenate(radii), jnp.concatenate(logw)
+    any_run = jnp.any(jnp.isfinite(logw))
+    logw = jnp.where(any_run, logw - jax.nn.logsumexp(jnp.where(any_run, logw, 0.0)), -jnp.inf)
+    return centres.astype(jnp.float32), radii.astype(jnp.float32), logw
+
+
 def _offset_half(config: FlightFilterConfig) -> int:
     return int(math.ceil(config.dilation / 2.0))
 
@@ -783,7 +847,9 @@ def birth_proposal(config: FlightFilterConfig, frame_padded: Array, new_pixels: 
     """With probability ``e_f`` (``config.fitted_birth_fraction`` when ``fitted`` has a candidate, else 0)
     a whole object from the fitted table ``g`` (``kernels.moves.object_proposal``), otherwise: pixel weights ``(10^-3 + |y - median|^2) (1 + 30 [pixel new])``; a centre is a drawn pixel's centre
     plus an offset uniform on ``[-(k + 1/2), k + 1/2]^2``, whose density at ``c`` is the box sum of
-    pixel probabilities over the ``(2k + 1)^2`` cells around ``floor(c)`` divided by ``(2k + 1)^2``."""
+    pixel probabilities over the ``(2k + 1)^2`` cells around ``floor(c)`` divided by ``(2k + 1)^2``; or a
+    candidate: the blob detector's (``blob_candidates``) and, with ``EDGE_SHARE`` of the candidates' mass
+    when some edge run exists, the whole objects cut by the frame's edge (``edge_candidates``)."""
     h, w = config.shape
     p = config.window
     z = frame_padded[p:p + h, p:p + w]
@@ -794,6 +860,14 @@ def birth_proposal(config: FlightFilterConfig, frame_padded: Array, new_pixels: 
     padded = jnp.pad(prob, ((e + k, e + k), (e + k, e + k)))
     box = lax.reduce_window(padded, 0.0, lax.add, (2 * k + 1, 2 * k + 1), (1, 1), "VALID")
     centres, radii, log_cand = blob_candidates(config, contrast, new_pixels)
+    e_centres, e_radii, e_log = edge_candidates(config, contrast, new_pixels)
+    # candidates: the blobs and, where some edge run exists, the cut objects' whole-object candidates
+    # (EDGE_SHARE of the candidate mass); the mixture's density is a logsumexp over both
+    has_edge = jnp.any(jnp.isfinite(e_log))
+    share = jnp.where(has_edge, EDGE_SHARE, 0.0)
+    centres = jnp.concatenate([centres, e_centres])
+    radii = jnp.concatenate([radii, e_radii])
+    log_cand = jnp.concatenate([log_cand + jnp.log1p(-share), jnp.where(has_edge, e_log + jnp.log(share), -jnp.inf)])
     cdf = jnp.cumsum(prob.reshape(-1))
     if fitted is None:
         return BirthProposal(cdf, jnp.log(box), centres, radii, log_cand)

@@ -161,6 +161,27 @@ def test_birth_proposal_density_matches_its_sampler():
         assert abs(wts.mean() - area) < 4 * mcse, (fitted is None, wts.mean(), area, mcse)
 
 
+def test_edge_candidates_propose_cut_objects_whole():
+    """A circle cut by the top edge and a square cut by the right edge (SHAPE is 40 x 48, H x W) come
+    back as whole-object candidates: centre outside the frame, within a pixel of the truth, radius
+    within a pixel (the chord and depth are measured on pixel centres)."""
+    from kernels.flight_filter import edge_candidates
+
+    h, w = SHAPE
+    yy, xx = np.mgrid[0:h, 0:w] + 0.5
+    contrast = np.zeros(SHAPE, np.float32)
+    contrast[(xx - 20.0) ** 2 + (yy + 2.0) ** 2 <= 36.0] = 0.5  # circle r 6, centre (20, -2)
+    contrast[(np.abs(yy - 22.0) <= 4.0) & (xx >= w - 3.0)] = 0.5  # square half-side 4, centre (w + 1, 22)
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16)
+    centres, radii, log_w = (np.asarray(a) for a in jax.jit(lambda c: edge_candidates(config, c, jnp.ones(SHAPE, bool))
+                                                            )(jnp.asarray(contrast)))
+    live = np.isfinite(log_w)
+    assert abs(np.exp(log_w[live]).sum() - 1.0) < 1e-5
+    for centre, radius in (((20.0, -2.0), 6.0), ((w + 1.0, 22.0), 4.0 * 2.0 / math.sqrt(math.pi))):
+        d = np.hypot(centres[live, 0] - centre[0], centres[live, 1] - centre[1]) + np.abs(radii[live] - radius)
+        assert d.min() < 1.5, (centre, centres[live], radii[live])
+
+
 def test_pose_step_schedule_spends_the_budget_whatever_the_stage_count():
     """A frame of K stages (the last at b = 1) runs exactly ``pose_budget`` pose steps, at least
     ``final_pose_steps`` of them at b = 1 and at most ``pose_steps`` after an intermediate stage; without a
