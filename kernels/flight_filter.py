@@ -142,7 +142,10 @@ Options weighed
   measured in session 9 against the same commit in one clean tree, six flights (bench_flight seed 0
   flights 0-2 and seed 3 flights 3-5): map F1 0.571 / 0.815 / 0.643 / 0.783 / 0.632 / 0.750 (mean
   0.699) -> 0.649 / 0.880 / 0.643 / 0.667 / 0.636 / 0.857 (0.722), pose RMSE 1.04 / 0.08 / 0.16 /
-  0.13 / 0.09 / 0.22 -> 0.17 / 0.13 / 0.16 / 0.15 / 0.07 / 0.14 px, same speed. These single runs are
+  0.13 / 0.09 / 0.22 -> 0.17 / 0.13 / 0.16 / 0.15 / 0.07 / 0.14 px, same speed, and the filter's own
+  log evidence (the measure of how well the particles' maps explain the frames, less noisy than F1)
+  higher on five of the six by 78,054 / 27,698 / 15,276 / 2,244 / 469 nats, lower on one by 58 (the
+  demo's flight: +2,384). These single runs' F1 and pose are
   chaotic: a change of the frame-0 proposal's code elsewhere moved flight 0 from 1.13 to 0.40 px
   and flight 1's F1 from 0.815 to 0.714 with this filter unchanged, and the candidates on that
   other tree gave 0.486 / 0.786 / 0.600 -- a gain of this size is within one flight's run-to-run
