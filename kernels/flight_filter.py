@@ -145,11 +145,10 @@ Options weighed
   0.13 / 0.09 / 0.22 -> 0.17 / 0.13 / 0.16 / 0.15 / 0.07 / 0.14 px, same speed, and the filter's own
   log evidence (the measure of how well the particles' maps explain the frames, less noisy than F1)
   higher on five of the six by 78,054 / 27,698 / 15,276 / 2,244 / 469 nats, lower on one by 58 (the
-  demo's flight: +2,384). These single runs' F1 and pose are
-  chaotic: a change of the frame-0 proposal's code elsewhere moved flight 0 from 1.13 to 0.40 px
-  and flight 1's F1 from 0.815 to 0.714 with this filter unchanged, and the candidates on that
-  other tree gave 0.486 / 0.786 / 0.600 -- a gain of this size is within one flight's run-to-run
-  spread and needs more flights (or seeds) to be sure of.
+  demo's flight: +2,384). Single runs' F1 and pose are chaotic: a change of the frame-0 proposal's
+  code elsewhere moved flight 0 from 1.13 to 0.40 px and flight 1's F1 from 0.815 to 0.714 with this
+  filter unchanged, and the candidates on that other tree gave F1 0.486 / 0.786 / 0.600 -- an F1
+  gain of this size is within one flight's run-to-run spread and needs more flights to be sure of.
 * Also measured in session 9 (on the shared working tree, so against a moving base: no gain seen,
   not kept): an anchored resize move (size and centre shifted together along a frame axis, so a
   sliver at the frame edge can grow outwards; F1 0.595 / 0.714 / 0.552); ``lag = 6`` with 8
