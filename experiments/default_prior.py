@@ -81,7 +81,12 @@ default chains/warm-up/draws, seed 0 unless said; found / false positives at p >
     tiles 38 px, flattened, tau of tiles 45  23 / 6
     tiles 19 px, flattened, tau of tiles 22  22 / 6   (and 2.3x slower: ~340 tiles)
     tiles 38 px, flattened, tau 69           23 / 2
-    tiles 38 px, not flattened, tau 69       23 / 1;  seed 1: 22 / 2
+    tiles 38 px, not flattened, tau 69       23 / 1;  seed 1: 22 / 2 (one background: 19 / 18);  seed 2: 22 / 4
+    tiles 26 px, not flattened, tau 69       22 / 4   (1.9x slower)
+
+(the default, the fifth row, through ``python -m experiments.coins``: 22 / 3 in 198 s at load ~4). Tiles
+cost ~10-30% more time per run at 38 px (the greedy start's one-hot over ``capacity + T`` components,
+the windows' per-tile sums).
 
 A flat background (every synthetic benchmark scene: ``estimate_background`` finds all 40 flat) keeps one
 background component, whose flattening is the identity, so the benchmark and the cold start are unchanged.
