@@ -2,7 +2,8 @@
 
     python -m experiments.accuracy_rjmcmc [--scenes 10] [--scene-ids 5,6,7] [--chains 4] [--warmup 1000]
                                           [--samples 1000] [--size 128] [--noise-sd 0.05] [--seed 0]
-                                          [--chain-seed S] [--close-pair-weight W] [--json] [--out DIR]
+                                          [--chain-seed S] [--close-pair-weight W] [--occlusion-fits] [--json]
+                                          [--out DIR]
 
 For each of ``--scenes`` simulated ``size x size`` images (circles and squares like the report's
 Figure 4, drawn from the study's prior, with the true count spread evenly over 3..10 and flat colours
@@ -22,7 +23,8 @@ it, ``kernels.chain_restart``; the kept draws are the exact kernel's), and repor
 ``--scene-ids`` runs only those scenes of the ``--scenes`` layout (each scene's image depends only on its
 number and ``--scenes``; the chains' random numbers depend on the subset and on ``--chain-seed``, so a
 failing scene can be rerun with other chains). ``--close-pair-weight W`` adds the close-pair merge/split
-(``CLOSE_PAIR_MOVE``) to the mixture at weight ``W``. Prints a table (or one JSON
+(``CLOSE_PAIR_MOVE``) to the mixture at weight ``W``; ``--occlusion-fits`` fits the object proposal with
+``kernels.moves.object_proposal.OCCLUSION_FITS`` on (for this process). Prints a table (or one JSON
 line with ``--json``) and writes ``accuracy.json`` into ``--out``.
 """
 
@@ -62,7 +64,9 @@ RESTART_FRACTIONS = (0.8,)
 # ~0.003 times per iteration. Added at weight 3 (--close-pair-weight 3) it gave 9/8/8 of 10 on seeds 0/1/2
 # (fixing seed 2's scenes 6 or 8 in turn) against 10/9/7 without; on seeds 0 and 1 its splits left chains
 # with a small circle hidden inside a slightly-off copy of a true one (16 nats below the truth), so it is
-# off by default until that trap is closed.
+# off by default until that trap is closed. With the object proposal's OCCLUSION_FITS (--occlusion-fits; true
+# objects with no candidate within 0.25 px 15 -> 8 over seeds 0-2) seeds 0/1/2 gave 10/8/8 without it and
+# -/9/8 with it at weight 3 (seed 0 not run): better candidates alone do not reach 9/10 on every seed.
 CLOSE_PAIR_MOVE = "split_merge_close"
 CHUNK = 200
 """Iterations per compiled call of the batch sampler; restarts happen at multiples of it."""
@@ -196,6 +200,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "--seed alone, so repeats of a scene with other chains differ only here")
     parser.add_argument("--close-pair-weight", type=float, default=0.0,
                         help=f"weight of the {CLOSE_PAIR_MOVE} move in the mixture (default 0: not used)")
+    parser.add_argument("--occlusion-fits", action="store_true",
+                        help="fit the object proposal with its occlusion fits (object_proposal.OCCLUSION_FITS)")
     parser.add_argument("--json", action="store_true", help="print one JSON line instead of the table")
     add_common_options(parser, default_out="accuracy")
 
@@ -212,6 +218,10 @@ def run(args: argparse.Namespace) -> int:
     if ids[-1] >= args.scenes:
         raise UserError(f"--scene-ids: scene {ids[-1]} is not among the {args.scenes} scenes (0..{args.scenes - 1})")
     out = output_folder(args.out)
+    if args.occlusion_fits:
+        from kernels.moves import object_proposal
+
+        object_proposal.OCCLUSION_FITS = True  # read by every fit of this process
 
     prior = study_prior(args.size, args.noise_sd)
     # scene i is the same image whichever subset runs (its seed and count follow from i and --scenes)
@@ -237,6 +247,7 @@ def run(args: argparse.Namespace) -> int:
         "num_scenes": len(rows), "num_correct": int(sum(r["correct"] for r in rows)),
         "chains": args.chains, "iterations_per_chain": args.warmup + args.samples, "size": args.size,
         "noise_sd": args.noise_sd, "chain_seed": chain_seed, "close_pair_weight": args.close_pair_weight,
+        "occlusion_fits": bool(args.occlusion_fits),
         "total_wall_seconds": wall,
         "max_rhat_count": max(rhat_k) if rhat_k else None, "max_rhat_log_lik": max(rhat_ll) if rhat_ll else None,
         "scenes": rows,

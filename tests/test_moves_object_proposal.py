@@ -142,3 +142,29 @@ def test_border_refit_recovers_the_angle_of_a_clipped_square():
                      angle_starts=3)
         reached += _shape_scores(t, score, px, py, np.array([fit]), 0.0, 100.0)[0] >= best - 1e-6
     assert reached >= 8, reached
+
+
+def test_occlusion_fits_place_occluded_and_crowded_objects(monkeypatch):
+    """Scenes 7 and 8 of the accuracy study's seed 2 (``experiments.accuracy_rjmcmc``): a square beside a
+    circle of a similar colour, and a circle behind another at the image border. The default score alone
+    leaves their candidates 0.04 rad and 2.3 px off; with ``OCCLUSION_FITS`` a candidate lies within 0.7 px
+    (centre and size) and 0.01 rad of the truth."""
+    from experiments.accuracy_rjmcmc import simulate, study_prior, true_counts
+    from kernels.moves import object_proposal
+
+    prior = study_prior(128, 0.05)
+
+    def has_candidate(scene_id: int, obj: int) -> bool:
+        image, truth = simulate(2000 + scene_id, prior, 128, 0.05, true_counts(10)[scene_id])
+        prop = fit_object_proposal(np.asarray(image), prior)
+        x, y, size, angle = (float(np.asarray(getattr(truth, n))[obj]) for n in ("x", "y", "size", "angle"))
+        period = prior.types[int(truth.kind[obj])].angle_period
+        d_angle = np.abs(np.asarray(prop.angle) - angle)
+        d_angle = np.minimum(d_angle, period - d_angle) if period > 0 else d_angle
+        return bool(np.any(np.isfinite(prop.log_weight) & (prop.kind == int(truth.kind[obj]))
+                           & (np.abs(prop.x - x) < 0.7) & (np.abs(prop.y - y) < 0.7)
+                           & (np.abs(prop.size - size) < 0.7) & (d_angle < 0.01)))
+
+    assert not has_candidate(8, 0)
+    monkeypatch.setattr(object_proposal, "OCCLUSION_FITS", True)
+    assert has_candidate(7, 6) and has_candidate(8, 0)

@@ -45,6 +45,11 @@ accepted; ``_refit`` can also refit a border-cut rotatable type from several ang
 region has the same total weight, shared among its types' candidates in proportion to ``IoU^4``, the overlap
 of the region (with its edge pixels) and the refitted shape, so a round region proposes mostly circles and a
 square one squares. Every candidate comes in the two widths of ``CANDIDATE_WIDTHS``.
+
+The pixel score a refit maximises cannot tell whether an object is in front of or behind the regions it
+overlaps, nor which side an occluder's edge pixels went to, and the wrong guess moves a candidate by a pixel
+or more; ``OCCLUSION_FITS`` (off by default) refits each region and type under three scores and keeps the
+distinct fits.
 """
 
 from __future__ import annotations
@@ -260,12 +265,40 @@ def _size_for_area(obj_type, area: float) -> float:
     return float(np.clip(grid[np.argmin(np.abs(areas - area))], lo, hi))
 
 
+OCCLUSION_FITS = False
+"""Refit every region and type under two more pixel scores, with the wider pattern search
+(``WIDE_PATTERN_STEPS``), and score background pixels of neither colour, and large regions of another
+colour than the image median's, as other objects' (``_candidates``; module docstring). Off by default: the
+candidates improve (true objects of the accuracy study's seeds 0-2 with no candidate within 0.25 px: 15 ->
+8), but the study's count accuracy did not (seeds 0/1/2: 10/9/7 of 10 off, 10/8/8 on; with
+``split_merge_close`` at weight 3: 9/8/8 off, -/9/8 on), and the table costs up to three refits per region.
+
+* The FRONT fit scores the other regions' pixels by the log likelihood ratio of the candidate's colour
+  against the region's own (median) colour, as if the object were in front of them (the default score
+  leaves them free: the object may be hidden behind them), so a visible object does not grow into a
+  neighbour of a similar colour (scene 7 of seed 2: the square's only candidate was 0.04 rad off).
+* The OWN-COLOUR fit scores the region's pixels more than ``NEITHER_SDS`` noise sds from its colour as
+  another object's: the watershed gives an occluder's edge pixels to either side, and scored against the
+  background they push the shape off the occluder (scene 8 of seed 2: a circle behind another at the image
+  border came out 2.3 px off).
+
+The distinct fits (more than 0.1 px or 0.033 rad apart) share the region's weight."""
+NEITHER_SDS = 3.0
+"""A pixel more than this many noise sds from a colour is not of that colour (``OCCLUSION_FITS``)."""
+BACKGROUND_SDS = 2.0
+"""With ``OCCLUSION_FITS``, a region too large for any type is background only if its median colour is within
+this many noise sds of the image median (objects merged into one large region occlude)."""
+
+
 REFIT_SWEEPS = 3
 """Coordinate-ascent sweeps of a candidate's refit (``_refine``)."""
 
 
 PATTERN_STEPS = (0.3, 0.15, 0.08, 0.04, 0.02, 0.01)
 """Step lengths (px; rad / 10 for the angle) of the joint pattern search after the coordinate sweeps."""
+WIDE_PATTERN_STEPS = (1.0, 0.6) + PATTERN_STEPS
+"""The steps with ``OCCLUSION_FITS``: the coarse sweeps can stop a whole pixel off (one pixel row outside the
+object, one inside missed: only a shift of a pixel gains), which steps of 0.3 px never cross."""
 PATTERN_MOVES = 8
 """Most improving pattern-search moves per step length."""
 
@@ -332,7 +365,7 @@ def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: flo
     directions = np.array([e for e in itertools.product((-1.0, 0.0, 1.0), repeat=dims) if any(e)])
     directions = np.pad(directions, ((0, 0), (0, 4 - dims)))
     current = float(_shape_scores(obj_type, score, px, py, params[None], lo, hi)[0])
-    for h in PATTERN_STEPS:
+    for h in (WIDE_PATTERN_STEPS if OCCLUSION_FITS else PATTERN_STEPS):
         step = directions * np.array([h, h, h, h / 10.0])
         for _ in range(PATTERN_MOVES):
             values = _shape_scores(obj_type, score, px, py, params[None] + step, lo, hi)
@@ -426,6 +459,12 @@ def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_s
         # regions larger than every type are background: the refit keeps candidates off them
         a_max = max(float(t.area(t.size_range[1], t.size_range[1])) for t in prior.types)
         large = np.concatenate([[True], areas > 1.6 * a_max])
+        # ... unless their colour is not the background's (the image median): objects merged into one large
+        # region are occluders to the objects they overlap, not background
+        if OCCLUSION_FITS and np.any(large[1:]):
+            big = index[large[1:]]
+            med = ndimage.median(grey, labels=labels, index=big)
+            large[big] = np.abs(np.asarray(med) - np.median(grey)) <= BACKGROUND_SDS * noise_sd
         half = [int(math.ceil(t.max_circumradius())) + 4 for t in prior.types]
         pad = max(half) + 2
         padded_grey, padded_labels = np.pad(grey, pad), np.pad(labels, pad)
@@ -469,15 +508,42 @@ def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_s
                 # the log likelihood ratio "object colour vs background colour" of each pixel (clipped: a
                 # pixel of neither colour is an occluder or a neighbour, which the shape may extend under)
                 llr = np.clip(((patch - c_bg) ** 2 - (patch - c_in) ** 2) / (2.0 * noise_sd ** 2), -8.0, 8.0)
-                score = np.where(on, np.where(region | like_in | bg, llr, -0.05), 0.0)
+                # a background pixel of neither colour is an object the background region swallowed (a region
+                # merged into a large one): an occluder, free like the other regions' pixels
+                neither = OCCLUSION_FITS & (bg & (np.abs(patch - c_bg) > NEITHER_SDS * noise_sd)
+                           & (np.abs(patch - c_in) > NEITHER_SDS * noise_sd))
+                score = np.where(on, np.where((region | like_in | bg) & ~neither, llr, -0.05), 0.0)
                 reach = t.max_circumradius() + 2.0
                 at_border = min(cx, cy, grey.shape[1] - cx, grey.shape[0] - cy) < reach
-                cx, cy, size, angle = _refit(t, score, gx + 0.5, gy + 0.5, cx, cy, size, angle, at_border)
-                shape_mask = _shape_mask(t, size, angle, gx + 0.5 - cx, gy + 0.5 - cy)
+                fits = [_refit(t, score, gx + 0.5, gy + 0.5, cx, cy, size, angle, at_border)]
+                # the same fit as if the object were in FRONT of the other regions it overlaps: their pixels
+                # scored by the log likelihood ratio of its colour against THEIR colour (the default score
+                # treats them as hidden: free)
+                lab_win = padded_labels[win]
+                others = on & ~region & ~bg & (lab_win > 0)
+                if OCCLUSION_FITS and np.any(others):
+                    ids = np.unique(lab_win[others])
+                    med = np.zeros(int(ids.max()) + 1)
+                    med[ids] = ndimage.median(patch, labels=lab_win, index=ids)
+                    c_other = med[np.where(others, lab_win, 0)]
+                    llr_other = np.clip(((patch - c_other) ** 2 - (patch - c_in) ** 2) / (2.0 * noise_sd ** 2),
+                                        -8.0, 8.0)
+                    other = _refit(t, np.where(others, llr_other, score), gx + 0.5, gy + 0.5, cx, cy, size, angle,
+                                   at_border)
+                    fits.append(other)
+                # ... and with the region's pixels of another colour scored as another object's (the watershed
+                # gives an occluder's edge pixels to either side)
+                foreign = region & (np.abs(patch - c_in) > NEITHER_SDS * noise_sd)
+                if OCCLUSION_FITS and np.any(foreign):
+                    fits.append(_refit(t, np.where(foreign, -0.05, score), gx + 0.5, gy + 0.5, cx, cy, size, angle,
+                                       at_border))
+                fits = [f for n, f in enumerate(fits) if all(max(abs(f[0] - g[0]), abs(f[1] - g[1]), abs(f[2] - g[2]),
+                                                                3.0 * abs(f[3] - g[3])) > 0.1 for g in fits[:n])]
                 own = region | (like_in & bg)  # the region with its edge pixels
-                shape_mask = shape_mask & on
-                iou = float(np.sum(shape_mask & own) / max(np.sum(shape_mask | own), 1))
-                rows.append((max(iou, 0.05) ** 4, float(area), m, cx, cy, size, angle, int(lab)))
+                for fx, fy, fs, fa in fits:
+                    shape_mask = _shape_mask(t, fs, fa, gx + 0.5 - fx, gy + 0.5 - fy) & on
+                    iou = float(np.sum(shape_mask & own) / max(np.sum(shape_mask | own), 1))
+                    rows.append((max(iou, 0.05) ** 4 / len(fits), float(area), m, fx, fy, fs, fa, int(lab)))
     # every region gets the same total weight, shared among its types by IoU^4 (the type of the shape
     # the region looks like); a partly hidden or clipped region has a low IoU with every type but its
     # candidate is as good as any other after the refit
