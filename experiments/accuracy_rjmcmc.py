@@ -2,8 +2,8 @@
 
     python -m experiments.accuracy_rjmcmc [--scenes 10] [--scene-ids 5,6,7] [--chains 4] [--warmup 1000]
                                           [--samples 1000] [--size 128] [--noise-sd 0.05] [--seed 0]
-                                          [--chain-seed S] [--close-pair-weight W] [--occlusion-fits] [--json]
-                                          [--out DIR]
+                                          [--chain-seed S] [--close-pair-weight W] [--no-occlusion-fits]
+                                          [--json] [--out DIR]
 
 For each of ``--scenes`` simulated ``size x size`` images (circles and squares like the report's
 Figure 4, drawn from the study's prior, with the true count spread evenly over 3..10 and flat colours
@@ -22,9 +22,10 @@ it, ``kernels.chain_restart``; the kept draws are the exact kernel's), and repor
 
 ``--scene-ids`` runs only those scenes of the ``--scenes`` layout (each scene's image depends only on its
 number and ``--scenes``; the chains' random numbers depend on the subset and on ``--chain-seed``, so a
-failing scene can be rerun with other chains). ``--close-pair-weight W`` adds the close-pair merge/split
-(``CLOSE_PAIR_MOVE``) to the mixture at weight ``W``; ``--occlusion-fits`` fits the object proposal with
-``kernels.moves.object_proposal.OCCLUSION_FITS`` on (for this process). Prints a table (or one JSON
+failing scene can be rerun with other chains). ``--close-pair-weight W`` puts the close-pair merge/split
+(``CLOSE_PAIR_MOVE``) in the mixture at weight ``W`` (default ``CLOSE_PAIR_WEIGHT``; 0 leaves it out). The
+object proposal is fitted with ``kernels.moves.object_proposal.OCCLUSION_FITS`` on (set for this process;
+``--no-occlusion-fits`` keeps the library default, off). Prints a table (or one JSON
 line with ``--json``) and writes ``accuracy.json`` into ``--out``.
 """
 
@@ -63,11 +64,12 @@ RESTART_FRACTIONS = (0.8,)
 # the pair's first object uniformly among ~9, so on seed 2's scene 6 the gainful merge (~15 nats) was proposed
 # ~0.003 times per iteration. Added at weight 3 (--close-pair-weight 3) it gave 9/8/8 of 10 on seeds 0/1/2
 # (fixing seed 2's scenes 6 or 8 in turn) against 10/9/7 without; on seeds 0 and 1 its splits left chains
-# with a small circle hidden inside a slightly-off copy of a true one (16 nats below the truth), so it is
-# off by default until that trap is closed. With the object proposal's OCCLUSION_FITS (--occlusion-fits; true
-# objects with no candidate within 0.25 px 15 -> 8 over seeds 0-2) seeds 0/1/2 gave 10/8/8 without it and
-# -/9/8 with it at weight 3 (seed 0 not run): better candidates alone do not reach 9/10 on every seed.
+# with a small circle hidden inside a slightly-off copy of a true one (16 nats below the truth), so it was
+# left out. The object proposal's OCCLUSION_FITS (true objects with no candidate within
+# 0.25 px: 15 -> 8 over seeds 0-2) places the candidates its merges and splits land on: with both, seeds 0/1/2
+# gave 10/9/8 of 10 (OCCLUSION_FITS alone 10/8/8, neither 10/9/7), so the study uses both.
 CLOSE_PAIR_MOVE = "split_merge_close"
+CLOSE_PAIR_WEIGHT = 3.0
 CHUNK = 200
 """Iterations per compiled call of the batch sampler; restarts happen at multiples of it."""
 
@@ -144,7 +146,7 @@ def simulate(seed: int, prior, size: int, noise_sd: float, count: int):
     return paint(k_noise, prior, scene, appearance, (size, size), noise_sd), scene
 
 
-def move_weights(close_pair_weight: float = 0.0) -> dict[str, float]:
+def move_weights(close_pair_weight: float = CLOSE_PAIR_WEIGHT) -> dict[str, float]:
     """``{move: weight}`` of the study: ``MOVES``/``WEIGHTS``, plus ``CLOSE_PAIR_MOVE`` when its weight is > 0."""
     weights = dict(zip(MOVES, WEIGHTS))
     if close_pair_weight > 0:
@@ -153,7 +155,7 @@ def move_weights(close_pair_weight: float = 0.0) -> dict[str, float]:
 
 
 def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, samples: int,
-               close_pair_weight: float = 0.0) -> list[dict]:
+               close_pair_weight: float = CLOSE_PAIR_WEIGHT) -> list[dict]:
     """Empty-start runs of every scene in one compiled batch (``experiments.batched_posterior``: the images
     are traced arguments of one compilation): per scene the count posterior and R-hats."""
     import arviz as az
@@ -198,10 +200,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chain-seed", type=int, default=None,
                         help="seed of the chains' random numbers (default 1000 * --seed + 500); the images follow "
                              "--seed alone, so repeats of a scene with other chains differ only here")
-    parser.add_argument("--close-pair-weight", type=float, default=0.0,
-                        help=f"weight of the {CLOSE_PAIR_MOVE} move in the mixture (default 0: not used)")
-    parser.add_argument("--occlusion-fits", action="store_true",
-                        help="fit the object proposal with its occlusion fits (object_proposal.OCCLUSION_FITS)")
+    parser.add_argument("--close-pair-weight", type=float, default=CLOSE_PAIR_WEIGHT,
+                        help=f"weight of the {CLOSE_PAIR_MOVE} move in the mixture (default {CLOSE_PAIR_WEIGHT:g}; "
+                             "0: not used)")
+    parser.add_argument("--no-occlusion-fits", dest="occlusion_fits", action="store_false",
+                        help="fit the object proposal without its occlusion fits (object_proposal.OCCLUSION_FITS)")
     parser.add_argument("--json", action="store_true", help="print one JSON line instead of the table")
     add_common_options(parser, default_out="accuracy")
 
