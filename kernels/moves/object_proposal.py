@@ -270,8 +270,9 @@ OCCLUSION_FITS = False
 (``WIDE_PATTERN_STEPS``), and score background pixels of neither colour, and large regions of another
 colour than the image median's, as other objects' (``_candidates``; module docstring). Off by default: the
 candidates improve (true objects of the accuracy study's seeds 0-2 with no candidate within 0.25 px: 15 ->
-8), but the study's count accuracy did not (seeds 0/1/2: 10/9/7 of 10 off, 10/8/8 on; with
-``split_merge_close`` at weight 3: 9/8/8 off, -/9/8 on), and the table costs up to three refits per region.
+8), and the study uses them (seeds 0/1/2: 10/9/7 of 10 off, 10/8/8 on; with ``split_merge_close`` at weight
+3: 9/8/8 off, 10/9/8 on), but a fit costs 2.4 times the CPU (1.14 -> 2.72 CPU-s per 128 x 128 image) and
+detection and the flights have not been measured with them.
 
 * The FRONT fit scores the other regions' pixels by the log likelihood ratio of the candidate's colour
   against the region's own (median) colour, as if the object were in front of them (the default score
