@@ -321,10 +321,20 @@ def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None
 # -- sampling and summaries ----------------------------------------------------------------------------
 def fitted_proposal(image: np.ndarray, prior):
     """The image-fitted object proposal (``kernels.moves.object_proposal``), fitted once per image: the
-    greedy start's candidates and the kernel's fitted moves share it."""
+    greedy start's candidates and the kernel's fitted moves share it.
+
+    With one background component (``prior.background_tile == 0``) every region is also refitted as in
+    front of its neighbours and with its off-colour pixels as an occluder's (``occlusion_fits``): those
+    scores compare pixels with ONE background colour, which is what that model says. With background tiles
+    the model's background colour varies, the single-colour rules misfire, and they stay off. Measured
+    (quiet, ``python -m experiments.bench_detection``, 40 flat scenes): F1 0.917 / 0.965 / 0.941 / 0.960
+    at noise sd 0.02 / 0.05 / 0.1 / 0.2 without them, 0.936 / 1.000 / 1.000 / 0.960 with them, at 7.4
+    against 4.3 s per image; on the coins photograph (tiles) they took 24 found / 2 false positives in
+    88 s to 22 / 3 in 151 s."""
     from kernels.moves.object_proposal import default_num_candidates, fit_object_proposal
 
-    return fit_object_proposal(np.asarray(image), prior, num_candidates=default_num_candidates(prior))
+    return fit_object_proposal(np.asarray(image), prior, num_candidates=default_num_candidates(prior),
+                               occlusion_fits=prior.background_tile == 0)
 
 
 def initial_scene(image: np.ndarray, prior, init: str = KERNEL_INIT, proposal=None):

@@ -270,3 +270,20 @@ def test_precompile_needs_a_given_proposal():
     sampler = SequentialSampler(detect.build_kernel(0, {"birth_death_fit": 1.0}), prior, chains=2, chunk=10)
     assert sampler.precompile(prepared, warmup=5) is False
     assert sampler._pending is None
+
+
+def test_occlusion_fits_follow_the_background_model(monkeypatch):
+    """The fitted proposal refits under the occlusion scores with one background colour, not with tiles."""
+    import dataclasses
+
+    from experiments.default_prior import default_prior
+    from kernels.moves import object_proposal
+
+    seen = []
+    monkeypatch.setattr(object_proposal, "fit_object_proposal",
+                        lambda image, prior, **kw: seen.append(kw["occlusion_fits"]))
+    prior = default_prior((64, 64), ("circle",))
+    image = np.zeros((64, 64), np.float32)
+    detect.fitted_proposal(image, prior)
+    detect.fitted_proposal(image, dataclasses.replace(prior, background_tile=16))
+    assert seen == [True, False]

@@ -154,9 +154,9 @@ def test_occlusion_fits_place_occluded_and_crowded_objects(monkeypatch):
 
     prior = study_prior(128, 0.05)
 
-    def has_candidate(scene_id: int, obj: int) -> bool:
+    def has_candidate(scene_id: int, obj: int, occlusion_fits: bool | None) -> bool:
         image, truth = simulate(2000 + scene_id, prior, 128, 0.05, true_counts(10)[scene_id])
-        prop = fit_object_proposal(np.asarray(image), prior)
+        prop = fit_object_proposal(np.asarray(image), prior, occlusion_fits=occlusion_fits)
         x, y, size, angle = (float(np.asarray(getattr(truth, n))[obj]) for n in ("x", "y", "size", "angle"))
         period = prior.types[int(truth.kind[obj])].angle_period
         d_angle = np.abs(np.asarray(prop.angle) - angle)
@@ -165,6 +165,7 @@ def test_occlusion_fits_place_occluded_and_crowded_objects(monkeypatch):
                            & (np.abs(prop.x - x) < 0.7) & (np.abs(prop.y - y) < 0.7)
                            & (np.abs(prop.size - size) < 0.7) & (d_angle < 0.01)))
 
-    assert not has_candidate(8, 0)
-    monkeypatch.setattr(object_proposal, "OCCLUSION_FITS", True)
-    assert has_candidate(7, 6) and has_candidate(8, 0)
+    assert not has_candidate(8, 0, None)  # the module default: off
+    assert has_candidate(7, 6, True)
+    monkeypatch.setattr(object_proposal, "OCCLUSION_FITS", True)  # None follows the module default
+    assert has_candidate(8, 0, None)

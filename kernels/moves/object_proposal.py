@@ -271,8 +271,11 @@ OCCLUSION_FITS = False
 colour than the image median's, as other objects' (``_candidates``; module docstring). Off by default: the
 candidates improve (true objects of the accuracy study's seeds 0-2 with no candidate within 0.25 px: 15 ->
 8), and the study uses them (seeds 0/1/2: 10/9/7 of 10 off, 10/8/8 on; with ``split_merge_close`` at weight
-3: 9/8/8 off, 10/9/8 on), but a fit costs 2.4 times the CPU (1.14 -> 2.72 CPU-s per 128 x 128 image) and
-detection and the flights have not been measured with them.
+3: 9/8/8 off, 10/9/8 on), but a fit costs 2.4 times the CPU (1.14 -> 2.72 CPU-s per 128 x 128 image).
+``skyscene detect`` asks for them (``fit_object_proposal(occlusion_fits=True)``) when its prior has one
+background colour: ``bench_detection`` F1 0.917/0.965/0.941/0.960 -> 0.936/1.000/1.000/0.960 at noise sd
+0.02/0.05/0.1/0.2. The flight filter keeps the default: on ``bench_flight --flights 3 --seed 0`` they took
+map F1 0.649/0.880/0.643 -> 0.541/0.667/0.786 and flight 0's pose RMSE 0.17 -> 1.34 px.
 
 * The FRONT fit scores the other regions' pixels by the log likelihood ratio of the candidate's colour
   against the region's own (median) colour, as if the object were in front of them (the default score
@@ -317,7 +320,8 @@ def _shape_scores(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, p
 
 
 def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: float, cy: float, size: float,
-            angle: float, at_border: bool = False, pattern: bool = True) -> tuple[float, float, float, float]:
+            angle: float, at_border: bool = False, pattern: bool = True,
+            wide: bool = False) -> tuple[float, float, float, float]:
     """A candidate refitted to its region: ascent of ``S(theta) = sum_{p in shape(theta)} score_p`` over
     ``theta = (centre, size, angle)``: ``REFIT_SWEEPS`` coarse coordinate sweeps, a joint pattern search,
     then a fine coordinate sweep (each coordinate step moves to the middle of the best plateau).
@@ -366,7 +370,7 @@ def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: flo
     directions = np.array([e for e in itertools.product((-1.0, 0.0, 1.0), repeat=dims) if any(e)])
     directions = np.pad(directions, ((0, 0), (0, 4 - dims)))
     current = float(_shape_scores(obj_type, score, px, py, params[None], lo, hi)[0])
-    for h in (WIDE_PATTERN_STEPS if OCCLUSION_FITS else PATTERN_STEPS):
+    for h in (WIDE_PATTERN_STEPS if wide else PATTERN_STEPS):
         step = directions * np.array([h, h, h, h / 10.0])
         for _ in range(PATTERN_MOVES):
             values = _shape_scores(obj_type, score, px, py, params[None] + step, lo, hi)
@@ -394,12 +398,12 @@ score at the border is not a better candidate; off until the score handles them.
 
 
 def _refit(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: float, cy: float, size: float,
-           angle: float, at_border: bool,
-           angle_starts: int = BORDER_ANGLE_STARTS) -> tuple[float, float, float, float]:
+           angle: float, at_border: bool, angle_starts: int = BORDER_ANGLE_STARTS,
+           wide: bool = False) -> tuple[float, float, float, float]:
     """``_refine`` from the moments' angle; for a rotatable type cut by the border, also from the best
     (highest score ``S``) of the coarse sweeps' fits from the other ``angle_starts - 1`` angles, and
     the better of the two full refits (the pattern search, most of a refit's cost, runs at most twice)."""
-    fit = _refine(obj_type, score, px, py, cx, cy, size, angle, at_border)
+    fit = _refine(obj_type, score, px, py, cx, cy, size, angle, at_border, wide=wide)
     period = obj_type.angle_period
     if not (at_border and period > 0 and angle_starts > 1):
         return fit
@@ -407,14 +411,18 @@ def _refit(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: floa
     starts = [float(np.mod(angle + k * period / angle_starts, period)) for k in range(1, angle_starts)]
     coarse = [_refine(obj_type, score, px, py, cx, cy, size, a, at_border, pattern=False) for a in starts]
     values = _shape_scores(obj_type, score, px, py, np.asarray(coarse, np.float64), lo, hi)
-    other = _refine(obj_type, score, px, py, *coarse[int(np.argmax(values))], at_border)
+    other = _refine(obj_type, score, px, py, *coarse[int(np.argmax(values))], at_border, wide=wide)
     both = _shape_scores(obj_type, score, px, py, np.asarray([fit, other], np.float64), lo, hi)
     return other if both[1] > both[0] else fit
 
 
 def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | None = None,
-                        p_prior: float = 0.2, num_candidates: int | None = None) -> ObjectProposal:
-    """The candidate table of ``image`` (module docstring): NumPy arrays, ``num_candidates`` rows."""
+                        p_prior: float = 0.2, num_candidates: int | None = None,
+                        occlusion_fits: bool | None = None) -> ObjectProposal:
+    """The candidate table of ``image`` (module docstring): NumPy arrays, ``num_candidates`` rows.
+    ``occlusion_fits``: refit every region also under the front and own-colour scores (``OCCLUSION_FITS``,
+    the default when None)."""
+    occlusion = OCCLUSION_FITS if occlusion_fits is None else bool(occlusion_fits)
     grey = np.asarray(image, np.float64)
     if grey.ndim == 3:
         grey = grey.mean(axis=-1)
@@ -422,8 +430,8 @@ def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | 
     noise = estimate_noise_sd(grey) if noise_sd is None else float(noise_sd)
     rows = []
     for scale in GRADIENT_SCALES:
-        rows.extend(_candidates(grey, prior, _regions(grey, noise, scale), noise))
-    rows.extend(_candidates(grey, prior, _foreground_regions(grey, noise), noise))
+        rows.extend(_candidates(grey, prior, _regions(grey, noise, scale), noise, occlusion))
+    rows.extend(_candidates(grey, prior, _foreground_regions(grey, noise), noise, occlusion))
     if not rows:
         return prior_only_proposal(n_rows)
     rows.sort(key=lambda r: -r[1])  # largest regions first; the smallest are dropped past n_rows
@@ -447,8 +455,10 @@ def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | 
     return ObjectProposal(**out)
 
 
-def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_sd: float) -> list[tuple]:
-    """``(weight, area, kind, x, y, size, angle)`` of every object-sized region of ``labels``."""
+def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_sd: float,
+                occlusion: bool = False) -> list[tuple]:
+    """``(weight, area, kind, x, y, size, angle)`` of every object-sized region of ``labels``; ``occlusion``:
+    also the ``OCCLUSION_FITS`` refits."""
     num = int(labels.max())
     rows = []
     if num > 0:
@@ -462,7 +472,7 @@ def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_s
         large = np.concatenate([[True], areas > 1.6 * a_max])
         # ... unless their colour is not the background's (the image median): objects merged into one large
         # region are occluders to the objects they overlap, not background
-        if OCCLUSION_FITS and np.any(large[1:]):
+        if occlusion and np.any(large[1:]):
             big = index[large[1:]]
             med = ndimage.median(grey, labels=labels, index=big)
             large[big] = np.abs(np.asarray(med) - np.median(grey)) <= BACKGROUND_SDS * noise_sd
@@ -511,18 +521,18 @@ def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_s
                 llr = np.clip(((patch - c_bg) ** 2 - (patch - c_in) ** 2) / (2.0 * noise_sd ** 2), -8.0, 8.0)
                 # a background pixel of neither colour is an object the background region swallowed (a region
                 # merged into a large one): an occluder, free like the other regions' pixels
-                neither = OCCLUSION_FITS & (bg & (np.abs(patch - c_bg) > NEITHER_SDS * noise_sd)
+                neither = occlusion & (bg & (np.abs(patch - c_bg) > NEITHER_SDS * noise_sd)
                            & (np.abs(patch - c_in) > NEITHER_SDS * noise_sd))
                 score = np.where(on, np.where((region | like_in | bg) & ~neither, llr, -0.05), 0.0)
                 reach = t.max_circumradius() + 2.0
                 at_border = min(cx, cy, grey.shape[1] - cx, grey.shape[0] - cy) < reach
-                fits = [_refit(t, score, gx + 0.5, gy + 0.5, cx, cy, size, angle, at_border)]
+                fits = [_refit(t, score, gx + 0.5, gy + 0.5, cx, cy, size, angle, at_border, wide=occlusion)]
                 # the same fit as if the object were in FRONT of the other regions it overlaps: their pixels
                 # scored by the log likelihood ratio of its colour against THEIR colour (the default score
                 # treats them as hidden: free)
                 lab_win = padded_labels[win]
                 others = on & ~region & ~bg & (lab_win > 0)
-                if OCCLUSION_FITS and np.any(others):
+                if occlusion and np.any(others):
                     ids = np.unique(lab_win[others])
                     med = np.zeros(int(ids.max()) + 1)
                     med[ids] = ndimage.median(patch, labels=lab_win, index=ids)
@@ -530,14 +540,14 @@ def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_s
                     llr_other = np.clip(((patch - c_other) ** 2 - (patch - c_in) ** 2) / (2.0 * noise_sd ** 2),
                                         -8.0, 8.0)
                     other = _refit(t, np.where(others, llr_other, score), gx + 0.5, gy + 0.5, cx, cy, size, angle,
-                                   at_border)
+                                   at_border, wide=True)
                     fits.append(other)
                 # ... and with the region's pixels of another colour scored as another object's (the watershed
                 # gives an occluder's edge pixels to either side)
                 foreign = region & (np.abs(patch - c_in) > NEITHER_SDS * noise_sd)
-                if OCCLUSION_FITS and np.any(foreign):
+                if occlusion and np.any(foreign):
                     fits.append(_refit(t, np.where(foreign, -0.05, score), gx + 0.5, gy + 0.5, cx, cy, size, angle,
-                                       at_border))
+                                       at_border, wide=True))
                 fits = [f for n, f in enumerate(fits) if all(max(abs(f[0] - g[0]), abs(f[1] - g[1]), abs(f[2] - g[2]),
                                                                 3.0 * abs(f[3] - g[3])) > 0.1 for g in fits[:n])]
                 own = region | (like_in & bg)  # the region with its edge pixels
