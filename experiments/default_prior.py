@@ -84,7 +84,8 @@ default chains/warm-up/draws, seed 0 unless said; found / false positives at p >
     tiles 38 px, not flattened, tau 69       23 / 1;  seed 1: 22 / 2 (one background: 19 / 18);  seed 2: 22 / 4
     tiles 26 px, not flattened, tau 69       22 / 4   (1.9x slower)
 
-(the default, the fifth row, through ``python -m experiments.coins``: 22 / 3 in 198 s at load ~4). Tiles
+(the default, the fifth row, through ``python -m experiments.coins``: 22 / 3 in 198 s at load ~4, with
+another engineer's candidate-fit changes in the tree; on the final code, quiet: 24 / 2 in 88-93 s). Tiles
 cost ~10-30% more time per run at 38 px (the greedy start's one-hot over ``capacity + T`` components,
 the windows' per-tile sums).
 

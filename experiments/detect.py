@@ -278,9 +278,9 @@ def parse_moves(text: str) -> dict[str, float]:
 BACKGROUND_MODES = ("auto", "tiles", "flatten", "raw")
 """``--background``: ``auto`` (default) -- for the default prior, background tiles where the mesh estimate
 finds a varying background, else as ``flatten`` (a flat background's flattening changes nothing); with
-``--prior``, as ``flatten``. ``tiles`` -- the default prior with background tiles of the largest object's
-radius (``default_prior.background_tile_size``), the image as it is. ``flatten`` -- the mesh background
-subtracted, one background component. ``raw`` -- neither."""
+``--prior``, as ``flatten``. ``tiles`` -- background tiles (a given prior's ``[background] tile_size``, else
+of the largest object's radius: ``default_prior.background_tile_size``), the image as it is. ``flatten`` --
+the mesh background subtracted. ``raw`` -- neither."""
 
 
 def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None, background: str = "auto"):
@@ -302,9 +302,11 @@ def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None
         raise ValueError(f"background must be one of {BACKGROUND_MODES}, got {background!r}")
     # the mesh background serves the mode choice, the flattening and the correlation area: estimated once
     estimate = estimate_background(image) if background != "raw" or prior is None else None
-    tiles = prior is None and (background == "tiles" or (background == "auto" and not estimate.flat))
+    tiles = background == "tiles" or (prior is None and background == "auto" and not estimate.flat)
     flatten = background in ("auto", "flatten") and not tiles
     prepared = flatten_background(image, estimate)[0] if flatten else np.asarray(image, np.float32)
+    if prior is not None and tiles and prior.background_tile <= 0:
+        prior = dataclasses.replace(prior, background_tile=background_tile_size(image.shape[:2]))
     if prior is None:
         # a photograph's residual texture is correlated over many pixels: the default prior coarsens the
         # likelihood by its measured correlation area (1 for white noise: the exact likelihood)

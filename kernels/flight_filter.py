@@ -782,8 +782,11 @@ def blob_candidates(config: FlightFilterConfig, contrast: Array, emphasis: Array
 
 
 EDGE_RUNS = 3
+"""Runs of contrast per frame edge that give whole-object candidates (``edge_candidates``)."""
 EDGE_CONTRAST = 0.1
+"""A pixel's contrast (absolute difference from the frame's median) above which it is in a run."""
 EDGE_SHARE = 0.5
+"""The edge candidates' share of the birth candidates' mass when some edge run exists (``birth_proposal``)."""
 
 
 def edge_candidates(config: FlightFilterConfig, contrast: Array, emphasis: Array) -> tuple[Array, Array, Array]:

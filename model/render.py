@@ -169,12 +169,17 @@ def component_log_likelihood(prior: ScenePrior, stats: ComponentStatistics, back
     return jnp.concatenate([obj, jnp.sum(back, axis=-1)])
 
 
+def owner_log_likelihoods(prior: ScenePrior, owner: OwnerMap, image: Image,
+                          capacity: int) -> tuple[ComponentStatistics, Array]:
+    """The statistics and ``(C + T,)`` log marginals of the components of ``owner`` (slots, then the ``T``
+    background tiles: ``background_segments``)."""
+    tiles = num_background_tiles(prior, image.shape[:2])
+    stats = component_statistics(background_segments(prior, owner, capacity), image, capacity + tiles, prior.centre)
+    return stats, component_log_likelihood(prior, stats, tiles)
+
+
 def log_likelihood(prior: ScenePrior, scene: Scene, image: Image) -> Array:
     """``log p(image | scene)`` by a full render (report eq. 3, colour parameters integrated out), raised to
     the prior's likelihood power."""
-    shape = image.shape[:2]
-    capacity = scene.active.shape[0]
-    tiles = num_background_tiles(prior, shape)
-    owner = background_segments(prior, owner_map(prior, scene, shape), capacity)
-    stats = component_statistics(owner, image, capacity + tiles, prior.centre)
-    return jnp.sum(component_log_likelihood(prior, stats, tiles))
+    owner = owner_map(prior, scene, image.shape[:2])
+    return jnp.sum(owner_log_likelihoods(prior, owner, image, scene.active.shape[0])[1])

@@ -64,9 +64,9 @@ from jax.scipy.special import gammaln
 
 from model.appearance import LOG_2PI, NormalInverseGamma, log_likelihood_known_gaussian
 from model.prior import ScenePrior, circumradius
-from model.render import (ComponentStatistics, as_channels, background_grid, background_segments,
-                          component_log_likelihood, component_statistics, coverage, num_background_tiles, owner_map,
-                          pixel_centres, powered_statistics, tile_index)
+from model.render import (ComponentStatistics, as_channels, background_grid, coverage,
+                          num_background_tiles, owner_log_likelihoods, owner_map, pixel_centres, powered_statistics,
+                          tile_index)
 from model.scene import Scene
 from model.types import Array, Image, OwnerMap
 
@@ -421,11 +421,8 @@ def fixed_window_change(prior: ScenePrior, image: Image, cache: LikelihoodCache,
 
 def init_cache(prior: ScenePrior, scene: Scene, image: Image) -> LikelihoodCache:
     """Render ``scene`` on ``image`` in full."""
-    shape = image.shape[:2]
-    owner = owner_map(prior, scene, shape)
-    capacity, tiles = scene.active.shape[0], num_background_tiles(prior, shape)
-    stats = component_statistics(background_segments(prior, owner, capacity), image, capacity + tiles, prior.centre)
-    comp = component_log_likelihood(prior, stats, tiles)
+    owner = owner_map(prior, scene, image.shape[:2])
+    stats, comp = owner_log_likelihoods(prior, owner, image, scene.active.shape[0])
     return LikelihoodCache(owner, stats, comp, jnp.sum(comp))
 
 

@@ -183,6 +183,14 @@ def test_detect_models_a_varying_background_with_tiles_and_leaves_a_flat_one_alo
     own = ScenePrior(types=(circle(1e-3, (3.0, 9.0)),), background_tile=20)
     prepared, prior = prepare(image, prior=own)
     assert prior is own and np.abs(prepared - image).max() > 0.1
+    # --background tiles with a user's prior: its own tiles, else the default tile side; never flattened
+    prepared, prior = prepare(image, prior=own, background="tiles")
+    assert prior is own
+    np.testing.assert_array_equal(prepared, image)
+    untiled = ScenePrior(types=(circle(1e-3, (3.0, 9.0)),))
+    prepared, prior = prepare(image, prior=untiled, background="tiles")
+    assert prior.background_tile == tile and prior.types == untiled.types
+    np.testing.assert_array_equal(prepared, image)
     flat_image = _with_discs(0.4 + 0.05 * rng.standard_normal((128, 128)), 0.9).astype(np.float32)
     prepared, prior = prepare(flat_image)
     assert prior.background_tile == 0
