@@ -275,17 +275,39 @@ def _split_slot(k_refit: PRNGKey, k_new: PRNGKey, prior: ScenePrior, prop: Objec
     return refit, split, free, r_new, offset
 
 
+def _merge_slots(key: PRNGKey, prior: ScenePrior, prop: ObjectProposal, scene: Scene, j: Array, i: Array,
+                 shape) -> Scene:
+    """The merge side shared by the pair moves: ``nu' ~ Q(. | nu_j, nu_i)`` replaces ``nu_j``, ``nu_i`` deleted."""
+    pair = jnp.stack([j, i])
+    merged = replace_slot(scene, j, **draw_local(key, prior, prop, scene, pair, jnp.ones((2,), bool), shape))
+    return replace_slot(merged, i, active=False)
+
+
+def _log_pair_refit_ratio(prior: ScenePrior, prop: ObjectProposal, two: Scene, pair: Array, one_scene: Scene,
+                          j: Array, shape) -> Array:
+    """``log Q(nu'_j | two[pair]) - log Q(two[j] | nu'_j)``, with ``nu'_j = one_scene[j]``: the pair moves'
+    refit densities, split side (``two`` after, ``one_scene`` before) and merge side (before and after
+    swapped, the ratio negated)."""
+    return (log_local_density(prior, prop, two, pair, jnp.ones((2,), bool), one_scene, j, shape)
+            - log_local_density(prior, prop, one_scene, j[None], jnp.ones((1,), bool), two, j, shape))
+
+
+def _pair_move_parts(ctx: MoveContext, proposal: ObjectProposal | None, p_prior: float):
+    """``(prior, shape, prop, log_f0)``: what both pair moves close over; ``log_f0(scene, slot)`` is the new
+    object's prior density without its location (``split_merge.log_density_without_location``)."""
+    prior, shape = ctx.prior, ctx.shape
+
+    def log_f0(scene: Scene, slot) -> Array:
+        return log_density_without_location(prior, scene, slot, shape)
+
+    return prior, shape, context_proposal(ctx, proposal, p_prior), log_f0
+
+
 def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | None = None,
                                 p_prior: float = 0.2) -> Move:
     """Merge a pair into one object drawn from the candidates near the pair, or the reverse split (module
     docstring)."""
-    prior, shape = ctx.prior, ctx.shape
-    prop = context_proposal(ctx, proposal, p_prior)
-    one = jnp.ones((1,), bool)
-    both = jnp.ones((2,), bool)
-
-    def log_f0(scene: Scene, slot) -> Array:
-        return log_density_without_location(prior, scene, slot, shape)
+    prior, shape, prop, log_f0 = _pair_move_parts(ctx, proposal, p_prior)
 
     def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
@@ -305,20 +327,16 @@ def build_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal | Non
         pair_after = jnp.stack([j, free])
         log_ratio_split = (jnp.log(count.astype(jnp.float32)) - jnp.log(b_split.astype(jnp.float32))
                            + log_box_area(prior, refit, j) - log_f0(split, free)
-                           + log_local_density(prior, prop, split, pair_after, both, scene, j, shape)
-                           - log_local_density(prior, prop, scene, j[None], one, split, j, shape))
+                           + _log_pair_refit_ratio(prior, prop, split, pair_after, scene, j, shape))
 
         # merge: i among the others centred in box_j; nu' ~ Q(. | nu_j, nu_i) replaces nu_j, nu_i deleted
         r_old = circumradius(prior, scene.kind[j], scene.size[j], scene.size2[j])
         neighbours = centred_in_box(scene, scene.x[j], scene.y[j], r_old) & (slot_ids != j)
         i, b_merge = choose_slot(k_i, neighbours)
-        pair = jnp.stack([j, i])
-        merged = replace_slot(scene, j, **draw_local(k_merge, prior, prop, scene, pair, both, shape))
-        merged = replace_slot(merged, i, active=False)
+        merged = _merge_slots(k_merge, prior, prop, scene, j, i, shape)
         log_ratio_merge = -(jnp.log((count - 1).astype(jnp.float32)) - jnp.log(b_merge.astype(jnp.float32))
                             + log_box_area(prior, scene, j) - log_f0(scene, i)
-                            + log_local_density(prior, prop, scene, pair, both, merged, j, shape)
-                            - log_local_density(prior, prop, merged, j[None], one, scene, j, shape))
+                            + _log_pair_refit_ratio(prior, prop, scene, jnp.stack([j, i]), merged, j, shape))
 
         return split_or_merge(k_acc, is_split, (split, jnp.stack([j, free]), log_ratio_split,
                                                 (count >= 1) & (count < capacity) & (b_split >= 1)),
@@ -353,13 +371,7 @@ def build_close_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal
                                       p_prior: float = 0.2) -> Move:
     """Merge a close pair (drawn by proximity) into one object drawn from the candidates near it, or the reverse
     split with the new object's centre near the old one's (module docstring, "Close-pair merge/split")."""
-    prior, shape = ctx.prior, ctx.shape
-    prop = context_proposal(ctx, proposal, p_prior)
-    one = jnp.ones((1,), bool)
-    both = jnp.ones((2,), bool)
-
-    def log_f0(scene: Scene, slot) -> Array:
-        return log_density_without_location(prior, scene, slot, shape)
+    prior, shape, prop, log_f0 = _pair_move_parts(ctx, proposal, p_prior)
 
     def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
@@ -380,8 +392,7 @@ def build_close_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal
         pair_after = jnp.stack([j, free])
         log_ratio_split = (jnp.log(k_f) + jnp.log(k_f + 1.0) + log_w_split - log_f0(split, free)
                            - _log_offset_density(offset, r_new)
-                           + log_local_density(prior, prop, split, pair_after, both, scene, j, shape)
-                           - log_local_density(prior, prop, scene, j[None], one, split, j, shape))
+                           + _log_pair_refit_ratio(prior, prop, split, pair_after, scene, j, shape))
 
         # merge: (j, i) ~ w_ji / W; nu' ~ Q(. | nu_j, nu_i) replaces nu_j, nu_i deleted
         lw = close_pair_log_weights(prior, scene)
@@ -390,14 +401,12 @@ def build_close_pair_split_merge_move(ctx: MoveContext, proposal: ObjectProposal
         flat = jax.random.categorical(k_pair, jnp.where(has_pair, lw, 0.0).reshape(-1))
         mj, mi = (flat // capacity).astype(jnp.int32), (flat % capacity).astype(jnp.int32)
         pair = jnp.stack([mj, mi])
-        merged = replace_slot(scene, mj, **draw_local(k_merge, prior, prop, scene, pair, both, shape))
-        merged = replace_slot(merged, mi, active=False)
+        merged = _merge_slots(k_merge, prior, prop, scene, mj, mi, shape)
         r_old = circumradius(prior, scene.kind[mj], scene.size[mj], scene.size2[mj])
         old_offset = jnp.stack([scene.x[mi] - scene.x[mj], scene.y[mi] - scene.y[mj]])
         log_ratio_merge = -(jnp.log(k_f - 1.0) + jnp.log(k_f) + lw[mj, mi] - log_total - log_f0(scene, mi)
                             - _log_offset_density(old_offset, r_old)
-                            + log_local_density(prior, prop, scene, pair, both, merged, mj, shape)
-                            - log_local_density(prior, prop, merged, mj[None], one, scene, mj, shape))
+                            + _log_pair_refit_ratio(prior, prop, scene, pair, merged, mj, shape))
 
         return split_or_merge(k_acc, is_split, (split, pair_after, log_ratio_split,
                                                 (count >= 1) & (count < capacity) & jnp.isfinite(log_w_split)),
