@@ -2,7 +2,8 @@
 
 ``skimage.data.coins()`` (303 x 384 grey, bundled with scikit-image) shows 24 coins on a darker, unevenly
 lit background. The detector runs exactly as ``skyscene detect coins.png --types circle`` would: default
-prior scaled to the image (its uneven background modelled by background tiles, ``--background auto``),
+prior scaled to the image (its uneven background subtracted as a smooth mesh estimate and what is left
+modelled by background tiles, ``--background auto``),
 default chains, warm-up and draws -- no per-image tuning. Detections with probability >= 0.5 are matched to
 the 24 reference coins (``experiments.coins_truth``) at IoU >= 0.5 (``experiments.detection_metrics``).
 

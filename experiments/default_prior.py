@@ -73,8 +73,9 @@ defect: any homogeneous dark patch gains by being split off as an "object". So w
 finds a varying background (not ``flat``), ``skyscene detect``'s default prior cuts the image into a fixed
 grid of background tiles of side ``background_tile_size`` = ``ceil(r_hi)`` = ``s / 8`` (the largest
 object's radius), each tile's background pixels a collapsed NIG component of their own with this same
-prior (``ScenePrior.background_tile``, ``model.render``), and passes the image unflattened; the likelihood
-power is still ``1 / tau`` of the mesh residual. Measured on the coins photograph (23:00 UTC, load 3-5,
+prior (``ScenePrior.background_tile``, ``model.render``), and passes the image flattened: the background
+is the smooth mesh surface plus one constant level per tile. The likelihood power is still ``1 / tau`` of
+the mesh residual. Measured on the coins photograph (23:00 UTC, load 3-5,
 default chains/warm-up/draws, seed 0 unless said; found / false positives at p >= 0.5):
 
     one background, flattened (before)       23 / 8
@@ -84,16 +85,34 @@ default chains/warm-up/draws, seed 0 unless said; found / false positives at p >
     tiles 38 px, not flattened, tau 69       23 / 1;  seed 1: 22 / 2 (one background: 19 / 18);  seed 2: 22 / 4
     tiles 26 px, not flattened, tau 69       22 / 4   (1.9x slower)
 
-(the default, the fifth row, through ``python -m experiments.coins``: 22 / 3 in 198 s at load ~4, with
-another engineer's candidate-fit changes in the tree; on the final code, quiet: 24 / 2 in 88-93 s). Tiles
-cost ~10-30% more time per run at 38 px (the greedy start's one-hot over ``capacity + T`` components,
-the windows' per-tile sums).
+(the fifth row, through ``python -m experiments.coins``: 22 / 3 in 198 s at load ~4, with another
+engineer's candidate-fit changes in the tree; on session 9's final code, quiet: 24 / 2 in 88-93 s, seeds 1
+and 2: 22 / 2 and 22 / 4). Tiles cost ~10-30% more time per run at 38 px (the greedy start's one-hot over
+``capacity + T`` components, the windows' per-tile sums).
+
+Why the tiles alone left false positives: a tile's background has one level, but the photograph's
+background falls by up to 0.06 (3 noise sd) across one 38-px tile near the top, where the light falls off.
+The false positives were large discs (radius 19-37) *behind* the coins whose visible part is the darker
+side of the gaps of two to four tiles: splitting each tile's background into a brighter and a darker part
+gained 4-8 nats of (coarsened) likelihood per disc, and the count posterior carried ~6 such discs besides
+the 24 coins (count mean 30.5). Subtracting the mesh surface first takes the gradient out of the tiles:
+re-scored on three posterior draws of the unflattened model (each object left out in turn), the coins'
+own gains stay 27-137 nats (changes -2..+13) while the background discs' that gained over 4 nats fall by
+5-14 nats, to -7..+3. On the final code (``python -m
+experiments.coins --seed S``, load 4-7): tiles on the image as it is 24 / 2 (count mean 30.5; seeds 1, 2:
+22 / 2, 22 / 4); flattened and tiled (the default) 24 / 0, 24 / 1, 24 / 0 for seeds 0, 1, 2 (count mean
+26.5, 28.4, 25.7), in no more time (168 s against 227 s for seed 0 at the same load). Seed 1's one false
+positive is a disc at the right border over the photograph's brighter edge band. (The session-9 row
+"tiles 38 px, flattened, tau 69: 23 / 2" above was measured before the candidate-fit and occlusion
+changes of that session.)
 
 A flat background (every synthetic benchmark scene: ``estimate_background`` finds all 40 flat) keeps one
 background component, whose flattening is the identity, so the benchmark and the cold start are unchanged.
-Not chosen: tiles always (on a flat background they only add parameters); a polynomial-mean background
-(NIG Bayesian regression: per-component statistics ``sum x^a y^b z`` in the window engine), which tiles
-made unnecessary to try within this session.
+Not chosen: tiles always (on a flat background they only add parameters); a linear mean per tile (NIG
+Bayesian regression on ``(1, x, y)``: ten statistics per tile in the window engine instead of three), which
+in the same re-scoring also sent the background discs to -17..+1 nats but took up to 33 nats from coins
+near tile corners; the mesh surface subtracted first does the same job with no change to the likelihood
+engine.
 """
 
 from __future__ import annotations

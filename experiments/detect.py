@@ -7,11 +7,12 @@ Pipeline
    line and no output folder is touched.
 2. **Prior and background.** Without ``--prior`` the defaults of ``experiments.default_prior`` are used
    (sizes and rates scaled to the image, appearance prior from the image's noise level). Where the
-   sigma-clipped mesh estimate finds a varying background, the default prior models it inside the
-   likelihood with background tiles (``ScenePrior.background_tile``, side = the largest object's radius;
-   ``--background auto``, the default), so a slowly varying background in a photograph is not explained by
-   spurious objects; ``--background flatten`` subtracts the mesh estimate instead (``flatten_background``,
-   also what ``auto`` does with ``--prior``). The default prior's
+   sigma-clipped mesh estimate finds a varying background, ``--background auto`` (the default) subtracts
+   that smooth estimate (``flatten_background``) and the default prior models what is left inside the
+   likelihood with background tiles (``ScenePrior.background_tile``, side = the largest object's radius), so
+   a slowly varying background in a photograph is not explained by spurious objects; ``--background
+   flatten`` only subtracts the mesh estimate (also what ``auto`` does with ``--prior``), ``tiles`` only
+   tiles the image as it is. The default prior's
    likelihood power is ``1 / tau``, ``tau`` the correlation area of the background residual
    (``default_prior.correlation_area``): 1 for white noise, ~1/69 for the coins photograph, whose
    residual texture would otherwise be explained by dozens of background-coloured discs.
@@ -156,8 +157,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: the detector's tuned mixture)")
     parser.add_argument("--background", choices=BACKGROUND_MODES, default="auto",
                         help="a varying background: modelled by background tiles (tiles), subtracted first as a "
-                             "smooth mesh estimate (flatten), neither (raw), or auto (default: tiles where the "
-                             "default prior sees a varying background, else flatten)")
+                             "smooth mesh estimate (flatten), neither (raw), or auto (default: the mesh estimate "
+                             "subtracted, and background tiles where the default prior sees a varying background)")
     parser.add_argument("--no-restart", action="store_true",
                         help="do not restart stuck chains from the best chain during warm-up (restarts are "
                              "on by default; one-device runs only)")
@@ -276,19 +277,21 @@ def parse_moves(text: str) -> dict[str, float]:
 
 
 BACKGROUND_MODES = ("auto", "tiles", "flatten", "raw")
-"""``--background``: ``auto`` (default) -- for the default prior, background tiles where the mesh estimate
-finds a varying background, else as ``flatten`` (a flat background's flattening changes nothing); with
-``--prior``, as ``flatten``. ``tiles`` -- background tiles (a given prior's ``[background] tile_size``, else
-of the largest object's radius: ``default_prior.background_tile_size``), the image as it is. ``flatten`` --
-the mesh background subtracted. ``raw`` -- neither."""
+"""``--background``: ``auto`` (default) -- the mesh background subtracted, and for the default prior
+background tiles on top where the mesh estimate finds a varying background (``default_prior``, "Background
+tiles": the tiles' constant levels cannot follow the gradient inside a tile, the smooth estimate can); a
+flat background keeps one component, and its flattening changes nothing; with ``--prior``, as ``flatten``.
+``tiles`` -- background tiles (a given prior's ``[background] tile_size``, else of the largest object's
+radius: ``default_prior.background_tile_size``), the image as it is. ``flatten`` -- the mesh background
+subtracted. ``raw`` -- neither."""
 
 
 def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None, background: str = "auto"):
     """The image the sampler sees and the prior: ``(prepared_image, prior)``.
 
-    ``background`` (``BACKGROUND_MODES``) says how a varying background is handled: in the likelihood by
-    background tiles (the default prior's ``background_tile``; the image is not flattened), or by
-    subtracting the smooth mesh background first (``experiments.default_prior``). Without ``prior`` the
+    ``background`` (``BACKGROUND_MODES``) says how a varying background is handled: by subtracting the
+    smooth mesh background first (``experiments.default_prior``), in the likelihood by background tiles (the
+    default prior's ``background_tile``), or both (``auto`` on a varying background). Without ``prior`` the
     default prior for ``types`` is built from the image, its likelihood power from the mesh background
     residual's correlation area (``default_prior.likelihood_power``: 1 for white noise). ``UserError`` if a
     given prior does not fit the image (an intensity map of another shape).
@@ -303,7 +306,7 @@ def prepare(image: np.ndarray, *, types: Sequence[str] | None = None, prior=None
     # the mesh background serves the mode choice, the flattening and the correlation area: estimated once
     estimate = estimate_background(image) if background != "raw" or prior is None else None
     tiles = background == "tiles" or (prior is None and background == "auto" and not estimate.flat)
-    flatten = background in ("auto", "flatten") and not tiles
+    flatten = background in ("auto", "flatten")
     prepared = flatten_background(image, estimate)[0] if flatten else np.asarray(image, np.float32)
     if prior is not None and tiles and prior.background_tile <= 0:
         prior = dataclasses.replace(prior, background_tile=background_tile_size(image.shape[:2]))

@@ -162,9 +162,10 @@ def test_a_flat_background_under_strong_noise_is_estimated_constant():
 
 
 def test_detect_models_a_varying_background_with_tiles_and_leaves_a_flat_one_alone():
-    """``skyscene detect``'s default (``--background auto``): a gradient background gets the default prior's
-    background tiles (side = the largest radius) and is not flattened; a flat one keeps one background
-    component and its (identity) flattening; ``flatten`` and a user's prior subtract the mesh estimate."""
+    """``skyscene detect``'s default (``--background auto``): a gradient background is flattened and gets the
+    default prior's background tiles (side = the largest radius); a flat one keeps one background
+    component and its (identity) flattening; ``flatten`` and a user's prior subtract the mesh estimate,
+    ``tiles`` leaves the image as it is."""
     from experiments.detect import prepare
     from model.prior import ScenePrior
     from model.shapes import circle
@@ -177,7 +178,9 @@ def test_detect_models_a_varying_background_with_tiles_and_leaves_a_flat_one_alo
     assert tile == math.ceil(dp.size_range(image.shape)[1]) and tile >= 3
     prepared, prior = prepare(image)
     assert prior.background_tile == tile
-    np.testing.assert_array_equal(prepared, image)
+    flattened, _ = dp.flatten_background(image)
+    np.testing.assert_array_equal(prepared, flattened)
+    assert np.abs(prepared - image).max() > 0.1
     prepared, prior = prepare(image, background="flatten")
     assert prior.background_tile == 0 and np.abs(prepared - image).max() > 0.1
     own = ScenePrior(types=(circle(1e-3, (3.0, 9.0)),), background_tile=20)
@@ -186,6 +189,9 @@ def test_detect_models_a_varying_background_with_tiles_and_leaves_a_flat_one_alo
     # --background tiles with a user's prior: its own tiles, else the default tile side; never flattened
     prepared, prior = prepare(image, prior=own, background="tiles")
     assert prior is own
+    np.testing.assert_array_equal(prepared, image)
+    prepared, prior = prepare(image, background="tiles")
+    assert prior.background_tile == tile
     np.testing.assert_array_equal(prepared, image)
     untiled = ScenePrior(types=(circle(1e-3, (3.0, 9.0)),))
     prepared, prior = prepare(image, prior=untiled, background="tiles")
