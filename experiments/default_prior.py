@@ -99,9 +99,9 @@ the 24 coins (count mean 30.5). Subtracting the mesh surface first takes the gra
 re-scored on three posterior draws of the unflattened model (each object left out in turn), the coins'
 own gains stay 27-137 nats (changes -2..+13) while the background discs' that gained over 4 nats fall by
 5-14 nats, to -7..+3. On the final code (``python -m
-experiments.coins --seed S``, load 4-7): tiles on the image as it is 24 / 2 (count mean 30.5; seeds 1, 2:
-22 / 2, 22 / 4); flattened and tiled (the default) 24 / 0, 24 / 1, 24 / 0 for seeds 0, 1, 2 (count mean
-26.5, 28.4, 25.7), in no more time (168 s against 227 s for seed 0 at the same load). Seed 1's one false
+experiments.coins --seed S``, load 4-7): tiles on the image as it is 24 / 2, 24 / 3, 24 / 5 for seeds 0,
+1, 2 (count mean 30.5, 30.4, 30.8; 227, 147, 151 s); flattened and tiled (the default) 24 / 0, 24 / 1,
+24 / 0 (count mean 26.5, 28.4, 25.7; 168, 187, 139 s: no slower, within the load's noise). Seed 1's one false
 positive is a disc at the right border over the photograph's brighter edge band. (The session-9 row
 "tiles 38 px, flattened, tau 69: 23 / 2" above was measured before the candidate-fit and occlusion
 changes of that session.)
