@@ -335,11 +335,19 @@ def fitted_proposal(image: np.ndarray, prior):
     (quiet, ``python -m experiments.bench_detection``, 40 flat scenes): F1 0.917 / 0.965 / 0.941 / 0.960
     at noise sd 0.02 / 0.05 / 0.1 / 0.2 without them, 0.936 / 1.000 / 1.000 / 0.960 with them, at 7.4
     against 4.3 s per image; on the coins photograph (tiles) they took 24 found / 2 false positives in
-    88 s to 22 / 3 in 151 s."""
+    88 s to 22 / 3 in 151 s. For the same reason the colour parts of two-colour regions are proposed too
+    (``colour_splits``: an object beside one of a colour a noise sd or two away had no candidate of its
+    own; the front fit keeps a part's candidate off its neighbour). Measured (load ~4, the same command,
+    paired): F1 0.936 / 1.000 / 1.000 / 0.960 -> 0.964 / 1.000 / 1.000 / 0.960, type accuracy 0.955 / 1.000
+    / 0.977 / 0.972 -> 0.970 / 1.000 / 1.000 / 0.944, errors listed by ``--errors`` 17 -> 12 (scene 28's
+    group: 5 false positives, a miss and a type error gone; scene 32's border group: 1 -> 3 false
+    positives; at sd 0.2 one small circle cut by the border is called a square at p 0.68), 12.1 -> 11.3 s
+    per image."""
     from kernels.moves.object_proposal import default_num_candidates, fit_object_proposal
 
+    one_colour = prior.background_tile == 0
     return fit_object_proposal(np.asarray(image), prior, num_candidates=default_num_candidates(prior),
-                               occlusion_fits=prior.background_tile == 0)
+                               occlusion_fits=one_colour, colour_splits=one_colour)
 
 
 def initial_scene(image: np.ndarray, prior, init: str = KERNEL_INIT, proposal=None):

@@ -169,3 +169,33 @@ def test_occlusion_fits_place_occluded_and_crowded_objects(monkeypatch):
     assert has_candidate(7, 6, True)
     monkeypatch.setattr(object_proposal, "OCCLUSION_FITS", True)  # None follows the module default
     assert has_candidate(8, 0, None)
+
+
+def test_colour_splits_propose_an_object_beside_one_of_a_close_colour():
+    """Scene 28 of the detection benchmark (noise sd 0.02): a disc (colour 0.94) in front of a square
+    (0.91: 1.75 noise sds apart) and behind another square. Every segmentation joins disc and square into
+    one region whose one colour fits neither, and the nearest circle candidate covers the pair (8 px off);
+    with ``colour_splits`` the region's colour parts give one within 0.5 px. A single flat disc is not
+    split."""
+    from experiments.bench_detection import SHAPE, simulation_prior
+    from experiments.default_prior import default_prior
+    from kernels.moves.object_proposal import _colour_split_regions, _regions
+    from model.simulate import simulate_scene
+
+    image, _ = simulate_scene(jax.random.fold_in(jax.random.PRNGKey(0), 28), simulation_prior(), SHAPE, noise_sd=0.02)
+    image = np.asarray(image, np.float64)
+    prior = default_prior(SHAPE)  # the detector's
+    disc = (24.38, 98.08, 8.47)
+
+    def near_disc(colour_splits: bool) -> bool:
+        prop = fit_object_proposal(image, prior, occlusion_fits=True, colour_splits=colour_splits)
+        d = np.sqrt((prop.x - disc[0]) ** 2 + (prop.y - disc[1]) ** 2 + (prop.size - disc[2]) ** 2)
+        return bool(np.any(np.isfinite(prop.log_weight) & (prop.kind == 0) & (d < 0.5)))
+
+    assert not near_disc(False)
+    assert near_disc(True)
+    yy, xx = np.mgrid[:64, :64] + 0.5
+    one = np.where((xx - 30.2) ** 2 + (yy - 33.7) ** 2 <= 9.0 ** 2, 0.94, 0.67)
+    one = one + 0.02 * np.random.default_rng(3).standard_normal(one.shape)
+    for scale in (1.0, 2.0):
+        assert _colour_split_regions(one, _regions(one, 0.02, scale), 0.02, prior)[1] == []

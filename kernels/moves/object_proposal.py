@@ -49,7 +49,9 @@ square one squares. Every candidate comes in the two widths of ``CANDIDATE_WIDTH
 The pixel score a refit maximises cannot tell whether an object is in front of or behind the regions it
 overlaps, nor which side an occluder's edge pixels went to, and the wrong guess moves a candidate by a pixel
 or more; ``OCCLUSION_FITS`` (off by default) refits each region and type under three scores and keeps the
-distinct fits.
+distinct fits. Two touching objects whose colours differ by only a noise sd or two share one region of
+every segmentation, and a region's one colour fits neither; ``COLOUR_SPLITS`` (off by default) also
+proposes the colour parts of such regions (``_colour_split_regions``).
 """
 
 from __future__ import annotations
@@ -242,6 +244,77 @@ def _foreground_regions(grey: np.ndarray, noise_sd: float) -> np.ndarray:
     return labels.astype(np.int32)
 
 
+COLOUR_SPLIT_SDS = 1.2
+"""With ``COLOUR_SPLITS``, a region's two colour parts must differ by this many noise sds (median against
+median). A split of one flat colour by its smoothed values differs by ~0.6 sd (the smoothed value's
+regression on the pixel's), and its parts are speckled, not one component each."""
+COLOUR_SPLIT_COMPONENT = 0.5
+"""... and the largest connected component of each part must hold at least this fraction of its pixels."""
+
+
+def _colour_split_regions(grey: np.ndarray, labels: np.ndarray, noise_sd: float, prior: ScenePrior) -> tuple[np.ndarray, list[int]]:
+    """``labels`` with every two-colour object region cut into its colour parts, and the new parts' labels.
+
+    Two touching objects whose colours differ by one or two noise sds share one region of the gradient
+    and foreground segmentations (their edge is below the gradient test), and the region's single colour
+    fits neither. Each object-sized region (area up to twice the largest type's, colour not the image
+    median's) is split at the two-means threshold of its smoothed values (``FOREGROUND_SMOOTHING``); it
+    is cut when both parts' largest connected components hold ``COLOUR_SPLIT_COMPONENT`` of their pixels
+    and are of object size, their median colours differ by ``COLOUR_SPLIT_SDS`` noise sds, and neither is
+    within ``BACKGROUND_SDS`` of the image median (such a part is the region's rim of background pixels).
+    The cut region's pixels outside the two components keep its label.
+    """
+    from scipy import ndimage
+
+    out = labels.copy()
+    new: list[int] = []
+    num = int(labels.max())
+    if num == 0:
+        return out, new
+    a_lo = min(float(t.area(t.size_range[0], t.size_range[0])) for t in prior.types)
+    a_max = max(float(t.area(t.size_range[1], t.size_range[1])) for t in prior.types)
+    smooth = ndimage.gaussian_filter(grey, FOREGROUND_SMOOTHING)
+    level = float(np.median(grey))
+    next_label = num + 1
+    for lab, sl in zip(range(1, num + 1), ndimage.find_objects(labels)):
+        if sl is None:
+            continue
+        region = labels[sl] == lab
+        area = int(region.sum())
+        if not (2 * 0.4 * a_lo <= area <= 2 * a_max) or abs(float(np.median(grey[sl][region])) - level) <= BACKGROUND_SDS * noise_sd:
+            continue
+        values = smooth[sl][region]
+        t = 0.5 * (np.quantile(values, 0.25) + np.quantile(values, 0.75))
+        for _ in range(10):
+            hi, lo = values > t, values <= t
+            if not (hi.any() and lo.any()):
+                break
+            t = 0.5 * (values[hi].mean() + values[lo].mean())
+        parts = []
+        for part in (region & (smooth[sl] > t), region & (smooth[sl] <= t)):
+            comp, n = ndimage.label(part)
+            if n == 0:
+                break
+            sizes = np.bincount(comp.reshape(-1))[1:]
+            biggest = comp == (int(np.argmax(sizes)) + 1)
+            if sizes.max() < COLOUR_SPLIT_COMPONENT * part.sum() or sizes.max() < 0.4 * a_lo:
+                break
+            parts.append(biggest)
+        if len(parts) < 2:
+            continue
+        colours = [float(np.median(grey[sl][part])) for part in parts]
+        # a part of the background's colour is the region's rim of background pixels, not an object
+        if (abs(colours[0] - colours[1]) < COLOUR_SPLIT_SDS * noise_sd
+                or min(abs(c - level) for c in colours) <= BACKGROUND_SDS * noise_sd):
+            continue
+        window = out[sl]
+        for part in parts:
+            window[part] = next_label
+            new.append(next_label)
+            next_label += 1
+    return out, new
+
+
 def _shape_mask(obj_type, size: float, angle: float, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
     ca, sa = math.cos(angle), math.sin(angle)
     u, v = ca * dx + sa * dy, -sa * dx + ca * dy
@@ -287,6 +360,11 @@ map F1 0.649/0.880/0.643 -> 0.541/0.667/0.786 and flight 0's pose RMSE 0.17 -> 1
   border came out 2.3 px off).
 
 The distinct fits (more than 0.1 px or 0.033 rad apart) share the region's weight."""
+COLOUR_SPLITS = False
+"""Also propose the colour parts of two-colour regions (``_colour_split_regions``). Off by default (the
+flight filter and the kernel's own fit keep the table as it was); ``skyscene detect`` asks for them with one
+background colour, as for ``OCCLUSION_FITS``, whose front fit is what keeps a part's candidate from
+growing back into its neighbour of a similar colour."""
 NEITHER_SDS = 3.0
 """A pixel more than this many noise sds from a colour is not of that colour (``OCCLUSION_FITS``)."""
 BACKGROUND_SDS = 2.0
@@ -418,20 +496,26 @@ def _refit(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: floa
 
 def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | None = None,
                         p_prior: float = 0.2, num_candidates: int | None = None,
-                        occlusion_fits: bool | None = None) -> ObjectProposal:
+                        occlusion_fits: bool | None = None, colour_splits: bool | None = None) -> ObjectProposal:
     """The candidate table of ``image`` (module docstring): NumPy arrays, ``num_candidates`` rows.
     ``occlusion_fits``: refit every region also under the front and own-colour scores (``OCCLUSION_FITS``,
-    the default when None)."""
+    the default when None); ``colour_splits``: also the candidates of two-colour regions' colour parts
+    (``COLOUR_SPLITS``, the default when None)."""
     occlusion = OCCLUSION_FITS if occlusion_fits is None else bool(occlusion_fits)
+    splits = COLOUR_SPLITS if colour_splits is None else bool(colour_splits)
     grey = np.asarray(image, np.float64)
     if grey.ndim == 3:
         grey = grey.mean(axis=-1)
     n_rows = default_num_candidates(prior) if num_candidates is None else int(num_candidates)
     noise = estimate_noise_sd(grey) if noise_sd is None else float(noise_sd)
     rows = []
-    for scale in GRADIENT_SCALES:
-        rows.extend(_candidates(grey, prior, _regions(grey, noise, scale), noise, occlusion))
-    rows.extend(_candidates(grey, prior, _foreground_regions(grey, noise), noise, occlusion))
+    segmentations = [_regions(grey, noise, scale) for scale in GRADIENT_SCALES] + [_foreground_regions(grey, noise)]
+    for labels in segmentations:
+        rows.extend(_candidates(grey, prior, labels, noise, occlusion))
+        if splits:
+            split, parts = _colour_split_regions(grey, labels, noise, prior)
+            if parts:
+                rows.extend(_candidates(grey, prior, split, noise, occlusion, only=parts))
     if not rows:
         return prior_only_proposal(n_rows)
     rows.sort(key=lambda r: -r[1])  # largest regions first; the smallest are dropped past n_rows
@@ -456,9 +540,10 @@ def fit_object_proposal(image: np.ndarray, prior: ScenePrior, noise_sd: float | 
 
 
 def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_sd: float,
-                occlusion: bool = False) -> list[tuple]:
-    """``(weight, area, kind, x, y, size, angle)`` of every object-sized region of ``labels``; ``occlusion``:
-    also the ``OCCLUSION_FITS`` refits."""
+                occlusion: bool = False, only: list[int] | None = None) -> list[tuple]:
+    """``(weight, area, kind, x, y, size, angle)`` of every object-sized region of ``labels`` (of the labels
+    in ``only``, if given: the other regions still shape the scores); ``occlusion``: also the
+    ``OCCLUSION_FITS`` refits."""
     num = int(labels.max())
     rows = []
     if num > 0:
@@ -488,7 +573,7 @@ def _candidates(grey: np.ndarray, prior: ScenePrior, labels: np.ndarray, noise_s
             harmonic = int(round(2.0 * math.pi / t.angle_period)) if t.angle_period > 0 else 0
             ref = _reference_phase(t, harmonic) if harmonic else 0.0
             for lab, area, sl in zip(index, areas, objects):
-                if sl is None or not (0.4 * a_lo <= area <= 1.6 * a_hi):
+                if sl is None or not (0.4 * a_lo <= area <= 1.6 * a_hi) or (only is not None and lab not in only):
                     continue
                 rr, cc = np.nonzero(labels[sl] == lab)
                 ys, xs = rr + sl[0].start + 0.5, cc + sl[1].start + 0.5
