@@ -338,7 +338,7 @@ def fitted_proposal(image: np.ndarray, prior):
     88 s to 22 / 3 in 151 s. For the same reason the colour parts of two-colour regions are proposed too
     (``colour_splits``: an object beside one of a colour a noise sd or two away had no candidate of its
     own; the front fit keeps a part's candidate off its neighbour). Measured (load ~4, the same command,
-    paired): F1 0.936 / 1.000 / 1.000 / 0.960 -> 0.964 / 1.000 / 1.000 / 0.960, type accuracy 0.955 / 1.000
+    one run after the other): F1 0.936 / 1.000 / 1.000 / 0.960 -> 0.964 / 1.000 / 1.000 / 0.960, type accuracy 0.955 / 1.000
     / 0.977 / 0.972 -> 0.970 / 1.000 / 1.000 / 0.944, errors listed by ``--errors`` 17 -> 12 (scene 28's
     group: 5 false positives, a miss and a type error gone; scene 32's border group: 1 -> 3 false
     positives; at sd 0.2 one small circle cut by the border is called a square at p 0.68), 12.1 -> 11.3 s
