@@ -1,6 +1,6 @@
 """The flight filter: its windowed renderer against the full render, its collapsed increments against a
-float64 reference, the phase-correlation shift, the birth proposal's density and the pose budget. The
-short run of the whole filter is in ``test_track.py`` (``test_the_track_filter_keeps_healthy_weights``),
+float64 reference, the phase-correlation shift, the birth proposal's density, the pose budget and the
+exploration moves' prior recovery. The short run of the whole filter is in ``test_track.py`` (``test_the_track_filter_keeps_healthy_weights``),
 where it shares the programs the ``track`` runs compile."""
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from model.render import component_statistics
 from model.scene import Scene
 from model.shapes import circle, square
 from model.prior import ScenePrior
-from quick_compile import quick_compile
+from quick_compile import FLAG as QUICK_FLAG, quick_compile
 
 quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 PRIOR = ScenePrior(types=(circle(rate=4e-4, radius=(3.0, 8.0)), square(rate=2.5e-4, half_side=(3.0, 6.0))), capacity=16)
@@ -202,3 +202,59 @@ def test_pose_step_schedule_spends_the_budget_whatever_the_stage_count():
         assert counts[-1] >= 4 and all(0 <= n <= 2 for n in counts[:-1]), (stages, counts)
     unbudgeted = dataclasses.replace(config, pose_budget=None)
     assert int(pose_step_schedule(unbudgeted, jnp.int32(40), jnp.bool_(True))) == 2
+
+
+@pytest.mark.slow
+def test_exploration_recovers_the_poisson_prior_without_likelihood():
+    """At frame 0 and ``b = 0`` the exploration's target is the world prior restricted to ``D_0`` (no
+    earlier frame, the likelihood tempered away), whatever the data-driven birth proposal: from empty
+    worlds, the moves (every one in ``EXPLORE_LOG_WEIGHTS``) keep the object count Poisson with mean
+    ``sum_m lambda_m E[|frame + disc(r)|]`` (``r`` the circumradius), and the circles' share of it. The
+    move type is shared by all chains (one switch branch runs), so the chains' mean count moves
+    together: the tolerance is 4 MCSE from batch means over the steps after burn-in."""
+    from jax import lax
+
+    from kernels.flight_filter import EXPLORE_LOG_WEIGHTS, _explore_step, _initial_particles, _start_frame, birth_proposal
+
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16)
+    frame = jnp.asarray(simulate_flight(jax.random.PRNGKey(3), PRIOR, SHAPE, 1).frames[0])
+    padded = pad_frame(config, frame)
+    lag_frames = jnp.zeros((config.lag,) + padded.shape, jnp.float32).at[-1].set(padded)
+    chains, steps, burn, t = 64, 1000, 200, jnp.int32(0)
+
+    @jax.jit
+    def run(key):
+        proposal = birth_proposal(config, padded, jnp.ones(SHAPE, bool))
+        work = _start_frame(config, _initial_particles(jax.random.PRNGKey(0), config, chains, 1), t, lag_frames)
+
+        def body(w, i):
+            k_sel, k_run = jax.random.split(jax.random.fold_in(key, i))
+            w, a = jax.vmap(lambda k, wk: _explore_step(k_sel, k, config, wk, t, jnp.float32(0.0), lag_frames,
+                                                         proposal, 1))(jax.random.split(k_run, chains), w)
+            world = w.particle.world
+            move = jax.random.categorical(k_sel, jnp.asarray(EXPLORE_LOG_WEIGHTS))  # the step's move (_explore_step)
+            return w, (jnp.mean(jnp.sum(world.active, axis=1)), jnp.mean(jnp.sum(world.active & (world.kind == 0), axis=1)),
+                       jnp.sum(a), move)
+
+        return lax.scan(body, work, jnp.arange(steps))[1]
+
+    # the default compilation: this program is small, and its 1,000 steps run 4x slower without optimisations
+    optimisations_off = jax.config.read(QUICK_FLAG)
+    jax.config.update(QUICK_FLAG, False)
+    try:
+        count, circles, accepted, move = (np.asarray(a, np.float64) for a in run(jax.random.PRNGKey(11)))
+    finally:
+        jax.config.update(QUICK_FLAG, optimisations_off)
+    h, w = SHAPE
+    means = []
+    for spec in PRIOR.types:
+        lo, hi = spec.size_range
+        scale = math.sqrt(2.0) if spec.name == "square" else 1.0
+        e_r, e_r2 = scale * (lo + hi) / 2, scale ** 2 * (lo * lo + lo * hi + hi * hi) / 3
+        means.append(spec.rate * (h * w + 2 * (h + w) * e_r + math.pi * e_r2))
+    per_move = [accepted[move == m].sum() for m in range(len(EXPLORE_LOG_WEIGHTS))]
+    assert min(per_move) > 20, per_move  # every move type was tried and accepted
+    for series, expected in ((count, sum(means)), (circles, means[0])):
+        batches = series[burn:].reshape(20, -1).mean(axis=1)
+        mcse = batches.std(ddof=1) / math.sqrt(batches.size)
+        assert abs(batches.mean() - expected) < 4 * mcse, (batches.mean(), expected, mcse)
