@@ -92,8 +92,7 @@ The algorithm per frame (annealed resample-move)
    reversible-jump *exploration* of newly visible pixels: births (data-driven: blob-detector
    candidates, whole-object candidates for objects cut by the frame's edge, contrast-weighted pixels,
    uniform), deaths, local moves (location, size, angle), an
-   independence "jump" of one object to a fresh proposal, an equal-area type morph, and a merge of two
-   overlapping objects into one drawn whole from the birth proposal with its reverse split, all on *movable*
+   independence "jump" of one object to a fresh proposal, and an equal-area type morph, all on *movable*
    objects -- those whose bounding disc meets a lag frame but misses frame ``t - L``, so their pixels
    are all in the lag frames, which are re-rendered (windowed renderer
    below, in frame coordinates: object at ``c + R(-heading)(w - (x, y))``, angle ``- heading``) to get
@@ -243,9 +242,8 @@ FRAME_ZERO_KEY = 2**30
 """``fold_in`` index of the key that prepares frame 0 (frames use ``0 .. T-1``)."""
 
 # Exploration move schedule (indices into the switch in ``_explore_step``).
-BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH, MERGE, SPLIT = range(9)
-EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08, 0.1, 0.1))
-"""Relative probabilities of the exploration moves (merge and split equally often: their ratios assume it)."""
+BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH = range(7)
+EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08))
 
 
 @dataclass(frozen=True, eq=False)
@@ -1007,8 +1005,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     chosen equally often; a birth with no free slot or outside the recent region is rejected).
     Location / size / angle moves are symmetric random walks (scale ``0.7 / 0.4 / 0.15`` times one of
     ``LOCAL_SCALE_FACTORS``) on one uniformly chosen recent object (for the angle, one with an angle):
-    ``log r = dL`` when the result stays in the prior's support and the recent region. Jump, morph,
-    merge and split derive their ratios in their own docstrings.
+    ``log r = dL`` when the result stays in the prior's support and the recent region.
     """
     prior = config.prior
     part = work.particle
@@ -1042,16 +1039,6 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         safe = jnp.where(period > 0, period, 1.0)
         return jnp.where(period > 0, jnp.mod(angle - pose_t.heading, safe), 0.0)
 
-    def place(wd, slot, obj):
-        """``wd`` with the object ``(kind, fx, fy, size, size2, frame angle, depth)`` active in ``slot``,
-        and its world centre."""
-        kind, fx, fy, size, size2, fangle, depth = obj
-        wx, wy, angle = to_world(kind, fx, fy, fangle)
-        placed = Scene(*(getattr(wd, name).at[slot].set(value) for name, value in
-                         (("kind", kind), ("x", wx), ("y", wy), ("size", size), ("size2", size2),
-                          ("angle", angle), ("depth", depth), ("active", True))))
-        return placed, wx, wy
-
     def in_support(kind, size, size2):
         return ((size >= tab["size_lo"][kind]) & (size <= tab["size_hi"][kind])
                 & (size2 >= jnp.where(tab["has_size2"][kind], tab["size2_lo"][kind], size))
@@ -1061,7 +1048,10 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         slot = jnp.argmin(world.active.astype(jnp.int32))
         has_free = ~world.active[slot]
         kind, fx, fy, size, size2, fangle, depth = propose_object()
-        new_world, wx, wy = place(world, slot, (kind, fx, fy, size, size2, fangle, depth))
+        wx, wy, angle = to_world(kind, fx, fy, fangle)
+        new_world = Scene(*(getattr(world, name).at[slot].set(value) for name, value in
+                            (("kind", kind), ("x", wx), ("y", wy), ("size", size), ("size2", size2),
+                             ("angle", angle), ("depth", depth), ("active", True))))
         r_new = circumradius(prior, kind, size, size2)
         ok = (has_free & in_support(kind, size, size2) & _recent(config, part, t, wx, wy, r_new)
               & _relevant(config, part, t, wx, wy, r_new))
@@ -1164,84 +1154,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
                  + jnp.log(hi[kind] - lo[kind]) + jnp.log(ratio))
         return new_world, ok, extra
 
-    def neighbours(wd, rad, slot, movable):
-        """Movable objects other than ``slot`` whose bounding disc meets ``slot``'s (a symmetric relation)."""
-        dist = jnp.hypot(wd.x - wd.x[slot], wd.y - wd.y[slot])
-        return movable & (dist < rad + rad[slot]) & (jnp.arange(movable.shape[0]) != slot)
-
-    def log_q_over_f(wd, slot):
-        """``log[q(nu) / f(nu)]`` of the object in ``slot`` (``_log_birth_density`` in frame coordinates)."""
-        ofx, ofy = world_to_frame(pose_t, (h, w), wd.x[slot], wd.y[slot])
-        kind = wd.kind[slot]
-        return _log_birth_density(config, proposal, ofx, ofy, kind, wd.size[slot], wd.size2[slot],
-                                  frame_angle(kind, wd.angle[slot]))
-
-    def pair_terms(wd, rad, movable, i, j):
-        """``log 2 - log(1/n_i + 1/n_j) + g(i) + g(j)`` of the two-object state (``merge``)."""
-        n_i = jnp.sum(neighbours(wd, rad, i, movable))
-        n_j = jnp.sum(neighbours(wd, rad, j, movable))
-        choose = jnp.log(1.0 / jnp.maximum(n_i, 1) + 1.0 / jnp.maximum(n_j, 1))
-        return math.log(2.0) - choose + log_q_over_f(wd, i) + log_q_over_f(wd, j)
-
-    def merge():
-        """Two overlapping recent objects ``i, j`` become one object ``c`` drawn whole from the birth
-        proposal (the fragments of one object that later frames stacked up, replaced by a whole one).
-
-        Choice: ``i`` uniform among the ``K`` recent objects, ``j`` uniform among the ``n_i`` recent
-        objects whose bounding disc meets ``i``'s; ``c ~ q`` (centre, marks and depth) takes ``i``'s slot,
-        ``j``'s is freed. The unordered pair is chosen with probability ``(1/n_i + 1/n_j) / K`` (either
-        may be picked first; ``n_i``, ``n_j`` counted in the two-object state). The reverse, ``split``,
-        picks ``c`` uniformly among the ``K - 1`` recent objects of the merged state and draws both
-        objects from ``q``: the unordered pair has density ``2 q(i) q(j) / (K - 1)``. With the
-        Poisson-process density ``Lambda^K prod f(nu) L`` (as for births), ``g = log(q / f)``
-        (``_log_birth_density``) and merge and split equally likely,
-
-            log r = dL - log Lambda - g(c) + g(i) + g(j) + log 2 + log K - log(K - 1) - log(1/n_i + 1/n_j),
-
-        rejected unless ``c`` is recent and relevant and in the prior's support (the region of the
-        Poisson process the exploration targets, as for a birth)."""
-        i = pick_recent(ks[0])
-        near_i = neighbours(world, radius, i, recent)
-        j = jax.random.categorical(ks[1], jnp.where(near_i, 0.0, -jnp.inf))
-        kind, fx, fy, size, size2, fangle, depth = propose_object()
-        new_world, wx, wy = place(world, i, (kind, fx, fy, size, size2, fangle, depth))
-        new_world = new_world._replace(active=new_world.active.at[j].set(False))
-        r_new = circumradius(prior, kind, size, size2)
-        ok = ((num_recent >= 2) & jnp.any(near_i) & in_support(kind, size, size2)
-              & _recent(config, part, t, wx, wy, r_new) & _relevant(config, part, t, wx, wy, r_new))
-        extra = (-log_rate - _log_birth_density(config, proposal, fx, fy, kind, size, size2, fangle)
-                 + pair_terms(world, radius, recent, i, j)
-                 + jnp.log(jnp.maximum(num_recent, 2.0)) - jnp.log(jnp.maximum(num_recent - 1.0, 1.0)))
-        return new_world, ok, extra
-
-    def split():
-        """The reverse of ``merge``: one recent object ``c`` (uniform among ``K``) becomes two objects
-        drawn independently from the birth proposal, in ``c``'s slot and the first free one; rejected
-        unless they are both recent, relevant and in the support and their bounding discs meet (else no
-        merge could undo it). With ``n_i``, ``n_j`` counted in the new state (``K + 1`` recent objects),
-
-            log r = dL + log Lambda + g(c) - g(i) - g(j) - log 2 - log(K + 1) + log K + log(1/n_i + 1/n_j)."""
-        c = pick_recent(ks[0])
-        free = jnp.argmin(world.active.astype(jnp.int32))
-        has_free = ~world.active[free]
-        k_a, k_b = jax.random.fold_in(ks[9], 21), jax.random.fold_in(ks[9], 22)
-        drawn = [draw_birth_object(k, config, proposal) for k in (k_a, k_b)]
-        new_world, ok = world, (num_recent > 0) & has_free
-        for slot, obj in zip((c, free), drawn):
-            new_world, wx, wy = place(new_world, slot, obj)
-            kind, _, _, size, size2, _, _ = obj
-            r_new = circumradius(prior, kind, size, size2)
-            ok = (ok & in_support(kind, size, size2) & _recent(config, part, t, wx, wy, r_new)
-                  & _relevant(config, part, t, wx, wy, r_new))
-        new_radius = _radius(config, new_world)
-        new_recent = recent.at[c].set(True).at[free].set(True)
-        ok = ok & neighbours(new_world, new_radius, c, new_recent)[free]
-        extra = (log_rate + log_q_over_f(world, c) - pair_terms(new_world, new_radius, new_recent, c, free)
-                 - jnp.log(num_recent + 1.0) + jnp.log(jnp.maximum(num_recent, 1.0)))
-        return new_world, ok, extra
-
     valid = _lag_valid(config, t)
-    branches = [birth, death, location, resize, rotate, jump, morph, merge, split]
+    branches = [birth, death, location, resize, rotate, jump, morph]
     move = jax.random.categorical(select_key, jnp.asarray(EXPLORE_LOG_WEIGHTS))
     new_world, ok, extra = lax.switch(move, branches)
     new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
