@@ -24,7 +24,7 @@ blocks, ``kernels.local_resampling``; ``sir``: ``kernels.bootstrap_flight``) it 
 * ``frames_per_s`` (wall) and ``frames_per_cpu_s`` (frames per second of this process's CPU time: the
   machine is shared, so wall time is noisy) over frames 2..T-1 (frame 1 compiles), and the frame-0 and
   frame-1 times (``frame0_s``, ``frame1_s``: each includes its compilation when not cached; ``frame0_s``
-  also holds frame 0's map from the scene kernel's chains, ``experiments.track.frame_zero_start``,
+  also holds frame 0's map from the scene kernel's chains, ``kernels.flight_filter.prepare_frame_zero``,
   which both filters start from).
 
 With ``--trace`` every row also holds ``trace`` (``map_trace``): the pose error per frame and, per true
@@ -155,13 +155,13 @@ def run_filter(name: str, config, flight, truth_objects, num_particles: int, see
     import jax
     import jax.numpy as jnp
 
-    from experiments.track import frame_zero_start, map_objects
-    from kernels.flight_filter import FRAME_ZERO_KEY, flight_filter_init, flight_filter_step
+    from experiments.track import map_objects
+    from kernels.flight_filter import FRAME_ZERO_KEY, flight_filter_init, flight_filter_step, prepare_frame_zero
 
     key = jax.random.PRNGKey(seed)
     frames = flight.frames
     t0, c0 = time.perf_counter(), time.process_time()
-    start = frame_zero_start(jax.random.fold_in(key, FRAME_ZERO_KEY), config, jnp.asarray(frames[0]))
+    start = prepare_frame_zero(jax.random.fold_in(key, FRAME_ZERO_KEY), config, jnp.asarray(frames[0]))
     state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]), start)
     infos = [jax.device_get(info)]
     frame0_s = time.perf_counter() - t0

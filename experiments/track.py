@@ -140,31 +140,6 @@ def filter_config(prior, shape: tuple[int, int], capacity: int, frame0_chains: i
     return dataclasses.replace(config, initial_kernel_chains=frame0_chains)
 
 
-def frame_zero_start(key, config, frame):
-    """Frame 0's start for ``flight_filter_init(..., start=)``: ``kernels.flight_filter.prepare_frame_zero``
-    with the scene kernel's chains started from the greedy scene of the fitted candidates
-    (``experiments.greedy_start``, as ``skyscene detect`` starts its chains) instead of from empty. A
-    function of the image only, so frame 0 stays an MCMC initialisation whose later weights are exact.
-    Measured (six flights, bench_flight seeds 0-5, 128 particles): frame 0's map F1 over the objects
-    centred in frame 0 after ``flight_filter_init`` 0.857 / 0.947 / 0.727 / 1.000 / 0.714 / 1.000 (mean
-    0.874) from empty chains, 0.923 / 0.947 / 0.889 / 1.000 / 0.714 / 1.000 (0.912) from the greedy scene
-    (its candidates refitted with occlusion fits, as ``detect``: 0.895). Whole flights (bench_flight
-    seed 0 flights 0-2, seed 3 flights 3-5): map F1 0.649 / 0.880 / 0.643 / 0.667 / 0.636 / 0.857 (mean
-    0.722) -> 0.556 / 0.786 / 0.880 / 0.818 / 0.571 / 0.923 (0.756), but flight 0's pose RMSE 0.17 ->
-    1.80 px (heading max 0.36 -> 2.27 deg), the others 0.13 / 0.16 / 0.15 / 0.07 / 0.14 -> 0.18 / 0.14 /
-    0.12 / 0.16 / 0.29 px."""
-    import numpy as np
-
-    from experiments.greedy_start import candidate_table, greedy_scene
-    from kernels.flight_filter import prepare_frame_zero
-
-    image = np.asarray(frame, np.float32)
-    scene = None
-    if config.initial_kernel_chains > 0 and config.initial_kernel_iterations > 0:
-        scene = greedy_scene(image, config.prior, candidate_table(image, config.prior))
-    return prepare_frame_zero(key, config, frame, initial_scene=scene)
-
-
 def particle_layout(num_particles: int, num_devices: int):
     """``(init, step, place)`` for ``num_devices``: the flight filter's ``flight_filter_init`` /
     ``flight_filter_step`` on one device, else their ``kernels.sharding`` versions over a mesh of that
@@ -481,7 +456,7 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
     import jax.numpy as jnp
     from tqdm import tqdm
 
-    from kernels.flight_filter import FRAME_ZERO_KEY, flight_filter_init
+    from kernels.flight_filter import FRAME_ZERO_KEY, flight_filter_init, prepare_frame_zero
 
     init_fn, step_fn, place = layout or particle_layout(args.particles, args.devices)
     config = filter_config(prior, tuple(int(v) for v in shape), args.capacity, args.frame0_chains)
@@ -502,8 +477,8 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
         bar.update(start)
     else:
         first = jnp.asarray(frames[0])
-        if layout is None:  # frame 0's maps from the scene kernel (``frame_zero_start``, host side)
-            start_maps = frame_zero_start(jax.random.fold_in(key, FRAME_ZERO_KEY), config, first)
+        if layout is None:  # frame 0's maps from the scene kernel (``prepare_frame_zero``, host side)
+            start_maps = prepare_frame_zero(jax.random.fold_in(key, FRAME_ZERO_KEY), config, first)
             state, info = init_fn(jax.random.fold_in(key, 0), config, args.particles, first, start=start_maps)
         else:  # the demo's executables, compiled ahead of time for its own fast configuration
             state, info = init_fn(jax.random.fold_in(key, 0), config, args.particles, first)

@@ -1445,13 +1445,10 @@ class FrameZeroStart(NamedTuple):
     worlds: Scene | None
 
 
-def prepare_frame_zero(key: PRNGKey, config: FlightFilterConfig, frame: Image,
-                       initial_scene: Scene | None = None) -> FrameZeroStart | None:
+def prepare_frame_zero(key: PRNGKey, config: FlightFilterConfig, frame: Image) -> FrameZeroStart | None:
     """Fit frame 0's candidate table and, with ``config.initial_kernel_chains > 0``, run the scene kernel's
-    chains on it (``kernels.frame_zero_map.frame_zero_maps``, from ``initial_scene`` -- ``prior.capacity``
-    slots, a function of the image only, e.g. ``experiments.track.frame_zero_start``'s greedy scene --
-    or from empty) for ``flight_filter_init(..., start=)``. ``None`` (with a warning) when the fit fails
-    on this image: the filter then explores from empty."""
+    chains on it (``kernels.frame_zero_map.frame_zero_maps``) for ``flight_filter_init(..., start=)``.
+    ``None`` (with a warning) when the fit fails on this image: the filter then explores from empty."""
     import warnings
 
     from kernels.frame_zero_map import frame_zero_maps
@@ -1466,7 +1463,7 @@ def prepare_frame_zero(key: PRNGKey, config: FlightFilterConfig, frame: Image,
     if config.initial_kernel_chains > 0 and config.initial_kernel_iterations > 0:
         worlds = frame_zero_maps(key, config.prior, jnp.asarray(frame), config.initial_kernel_chains,
                                  config.initial_kernel_iterations, config.capacity,
-                                 restart_fractions=config.initial_kernel_restarts, initial_scene=initial_scene)
+                                 restart_fractions=config.initial_kernel_restarts)
     return FrameZeroStart(candidates, worlds)
 
 

@@ -58,33 +58,28 @@ def frame_zero_weights() -> dict[str, float]:
 
 def frame_zero_maps(key: PRNGKey, prior: ScenePrior, frame: Image, chains: int, iterations: int,
                     capacity: int, weights: Mapping[str, float] | None = None,
-                    restart_fractions: Sequence[float] = RESTART_FRACTIONS, restart_gap: float = DEFAULT_GAP,
-                    initial_scene: Scene | None = None) -> Scene:
+                    restart_fractions: Sequence[float] = RESTART_FRACTIONS, restart_gap: float = DEFAULT_GAP) -> Scene:
     """``chains`` scenes (fields ``(chains, capacity)``): the last states of ``SceneRJMCMC`` chains
     (``weights``, default ``frame_zero_weights()``; scales adapted over the first half) on ``frame``, started
-    from ``initial_scene`` (``prior.capacity`` slots; default empty), with restarts of stuck chains after
-    ``restart_fractions`` of the run (module docstring), their objects packed into the first ``capacity``
-    slots (the kernel's own capacity is the prior's)."""
-    scenes, _, _ = frame_zero_chains(key, prior, frame, chains, iterations, weights, restart_fractions, restart_gap,
-                                     initial_scene=initial_scene)
+    empty, with restarts of stuck chains after ``restart_fractions`` of the run (module docstring), their
+    objects packed into the first ``capacity`` slots (the kernel's own capacity is the prior's)."""
+    scenes, _, _ = frame_zero_chains(key, prior, frame, chains, iterations, weights, restart_fractions, restart_gap)
     return _pack(scenes, capacity)
 
 
 def frame_zero_chains(key: PRNGKey, prior: ScenePrior, frame: Image, chains: int, iterations: int,
                       weights: Mapping[str, float] | None = None,
                       restart_fractions: Sequence[float] = RESTART_FRACTIONS, restart_gap: float = DEFAULT_GAP,
-                      warmup: int | None = None, initial_scene: Scene | None = None) -> tuple[Scene, Array, Array]:
+                      warmup: int | None = None) -> tuple[Scene, Array, Array]:
     """The chains' last scenes (``(chains, prior.capacity)``, unpacked), their log joints
     ``log p(scene) + log p(y_0 | scene)``, and ``(R, chains)`` whether each chain was restarted at each of
-    the ``R`` restarts (``frame_zero_maps``). ``warmup``: iterations of scale adaptation (default half);
-    ``initial_scene``: every chain's start (default empty)."""
+    the ``R`` restarts (``frame_zero_maps``). ``warmup``: iterations of scale adaptation (default half)."""
     from kernels.rjmcmc import SceneRJMCMC
 
     image = np.asarray(frame, np.float32)
     shape = (int(image.shape[0]), int(image.shape[1]))
     weights = dict(frame_zero_weights() if weights is None else weights)
-    kernel = SceneRJMCMC(None, moves=tuple(weights), weights=weights,
-                         init="empty" if initial_scene is None else initial_scene)
+    kernel = SceneRJMCMC(None, moves=tuple(weights), weights=weights)
     k_init, k_select = jax.random.split(key)
     warmup = iterations // 2 if warmup is None else warmup
     states = kernel.init(jax.random.split(k_init, chains), warmup, None, (image, prior), {})

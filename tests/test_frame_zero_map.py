@@ -45,35 +45,3 @@ def test_restarts_copy_the_best_chain_into_the_stuck_ones_at_the_stated_iteratio
     np.testing.assert_allclose(np.asarray(states.z.scene), [8.0, 8.0, 8.0, 8.0])
     _, none = run_with_restarts(run, start, 8, (), gap=10.0)
     assert none.shape == (0, 4)
-
-
-def test_track_starts_frame_zeros_chains_from_the_greedy_scene(monkeypatch):
-    """``experiments.track.frame_zero_start`` hands the scene kernel's chains (``frame_zero_maps``) the
-    greedy scene of frame 0's fitted candidates: two discs on a flat frame come back as the start's
-    objects, in the prior's slot count (the chains themselves are stubbed: no kernel compile)."""
-    import jax
-
-    import kernels.frame_zero_map as frame_zero_map
-    from experiments.simulate_flight import default_flight_prior
-    from experiments.track import filter_config, frame_zero_start
-
-    prior = default_flight_prior()
-    yy, xx = np.mgrid[0:48, 0:48] + 0.5
-    image = np.full((48, 48), 0.3, np.float32)
-    for cx, cy, r, value in ((14.0, 15.0, 6.0, 0.8), (33.0, 31.0, 7.0, 0.6)):
-        image[(xx - cx) ** 2 + (yy - cy) ** 2 <= r * r] = value
-    image += np.random.default_rng(0).normal(0.0, 0.02, image.shape).astype(np.float32)
-    seen = {}
-
-    def chains(key, prior_, frame, chains_, iterations, capacity, **options):
-        seen.update(options)
-        return options["initial_scene"]
-
-    monkeypatch.setattr(frame_zero_map, "frame_zero_maps", chains)
-    start = frame_zero_start(jax.random.PRNGKey(0), filter_config(prior, (48, 48), 48), jnp.asarray(image))
-    scene = seen["initial_scene"]
-    assert start is not None and scene.active.shape == (prior.capacity,)
-    centres = np.stack([np.asarray(scene.x), np.asarray(scene.y)], axis=-1)[np.asarray(scene.active)]
-    assert len(centres) == 2, centres
-    for truth in ((14.0, 15.0), (33.0, 31.0)):
-        assert np.min(np.hypot(*(centres - np.asarray(truth)).T)) < 0.5, (truth, centres)
