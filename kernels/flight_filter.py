@@ -166,6 +166,24 @@ Options weighed
   it the background component (a handful of object-coloured pixels, ~300 nats each at contrast /
   noise ~ 25, that the mis-fitted stacks leave in the background at the true pose), while the true
   world prefers the true pose by 5,000-12,000 nats per frame.
+* Measured in session 10 (committed, then reverted on the branch: the code is in its history). A merge
+  of two overlapping movable objects into one drawn whole from the birth proposal, with its reverse
+  split (both pass the exploration's prior-recovery test): map F1 0.649 / 0.880 / 0.643 -> 0.611 /
+  0.759 / 0.786 on bench_flight seed 0, log evidence +11,842 / -37,952 / +360 nats -- the proposal's
+  candidates (centre sd 0.6 px) are too coarse to beat a stack in likelihood. Frame 0's kernel chains
+  started from ``detect``'s greedy scene: frame 0's map F1 after ``flight_filter_init`` (objects
+  centred in frame 0, seeds 0-5) 0.874 -> 0.912, whole flights (seeds 0 and 3) 0.722 -> 0.756 mean, but
+  flight 0's pose RMSE 0.17 -> 1.80 px. Also no gain on frame 0's map: 900 exploration steps at frame 0
+  (0.874 -> 0.884, 3x the time), ``detect``'s annealed warm-up with a 30-nat count penalty in the
+  chains (their own frame-0 F1 on seeds 0-3 0.587 / 0.779 / 0.452 / 0.706 -> 0.532 / 0.650 / 0.479 /
+  0.654, best log joint lower on three). What frame 0's chains leave: their maps' F1 over frame 0 is
+  0.45-0.91 (mean 0.68), because the kernel's prior keeps centres inside the image, so an object cut by
+  the frame's edge is explained by fragments: the true scene restricted to centres inside scores
+  1,700-6,300 nats below the chains' maps on four of the six seeds (within 90 nats on the others), the
+  true scene's log likelihood with its border objects 60-650 above them. This filter's exploration,
+  which reaches the dilated border, lifts the
+  F1 to 0.874; its remaining errors are type swaps (a square of half-side 4 as a circle of radius 4.2),
+  two touching objects of different colours as one, and border objects as two pieces.
 
 Approximations, stated
 ----------------------
