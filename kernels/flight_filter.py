@@ -173,7 +173,9 @@ Options weighed
   candidates (centre sd 0.6 px) are too coarse to beat a stack in likelihood. Frame 0's kernel chains
   started from ``detect``'s greedy scene: frame 0's map F1 after ``flight_filter_init`` (objects
   centred in frame 0, seeds 0-5) 0.874 -> 0.912, whole flights (seeds 0 and 3) 0.722 -> 0.756 mean, but
-  flight 0's pose RMSE 0.17 -> 1.80 px. Also no gain on frame 0's map: 900 exploration steps at frame 0
+  flight 0's pose RMSE 0.17 -> 1.80 px; on seed 6's flights (6-8) F1 0.261 / 0.688 / 0.538 -> 0.333 /
+  0.800 / 0.519, where this filter itself loses flight 6 (pose RMSE 3.57 px, heading 10.8 deg; 3.00 px
+  with the greedy start): over nine flights the F1 mean 0.647 -> 0.687, better on five. Also no gain on frame 0's map: 900 exploration steps at frame 0
   (0.874 -> 0.884, 3x the time), ``detect``'s annealed warm-up with a 30-nat count penalty in the
   chains (their own frame-0 F1 on seeds 0-3 0.587 / 0.779 / 0.452 / 0.706 -> 0.532 / 0.650 / 0.479 /
   0.654, best log joint lower on three). What frame 0's chains leave: their maps' F1 over frame 0 is
