@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from typing import NamedTuple
+from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -347,43 +347,61 @@ def _refine(obj_type, score: np.ndarray, px: np.ndarray, py: np.ndarray, cx: flo
     lo, hi = obj_type.size_range
     period = obj_type.angle_period
     dims = 4 if period > 0 else 3
-    coarse, fine = np.linspace(-1.5, 1.5, 25), np.linspace(-0.12, 0.12, 25)
-    coarse_angle, fine_angle = np.linspace(-0.15, 0.15, 13), np.linspace(-0.012, 0.012, 7)
-    axes = [np.eye(4)[k] for k in range(dims)]
-    if at_border:  # a clipped object: move the centre out while growing, the inner edge fixed
-        axes += [np.array([sx, sy, 1.0, 0.0]) for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
-    params = np.array([cx, cy, size, angle], np.float64)
+    # a clipped object: move the centre out while growing, the inner edge fixed
+    extra = [np.array([sx, sy, 1.0, 0.0]) for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1))] if at_border else []
+    params = pattern_ascent(lambda p: _shape_scores(obj_type, score, px, py, p, lo, hi),
+                            np.array([cx, cy, size, angle], np.float64), dims, extra, pattern,
+                            WIDE_PATTERN_STEPS if wide else PATTERN_STEPS)
+    params = [float(v) for v in params]
+    if pattern and period > 0:
+        params[3] = float(np.mod(params[3], period))
+        params[3] = 0.0 if params[3] >= period else params[3]
+    return params[0], params[1], params[2], params[3]
 
-    def sweep(params, steps, angle_steps):
+
+COARSE_STEPS, FINE_STEPS = np.linspace(-1.5, 1.5, 25), np.linspace(-0.12, 0.12, 25)
+"""Offsets (px) of the coarse and fine coordinate sweeps of ``pattern_ascent``."""
+COARSE_ANGLE_STEPS, FINE_ANGLE_STEPS = np.linspace(-0.15, 0.15, 13), np.linspace(-0.012, 0.012, 7)
+"""The angle's offsets (rad)."""
+
+
+def pattern_ascent(values: Callable[[np.ndarray], np.ndarray], start: np.ndarray, dims: int,
+                   extra_axes: Sequence[np.ndarray] = (), pattern: bool = True,
+                   steps: Sequence[float] = PATTERN_STEPS) -> np.ndarray:
+    """Ascent of a piecewise-constant score of ``theta = (cx, cy, size, angle)`` (``values``: rows of
+    parameters -> scores, ``-inf`` where not allowed) from ``start``, over the first ``dims`` coordinates
+    (and the ``extra_axes`` directions): ``REFIT_SWEEPS`` coarse coordinate sweeps (each step to the middle of
+    the best plateau), then (``pattern``) the joint pattern search over ``{-1, 0, 1}^dims \\ {0}`` with the
+    step lengths ``steps`` (the angle's a tenth; at most ``PATTERN_MOVES`` strict improvements per length)
+    and a fine coordinate sweep (``_refine``'s docstring says why)."""
+    axes = [np.eye(4)[k] for k in range(dims)] + list(extra_axes)
+    params = np.asarray(start, np.float64)
+
+    def sweep(params, grid_steps, angle_steps):
         for axis in axes:
-            grid = angle_steps if axis[3] else steps
-            values = _shape_scores(obj_type, score, px, py, params[None, :] + grid[:, None] * axis[None, :], lo, hi)
-            best = np.flatnonzero(values >= values.max() - 1e-9)
+            grid = angle_steps if axis[3] else grid_steps
+            scores = values(params[None, :] + grid[:, None] * axis[None, :])
+            best = np.flatnonzero(scores >= scores.max() - 1e-9)
             t = float(np.mean(grid[best])) if best.max() - best.min() + 1 == len(best) else float(grid[best[0]])
             params = params + t * axis
         return params
 
     for _ in range(REFIT_SWEEPS):
-        params = sweep(params, coarse, coarse_angle)
+        params = sweep(params, COARSE_STEPS, COARSE_ANGLE_STEPS)
     if not pattern:
-        return tuple(float(v) for v in params)
+        return params
     directions = np.array([e for e in itertools.product((-1.0, 0.0, 1.0), repeat=dims) if any(e)])
     directions = np.pad(directions, ((0, 0), (0, 4 - dims)))
-    current = float(_shape_scores(obj_type, score, px, py, params[None], lo, hi)[0])
-    for h in (WIDE_PATTERN_STEPS if wide else PATTERN_STEPS):
+    current = float(values(params[None])[0])
+    for h in steps:
         step = directions * np.array([h, h, h, h / 10.0])
         for _ in range(PATTERN_MOVES):
-            values = _shape_scores(obj_type, score, px, py, params[None] + step, lo, hi)
-            k = int(np.argmax(values))
-            if not values[k] > current + 1e-9:
+            scores = values(params[None] + step)
+            k = int(np.argmax(scores))
+            if not scores[k] > current + 1e-9:
                 break
-            params, current = params + step[k], float(values[k])
-    params = sweep(params, fine, fine_angle)
-    params = [float(v) for v in params]
-    if period > 0:
-        params[3] = float(np.mod(params[3], period))
-        params[3] = 0.0 if params[3] >= period else params[3]
-    return params[0], params[1], params[2], params[3]
+            params, current = params + step[k], float(scores[k])
+    return sweep(params, FINE_STEPS, FINE_ANGLE_STEPS)
 
 
 BORDER_ANGLE_STARTS = 1
