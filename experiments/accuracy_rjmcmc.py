@@ -24,8 +24,8 @@ it, ``kernels.chain_restart``; the kept draws are the exact kernel's), and repor
 number and ``--scenes``; the chains' random numbers depend on the subset and on ``--chain-seed``, so a
 failing scene can be rerun with other chains). ``--close-pair-weight W`` puts the close-pair merge/split
 (``CLOSE_PAIR_MOVE``) in the mixture at weight ``W`` (default ``CLOSE_PAIR_WEIGHT``; 0 leaves it out). The
-object proposal is fitted with ``kernels.moves.object_proposal.OCCLUSION_FITS`` on (set for this process;
-``--no-occlusion-fits`` keeps the library default, off). Prints a table (or one JSON
+object proposal is fitted with its occlusion fits on (``fit_object_proposal(occlusion_fits=True)``;
+``--no-occlusion-fits``: off, the library default). Prints a table (or one JSON
 line with ``--json``) and writes ``accuracy.json`` into ``--out``.
 """
 
@@ -70,6 +70,8 @@ RESTART_FRACTIONS = (0.8,)
 # gave 10/9/8 of 10 (OCCLUSION_FITS alone 10/8/8, neither 10/9/7), so the study uses both.
 CLOSE_PAIR_MOVE = "split_merge_close"
 CLOSE_PAIR_WEIGHT = 3.0
+CONTEXT_REFITS = False
+"""Add the context refits (``experiments.context_refit``) to every image's fitted proposal."""
 CHUNK = 200
 """Iterations per compiled call of the batch sampler; restarts happen at multiples of it."""
 
@@ -154,10 +156,26 @@ def move_weights(close_pair_weight: float = CLOSE_PAIR_WEIGHT) -> dict[str, floa
     return weights
 
 
+def fitted_proposal(image: np.ndarray, prior, occlusion_fits: bool = True, context_refits: bool = CONTEXT_REFITS):
+    """The object proposal of the fitted moves for ``image``: ``fit_object_proposal`` with the kernel's
+    number of rows and ``occlusion_fits`` (the study's default on); ``context_refits``: with the greedy
+    scene's objects refitted in context added (``experiments.context_refit``)."""
+    from kernels.moves.object_proposal import default_num_candidates, fit_object_proposal
+
+    prop = fit_object_proposal(np.asarray(image), prior, num_candidates=default_num_candidates(prior),
+                               occlusion_fits=occlusion_fits)
+    if not context_refits:
+        return prop
+    from experiments.context_refit import context_proposal
+
+    return context_proposal(np.asarray(image), prior, prop)
+
+
 def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, samples: int,
-               close_pair_weight: float = CLOSE_PAIR_WEIGHT) -> list[dict]:
+               close_pair_weight: float = CLOSE_PAIR_WEIGHT, proposals: list | None = None) -> list[dict]:
     """Empty-start runs of every scene in one compiled batch (``experiments.batched_posterior``: the images
-    are traced arguments of one compilation): per scene the count posterior and R-hats."""
+    are traced arguments of one compilation): per scene the count posterior and R-hats. ``proposals``: the
+    images' fitted object proposals (default: ``fit_object_proposal``'s defaults, inside the kernel)."""
     import arviz as az
     import jax
 
@@ -165,7 +183,7 @@ def run_scenes(seed: int, images: np.ndarray, prior, chains: int, warmup: int, s
 
     draws = sample_batch(jax.random.PRNGKey(seed), images, prior, move_weights(close_pair_weight), chains=chains,
                          warmup=warmup, draws=samples, chunk=CHUNK, progress=True, sequential=True,
-                         kernel_options=ANNEALING, restart_at=restart_iterations(warmup))
+                         kernel_options=ANNEALING, restart_at=restart_iterations(warmup), proposals=proposals)
     out = []
     for b in range(images.shape[0]):
         counts = np.asarray(draws["num_objects"][b])
@@ -204,7 +222,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"weight of the {CLOSE_PAIR_MOVE} move in the mixture (default {CLOSE_PAIR_WEIGHT:g}; "
                              "0: not used)")
     parser.add_argument("--no-occlusion-fits", dest="occlusion_fits", action="store_false",
-                        help="fit the object proposal without its occlusion fits (object_proposal.OCCLUSION_FITS)")
+                        help="fit the object proposal without its occlusion fits (fit_object_proposal(occlusion_fits=False))")
+    parser.add_argument("--context-refits", dest="context_refits", action="store_true", default=CONTEXT_REFITS,
+                        help="add the greedy scene's objects refitted in context to the fitted proposal "
+                             "(experiments.context_refit)")
+    parser.add_argument("--no-context-refits", dest="context_refits", action="store_false",
+                        help="the fitted proposal without the context refits")
     parser.add_argument("--json", action="store_true", help="print one JSON line instead of the table")
     add_common_options(parser, default_out="accuracy")
 
@@ -221,11 +244,6 @@ def run(args: argparse.Namespace) -> int:
     if ids[-1] >= args.scenes:
         raise UserError(f"--scene-ids: scene {ids[-1]} is not among the {args.scenes} scenes (0..{args.scenes - 1})")
     out = output_folder(args.out)
-    if args.occlusion_fits:
-        from kernels.moves import object_proposal
-
-        object_proposal.OCCLUSION_FITS = True  # read by every fit of this process
-
     prior = study_prior(args.size, args.noise_sd)
     # scene i is the same image whichever subset runs (its seed and count follow from i and --scenes)
     counts = [true_counts(args.scenes)[i] for i in ids]
@@ -233,7 +251,9 @@ def run(args: argparse.Namespace) -> int:
                        for i, count in zip(ids, counts)])
     start = time.perf_counter()
     chain_seed = args.seed * 1000 + 500 if args.chain_seed is None else args.chain_seed
-    results = run_scenes(chain_seed, images, prior, args.chains, args.warmup, args.samples, args.close_pair_weight)
+    proposals = [fitted_proposal(image, prior, args.occlusion_fits, args.context_refits) for image in images]
+    results = run_scenes(chain_seed, images, prior, args.chains, args.warmup, args.samples, args.close_pair_weight,
+                         proposals)
     wall = time.perf_counter() - start
     rows = []
     for i, count, res in zip(ids, counts, results):
@@ -250,7 +270,7 @@ def run(args: argparse.Namespace) -> int:
         "num_scenes": len(rows), "num_correct": int(sum(r["correct"] for r in rows)),
         "chains": args.chains, "iterations_per_chain": args.warmup + args.samples, "size": args.size,
         "noise_sd": args.noise_sd, "chain_seed": chain_seed, "close_pair_weight": args.close_pair_weight,
-        "occlusion_fits": bool(args.occlusion_fits),
+        "occlusion_fits": bool(args.occlusion_fits), "context_refits": bool(args.context_refits),
         "total_wall_seconds": wall,
         "max_rhat_count": max(rhat_k) if rhat_k else None, "max_rhat_log_lik": max(rhat_ll) if rhat_ll else None,
         "scenes": rows,

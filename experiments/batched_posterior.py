@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kernels.chain_restart import DEFAULT_GAP, restart_stuck_chains
+from kernels.moves.object_proposal import ObjectProposal
 from kernels.rjmcmc import SceneRJMCMC, scene_sites
 from kernels.scene_state import MoveContext, init_state
 from model.prior import ScenePrior
@@ -38,8 +39,8 @@ RESYNC_EVERY = 1000
 def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Mapping[str, float], *, chains: int,
                  warmup: int, draws: int, thin: int = 1, chunk: int = 250, initial: Scene | None = None,
                  progress: bool = False, kernel_options: Mapping[str, Any] | None = None,
-                 sequential: bool = False, restart_at: Sequence[int] = (), restart_gap: float = DEFAULT_GAP
-                 ) -> dict[str, np.ndarray]:
+                 sequential: bool = False, restart_at: Sequence[int] = (), restart_gap: float = DEFAULT_GAP,
+                 proposals: Sequence[ObjectProposal] | None = None) -> dict[str, np.ndarray]:
     """Posterior draws for every image: sites of shape ``(B, chains, draws, ...)``.
 
     Parameters
@@ -60,12 +61,20 @@ def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Map
     restart_at, restart_gap : warm-up iterations (multiples of ``chunk``, below ``warmup``) after which every
         chain more than ``restart_gap`` nats of log joint below the best chain of its image continues from a
         copy of the best one's scene (``kernels.chain_restart``; warm-up only, so the kept draws are exact).
+    proposals : per-image fitted object proposals (``kernels.moves.object_proposal.ObjectProposal``) for the
+        fitted moves; default: each image's ``fit_object_proposal`` with its defaults (``SceneRJMCMC``).
     """
     images = np.asarray(images, np.float32)
     num_images = images.shape[0]
     shape = (int(images.shape[1]), int(images.shape[2]))
-    kernel = SceneRJMCMC(None, moves=tuple(moves), weights=dict(moves), target_accept=TARGET_ACCEPT,
-                         **dict(kernel_options or {}))
+    if proposals is not None and len(proposals) != num_images:
+        raise ValueError(f"proposals: {len(proposals)} proposals for {num_images} images")
+
+    def make_kernel(proposal: ObjectProposal | None = None) -> SceneRJMCMC:
+        return SceneRJMCMC(None, moves=tuple(moves), weights=dict(moves), target_accept=TARGET_ACCEPT,
+                           proposal=proposal, **dict(kernel_options or {}))
+
+    kernel = make_kernel()
     chunk = max(thin, (chunk // thin) * thin)
     restart_at = sorted({int(t) for t in restart_at})
     if any(t <= 0 or t >= warmup or t % chunk for t in restart_at):
@@ -80,7 +89,9 @@ def sample_batch(key: PRNGKey, images: np.ndarray, prior: ScenePrior, moves: Map
         if initial is not None:
             sites = scene_to_sites(jax.tree_util.tree_map(lambda a: jnp.asarray(a)[b], initial))
             params = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (chains,) + a.shape), sites)
-        per_image.append(kernel.init(chain_keys[b], warmup, params, (images[b], prior), {}))
+        # the step is the same for every image: only init reads the kernel's proposal (into the state's tables)
+        init_kernel = kernel if proposals is None else make_kernel(proposals[b])
+        per_image.append(init_kernel.init(chain_keys[b], warmup, params, (images[b], prior), {}))
     states = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *per_image)
 
     @jax.jit
