@@ -33,10 +33,11 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.greedy_start import _scorer, candidate_table, greedy_scene
+from experiments.greedy_start import _scorer, addition_gain, candidate_table, greedy_scene
 from kernels.moves.object_proposal import CANDIDATE_WIDTHS, ObjectProposal, pattern_ascent
 from model.prior import ScenePrior, circumradius
 from model.scene import Scene
@@ -61,8 +62,8 @@ def context_fits(image: np.ndarray, prior: ScenePrior, proposal: ObjectProposal)
     shape = tuple(image.shape[:2])
     table = candidate_table(image, prior, proposal)
     scene = greedy_scene(image, prior, table)
-    render, additions, _, _ = _scorer(prior, shape)
-    rows = max(len(table["x"]), _table_rows(prior))
+    render = _scorer(prior, shape)[0]
+    gains = _gains_program(prior, shape)
     img = jnp.asarray(image)
     active = np.asarray(scene.active)
     radius = np.asarray(circumradius(prior, scene.kind, scene.size, scene.size2))
@@ -73,16 +74,14 @@ def context_fits(image: np.ndarray, prior: ScenePrior, proposal: ObjectProposal)
 
         def score(kind: int, params: np.ndarray) -> np.ndarray:
             """Log joint gains of type-``kind`` objects with ``params`` rows ``(x, y, size, angle)``."""
-            gains = []
-            for start in range(0, len(params), rows):
-                chunk = params[start:start + rows]
-                n = len(chunk)
-                pad = lambda v, dtype=np.float32: jnp.asarray(  # noqa: E731
-                    np.concatenate([np.asarray(v, dtype), np.zeros(rows - n, dtype)]))
-                t = (pad(np.full(n, kind), np.int32), pad(chunk[:, 0]), pad(chunk[:, 1]), pad(chunk[:, 2]),
-                     pad(chunk[:, 2]), pad(chunk[:, 3]), pad(np.ones(n, bool), bool))
-                gains.append(np.asarray(additions(img, without, jnp.int32(j), t, depth))[:n])
-            return np.concatenate(gains)
+            values = []
+            for start in range(0, len(params), BATCH):
+                chunk = np.zeros((BATCH, 4), np.float32)
+                n = len(params[start:start + BATCH])
+                chunk[:n] = params[start:start + BATCH]
+                rows = (jnp.full((BATCH,), kind, jnp.int32), *(jnp.asarray(chunk[:, k]) for k in (0, 1, 2, 2, 3)))
+                values.append(np.asarray(gains(img, without, jnp.int32(j), rows, depth))[:n])
+            return np.concatenate(values)
 
         fits = []
         cx, cy = float(scene.x[j]), float(scene.y[j])
@@ -108,10 +107,22 @@ def context_fits(image: np.ndarray, prior: ScenePrior, proposal: ObjectProposal)
     return out
 
 
-def _table_rows(prior: ScenePrior) -> int:
-    from kernels.moves.object_proposal import default_num_candidates
+BATCH = 96
+"""Parameter rows per call of the compiled scorer (at least the pattern search's 80 directions)."""
+_PROGRAMS: dict = {}
 
-    return default_num_candidates(prior) // 2  # greedy_scene's table length: its compiled search is shared
+
+def _gains_program(prior: ScenePrior, shape: tuple[int, int]):
+    """``gains(image, state, slot, rows, depth)``: ``greedy_start.addition_gain`` of each of the ``BATCH``
+    objects ``rows = (kind, x, y, size, size2, angle)`` (arrays), ``vmap``-ed and compiled with XLA's default
+    optimisations (the refits make ~600 calls per image; ``greedy_start``'s quick-compiled, row-by-row
+    program runs several times slower)."""
+    key = (repr(prior) if getattr(prior, "intensity", None) is None else id(prior), shape)
+    if key not in _PROGRAMS:
+        _PROGRAMS.clear()
+        _PROGRAMS[key] = jax.jit(lambda image, state, slot, rows, depth: jax.vmap(
+            lambda *obj: addition_gain(prior, shape, image, state, slot, obj, depth))(*rows))
+    return _PROGRAMS[key]
 
 
 def _ascend(score, obj_type, start: np.ndarray, at_border: bool) -> tuple[tuple[float, float, float, float], float]:

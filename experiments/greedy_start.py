@@ -75,29 +75,10 @@ def _scorers(prior: ScenePrior, shape: tuple[int, int]):
         return init_state(MoveContext(prior, image, shape), scene)
 
     def place(scene, slot, table, c, depth):
-        kind, x, y, size, size2, angle, _ = (a[c] for a in table)
-        return replace_slot(scene, slot, kind=kind, x=x, y=y, size=size, size2=size2, angle=angle, depth=depth,
-                            active=True)
+        return place_object(scene, slot, tuple(a[c] for a in table[:6]), depth)
 
     def additions(image, state, slot, table, depth):
-        depths = jnp.concatenate([state.scene.depth, jnp.array([jnp.inf], jnp.float32)])
-
-        def gain(c):
-            new = place(state.scene, slot, table, c, depth)
-            obj = Scene(*(f[slot] for f in new))
-
-            def new_owner(px, py, old):
-                # the added object takes the pixels it covers where it is in front of the current owner
-                # (smaller depth, ties to the smaller slot: the full render's rule)
-                covers = coverage(prior, Scene(*(f[None] for f in obj)), px, py)[0]
-                front = (depth < depths[old]) | ((depth == depths[old]) & (slot < old))
-                return jnp.where(covers & front, slot, old)
-
-            box = bounding_boxes(prior, obj, shape)
-            delta = fixed_window_change(prior, image, state.cache, new_owner, box, shape)
-            value = delta + log_prior(prior, new, shape) - state.log_prior
-            return jnp.where(jnp.isnan(value), -jnp.inf, value)
-
+        gain = lambda c: addition_gain(prior, shape, image, state, slot, tuple(a[c] for a in table[:6]), depth)  # noqa: E731
         # padding rows (the table has a fixed length) are skipped, not scored
         one = lambda c: jax.lax.cond(table[6][c], gain, lambda _: jnp.float32(-jnp.inf), c)  # noqa: E731
         return jax.lax.map(one, jnp.arange(table[0].shape[0], dtype=jnp.int32))
@@ -119,6 +100,33 @@ def _scorers(prior: ScenePrior, shape: tuple[int, int]):
         return jax.lax.map(one, jnp.arange(cap, dtype=jnp.int32))
 
     return tuple(CompiledProgram(f, QUICK_COMPILE) for f in (render, additions, removals, place))
+
+
+def place_object(scene: Scene, slot, obj: tuple, depth) -> Scene:
+    """``scene`` with the object ``obj = (kind, x, y, size, size2, angle)`` active in ``slot`` at ``depth``."""
+    kind, x, y, size, size2, angle = obj
+    return replace_slot(scene, slot, kind=kind, x=x, y=y, size=size, size2=size2, angle=angle, depth=depth,
+                        active=True)
+
+
+def addition_gain(prior: ScenePrior, shape: tuple[int, int], image, state, slot, obj: tuple, depth):
+    """The log joint change of putting ``obj = (kind, x, y, size, size2, angle)`` into the free ``slot`` of
+    ``state`` at ``depth`` (``-inf`` where NaN: off the prior's support, or a window that does not fit)."""
+    depths = jnp.concatenate([state.scene.depth, jnp.array([jnp.inf], jnp.float32)])
+    new = place_object(state.scene, slot, obj, depth)
+    one = Scene(*(f[slot] for f in new))
+
+    def new_owner(px, py, old):
+        # the added object takes the pixels it covers where it is in front of the current owner
+        # (smaller depth, ties to the smaller slot: the full render's rule)
+        covers = coverage(prior, Scene(*(f[None] for f in one)), px, py)[0]
+        front = (depth < depths[old]) | ((depth == depths[old]) & (slot < old))
+        return jnp.where(covers & front, slot, old)
+
+    box = bounding_boxes(prior, one, shape)
+    delta = fixed_window_change(prior, image, state.cache, new_owner, box, shape)
+    value = delta + log_prior(prior, new, shape) - state.log_prior
+    return jnp.where(jnp.isnan(value), -jnp.inf, value)
 
 
 QUICK_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
