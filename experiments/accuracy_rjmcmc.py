@@ -3,7 +3,7 @@
     python -m experiments.accuracy_rjmcmc [--scenes 10] [--scene-ids 5,6,7] [--chains 4] [--warmup 1000]
                                           [--samples 1000] [--size 128] [--noise-sd 0.05] [--seed 0]
                                           [--chain-seed S] [--close-pair-weight W] [--no-occlusion-fits]
-                                          [--json] [--out DIR]
+                                          [--no-context-refits] [--json] [--out DIR]
 
 For each of ``--scenes`` simulated ``size x size`` images (circles and squares like the report's
 Figure 4, drawn from the study's prior, with the true count spread evenly over 3..10 and flat colours
@@ -25,8 +25,9 @@ number and ``--scenes``; the chains' random numbers depend on the subset and on 
 failing scene can be rerun with other chains). ``--close-pair-weight W`` puts the close-pair merge/split
 (``CLOSE_PAIR_MOVE``) in the mixture at weight ``W`` (default ``CLOSE_PAIR_WEIGHT``; 0 leaves it out). The
 object proposal is fitted with its occlusion fits on (``fit_object_proposal(occlusion_fits=True)``;
-``--no-occlusion-fits``: off, the library default). Prints a table (or one JSON
-line with ``--json``) and writes ``accuracy.json`` into ``--out``.
+``--no-occlusion-fits``: off, the library default) and, by default, with the greedy scene's objects refitted
+in context added to it (``experiments.context_refit``; ``--no-context-refits``: without). Prints a table (or
+one JSON line with ``--json``) and writes ``accuracy.json`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -70,7 +71,15 @@ RESTART_FRACTIONS = (0.8,)
 # gave 10/9/8 of 10 (OCCLUSION_FITS alone 10/8/8, neither 10/9/7), so the study uses both.
 CLOSE_PAIR_MOVE = "split_merge_close"
 CLOSE_PAIR_WEIGHT = 3.0
-CONTEXT_REFITS = False
+# Context refits (experiments.context_refit): the greedy scene's objects refitted, as every type, by the exact
+# log joint with the other objects in place, added to each image's proposal at half its candidate mass. The
+# table's own refit cannot see occluders or the border: seed 2 scene 8's circle behind another at the image
+# border had no candidate within 56 nats of the truth (3 of 4 chains held it as a square), seed 1 scene 5's
+# square behind a circle none within 98; with the refits both have one at the truth's log joint. Seeds
+# 0/1/2/3: 10/10/10/10 of 10 (seed 2 scenes 6/8 P(true) 0.33/0.22 -> 0.97/0.92, seed 1 scene 5 -> 0.80)
+# against 10/9/8/8 without (seed 3 held out: scenes 6/8 P(true) 0.00/0.38 -> 0.83/0.59); the refits cost ~3-11 s per image on the loaded 2-core CPU (--no-context-refits:
+# without them).
+CONTEXT_REFITS = True
 """Add the context refits (``experiments.context_refit``) to every image's fitted proposal."""
 CHUNK = 200
 """Iterations per compiled call of the batch sampler; restarts happen at multiples of it."""
@@ -225,7 +234,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fit the object proposal without its occlusion fits (fit_object_proposal(occlusion_fits=False))")
     parser.add_argument("--context-refits", dest="context_refits", action="store_true", default=CONTEXT_REFITS,
                         help="add the greedy scene's objects refitted in context to the fitted proposal "
-                             "(experiments.context_refit)")
+                             "(experiments.context_refit; the default)")
     parser.add_argument("--no-context-refits", dest="context_refits", action="store_false",
                         help="the fitted proposal without the context refits")
     parser.add_argument("--json", action="store_true", help="print one JSON line instead of the table")

@@ -13,7 +13,7 @@ What. Given the proposal fitted to ``image``:
 
 1. the greedy scene ``G`` (``experiments.greedy_start``: forward selection of the candidates by the log
    joint) is the context;
-2. for every object ``j`` of ``G`` and every type ``m``, with ``G \\ {j}`` rendered once, an object of type
+2. for every object ``j`` of ``G`` and every type ``m`` with one size, with ``G \\ {j}`` rendered once, an object of type
    ``m`` at ``j``'s depth is fitted by maximising the exact change of the log joint
    ``log p(scene) + log p(image | scene)`` (``greedy_start``'s addition scores: one fixed window,
    ``model.window.fixed_window_change``) from the best of the table's type-``m`` candidates near ``j``
@@ -86,7 +86,7 @@ def context_fits(image: np.ndarray, prior: ScenePrior, proposal: ObjectProposal)
         fits = []
         cx, cy = float(scene.x[j]), float(scene.y[j])
         for m, obj_type in enumerate(prior.types):
-            if prior.rates[m] <= 0:
+            if prior.rates[m] <= 0 or obj_type.has_size2:  # the ascent fits one size (size2 = size)
                 continue
             near = (table["kind"] == m) & (np.hypot(table["x"] - cx, table["y"] - cy) <= radius[j] + NEAR)
             starts = np.stack([table[f][near] for f in ("x", "y", "size", "angle")], axis=1).astype(np.float64)
@@ -190,7 +190,8 @@ def log_joint_gap(image: np.ndarray, prior: ScenePrior, scene: Scene, proposal: 
 
     img = jnp.asarray(np.asarray(image, np.float32))
     shape = tuple(img.shape[:2])
-    joint = lambda s: float(log_likelihood(prior, s, img)) + float(log_prior(prior, s, shape))  # noqa: E731
+    log_joint = jax.jit(lambda s: log_likelihood(prior, s, img) + log_prior(prior, s, shape))
+    joint = lambda s: float(log_joint(s))  # noqa: E731
     base = joint(scene)
     cand = {name: np.asarray(getattr(proposal, name)) for name in ObjectProposal._fields}
     narrow = np.isfinite(cand["log_weight"]) & (cand["sd_loc"] <= min(w[0] for w in CANDIDATE_WIDTHS))
