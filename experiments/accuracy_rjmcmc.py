@@ -77,8 +77,8 @@ CLOSE_PAIR_WEIGHT = 3.0
 # border had no candidate within 56 nats of the truth (3 of 4 chains held it as a square), seed 1 scene 5's
 # square behind a circle none within 98; with the refits both have one at the truth's log joint. Seeds
 # 0/1/2/3: 10/10/10/10 of 10 (seed 2 scenes 6/8 P(true) 0.33/0.22 -> 0.97/0.92, seed 1 scene 5 -> 0.80)
-# against 10/9/8/8 without (seed 3 held out: scenes 6/8 P(true) 0.00/0.38 -> 0.83/0.59); the refits cost ~3-11 s per image on the loaded 2-core CPU (--no-context-refits:
-# without them).
+# against 10/9/8/8 without (seed 3 held out: its scenes 6/8 P(true) 0.00/0.38 -> 0.83/0.59). The refits
+# cost ~3-11 s per image on the loaded 2-core CPU; --no-context-refits leaves them out.
 CONTEXT_REFITS = True
 """Add the context refits (``experiments.context_refit``) to every image's fitted proposal."""
 CHUNK = 200
@@ -231,7 +231,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"weight of the {CLOSE_PAIR_MOVE} move in the mixture (default {CLOSE_PAIR_WEIGHT:g}; "
                              "0: not used)")
     parser.add_argument("--no-occlusion-fits", dest="occlusion_fits", action="store_false",
-                        help="fit the object proposal without its occlusion fits (fit_object_proposal(occlusion_fits=False))")
+                        help="fit the object proposal without its occlusion fits "
+                             "(fit_object_proposal(occlusion_fits=False))")
     parser.add_argument("--context-refits", dest="context_refits", action="store_true", default=CONTEXT_REFITS,
                         help="add the greedy scene's objects refitted in context to the fitted proposal "
                              "(experiments.context_refit; the default)")

@@ -13,8 +13,8 @@ What. Given the proposal fitted to ``image``:
 
 1. the greedy scene ``G`` (``experiments.greedy_start``: forward selection of the candidates by the log
    joint) is the context;
-2. for every object ``j`` of ``G`` and every type ``m`` with one size, with ``G \\ {j}`` rendered once, an object of type
-   ``m`` at ``j``'s depth is fitted by maximising the exact change of the log joint
+2. for every object ``j`` of ``G`` and every type ``m`` with one size, with ``G \\ {j}`` rendered once, an
+   object of type ``m`` at ``j``'s depth is fitted by maximising the exact change of the log joint
    ``log p(scene) + log p(image | scene)`` (``greedy_start``'s addition scores: one fixed window,
    ``model.window.fixed_window_change``) from the best of the table's type-``m`` candidates near ``j``
    (centre within ``r_j + NEAR`` px; ``j`` itself when it is of type ``m``), by the ascent the table's

@@ -78,7 +78,9 @@ def _scorers(prior: ScenePrior, shape: tuple[int, int]):
         return place_object(scene, slot, tuple(a[c] for a in table[:6]), depth)
 
     def additions(image, state, slot, table, depth):
-        gain = lambda c: addition_gain(prior, shape, image, state, slot, tuple(a[c] for a in table[:6]), depth)  # noqa: E731
+        def gain(c):
+            return addition_gain(prior, shape, image, state, slot, tuple(a[c] for a in table[:6]), depth)
+
         # padding rows (the table has a fixed length) are skipped, not scored
         one = lambda c: jax.lax.cond(table[6][c], gain, lambda _: jnp.float32(-jnp.inf), c)  # noqa: E731
         return jax.lax.map(one, jnp.arange(table[0].shape[0], dtype=jnp.int32))
