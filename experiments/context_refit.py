@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.greedy_start import _scorer, addition_gain, candidate_table, greedy_scene
+from experiments.greedy_start import addition_gain, candidate_table, greedy_scene, scorer
 from kernels.moves.object_proposal import CANDIDATE_WIDTHS, ObjectProposal, pattern_ascent
 from model.prior import ScenePrior, circumradius
 from model.scene import Scene
@@ -62,7 +62,7 @@ def context_fits(image: np.ndarray, prior: ScenePrior, proposal: ObjectProposal)
     shape = tuple(image.shape[:2])
     table = candidate_table(image, prior, proposal)
     scene = greedy_scene(image, prior, table)
-    render = _scorer(prior, shape)[0]
+    render = scorer(prior, shape)[0]
     gains = _gains_program(prior, shape)
     img = jnp.asarray(image)
     active = np.asarray(scene.active)

@@ -151,7 +151,10 @@ def _copies(cand: dict[str, np.ndarray], c: int) -> np.ndarray:
 _SCORERS: dict = {}
 
 
-def _scorer(prior: ScenePrior, shape: tuple[int, int]):
+def scorer(prior: ScenePrior, shape: tuple[int, int]):
+    """The greedy search's compiled programs ``(render, additions, removals, place)`` (``_scorers``) for
+    ``prior`` and ``shape``, cached: ``render(image, scene)`` is the full-render state the addition scores of
+    ``greedy_scene`` and ``experiments.context_refit`` start from."""
     # equal priors (a dataclass's repr lists every field) share the compiled search; a prior with an
     # intensity map (an array, shortened in its repr) goes by identity
     key = (repr(prior) if getattr(prior, "intensity", None) is None else id(prior), shape)
@@ -174,7 +177,7 @@ def greedy_scene(image: np.ndarray, prior: ScenePrior, candidates: dict[str, np.
     scene = empty_scene(cap)
     if n == 0 or limit == 0:
         return scene
-    render, additions, removals, place = _scorer(prior, shape)
+    render, additions, removals, place = scorer(prior, shape)
     rows = max(n, default_num_candidates(prior) // 2)  # a fixed table length: one compilation per prior
     pad = lambda a, dtype: jnp.asarray(np.concatenate([np.asarray(a, dtype), np.zeros(rows - n, dtype)]))  # noqa: E731
     table = (pad(cand["kind"], np.int32), *(pad(cand[f], np.float32) for f in ("x", "y", "size", "size2", "angle")),

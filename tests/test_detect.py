@@ -227,14 +227,14 @@ def test_greedy_window_gains_match_full_renders():
     import jax
     import jax.numpy as jnp
 
-    from experiments.greedy_start import _scorer, candidate_table
+    from experiments.greedy_start import candidate_table, scorer
     from kernels.scene_state import MoveContext, init_state
     from model.scene import scene_from_lists
 
     image = disc_and_square_image(32, disc=(10, 11, 3.5), square=(22, 21, 3))
     prepared, prior = detect.prepare(image)
     table_np = candidate_table(prepared, prior)
-    render, additions, removals, place = _scorer(prior, prepared.shape)
+    render, additions, removals, place = scorer(prior, prepared.shape)
     n = len(table_np["x"])
     table = (jnp.asarray(table_np["kind"], jnp.int32),
              *(jnp.asarray(table_np[f], jnp.float32) for f in ("x", "y", "size", "size2", "angle")),
