@@ -25,6 +25,17 @@ every true object beside it (``F1all``), skyscene's type accuracy over matched o
 error, and seconds per image (skyscene: wall time of the whole batch, compilation included, divided by the
 number of scenes). The calibration table bins all of skyscene's detections by probability and gives the
 fraction that match a true object; its largest gap to the diagonal is printed.
+
+A posterior probability is calibrated under the prior the scenes come from, and the detector's default
+prior is another one (sizes 2.5-16 for every type, ~15 objects expected, against the scenes' radius 4-12,
+half side 4-10, ~6.6 objects): its probabilities are calibrated to scenes drawn from *it*. So
+``--calibration-prior simulation`` runs skyscene a second time on the same scenes with the same keys, under
+``simulation_prior()`` given as ``skyscene detect --prior`` gives a prior (``detect.prepare``; the rest as
+above), and prints its scores (``sky@sim`` rows) and its own calibration table beside the default prior's;
+the default prior's rows stay the headline detection scores (the shipping detector). It adds about 60% to
+the run time. ``--details`` records, per detection, each chain's fraction of draws holding it
+(``chain_probabilities``): a detection held by one chain of ``M`` for all its draws has probability
+``1/M``, the mark of chains that disagree rather than of posterior uncertainty.
 """
 
 from __future__ import annotations
@@ -50,6 +61,8 @@ MIN_VISIBLE = 0.5
 """... or when less than this fraction of its area (inside the image) is visible."""
 RATE = 2e-4
 """Per type, objects per pixel^2: ~6.6 objects expected in a 128 x 128 image."""
+SIMULATION_PRIOR_RUN = "sky@sim"
+"""The name of skyscene's run under the scenes' own prior (``--calibration-prior simulation``)."""
 
 
 def simulation_prior():
@@ -130,10 +143,12 @@ def _inside_fraction(obj: dict) -> float:
 
 
 def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, draws: int, thin: int,
-                 progress: bool, moves: dict[str, float] | None = None,
-                 restart: bool = True) -> tuple[list[list[dict]], float, int]:
+                 progress: bool, moves: dict[str, float] | None = None, restart: bool = True,
+                 prior=None) -> tuple[list[list[dict]], float, int]:
     """Detections of every scene (one compiled sampler for all scenes), the wall time per image and the
-    number of warm-up restarts of stuck chains made (``restart``: as ``skyscene detect`` does)."""
+    number of warm-up restarts of stuck chains made (``restart``: as ``skyscene detect`` does). ``prior``:
+    a given prior, passed as ``skyscene detect --prior`` passes one (``detect.prepare``); by default the
+    detector's default prior for the image."""
     import jax
 
     from experiments import detect
@@ -141,10 +156,13 @@ def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, dra
     from kernels.detection_summary import detection_record, summarise_scene_posterior
 
     start = time.perf_counter()
-    prepared = [detect.prepare(s["image"]) for s in scenes]
-    prior = prepared[0][1]  # the default prior depends on the image shape only: the same for every scene
-    sampler = SequentialSampler(detect.build_kernel(seed, moves), prior, chains=chains, thin=thin,
-                                chunk=detect.SEQUENTIAL_CHUNK)
+    prepared = [detect.prepare(s["image"], prior=prior) for s in scenes]
+    # a given prior is the same for every scene, and so is the default prior (it depends on the image shape
+    # only, and the benchmark's white noise keeps the exact likelihood: power 1, one background component)
+    prior = prepared[0][1]
+    power = prior.likelihood_power
+    sampler = SequentialSampler(detect.build_kernel(seed, moves, likelihood_power=power), prior, chains=chains,
+                                thin=thin, chunk=detect.SEQUENTIAL_CHUNK)
     detections, restarted = [], 0
     for b, ((image, _), scene) in enumerate(zip(prepared, scenes)):
         # the object proposal is fitted once per image and shared by the greedy start and the chains' tables
@@ -155,10 +173,13 @@ def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, dra
                           initial=detect.initial_scene(image, prior, proposal=proposal), progress=progress,
                           description=f"scene {b + 1}/{len(scenes)}",
                           restart_at=detect.restart_schedule(warmup) if restart else (),
-                          init_kernel=detect.build_kernel(seed, moves, proposal=proposal))
+                          init_kernel=detect.build_kernel(seed, moves, proposal=proposal,
+                                                          likelihood_power=power))
         restarted += run.num_restarted
         summary = summarise_scene_posterior(run.samples, prior, min_probability=detect.MIN_REPORTED_PROBABILITY)
-        detections.append([detection_record(d) for d in summary.detections])
+        # the per-chain probabilities travel along (for --details: chain disagreement); scoring ignores them
+        detections.append([dict(detection_record(d), chain_probabilities=list(d.chain_probabilities))
+                           for d in summary.detections])
     return detections, (time.perf_counter() - start) / len(scenes), restarted
 
 
@@ -221,6 +242,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="no warm-up restarts of stuck chains (skyscene detect restarts them by default)")
     parser.add_argument("--levels", default=None, metavar="SD,...",
                         help="run and score only the scenes at these noise levels (the full run's scenes and chains)")
+    parser.add_argument("--calibration-prior", choices=("none", "simulation"), default="none",
+                        help="also run skyscene under the scenes' own prior (simulation: simulation_prior(), "
+                             "given as skyscene detect --prior gives one) and print its scores and calibration "
+                             "table as 'sky@sim' beside the default prior's (about 1.6x the run time)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--details", default=None, metavar="PATH",
                         help="also write every scene's true objects and skyscene's detections to this JSON file")
@@ -247,9 +272,22 @@ def main(argv: list[str] | None = None) -> int:
             scenes, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws // args.thin,
             thin=args.thin, progress=not args.json, moves=moves, restart=not args.no_restart)
     results = {"skyscene": score(scenes, sky_detections, sky_seconds, typed=True)}
+    restarted = {"skyscene": restarted}
+    details = {"skyscene": sky_detections}
+    if args.calibration_prior == "simulation":
+        with py_warnings.catch_warnings():
+            py_warnings.simplefilter("ignore")
+            sim_detections, sim_seconds, sim_restarted = run_skyscene(
+                scenes, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws // args.thin,
+                thin=args.thin, progress=not args.json, moves=moves, restart=not args.no_restart,
+                prior=simulation_prior())
+        results[SIMULATION_PRIOR_RUN] = score(scenes, sim_detections, sim_seconds, typed=True)
+        details[SIMULATION_PRIOR_RUN] = sim_detections
+        restarted[SIMULATION_PRIOR_RUN] = sim_restarted
     for name, (found, seconds) in classical.items():
         results[name] = score(scenes, found, seconds, typed=False)
-    table, gap = calibration(results["skyscene"]["matches"])
+    calibrations = {name: calibration(results[name]["matches"]) for name in details}
+    table, gap = calibrations["skyscene"]
     report = {
         "scenes": len(scenes), "shape": list(SHAPE), "objects": sum(len(s["truth"]) for s in scenes),
         "occluded_objects": sum(s["occluded"] for s in scenes),
@@ -261,11 +299,15 @@ def main(argv: list[str] | None = None) -> int:
         "detectors": {k: {kk: vv for kk, vv in v.items() if kk != "matches"} for k, v in results.items()},
         "calibration": table, "calibration_max_gap": gap,
     }
+    if SIMULATION_PRIOR_RUN in calibrations:
+        report["calibration_simulation_prior"], report["calibration_simulation_prior_max_gap"] = \
+            calibrations[SIMULATION_PRIOR_RUN]
     if args.details:
         from experiments.cli_support import write_json
 
-        write_json(args.details, {"scenes": [{"noise": s["noise"], "truth": s["truth"], "skyscene": d}
-                                             for s, d in zip(scenes, sky_detections)]})
+        write_json(args.details, {"scenes": [{"noise": s["noise"], "truth": s["truth"],
+                                              **{name: found[i] for name, found in details.items()}}
+                                             for i, s in enumerate(scenes)]})
     if args.json:
         print(json.dumps(report, indent=2))
     else:
@@ -326,20 +368,25 @@ def format_report(report: dict) -> str:
             lines.append(f"{name:<9} {level:>5} {f(row['precision']):>6} {f(row['recall']):>6} {f(row['f1']):>6} {f(row['f1_all']):>6} "
                          f"{f(row['type_accuracy']):>6} {f(row['count_error'], 2):>6} "
                          f"{res['seconds_per_image']:>7.2f}")
-    lines += ["", "calibration (skyscene, all detections): bin, count, mean probability, fraction real, gap, "
-                  "its standard error if calibrated (se_cal = sqrt(sum p(1-p))/n), the measured fraction's "
-                  "binomial se, gap beyond 2 se_cal"]
-    for row in report["calibration"]:
-        gap = None if not row["count"] else row["fraction_real"] - row["mean_probability"]
-        flag = "" if not row["count"] else ("  BEYOND 2 SE" if row["beyond_2se"] else "  within 2 SE")
-        lines.append(f"  [{row['bin_lo']:.1f}, {row['bin_hi']:.1f})  {row['count']:>4}  "
-                     f"{f(row['mean_probability'])}  {f(row['fraction_real'])}  {f(gap):>6}  "
-                     f"{f(row['se_calibrated'])}  {f(row['se_observed'])}{flag}")
-    beyond = [f"[{r['bin_lo']:.1f}, {r['bin_hi']:.1f})" for r in report["calibration"] if r["beyond_2se"]]
-    lines.append(f"largest gap to the diagonal: {report['calibration_max_gap']:.3f}; bins beyond 2 se_cal: "
-                 f"{', '.join(beyond) or 'none'}")
-    lines.append(f"warm-up restarts at {report['settings']['restarts']}: {report['chains_restarted']} chains "
-                 f"restarted over {report['scenes']} scenes")
+    tables = [("skyscene, default prior", report["calibration"], report["calibration_max_gap"])]
+    if "calibration_simulation_prior" in report:
+        tables.append((f"{SIMULATION_PRIOR_RUN}: skyscene under the scenes' own prior, simulation_prior()",
+                       report["calibration_simulation_prior"], report["calibration_simulation_prior_max_gap"]))
+    for title, table, largest in tables:
+        lines += ["", f"calibration ({title}; all detections): bin, count, mean probability, fraction real, gap, "
+                      "its standard error if calibrated (se_cal = sqrt(sum p(1-p))/n), the measured fraction's "
+                      "binomial se, gap beyond 2 se_cal"]
+        for row in table:
+            gap = None if not row["count"] else row["fraction_real"] - row["mean_probability"]
+            flag = "" if not row["count"] else ("  BEYOND 2 SE" if row["beyond_2se"] else "  within 2 SE")
+            lines.append(f"  [{row['bin_lo']:.1f}, {row['bin_hi']:.1f})  {row['count']:>4}  "
+                         f"{f(row['mean_probability'])}  {f(row['fraction_real'])}  {f(gap):>6}  "
+                         f"{f(row['se_calibrated'])}  {f(row['se_observed'])}{flag}")
+        beyond = [f"[{r['bin_lo']:.1f}, {r['bin_hi']:.1f})" for r in table if r["beyond_2se"]]
+        lines.append(f"largest gap to the diagonal: {largest:.3f}; bins beyond 2 se_cal: {', '.join(beyond) or 'none'}")
+    restarted = ", ".join(f"{name} {n}" for name, n in report["chains_restarted"].items())
+    lines.append(f"warm-up restarts at {report['settings']['restarts']}: chains restarted over {report['scenes']} "
+                 f"scenes: {restarted}")
     return "\n".join(lines)
 
 

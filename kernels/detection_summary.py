@@ -79,6 +79,10 @@ class Detection(NamedTuple):
     x_sd, y_sd, size_sd : posterior standard deviations.
     angle_sd : circular standard deviation of the angle (0 for rotation-invariant types).
     num_members : number of object samples in the cluster.
+    chain_probabilities : per chain, the fraction of its draws with an object in the cluster (the samples'
+        leading axis is the chain when they have two or more leading axes; else one chain). Their mean is
+        ``probability`` (every chain has as many draws); a detection held by one chain of ``M`` has
+        ``probability = chain_probabilities[c] / M``.
     """
 
     type: str
@@ -94,6 +98,7 @@ class Detection(NamedTuple):
     size_sd: float
     angle_sd: float
     num_members: int
+    chain_probabilities: tuple[float, ...] = ()
 
 
 class PosteriorSummary(NamedTuple):
@@ -131,8 +136,10 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
     """
     if gate <= 0:
         raise ValueError(f"gate must be positive, got {gate!r}")
+    lead = np.shape(samples["num_objects"])
     counts = np.asarray(samples["num_objects"]).reshape(-1).astype(np.int64)
     num_draws = counts.shape[0]
+    num_chains = int(lead[0]) if len(lead) >= 2 and lead[0] > 0 else 1
     if num_draws == 0:
         raise ValueError("no posterior draws to summarise")
     capacity = np.asarray(samples["x"]).shape[-1]
@@ -151,6 +158,7 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
     draw_of, slot_of = np.nonzero(active)
     objects = {name: values[draw_of, slot_of].astype(np.float64) for name, values in fields.items()}
     objects["kind"] = objects["kind"].astype(np.int64)
+    objects["chain"] = draw_of // max(num_draws // num_chains, 1)
     # objects of draw d are rows starts[d]:starts[d+1] (np.nonzero returns them in row-major order)
     starts = np.concatenate([[0], np.cumsum(counts_kept)])
 
@@ -162,7 +170,7 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
             break
         labels = new_labels
 
-    detections = [_describe(objects, labels == k, num_draws, type_names, angle_periods)
+    detections = [_describe(objects, labels == k, num_draws, type_names, angle_periods, num_chains)
                   for k in range(labels.max() + 1 if labels.size else 0)]
     detections = [d for d in detections if d.probability >= min_probability]
     detections.sort(key=lambda d: (-d.probability, d.x, d.y))
@@ -297,7 +305,7 @@ def _assign(objects: Mapping[str, np.ndarray], starts: np.ndarray, centres: np.n
 
 
 def _describe(objects: Mapping[str, np.ndarray], mask: np.ndarray, num_draws: int,
-              type_names: Sequence[str], angle_periods: Sequence[float]) -> Detection:
+              type_names: Sequence[str], angle_periods: Sequence[float], num_chains: int = 1) -> Detection:
     kinds = objects["kind"][mask]
     type_counts = np.bincount(kinds, minlength=len(type_names)).astype(np.float64)
     type_probs = type_counts / type_counts.sum()
@@ -319,4 +327,6 @@ def _describe(objects: Mapping[str, np.ndarray], mask: np.ndarray, num_draws: in
         type_probabilities={str(name): float(p) for name, p in zip(type_names, type_probs)},
         x_sd=float(objects["x"][mask].std()), y_sd=float(objects["y"][mask].std()),
         size_sd=float(size.std()), angle_sd=float(angle_sd), num_members=int(mask.sum()),
+        chain_probabilities=tuple(float(c) for c in np.bincount(objects["chain"][mask], minlength=num_chains)
+                                  * num_chains / num_draws),
     )

@@ -97,6 +97,23 @@ def test_leading_chain_axes_are_flattened_and_record_fields_are_exact():
     assert all(isinstance(record[k], float) for k in ("x", "y", "size", "angle", "probability"))
 
 
+def test_chain_probabilities_are_each_chains_fraction_of_draws():
+    # object C (90, 90) of known_posterior is in the even draws: with 4 chains of 100 consecutive draws
+    # each chain holds it in half its draws; an object only chain 2 holds has probability 1/4
+    rng = np.random.default_rng(3)
+    draws = known_posterior()
+    for d in range(200, 300):
+        draws[d] = draws[d] + [(0, 10.0, 110.0, 4.0, 0.0)]
+    flat = pack(draws, rng)
+    summary = summarise_detections({k: v.reshape(4, 100, *v.shape[1:]) for k, v in flat.items()}, TYPES, PERIODS)
+    assert find(summary, 90, 90).chain_probabilities == pytest.approx((0.5, 0.5, 0.5, 0.5))
+    lone = find(summary, 10, 110)
+    assert lone.chain_probabilities == pytest.approx((0.0, 0.0, 1.0, 0.0)) and lone.probability == pytest.approx(0.25)
+    assert all(np.mean(d.chain_probabilities) == pytest.approx(d.probability) for d in summary.detections)
+    # flat draws are one chain
+    assert find(summarise_detections(flat, TYPES, PERIODS), 10, 110).chain_probabilities == pytest.approx((0.25,))
+
+
 def test_random_jitter_and_random_existence_recover_empirical_fractions():
     # 10 objects on a grid 20 px apart with posterior sd 0.5 px, each present in a random subset of draws;
     # the clustering must put every sample back with its own object
