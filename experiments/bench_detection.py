@@ -28,14 +28,15 @@ fraction that match a true object; its largest gap to the diagonal is printed.
 
 A posterior probability is calibrated under the prior the scenes come from, and the detector's default
 prior is another one (sizes 2.5-16 for every type, ~15 objects expected, against the scenes' radius 4-12,
-half side 4-10, ~6.6 objects): its probabilities are calibrated to scenes drawn from *it*. So
-``--calibration-prior simulation`` runs skyscene a second time on the same scenes with the same keys, under
-``simulation_prior()`` given as ``skyscene detect --prior`` gives a prior (``detect.prepare``; the rest as
-above), and prints its scores (``sky@sim`` rows) and its own calibration table beside the default prior's;
-the default prior's rows stay the headline detection scores (the shipping detector). It adds about 60% to
-the run time. ``--details`` records, per detection, each chain's fraction of draws holding it
-(``chain_probabilities``): a detection held by one chain of ``M`` for all its draws has probability
-``1/M``, the mark of chains that disagree rather than of posterior uncertainty.
+half side 4-10, ~6.6 objects): its probabilities are calibrated to scenes drawn from *it*. So by default
+(``--calibration-prior simulation``; ``none`` leaves it out) the benchmark runs skyscene a second time on
+the same scenes with the same keys, under ``simulation_prior()`` given as ``skyscene detect --prior``
+gives a prior (``detect.prepare``; the rest as above), and prints its scores (``sky@sim`` rows) and its
+own calibration table beside the default prior's. The default prior's rows stay the headline detection
+scores (the shipping detector); the simulation prior's table is the calibration claim. It adds 60% to
+the run time (6.1 against 9.8 s per image). ``--details`` records, per detection, each chain's fraction
+of draws holding it (``chain_probabilities``): a detection held by one chain of ``M`` for all its draws
+has probability ``1/M``, the mark of chains that disagree rather than of posterior uncertainty.
 """
 
 from __future__ import annotations
@@ -242,10 +243,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="no warm-up restarts of stuck chains (skyscene detect restarts them by default)")
     parser.add_argument("--levels", default=None, metavar="SD,...",
                         help="run and score only the scenes at these noise levels (the full run's scenes and chains)")
-    parser.add_argument("--calibration-prior", choices=("none", "simulation"), default="none",
-                        help="also run skyscene under the scenes' own prior (simulation: simulation_prior(), "
-                             "given as skyscene detect --prior gives one) and print its scores and calibration "
-                             "table as 'sky@sim' beside the default prior's (about 1.6x the run time)")
+    parser.add_argument("--calibration-prior", choices=("simulation", "none"), default="simulation",
+                        help="simulation (default): also run skyscene under the scenes' own prior "
+                             "(simulation_prior(), given as skyscene detect --prior gives one) and print its scores "
+                             "and calibration table as 'sky@sim' beside the default prior's (1.6x the run time); "
+                             "none: the default prior only")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--details", default=None, metavar="PATH",
                         help="also write every scene's true objects and skyscene's detections to this JSON file")
