@@ -247,6 +247,7 @@ from kernels.initial_scene import draw_from_candidates, draw_objects
 from kernels.local_resampling import BlockGrid, default_grid, local_resample
 from kernels.moves import object_proposal
 from kernels.moves.object_proposal import ObjectProposal, as_arrays
+from kernels.pose_search import first_pose_levels, grid_search, mixture_score
 from kernels.resampling import get_scheme
 from model.flight import (FlightDynamics, FlightState, Pose, frame_to_world, initial_pose, log_motion_density, step_flight,
                           world_to_frame)
@@ -306,6 +307,8 @@ class FlightFilterConfig:
         data-driven: blob candidates, or a pixel drawn by contrast with the frame's median plus an offset).
     first_shift_proposal : propose frame 1's position around the phase-correlation shift (importance
         corrected); ``False`` keeps the motion prior (the SIR baseline).
+    first_pose_search : centre that proposal on the coarse-to-fine likelihood search
+        ``first_pose_search`` (the registration kept as a fallback) instead of the registration itself.
     local_resampling : after each frame whose population is equally weighted, exchange the objects of
         retired blocks between particles (``kernels.local_resampling``; the block filter's
         approximation, off by default); ``block_side`` / ``block_count`` give its grid.
@@ -348,6 +351,7 @@ class FlightFilterConfig:
     scheme: str = "systematic"
     birth_uniform_fraction: float = 0.1
     first_shift_proposal: bool = True
+    first_pose_search: bool = True
     local_resampling: bool = False
     block_side: float = 32.0
     block_count: int = 16
@@ -1563,7 +1567,8 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
     k_first = jax.random.fold_in(k_move, 1)
     on = (t == 1) & config.first_shift_proposal
     flight, previous, log_bridge, centre = lax.cond(
-        on, lambda: _first_shift_proposal(k_first, config, flight, previous, lag_frames),
+        on, lambda: _first_shift_proposal(k_first, config, flight, previous, lag_frames,
+                                          FlightParticles(previous, parts.world, lag_poses, lag_stats, frozen)),
         lambda: (flight, previous, jnp.zeros((num,), jnp.float32), jnp.zeros((3,), jnp.float32)))
     row = jnp.stack([flight.pose.x, flight.pose.y, flight.pose.heading], axis=-1)
     lag_poses = jnp.concatenate([parts.lag_poses[:, 1:], row[:, None]], axis=1)
@@ -1637,6 +1642,9 @@ FIRST_SHIFT_SD = 0.2
 FIRST_HEADING_SD = 0.004
 FIRST_SHIFT_DEFENSIVE = 0.05
 HEADING_CANDIDATES = 13
+FIRST_SEARCH_MAPS = 8
+"""Frame 0 maps scored by ``first_pose_search`` (the default ``initial_kernel_chains``: particles
+``0 .. 7`` start from distinct chains)."""
 HEADING_SPAN_SDS = 3.0
 
 
@@ -1732,8 +1740,37 @@ def _first_pose_log_ratio(config: FlightFilterConfig, pose: Array, previous: Fli
     return log_q - log_p
 
 
+def first_pose_search(config: FlightFilterConfig, particles: FlightParticles, frame_padded: Array, before: Array,
+                      registered: Array) -> Array:
+    """The centre of frame 1's pose proposal: the coarse-to-fine maximum (``kernels.pose_search``) of
+    ``log sum_i exp(l_1^i(x)) + log p(x | x_0)`` over the maps of the first ``FIRST_SEARCH_MAPS``
+    particles (``l_1^i`` their frame-1 increment at pose ``x``; frame 0's particles are equally
+    weighted), positions around the ``registered`` pose, headings around frame 0's; the registration
+    is kept where it scores higher. A function of the images and frame 0's population only: a valid
+    proposal centre (``_first_shift_proposal``). ``particles`` hold frame 0's statistics in their lag."""
+    m = min(FIRST_SEARCH_MAPS, particles.world.active.shape[0])
+    maps = jax.tree.map(lambda a: a[:m], particles)
+    stats_before = jax.vmap(lambda p: _split_lag(p.lag_stats, p.frozen_stats)[0])(maps)
+    marg_sd, _ = _first_pose_axes(config)
+
+    def log_likelihoods(x: Array) -> Array:
+        def one(world, stats):
+            s, overflow = render_frame_statistics(config, world, _pose_of(x), frame_padded)
+            return jnp.where(overflow, -jnp.inf, log_marginal_change(config.prior, stats, s))
+
+        return jax.vmap(one)(maps.world, stats_before)
+
+    score = mixture_score(log_likelihoods, lambda x: _log_normal(x - before, marg_sd))
+    start = jnp.stack([registered[0], registered[1], before[2]])
+    dyn = config.dynamics
+    heading_sd = math.sqrt(config.initial_turn_sd ** 2 + dyn.turn_sd ** 2 + dyn.heading_sd ** 2)
+    best, _ = grid_search(score, start, first_pose_levels(HEADING_SPAN_SDS * heading_sd), registered[None])
+    return best
+
+
 def _first_shift_proposal(key: PRNGKey, config: FlightFilterConfig, flight: FlightState, previous: FlightState,
-                          lag_frames: Array) -> tuple[FlightState, FlightState, Array, Array]:
+                          lag_frames: Array, particles: FlightParticles
+                          ) -> tuple[FlightState, FlightState, Array, Array]:
     """Frame 1's pose from ``q = 0.95 N(x_0 + r, diag(0.2^2, 0.2^2, 0.004^2)) + 0.05 p(x_1 | x_0)``
     (``r`` the registration ``first_pose_registration``; the prior share keeps the frame safe if it
     fails), then velocity and turn rate from their exact prior conditionals given it. Returns the new
@@ -1755,6 +1792,8 @@ def _first_shift_proposal(key: PRNGKey, config: FlightFilterConfig, flight: Flig
     ks = jax.random.split(key, 4)
     before = jnp.stack([previous.pose.x, previous.pose.y, previous.pose.heading], axis=-1)  # (N, 3)
     centre = before[0] + reg  # frame 0's pose is the same in every particle
+    if config.first_pose_search:
+        centre = first_pose_search(config, particles, lag_frames[-1], before[0], centre)
     marg_sd, prop_sd = _first_pose_axes(config)
     use_prior = jax.random.uniform(ks[0], (num, 1)) < FIRST_SHIFT_DEFENSIVE
     eps = jax.random.normal(ks[1], (num, 3))
