@@ -247,7 +247,7 @@ from kernels.initial_scene import draw_from_candidates, draw_objects
 from kernels.local_resampling import BlockGrid, default_grid, local_resample
 from kernels.moves import object_proposal
 from kernels.moves.object_proposal import ObjectProposal, as_arrays
-from kernels.pose_search import first_pose_levels, grid_search, mixture_score
+from kernels.pose_search import first_pose_layout, grid_search, mixture_score
 from kernels.resampling import get_scheme
 from model.flight import (FlightDynamics, FlightState, Pose, frame_to_world, initial_pose, log_motion_density, step_flight,
                           world_to_frame)
@@ -1760,11 +1760,11 @@ def first_pose_search(config: FlightFilterConfig, particles: FlightParticles, fr
 
         return jax.vmap(one)(maps.world, stats_before)
 
-    score = mixture_score(log_likelihoods, lambda x: _log_normal(x - before, marg_sd))
+    score = mixture_score(log_likelihoods, lambda x: _log_normal(x - before, marg_sd), chunk=max(1, config.particle_chunk // m))
     start = jnp.stack([registered[0], registered[1], before[2]])
     dyn = config.dynamics
     heading_sd = math.sqrt(config.initial_turn_sd ** 2 + dyn.turn_sd ** 2 + dyn.heading_sd ** 2)
-    best, _ = grid_search(score, start, first_pose_levels(HEADING_SPAN_SDS * heading_sd), registered[None])
+    best, _ = grid_search(score, start, first_pose_layout(HEADING_SPAN_SDS * heading_sd), registered[None])
     return best
 
 

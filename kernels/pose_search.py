@@ -7,23 +7,22 @@ that ``q`` is a fixed density when the importance weights ``p(x_1 | x_0) G_1 / q
 weights stay exact whatever ``m`` is, and only the variance depends on it (a centre far from the
 posterior leaves the particles in a wrong basin of a likelihood peaked to ~0.05 px).
 
-``grid_search`` maximises a batched score ``s(x)`` over poses ``x = (x, y, heading)``: level ``k``
-evaluates ``s`` on the regular grid of ``counts_k`` points per axis spanning ``centre_k +- half_k``,
-and the best point of level ``k`` is ``centre_{k+1}``. With the level spacing ``2 half_k / (counts_k - 1)``
-at most ``half_{k+1}``, every level's best point lies inside the next level's box, so the search is a
-bracketing refinement of the best cell. ``fallbacks`` are scored too and kept when they beat the grid:
-the search never returns a point scoring below a candidate it was given (for the flight filter, the
-phase-correlation registration).
+``grid_search`` maximises a batched score ``s(x)`` over poses ``x = (x, y, heading)`` level by level:
+level ``k`` evaluates ``s`` on the regular grid of ``counts`` points per axis spanning ``m_k +- h_k``
+(``m_0`` the given centre), and ``m_{k+1}`` is the best pose seen so far; ``h_{k+1}`` is level ``k``'s
+spacing ``2 h_k / (counts - 1)``, so the best cell is refined ``(counts - 1) / 2``-fold per level.
+``fallbacks`` are scored at every level too: the search never returns a pose scoring below one it was
+given (for the flight filter, the phase-correlation registration).
 
-``FIRST_POSE_LEVELS`` are frame 1's levels: positions over +-3 px of the registration's shift (its error
-on flight 6 of ``bench_flight --seed 6`` was 0.7 px and 0.022 rad in heading, with three objects in
-frame 0, one of them faint and one cut by the edge) and headings over +-3 prior sd around the
-previous heading (``first_pose_levels``), then two refinements to 0.03 px and 0.75 mrad.
+``first_pose_layout`` is frame 1's: positions over +-3 px of the registration's shift (its error on
+flight 6 of ``bench_flight --seed 6`` was 0.7 px and 0.022 rad in heading, with three objects in frame
+0, one of them faint and one cut by the edge), headings over +-3 prior sd around the previous heading,
+three levels down to 0.024 px and 0.5 mrad (3 x 1,090 poses, each scored under every map).
 """
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,70 +32,57 @@ from jax import lax
 from model.types import Array
 
 
-class GridLevel(NamedTuple):
-    """One level of the search: the box ``centre +- half`` (3 axes) sampled at ``counts`` points per axis."""
+class GridSearch(NamedTuple):
+    """A coarse-to-fine search's layout: level 0 spans ``centre +- half`` with ``counts`` points per axis
+    (odd), level ``k + 1`` spans ``+-`` level ``k``'s spacing ``2 half_k / (counts - 1)`` with the same
+    counts (every level evaluates the same number of poses, so ``score`` compiles once)."""
 
     half: tuple[float, float, float]
     counts: tuple[int, int, int]
+    levels: int
+
+    def halves(self) -> np.ndarray:
+        """``(levels, 3)`` half-widths of every level."""
+        shrink = 2.0 / (np.asarray(self.counts, np.float64) - 1.0)
+        return np.asarray(self.half, np.float64)[None] * shrink[None] ** np.arange(self.levels)[:, None]
 
 
-FIRST_POSE_LEVELS = (GridLevel((3.0, 3.0, 0.0), (13, 13, 1)),  # heading axis set by first_pose_levels
-                     GridLevel((0.5, 0.5, 0.006), (9, 9, 9)),
-                     GridLevel((0.125, 0.125, 0.0015), (9, 9, 5)))
-"""Frame 1's levels (module docstring); the first level's heading axis comes from ``first_pose_levels``."""
+def first_pose_layout(heading_half: float) -> GridSearch:
+    """Frame 1's layout (module docstring): positions +-3 px at 11 points (0.6 px, then 0.12, then 0.024 px
+    apart), headings +-``heading_half`` at 9 points (``heading_half / 4`` apart, then / 16, / 64)."""
+    return GridSearch((3.0, 3.0, float(heading_half)), (11, 11, 9), 3)
 
 
-def first_pose_levels(heading_half: float) -> tuple[GridLevel, ...]:
-    """``FIRST_POSE_LEVELS`` with the first level's heading axis spanning ``+- heading_half`` at the fewest
-    points (at least 13) whose spacing the second level's heading box still covers."""
-    first, second = FIRST_POSE_LEVELS[0], FIRST_POSE_LEVELS[1]
-    count = max(13, int(np.ceil(2 * heading_half / second.half[2])) + 1)
-    levels = (GridLevel((first.half[0], first.half[1], heading_half), (first.counts[0], first.counts[1], count)),
-              ) + FIRST_POSE_LEVELS[1:]
-    check_levels(levels)
-    return levels
+def _offsets(counts: tuple[int, int, int]) -> np.ndarray:
+    """``(prod(counts), 3)`` grid offsets in units of the half-widths (``[-1, 1]`` per axis)."""
+    axes = [np.linspace(-1.0, 1.0, n) if n > 1 else np.zeros(1) for n in counts]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
-def check_levels(levels: Sequence[GridLevel]) -> None:
-    """Each level's spacing must be at most the next level's half-width (the bracketing of the docstring)."""
-    for a, b in zip(levels[:-1], levels[1:]):
-        for axis in range(3):
-            spacing = 2 * a.half[axis] / (a.counts[axis] - 1) if a.counts[axis] > 1 else 0.0
-            if spacing > b.half[axis] + 1e-12:
-                raise ValueError(f"grid level spacing {spacing} exceeds the next level's half-width {b.half[axis]}")
-
-
-def level_grid(centre: Array, level: GridLevel) -> Array:
-    """``(prod(counts), 3)`` points of one level's box around ``centre`` (3,)."""
-    offsets = [np.linspace(-h, h, n) if n > 1 else np.zeros(1) for h, n in zip(level.half, level.counts)]
-    mesh = np.stack(np.meshgrid(*offsets, indexing="ij"), axis=-1).reshape(-1, 3)
-    return centre[None, :] + jnp.asarray(mesh, jnp.float32)
-
-
-def grid_search(score: Callable[[Array], Array], centre: Array, levels: Sequence[GridLevel],
+def grid_search(score: Callable[[Array], Array], centre: Array, layout: GridSearch,
                 fallbacks: Array | None = None) -> tuple[Array, Array]:
     """``(best pose (3,), its score)``: the coarse-to-fine maximum of ``score`` (``(G, 3) -> (G,)``; NaN
-    counts as ``-inf``) over ``levels`` starting at ``centre``, or the best of ``fallbacks`` ``(F, 3)``
-    where that scores higher (module docstring). Fixed shapes: jit- and ``lax.cond``-friendly."""
+    counts as ``-inf``) over ``layout`` from ``centre`` (module docstring). Every level also scores
+    ``fallbacks`` ``(F, 3)``, and the next level is centred on the best pose seen so far, so the result
+    never scores below a fallback. One ``lax.fori_loop`` over levels of equal size: ``score`` is traced
+    once; fixed shapes, jit- and ``lax.cond``-friendly."""
+    if any(n < 1 or n % 2 == 0 for n in layout.counts):
+        raise ValueError(f"grid counts must be odd and positive, got {layout.counts}")
+    offsets = jnp.asarray(_offsets(layout.counts), jnp.float32)
+    halves = jnp.asarray(layout.halves(), jnp.float32)
+    extra = jnp.zeros((0, 3), jnp.float32) if fallbacks is None else jnp.asarray(fallbacks, jnp.float32)
 
-    def clean(s: Array) -> Array:
-        return jnp.where(jnp.isnan(s), -jnp.inf, s)
-
-    best, best_score = centre, jnp.float32(-jnp.inf)
-    for level in levels:
-        points = level_grid(best, level)
-        s = clean(score(points))
-        i = jnp.argmax(s)
-        better = s[i] >= best_score
-        best = jnp.where(better, points[i], best)
-        best_score = jnp.where(better, s[i], best_score)
-    if fallbacks is not None:
-        s = clean(score(fallbacks))
+    def level(k, carry):
+        best, best_score = carry
+        points = jnp.concatenate([best[None, :] + offsets * halves[k][None, :], extra])
+        s = score(points)
+        s = jnp.where(jnp.isnan(s), -jnp.inf, s)
         i = jnp.argmax(s)
         better = s[i] > best_score
-        best = jnp.where(better, fallbacks[i], best)
-        best_score = jnp.where(better, s[i], best_score)
-    return best, best_score
+        return jnp.where(better, points[i], best), jnp.where(better, s[i], best_score)
+
+    init = (jnp.asarray(centre, jnp.float32), jnp.float32(-jnp.inf))
+    return lax.fori_loop(0, layout.levels, level, init)
 
 
 def mixture_score(log_likelihoods: Callable[[Array], Array], log_prior: Callable[[Array], Array],
