@@ -61,14 +61,15 @@ def _frames(world: Scene) -> list[np.ndarray]:
     colours = np.array([0.7, 0.25, 0.55, 0, 0, 0, 0, 0, 0.4])  # the last: background
     out = []
     for pose in (POSE0, POSE1):
-        owner = np.asarray(frame_owner_map(PRIOR, world, Pose(*(jnp.float32(v) for v in pose)), SHAPE))
+        owner = np.asarray(jax.jit(lambda w, p: frame_owner_map(PRIOR, w, Pose(*p), SHAPE))(world, jnp.asarray(pose, jnp.float32)))
         out.append((colours[owner] + rng.normal(0, 0.02, SHAPE)).astype(np.float32))
     return out
 
 
 def _particles(config: FlightFilterConfig, world: Scene, frame0: jnp.ndarray, num: int) -> FlightParticles:
     """``num`` copies of one particle after frame 0 (its statistics frozen, the lag empty)."""
-    stats, _ = render_frame_statistics(config, world, Pose(*(jnp.float32(v) for v in POSE0)), frame0)
+    stats, _ = jax.jit(lambda w, f: render_frame_statistics(config, w, Pose(*(jnp.float32(v) for v in POSE0)), f))(
+        world, frame0)
     cap = config.capacity + 1
     lag = ComponentStatistics(jnp.zeros((config.lag, cap)), jnp.zeros((config.lag, cap, 1)), jnp.zeros((config.lag, cap, 1)))
     flight = FlightState(Pose(*(jnp.float32(v) for v in POSE0)), jnp.float32(0.0), jnp.float32(0.0), jnp.float32(0.0))
@@ -77,13 +78,15 @@ def _particles(config: FlightFilterConfig, world: Scene, frame0: jnp.ndarray, nu
 
 
 def test_first_pose_search_finds_frame_one_on_a_rendered_scene():
+    """Three objects, frame 1 shifted by (1.73, -0.88) px and turned 12 mrad: the phase-correlation
+    registration alone is 0.17 px and 13 mrad off, outside the tolerances the search must meet."""
     config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=8, max_visible=8)
     world = _world()
     frames = [pad_frame(config, jnp.asarray(f)) for f in _frames(world)]
     particles = _particles(config, world, frames[0], 1)
-    registered = jnp.asarray(POSE0, jnp.float32) + first_pose_registration(config, frames[0], frames[1])
-    found = np.asarray(jax.jit(lambda p, f, r: first_pose_search(config, p, f, jnp.asarray(POSE0, jnp.float32), r))(
-        particles, frames[1], registered))
+    x0 = jnp.asarray(POSE0, jnp.float32)
+    found = np.asarray(jax.jit(lambda p, a, b: first_pose_search(config, p, b, x0, x0 + first_pose_registration(config, a, b)))(
+        particles, frames[0], frames[1]))
     assert np.hypot(*(found[:2] - POSE1[:2])) < 0.1 and abs(found[2] - POSE1[2]) < 0.003
 
 
