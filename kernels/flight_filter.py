@@ -68,8 +68,11 @@ The algorithm per frame (annealed resample-move)
    the new part of ``D_t`` start absent (they are added by births below; absent = the prior's draw
    conditioned on no object, corrected exactly by the MCMC that follows, which targets ``pi_t``).
    Frame 1 is different: the velocity is known only to ``+-initial_speed_sd``, so the pose comes from
-   ``q``, a Gaussian around the registration of frame 1 on frame 0 (phase correlation over a grid of
-   headings, ``first_pose_registration``) mixed with 5% of the prior, and the rates from their exact
+   ``q``, a Gaussian around the best pose of a coarse-to-fine search of frame 1's likelihood under
+   frame 0's maps (``first_pose_search``, ``kernels.pose_search``: positions around the registration
+   of frame 1 on frame 0, phase correlation over a grid of headings, ``first_pose_registration``, kept
+   where it scores higher; a function of the images and frame 0's population, so ``q`` is a fixed
+   density) mixed with 5% of the prior, and the rates from their exact
    prior conditionals given it (``_first_shift_proposal``); with ``c = log q - log p`` the frame is
    tempered along ``pi_{1,b} propto q^(1-b) (p G_1)^b`` (``c`` joins the tempered increment,
    ``l - c``, and the pose moves' target, ``_pose_step``), a bridge from the proposal (``b = 0``:
