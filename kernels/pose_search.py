@@ -17,7 +17,7 @@ given (for the flight filter, the phase-correlation registration).
 ``first_pose_layout`` is frame 1's: positions over +-3 px of the registration's shift (its error on
 flight 6 of ``bench_flight --seed 6`` was 0.7 px and 0.022 rad in heading, with three objects in frame
 0, one of them faint and one cut by the edge), headings over +-3 prior sd around the previous heading,
-three levels down to 0.024 px and 0.5 mrad (3 x 1,090 poses, each scored under every map).
+three levels down to 0.014 px and 0.1 mrad (3 x 2,198 poses, each scored under every map).
 """
 
 from __future__ import annotations
@@ -48,9 +48,12 @@ class GridSearch(NamedTuple):
 
 
 def first_pose_layout(heading_half: float) -> GridSearch:
-    """Frame 1's layout (module docstring): positions +-3 px at 11 points (0.6 px, then 0.12, then 0.024 px
-    apart), headings +-``heading_half`` at 9 points (``heading_half / 4`` apart, then / 16, / 64)."""
-    return GridSearch((3.0, 3.0, float(heading_half)), (11, 11, 9), 3)
+    """Frame 1's layout (module docstring): positions +-3 px at 13 points (0.5 px, then 0.083, then 0.014 px
+    apart), headings +-``heading_half`` at 13 points (``heading_half / 6`` apart, then / 36, / 216).
+    The likelihood's peaks are ~0.1 px wide, so the first level decides the basin: at 0.6 px and
+    ``heading_half / 4`` (11 x 11 x 9 poses) frame 1 of flight 6 was found 0.43 px off, at 0.5 px and
+    ``heading_half / 6`` 0.12 px off (the registration: 0.71 px)."""
+    return GridSearch((3.0, 3.0, float(heading_half)), (13, 13, 13), 3)
 
 
 def _offsets(counts: tuple[int, int, int]) -> np.ndarray:
