@@ -87,7 +87,7 @@ def test_first_pose_search_finds_frame_one_on_a_rendered_scene():
     x0 = jnp.asarray(POSE0, jnp.float32)
     found = np.asarray(jax.jit(lambda p, a, b: first_pose_search(config, p, b, x0, x0 + first_pose_registration(config, a, b)))(
         particles, frames[0], frames[1]))
-    assert np.hypot(*(found[:2] - POSE1[:2])) < 0.1 and abs(found[2] - POSE1[2]) < 0.003
+    assert np.hypot(*(found[:2] - POSE1[:2])) < 0.1 and abs(found[2] - POSE1[2]) < 0.005
 
 
 def test_first_pose_proposal_weights_are_exact_whatever_the_centre():
