@@ -1749,8 +1749,13 @@ def first_pose_search(config: FlightFilterConfig, particles: FlightParticles, fr
     ``log sum_i exp(l_1^i(x)) + log p(x | x_0)`` over the maps of the first ``FIRST_SEARCH_MAPS``
     particles (``l_1^i`` their frame-1 increment at pose ``x``; frame 0's particles are equally
     weighted), positions around the ``registered`` pose, headings around frame 0's; the registration
-    is kept where it scores higher. A function of the images and frame 0's population only: a valid
-    proposal centre (``_first_shift_proposal``). ``particles`` hold frame 0's statistics in their lag."""
+    is kept where it scores higher, and where the search's best lies within one first-level grid cell
+    of it (its basin: on ``bench_flight``'s flights 0 and 7, where the registration tracked (flight 0's
+    0.32 px off), always centring on the search gave pose RMSE 0.46-0.91 and 0.26 px against 0.17 and
+    0.07 from the registration; on flight 6, registered in a wrong basin 0.7 px and 22 mrad off, 0.25
+    px against 3.57).
+    A function of the images and frame 0's population only: a valid proposal centre
+    (``_first_shift_proposal``). ``particles`` hold frame 0's statistics in their lag."""
     m = min(FIRST_SEARCH_MAPS, particles.world.active.shape[0])
     maps = jax.tree.map(lambda a: a[:m], particles)
     stats_before = jax.vmap(lambda p: _split_lag(p.lag_stats, p.frozen_stats)[0])(maps)
@@ -1767,8 +1772,13 @@ def first_pose_search(config: FlightFilterConfig, particles: FlightParticles, fr
     start = jnp.stack([registered[0], registered[1], before[2]])
     dyn = config.dynamics
     heading_sd = math.sqrt(config.initial_turn_sd ** 2 + dyn.turn_sd ** 2 + dyn.heading_sd ** 2)
-    best, _ = grid_search(score, start, first_pose_layout(HEADING_SPAN_SDS * heading_sd), registered[None])
-    return best
+    layout = first_pose_layout(HEADING_SPAN_SDS * heading_sd)
+    best, _ = grid_search(score, start, layout, registered[None])
+    # the registration stays the centre where the search finds its basin (within one first-level cell):
+    # there the tempering and the pose moves refine it as they always did; elsewhere it is a wrong basin
+    cell = jnp.asarray([2.0 * h / (n - 1) for h, n in zip(layout.half, layout.counts)], jnp.float32)
+    same_basin = jnp.all(jnp.abs(best - registered) <= cell)
+    return jnp.where(same_basin, registered, best)
 
 
 def _first_shift_proposal(key: PRNGKey, config: FlightFilterConfig, flight: FlightState, previous: FlightState,
