@@ -189,6 +189,17 @@ Options weighed
   which reaches the dilated border, lifts the
   F1 to 0.874; its remaining errors are type swaps (a square of half-side 4 as a circle of radius 4.2),
   two touching objects of different colours as one, and border objects as two pieces.
+* Session 11, flight 6 (``bench_flight --seed 6``, pose RMSE 3.57 px, heading 10.8 deg): lost at frame
+  1. Frame 0 holds three objects (one faint, one cut by the edge); the registration put frame 1 0.7 px
+  and 22 mrad off (its heading at the edge of its grid), in a wrong basin: under the best particle's
+  map the true pose scored 1,773 nats above the filter's, whose 12 pose steps from a proposal of sd
+  0.2 px never reached it; by frame 2 the map had followed the wrong pose (own pose 2,260 above the
+  truth), and the turn rate fitted at frame 1 kept the heading error growing 0.9 deg per frame.
+  ``first_pose_search`` (a likelihood grid search under frame 0's maps, the registration kept in
+  its own basin) gives 0.25 px, 0.34 deg RMS (0.77 max), map F1 0.261 -> 0.609, log evidence +152,282
+  nats; flights 0 and 7 keep the registration (identical to before: 0.17 / 0.07 px). Centring on the
+  search everywhere tracked flights 0 / 7 worse (0.46-0.91 / 0.26 px: single runs are chaotic), and a
+  coarser first level (0.6 px) found flight 6's frame 1 0.43 px off (0.64 px RMSE).
 
 Approximations, stated
 ----------------------
