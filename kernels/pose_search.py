@@ -17,7 +17,7 @@ given (for the flight filter, the phase-correlation registration).
 ``first_pose_layout`` is frame 1's: positions over +-3 px of the registration's shift (its error on
 flight 6 of ``bench_flight --seed 6`` was 0.7 px and 0.022 rad in heading, with three objects in frame
 0, one of them faint and one cut by the edge), headings over +-3 prior sd around the previous heading,
-three levels down to 0.014 px and 0.1 mrad (3 x 2,198 poses, each scored under every map).
+three levels down to 0.014 px and 0.14 mrad (3 x 2,198 poses, each scored under every map).
 """
 
 from __future__ import annotations
