@@ -71,7 +71,7 @@ The algorithm per frame (annealed resample-move)
    ``q``, a Gaussian around the best pose of a coarse-to-fine search of frame 1's likelihood under
    frame 0's maps (``first_pose_search``, ``kernels.pose_search``: positions around the registration
    of frame 1 on frame 0, phase correlation over a grid of headings, ``first_pose_registration``, kept
-   where it scores higher; a function of the images and frame 0's population, so ``q`` is a fixed
+   where it scores higher or lies in the search's basin; a function of the images and frame 0's population, so ``q`` is a fixed
    density) mixed with 5% of the prior, and the rates from their exact
    prior conditionals given it (``_first_shift_proposal``); with ``c = log q - log p`` the frame is
    tempered along ``pi_{1,b} propto q^(1-b) (p G_1)^b`` (``c`` joins the tempered increment,
@@ -322,7 +322,8 @@ class FlightFilterConfig:
     first_shift_proposal : propose frame 1's position around the phase-correlation shift (importance
         corrected); ``False`` keeps the motion prior (the SIR baseline).
     first_pose_search : centre that proposal on the coarse-to-fine likelihood search
-        ``first_pose_search`` (the registration kept as a fallback) instead of the registration itself.
+        ``first_pose_search`` where it finds a better basin than the registration's (else the
+        registration, as with ``False``).
     local_resampling : after each frame whose population is equally weighted, exchange the objects of
         retired blocks between particles (``kernels.local_resampling``; the block filter's
         approximation, off by default); ``block_side`` / ``block_count`` give its grid.
