@@ -244,6 +244,7 @@ from jax import lax
 from kernels.ess import ess_from_log_weights, normalise_log_weights
 from kernels.frame_zero_map import RESTART_FRACTIONS
 from kernels.initial_scene import draw_from_candidates, draw_objects
+from kernels import refit_merge
 from kernels.local_resampling import BlockGrid, default_grid, local_resample
 from kernels.moves import object_proposal
 from kernels.moves.object_proposal import ObjectProposal, as_arrays
@@ -262,8 +263,9 @@ FRAME_ZERO_KEY = 2**30
 """``fold_in`` index of the key that prepares frame 0 (frames use ``0 .. T-1``)."""
 
 # Exploration move schedule (indices into the switch in ``_explore_step``).
-BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH = range(7)
-EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08))
+BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH, MERGE, SPLIT = range(9)
+EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08, 0.06, 0.06))
+"""Relative probabilities of the exploration moves (merge and split equally often: their ratios assume it)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -315,6 +317,9 @@ class FlightFilterConfig:
     fitted_birth_fraction : share of frame 0's births (and jumps) drawn whole from the image-fitted object
         proposal (``frame_zero_candidates``) when ``flight_filter_init`` is given one.
     fitted_candidates : rows of that proposal's candidate table.
+    refit_merge_sd : ``S``, the refitted merge's perturbation sd around its mode (px, px, size units, rad;
+        ``kernels.refit_merge``): any value keeps the move exact; the prior-recovery test widens it so
+        the move is accepted without a likelihood.
     initial_kernel_chains, initial_kernel_iterations : frame 0's maps from that many ``SceneRJMCMC`` chains
         of that length (``kernels.frame_zero_map``; ``prepare_frame_zero``), particle ``i`` starting from
         chain ``i mod chains``; 0 chains start every particle from a draw of the fitted candidates.
@@ -358,6 +363,7 @@ class FlightFilterConfig:
     initial_kernel_restarts: tuple[float, ...] = RESTART_FRACTIONS
     initial_anneal: float = INITIAL_ANNEAL
     fitted_candidates: int = 64
+    refit_merge_sd: tuple[float, float, float, float] = refit_merge.PERTURBATION_SD
 
     def __post_init__(self) -> None:
         if self.prior.intensity is not None:
@@ -598,6 +604,17 @@ def render_frame_statistics(config: FlightFilterConfig, world: Scene, pose: Pose
     s1 = jnp.zeros((cap + 1, ch), jnp.float32).at[order].set(s1_obj).at[cap].set(s1_bg)
     s2 = jnp.zeros((cap + 1, ch), jnp.float32).at[order].set(s2_obj).at[cap].set(s2_bg)
     return ComponentStatistics(n, s1, s2), overflow
+
+
+def frame_owner_slots(config: FlightFilterConfig, world: Scene, pose: Pose) -> Array:
+    """``(H, W)`` int32 owner slot of every pixel of one frame (``C`` for the background), from
+    ``frame_ownership``'s windows (each pixel is owned in at most one window: a scatter-min places it)."""
+    (h, w), p = config.shape, config.window
+    cap = world.active.shape[0]
+    order, own, _, _, starts, _ = frame_ownership(config, world, pose)
+    slots = jnp.where(own, order[:, None, None], cap).astype(jnp.int32)
+    canvas = lax.scatter_min(jnp.full((h + 2 * p, w + 2 * p), cap, jnp.int32), starts, slots, _SCATTER_WINDOWS)
+    return canvas[p:p + h, p:p + w]
 
 
 def _add(a: ComponentStatistics, b: ComponentStatistics) -> ComponentStatistics:
@@ -905,7 +922,7 @@ def birth_proposal(config: FlightFilterConfig, frame_padded: Array, new_pixels: 
 
 def _equal_area_factors(config: FlightFilterConfig) -> Array:
     """Per type, the size whose area equals a unit circle's (candidate radius -> type size)."""
-    return jnp.asarray([math.sqrt(math.pi / float(t.area(1.0, 1.0))) for t in config.prior.types], jnp.float32)
+    return refit_merge.equal_area_factors(config.prior)
 
 
 def _log_birth_density(config: FlightFilterConfig, proposal: BirthProposal, fx: Array, fy: Array, kind: Array,
@@ -1007,8 +1024,10 @@ def draw_birth_object(key: PRNGKey, config: FlightFilterConfig, proposal: BirthP
 
 
 def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array,
-                  beta: Array, lag_frames: Array, proposal: BirthProposal, rendered: int) -> tuple[_Work, Array]:
-    """One reversible-jump move on recent objects; the move type comes from the shared ``select_key``.
+                  beta: Array, lag_frames: Array, proposal: BirthProposal, rendered: int,
+                  move_log_weights: tuple[float, ...] = EXPLORE_LOG_WEIGHTS) -> tuple[_Work, Array]:
+    """One reversible-jump move on recent objects; the move type comes from the shared ``select_key``
+    (drawn with ``move_log_weights``; merge and split must weigh the same).
 
     Target (tempered): ``(1 - b) log pi_{t-1} + b log pi_t`` in the objects, i.e. the change
     ``(1 - b) D(0:t-1) + b D(0:t)`` of ``sum_c log m`` plus the Poisson prior change. With ``K_R``
@@ -1025,7 +1044,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     chosen equally often; a birth with no free slot or outside the recent region is rejected).
     Location / size / angle moves are symmetric random walks (scale ``0.7 / 0.4 / 0.15`` times one of
     ``LOCAL_SCALE_FACTORS``) on one uniformly chosen recent object (for the angle, one with an angle):
-    ``log r = dL`` when the result stays in the prior's support and the recent region.
+    ``log r = dL`` when the result stays in the prior's support and the recent region. Jump, morph,
+    the refitted merge and its split derive their ratios in their own docstrings.
     """
     prior = config.prior
     part = work.particle
@@ -1174,9 +1194,136 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
                  + jnp.log(hi[kind] - lo[kind]) + jnp.log(ratio))
         return new_world, ok, extra
 
+    def place(wd, slot, obj):
+        """``wd`` with the object ``(kind, fx, fy, size, size2, frame angle, depth)`` active in ``slot``,
+        and its world centre."""
+        kind, fx, fy, size, size2, fangle, depth = obj
+        wx, wy, angle = to_world(kind, fx, fy, fangle)
+        placed = Scene(*(getattr(wd, name).at[slot].set(value) for name, value in
+                         (("kind", kind), ("x", wx), ("y", wy), ("size", size), ("size2", size2),
+                          ("angle", angle), ("depth", depth), ("active", True))))
+        return placed, wx, wy
+
+    def neighbours(wd, rad, slot, movable):
+        """Movable objects other than ``slot`` whose bounding disc meets ``slot``'s (a symmetric relation)."""
+        dist = jnp.hypot(wd.x - wd.x[slot], wd.y - wd.y[slot])
+        return movable & (dist < rad + rad[slot]) & (jnp.arange(movable.shape[0]) != slot)
+
+    def log_q_over_f(wd, slot):
+        """``g = log[q(nu) / f(nu)]`` of the object in ``slot`` (``_log_birth_density``, frame coordinates)."""
+        ofx, ofy = world_to_frame(pose_t, (h, w), wd.x[slot], wd.y[slot])
+        kind = wd.kind[slot]
+        return _log_birth_density(config, proposal, ofx, ofy, kind, wd.size[slot], wd.size2[slot],
+                                  frame_angle(kind, wd.angle[slot]))
+
+    def pair_terms(wd, rad, movable, i, j):
+        """``log 2 - log(1/n_i + 1/n_j) + g(i) + g(j)`` of the two-object state (``merge``)."""
+        n_i = jnp.sum(neighbours(wd, rad, i, movable))
+        n_j = jnp.sum(neighbours(wd, rad, j, movable))
+        choose = jnp.log(1.0 / jnp.maximum(n_i, 1) + 1.0 / jnp.maximum(n_j, 1))
+        return math.log(2.0) - choose + log_q_over_f(wd, i) + log_q_over_f(wd, j)
+
+    def merged_mode(wd, rest, pieces, kind):
+        """``mu``: the refitted mode of one object of type ``kind``, ascended from the start of the pieces
+        (slots ``pieces`` of ``wd``) against ``rest``, the world without them (``kernels.refit_merge``: the
+        background's pixels and statistics of the current frame and the frozen ones): a function of
+        ``rest``, the pieces and the data only, so merge and split compute the same ``mu`` for the same pair."""
+        fx, fy = world_to_frame(pose_t, (h, w), wd.x[pieces], wd.y[pieces])
+        kinds = wd.kind[pieces]
+        start = refit_merge.stack_start(prior, kind, fx, fy, kinds, wd.size[pieces], frame_angle(kinds, wd.angle[pieces]))
+        p, cap = config.window, world.active.shape[0]
+        z = lag_frames[-1][p:p + h, p:p + w]
+        free = frame_owner_slots(config, rest, pose_t) == cap
+        mask = free.astype(jnp.float32)[..., None]
+        frozen = part.frozen_stats
+        background = ComponentStatistics(frozen.n[cap:] + jnp.sum(mask), frozen.s1[cap:] + jnp.sum(mask * z, axis=(0, 1)),
+                                         frozen.s2[cap:] + jnp.sum(mask * z * z, axis=(0, 1)))
+        return refit_merge.refit(prior, refit_merge.RefitContext(free, background, z), kind, start)
+
+    def merge():
+        """Two overlapping recent objects ``i, j`` (a stack of fragments) become one object ``c`` at the
+        likelihood-refitted mode of the pair, plus a small Gaussian perturbation (a mode-jumping
+        proposal, ``kernels.refit_merge``).
+
+        Choice: ``i`` uniform among the ``K`` recent objects, ``j`` uniform among the ``n_i`` recent
+        objects whose bounding disc meets ``i``'s; the unordered pair is chosen with probability
+        ``(1/n_i + 1/n_j) / K`` (either may be picked first; ``n_i``, ``n_j`` counted in the two-object
+        state). ``c``'s type ``k ~ lambda_k / Lambda`` and depth ``d ~ U(0, 1)``, then ``theta = (x, y,
+        size, angle) ~ N(mu(i, j, k), S^2)``, ``mu`` the deterministic ascent of ``merged_mode`` (no
+        Jacobian: ``c`` is drawn with a density), so ``q_m(c | i, j) = (lambda_k / Lambda) N(theta; mu,
+        S^2)``; ``c`` takes ``i``'s slot, ``j``'s is freed. The reverse, ``split``, picks ``c`` uniformly
+        among the ``K - 1`` recent objects of the merged state and draws both pieces from the birth
+        proposal ``q``: the unordered pair has density ``2 q(i) q(j) / (K - 1)``. With the Poisson
+        density ``Lambda^K prod f(nu) L`` (as for births), ``g = log(q / f)`` (``_log_birth_density``,
+        evaluated on the pieces as they stand, which is what a split would have to draw) and merge and
+        split equally likely,
+
+            log r = dL - log Lambda + log f(c) - log q_m(c | i, j) + g(i) + g(j) + log 2 + log K
+                    - log(K - 1) - log(1/n_i + 1/n_j),
+
+        rejected unless ``c`` is recent, relevant and in the prior's support (one-size types only)."""
+        i = pick_recent(ks[0])
+        near_i = neighbours(world, radius, i, recent)
+        j = jax.random.categorical(ks[1], jnp.where(near_i, 0.0, -jnp.inf))
+        k_kind, k_depth, k_theta = jax.random.split(jax.random.fold_in(ks[9], 31), 3)
+        kind = jax.random.categorical(k_kind, tab["log_type_prob"]).astype(jnp.int32)
+        depth = jax.random.uniform(k_depth)
+        rest = world._replace(active=world.active.at[i].set(False).at[j].set(False))
+        mu = merged_mode(world, rest, jnp.stack([i, j]), kind)
+        theta = refit_merge.draw_perturbation(k_theta, prior, kind, mu, config.refit_merge_sd)
+        size = theta[2]
+        new_world, wx, wy = place(rest, i, (kind, theta[0], theta[1], size, size, theta[3], depth))
+        r_new = circumradius(prior, kind, size, size)
+        ok = ((num_recent >= 2) & jnp.any(near_i) & ~tab["has_size2"][kind] & in_support(kind, size, size)
+              & _recent(config, part, t, wx, wy, r_new) & _relevant(config, part, t, wx, wy, r_new))
+        log_q_merge = tab["log_type_prob"][kind] + refit_merge.log_perturbation_density(
+            prior, kind, theta, mu, config.refit_merge_sd)
+        extra = (-log_rate + _log_mark_density(config, kind, size, size, theta[3]) - log_q_merge
+                 + pair_terms(world, radius, recent, i, j)
+                 + jnp.log(jnp.maximum(num_recent, 2.0)) - jnp.log(jnp.maximum(num_recent - 1.0, 1.0)))
+        return new_world, ok, extra
+
+    def split():
+        """The reverse of ``merge``: one recent object ``c`` (uniform among ``K``) becomes two objects
+        drawn independently from the birth proposal, in ``c``'s slot and the first free one; rejected
+        unless they are both recent, relevant and in the support and their bounding discs meet (else no
+        merge could undo it). ``mu`` is recomputed from the drawn pieces against the same rest of the
+        world (``merged_mode``) for ``c``'s own type. With ``n_i``, ``n_j`` counted in the new
+        state (``K + 1`` recent objects),
+
+            log r = dL + log Lambda - log f(c) + log q_m(c | i, j) - g(i) - g(j) - log 2 - log(K + 1)
+                    + log K + log(1/n_i + 1/n_j)."""
+        c = pick_recent(ks[0])
+        free = jnp.argmin(world.active.astype(jnp.int32))
+        has_free = ~world.active[free]
+        k_a, k_b = jax.random.fold_in(ks[9], 21), jax.random.fold_in(ks[9], 22)
+        drawn = [draw_birth_object(k, config, proposal) for k in (k_a, k_b)]
+        rest = world._replace(active=world.active.at[c].set(False))
+        new_world, ok = rest, (num_recent > 0) & has_free
+        for slot, obj in zip((c, free), drawn):
+            new_world, wx, wy = place(new_world, slot, obj)
+            kind, _, _, size, size2, _, _ = obj
+            r_new = circumradius(prior, kind, size, size2)
+            ok = (ok & in_support(kind, size, size2) & _recent(config, part, t, wx, wy, r_new)
+                  & _relevant(config, part, t, wx, wy, r_new))
+        new_radius = _radius(config, new_world)
+        new_recent = recent.at[c].set(True).at[free].set(True)
+        ok = ok & neighbours(new_world, new_radius, c, new_recent)[free]
+        kind = world.kind[c]
+        mu = merged_mode(new_world, rest, jnp.stack([c, free]), kind)
+        fx, fy = world_to_frame(pose_t, (h, w), world.x[c], world.y[c])
+        theta = jnp.stack([fx, fy, world.size[c], frame_angle(kind, world.angle[c])])
+        log_q_merge = tab["log_type_prob"][kind] + refit_merge.log_perturbation_density(
+            prior, kind, theta, mu, config.refit_merge_sd)
+        ok = ok & ~tab["has_size2"][kind]
+        extra = (log_rate - _log_mark_density(config, kind, world.size[c], world.size2[c], world.angle[c]) + log_q_merge
+                 - pair_terms(new_world, new_radius, new_recent, c, free)
+                 - jnp.log(num_recent + 1.0) + jnp.log(jnp.maximum(num_recent, 1.0)))
+        return new_world, ok, extra
+
     valid = _lag_valid(config, t)
-    branches = [birth, death, location, resize, rotate, jump, morph]
-    move = jax.random.categorical(select_key, jnp.asarray(EXPLORE_LOG_WEIGHTS))
+    branches = [birth, death, location, resize, rotate, jump, morph, merge, split]
+    move = jax.random.categorical(select_key, jnp.asarray(move_log_weights))
     new_world, ok, extra = lax.switch(move, branches)
     new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
     before, now = _split_lag(part.lag_stats, part.frozen_stats)

@@ -211,16 +211,21 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
     worlds, the moves (every one in ``EXPLORE_LOG_WEIGHTS``) keep the object count Poisson with mean
     ``sum_m lambda_m E[|frame + disc(r)|]`` (``r`` the circumradius), and the circles' share of it. The
     move type is shared by all chains (one switch branch runs), so the chains' mean count moves
-    together: the tolerance is 4 MCSE from batch means over the steps after burn-in."""
+    together: the tolerance is 4 MCSE from batch means over the steps after burn-in. The refitted merge's
+    perturbation is widened (its ratio holds for any width, and its refit ``mu`` is still a deterministic
+    function of the pair and the frame): at the default width a merge drawn around a mode of the frame
+    is almost never accepted without the likelihood, and its split never."""
     from jax import lax
 
-    from kernels.flight_filter import EXPLORE_LOG_WEIGHTS, _explore_step, _initial_particles, _start_frame, birth_proposal
+    from kernels.flight_filter import EXPLORE_LOG_WEIGHTS, MERGE, _explore_step, _initial_particles, _start_frame, birth_proposal
 
-    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16)
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16, refit_merge_sd=(6.0, 6.0, 2.0, 0.5))
     frame = jnp.asarray(simulate_flight(jax.random.PRNGKey(3), PRIOR, SHAPE, 1).frames[0])
     padded = pad_frame(config, frame)
     lag_frames = jnp.zeros((config.lag,) + padded.shape, jnp.float32).at[-1].set(padded)
     chains, steps, burn, t = 64, 1000, 200, jnp.int32(0)
+    # merge and split tried more often than by default: without the likelihood few of them are accepted
+    weights = EXPLORE_LOG_WEIGHTS[:MERGE] + (math.log(0.3), math.log(0.3))
 
     @jax.jit
     def run(key):
@@ -230,9 +235,9 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
         def body(w, i):
             k_sel, k_run = jax.random.split(jax.random.fold_in(key, i))
             w, a = jax.vmap(lambda k, wk: _explore_step(k_sel, k, config, wk, t, jnp.float32(0.0), lag_frames,
-                                                         proposal, 1))(jax.random.split(k_run, chains), w)
+                                                         proposal, 1, weights))(jax.random.split(k_run, chains), w)
             world = w.particle.world
-            move = jax.random.categorical(k_sel, jnp.asarray(EXPLORE_LOG_WEIGHTS))  # the step's move (_explore_step)
+            move = jax.random.categorical(k_sel, jnp.asarray(weights))  # the step's move (_explore_step)
             return w, (jnp.mean(jnp.sum(world.active, axis=1)), jnp.mean(jnp.sum(world.active & (world.kind == 0), axis=1)),
                        jnp.sum(a), move)
 
@@ -252,7 +257,7 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
         scale = math.sqrt(2.0) if spec.name == "square" else 1.0
         e_r, e_r2 = scale * (lo + hi) / 2, scale ** 2 * (lo * lo + lo * hi + hi * hi) / 3
         means.append(spec.rate * (h * w + 2 * (h + w) * e_r + math.pi * e_r2))
-    per_move = [accepted[move == m].sum() for m in range(len(EXPLORE_LOG_WEIGHTS))]
+    per_move = [accepted[move == m].sum() for m in range(len(weights))]
     assert min(per_move) > 20, per_move  # every move type was tried and accepted
     for series, expected in ((count, sum(means)), (circles, means[0])):
         batches = series[burn:].reshape(20, -1).mean(axis=1)
