@@ -92,7 +92,8 @@ The algorithm per frame (annealed resample-move)
    reversible-jump *exploration* of newly visible pixels: births (data-driven: blob-detector
    candidates, whole-object candidates for objects cut by the frame's edge, contrast-weighted pixels,
    uniform), deaths, local moves (location, size, angle), an
-   independence "jump" of one object to a fresh proposal, and an equal-area type morph, all on *movable*
+   independence "jump" of one object to a fresh proposal, an equal-area type morph and (``merge_split_weight >
+   0``, off by default) a likelihood-refitted merge of two overlapping objects with its split, all on *movable*
    objects -- those whose bounding disc meets a lag frame but misses frame ``t - L``, so their pixels
    are all in the lag frames, which are re-rendered (windowed renderer
    below, in frame coordinates: object at ``c + R(-heading)(w - (x, y))``, angle ``- heading``) to get
@@ -187,6 +188,20 @@ Options weighed
   F1 to 0.874; its remaining errors are type swaps (a square of half-side 4 as a circle of radius 4.2),
   two touching objects of different colours as one, and border objects as two pieces.
 
+* Measured in session 11 (kept as an option, ``merge_split_weight``, off by default): the mode-jumping
+  merge the session-10 entry asked for (``kernels.refit_merge``: two overlapping movable objects -> one
+  at a deterministic compass ascent of the newest frame's candidate/background marginals from the
+  pair's union, plus ``N(0, S^2)``, S = 0.03 px; reverse split from the birth proposal; exact ratio,
+  prior-recovery test). bench_flight seed 0 and seed 3 (flights 0-5) against 1df1588 in the same
+  minutes: at weight 0.06 each, map F1 0.649 / 0.880 / 0.643 / 0.667 / 0.636 / 0.857 (mean 0.722) ->
+  0.667 / 0.880 / 0.786 / 0.833 / 0.632 / 0.857 (0.776), log evidence +61,563 / -320 / -13,830 /
+  -5,755 / -883 / +983 nats, pose RMSE 0.166 / 0.127 / 0.159 / 0.146 / 0.069 / 0.143 -> 0.254 / 0.119
+  / 0.305 / 0.610 / 0.059 / 0.188 px (flight 3 past the 0.5 px target), ~10% fewer frames per CPU
+  second; at weight 0.03: F1 0.611 / 0.880 / 0.500 / 0.696 / 0.600 / 0.800 (0.681), log evidence
+  lower on flights 0-2 by 12,735 / 11,720 / 31,427, flight 0's pose 0.574 px. A first version scoring
+  every component (occlusion by depth, a 41-way scatter per evaluation) cost 2x the frame time. The F1
+  gain at 0.06 is within the spread the 0.03 run shows, and the evidence and pose say no: off.
+
 Approximations, stated
 ----------------------
 * ``D_t`` is the set of objects whose bounding disc meets some frame; an object whose disc misses
@@ -264,8 +279,9 @@ FRAME_ZERO_KEY = 2**30
 
 # Exploration move schedule (indices into the switch in ``_explore_step``).
 BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH, MERGE, SPLIT = range(9)
-EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08, 0.06, 0.06))
-"""Relative probabilities of the exploration moves (merge and split equally often: their ratios assume it)."""
+EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08))
+"""Relative probabilities of the exploration moves up to ``MORPH``; merge and split, when on, each weigh
+``FlightFilterConfig.merge_split_weight`` (equally often: their ratios assume it)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -317,6 +333,11 @@ class FlightFilterConfig:
     fitted_birth_fraction : share of frame 0's births (and jumps) drawn whole from the image-fitted object
         proposal (``frame_zero_candidates``) when ``flight_filter_init`` is given one.
     fitted_candidates : rows of that proposal's candidate table.
+    merge_split_weight : relative probability of the exploration's refitted merge and of its split, each
+        (against ``EXPLORE_LOG_WEIGHTS``, which sum to 1; 0: the moves are left out of the switch). Off by
+        default: at 0.06 bench_flight's six flights (seeds 0 and 3) gave map F1 0.722 -> 0.776 mean but
+        pose RMSE worse on four (flight 3: 0.146 -> 0.61 px) and log evidence lower on four; at 0.03
+        F1 0.681 (Options weighed).
     refit_merge_sd : ``S``, the refitted merge's perturbation sd around its mode (px, px, size units, rad;
         ``kernels.refit_merge``): any value keeps the move exact; the prior-recovery test widens it so
         the move is accepted without a likelihood.
@@ -363,6 +384,7 @@ class FlightFilterConfig:
     initial_kernel_restarts: tuple[float, ...] = RESTART_FRACTIONS
     initial_anneal: float = INITIAL_ANNEAL
     fitted_candidates: int = 64
+    merge_split_weight: float = 0.0
     refit_merge_sd: tuple[float, float, float, float] = refit_merge.PERTURBATION_SD
 
     def __post_init__(self) -> None:
@@ -376,9 +398,19 @@ class FlightFilterConfig:
             raise ValueError("particle_chunk must be >= 0")
         if not 0 < self.fitted_birth_fraction < 1:
             raise ValueError("fitted_birth_fraction must lie in (0, 1)")
+        if self.merge_split_weight < 0:
+            raise ValueError("merge_split_weight must be >= 0")
         if not 0 < self.target_ess < 1 or not 0 < self.resample_threshold <= 1:
             raise ValueError("target_ess must lie in (0, 1) and resample_threshold in (0, 1]")
         object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
+
+    @property
+    def explore_log_weights(self) -> tuple[float, ...]:
+        """Log relative probabilities of the exploration's moves (``BIRTH .. MORPH``, then ``MERGE`` and
+        ``SPLIT`` when ``merge_split_weight > 0``)."""
+        if self.merge_split_weight == 0:
+            return EXPLORE_LOG_WEIGHTS
+        return EXPLORE_LOG_WEIGHTS + (math.log(self.merge_split_weight),) * 2
 
     @property
     def dilation(self) -> float:
@@ -1024,10 +1056,9 @@ def draw_birth_object(key: PRNGKey, config: FlightFilterConfig, proposal: BirthP
 
 
 def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array,
-                  beta: Array, lag_frames: Array, proposal: BirthProposal, rendered: int,
-                  move_log_weights: tuple[float, ...] = EXPLORE_LOG_WEIGHTS) -> tuple[_Work, Array]:
+                  beta: Array, lag_frames: Array, proposal: BirthProposal, rendered: int) -> tuple[_Work, Array]:
     """One reversible-jump move on recent objects; the move type comes from the shared ``select_key``
-    (drawn with ``move_log_weights``; merge and split must weigh the same).
+    (drawn with ``config.explore_log_weights``).
 
     Target (tempered): ``(1 - b) log pi_{t-1} + b log pi_t`` in the objects, i.e. the change
     ``(1 - b) D(0:t-1) + b D(0:t)`` of ``sum_c log m`` plus the Poisson prior change. With ``K_R``
@@ -1323,7 +1354,9 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
 
     valid = _lag_valid(config, t)
     branches = [birth, death, location, resize, rotate, jump, morph, merge, split]
-    move = jax.random.categorical(select_key, jnp.asarray(move_log_weights))
+    weights = config.explore_log_weights
+    move = jax.random.categorical(select_key, jnp.asarray(weights))
+    branches = branches[:len(weights)]
     new_world, ok, extra = lax.switch(move, branches)
     new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
     before, now = _split_lag(part.lag_stats, part.frozen_stats)

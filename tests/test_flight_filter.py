@@ -208,7 +208,7 @@ def test_pose_step_schedule_spends_the_budget_whatever_the_stage_count():
 def test_exploration_recovers_the_poisson_prior_without_likelihood():
     """At frame 0 and ``b = 0`` the exploration's target is the world prior restricted to ``D_0`` (no
     earlier frame, the likelihood tempered away), whatever the data-driven birth proposal: from empty
-    worlds, the moves (every one in ``EXPLORE_LOG_WEIGHTS``) keep the object count Poisson with mean
+    worlds, the moves (every one of ``config.explore_log_weights``, the refitted merge and split on) keep the object count Poisson with mean
     ``sum_m lambda_m E[|frame + disc(r)|]`` (``r`` the circumradius), and the circles' share of it. The
     move type is shared by all chains (one switch branch runs), so the chains' mean count moves
     together: the tolerance is 4 MCSE from batch means over the steps after burn-in. The refitted merge's
@@ -217,15 +217,16 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
     is almost never accepted without the likelihood, and its split never."""
     from jax import lax
 
-    from kernels.flight_filter import EXPLORE_LOG_WEIGHTS, MERGE, _explore_step, _initial_particles, _start_frame, birth_proposal
+    from kernels.flight_filter import _explore_step, _initial_particles, _start_frame, birth_proposal
 
-    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16, refit_merge_sd=(6.0, 6.0, 2.0, 0.5))
+    # merge and split on, tried often: without the likelihood few are accepted
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16,
+                                refit_merge_sd=(6.0, 6.0, 2.0, 0.5), merge_split_weight=0.3)
     frame = jnp.asarray(simulate_flight(jax.random.PRNGKey(3), PRIOR, SHAPE, 1).frames[0])
     padded = pad_frame(config, frame)
     lag_frames = jnp.zeros((config.lag,) + padded.shape, jnp.float32).at[-1].set(padded)
     chains, steps, burn, t = 64, 1000, 200, jnp.int32(0)
-    # merge and split tried more often than by default: without the likelihood few of them are accepted
-    weights = EXPLORE_LOG_WEIGHTS[:MERGE] + (math.log(0.3), math.log(0.3))
+    weights = config.explore_log_weights
 
     @jax.jit
     def run(key):
@@ -235,7 +236,7 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
         def body(w, i):
             k_sel, k_run = jax.random.split(jax.random.fold_in(key, i))
             w, a = jax.vmap(lambda k, wk: _explore_step(k_sel, k, config, wk, t, jnp.float32(0.0), lag_frames,
-                                                         proposal, 1, weights))(jax.random.split(k_run, chains), w)
+                                                         proposal, 1))(jax.random.split(k_run, chains), w)
             world = w.particle.world
             move = jax.random.categorical(k_sel, jnp.asarray(weights))  # the step's move (_explore_step)
             return w, (jnp.mean(jnp.sum(world.active, axis=1)), jnp.mean(jnp.sum(world.active & (world.kind == 0), axis=1)),
