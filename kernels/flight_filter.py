@@ -200,7 +200,9 @@ Options weighed
   second; at weight 0.03: F1 0.611 / 0.880 / 0.500 / 0.696 / 0.600 / 0.800 (0.681), log evidence
   lower on flights 0-2 by 12,735 / 11,720 / 31,427, flight 0's pose 0.574 px. A first version scoring
   every component (occlusion by depth, a 41-way scatter per evaluation) cost 2x the frame time. The F1
-  gain at 0.06 is within the spread the 0.03 run shows, and the evidence and pose say no: off.
+  gain at 0.06 is within the spread the 0.03 run shows, and the evidence and pose say no: off. Merges
+  at frame 0 only (weight 0.06, seed 0): F1 0.632 / 0.846 / 0.690 (mean 0.723), log evidence +53,429 /
+  +1,422 / -8,475, pose 0.44 / 0.11 / 0.20 px: no gain either.
 
 Approximations, stated
 ----------------------
