@@ -27,16 +27,6 @@ most one per draw, that describe the same physical object. We find the clusters 
    one cluster), so within a draw they count once: the detection then says "an object is here" with
    the probability of at least one copy. The count distribution stays the model's (copies included).
 
-3. Alternatives: two clusters that no draw holds together, with centres within ``ALTERNATIVE_GATE``
-   (the cost above in units of the larger cluster's size), are two descriptions of one object -- the
-   draws that hold one hold the other nowhere near -- and merge (``merge_alternatives``; closest pair
-   first, centres recomputed after each merge, until no such pair is left). This is what chains that
-   disagree leave: on the detection benchmark one object's uncertain region was described by each chain
-   its own way (a circle in one chain, a slightly shifted square in another), which refinement keeps as
-   separate clusters of probability ~1/chains each. Because the merged clusters never share a draw, the
-   merge keeps every cluster at most one object per draw, and its probability is the sum of its parts'.
-   Clusters that some draw holds together are two objects of that draw and never merge.
-
 Because a draw contributes at most one object to a cluster, the detection's existence probability is
 
     probability_k = #(draws with an object in cluster k) / S,
@@ -74,11 +64,6 @@ another object of that draw (step 0). Tighter than ``DEFAULT_GATE``: the stacked
 benchmark sat 0.05-0.18 from their twins. The price: a real object seen only as a thin ring behind a
 smaller one of another colour is merged into it when the ring is narrower than a quarter of its size
 (a 2 px ring around a radius-8 disc, 0.2; 3 px or more is kept apart)."""
-
-
-ALTERNATIVE_GATE = 1.0
-"""Largest distance between two clusters' centres, in units of the larger one's size, at which clusters that
-no draw holds together are alternative descriptions of one object (step 3)."""
 
 
 class Detection(NamedTuple):
@@ -134,9 +119,7 @@ class PosteriorSummary(NamedTuple):
 def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence[str],
                          angle_periods: Sequence[float], *, gate: float = DEFAULT_GATE,
                          max_iterations: int = 20, min_probability: float = 0.0,
-                         merge_copies: bool = True, copy_gate: float = COPY_GATE,
-                         merge_alternatives: bool = True,
-                         alternative_gate: float = ALTERNATIVE_GATE) -> PosteriorSummary:
+                         merge_copies: bool = True, copy_gate: float = COPY_GATE) -> PosteriorSummary:
     """Cluster posterior object samples into detections (see the module docstring for the method).
 
     Parameters
@@ -150,7 +133,6 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
     min_probability : detections less probable than this are left out of the list (not of the counts).
     merge_copies : merge an object into another of the same draw within ``copy_gate`` (step 0; the one with
         the smaller ``depth`` -- in front -- is kept; without a ``depth`` sample, the lower slot).
-    merge_alternatives : merge clusters that no draw holds together within ``alternative_gate`` (step 3).
     """
     if gate <= 0:
         raise ValueError(f"gate must be positive, got {gate!r}")
@@ -187,8 +169,6 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
         if np.array_equal(new_labels, labels):
             break
         labels = new_labels
-    if merge_alternatives and labels.size:
-        labels = _merge_alternatives(objects, labels, draw_of, num_draws, alternative_gate)
 
     detections = [_describe(objects, labels == k, num_draws, type_names, angle_periods, num_chains)
                   for k in range(labels.max() + 1 if labels.size else 0)]
@@ -322,39 +302,6 @@ def _assign(objects: Mapping[str, np.ndarray], starts: np.ndarray, centres: np.n
     _, first, dense = np.unique(labels, return_index=True, return_inverse=True)
     order = np.argsort(np.argsort(first))
     return order[dense].astype(np.int64)
-
-
-def _merge_alternatives(objects: Mapping[str, np.ndarray], labels: np.ndarray, draw_of: np.ndarray,
-                        num_draws: int, gate: float) -> np.ndarray:
-    """Step 3: merge clusters that are alternatives -- no draw holds both, centres within ``gate`` -- closest
-    pair first (centres recomputed after each merge), until no such pair is left. A merged cluster still has
-    at most one member per draw, so its probability is the sum of its parts'."""
-    k = int(labels.max()) + 1
-    held = np.zeros((k, num_draws), np.float32)
-    held[labels, draw_of] = 1.0
-    together = (held @ held.T) > 0  # together[i, j]: some draw holds members of both clusters
-    n = np.bincount(labels, minlength=k).astype(np.float64)
-    sums = np.stack([np.bincount(labels, weights=objects[name], minlength=k) for name in ("x", "y", "size")], axis=1)
-    group = np.arange(k)
-    alive = np.ones(k, bool)
-    while True:
-        centres = sums / np.maximum(n, 1.0)[:, None]
-        diff = centres[:, None, :] - centres[None, :, :]
-        scale = np.maximum(np.maximum(centres[:, None, 2], centres[None, :, 2]), 1e-6) ** 2
-        cost = np.sum(diff * diff, axis=-1) / scale
-        ok = alive[:, None] & alive[None, :] & ~together & (cost <= gate * gate) & ~np.eye(k, dtype=bool)
-        if not ok.any():
-            break
-        a, b = np.unravel_index(np.argmin(np.where(ok, cost, np.inf)), cost.shape)
-        a, b = min(a, b), max(a, b)
-        together[a] |= together[b]
-        together[:, a] = together[a]
-        sums[a] += sums[b]
-        n[a] += n[b]
-        n[b], alive[b] = 0.0, False
-        group[group == b] = a
-    _, dense = np.unique(group[labels], return_inverse=True)
-    return dense.astype(np.int64)
 
 
 def _describe(objects: Mapping[str, np.ndarray], mask: np.ndarray, num_draws: int,

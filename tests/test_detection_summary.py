@@ -211,22 +211,3 @@ def test_detections_document_has_the_contract_fields():
     assert doc["width"] == 160 and doc["height"] == 120 and len(doc["objects"]) == 5
     assert doc["count_distribution"]["5"] == 0.5
     json.dumps(doc, allow_nan=False)
-
-
-def test_alternative_clusters_that_no_draw_holds_together_merge():
-    # chains 0-1 put an object at (20, 30, 8), chains 2-3 the same object at (25, 30, 8): 0.63 sizes apart,
-    # beyond the matching gate, so two clusters of probability 1/2 each; no draw holds both, so with
-    # merge_alternatives they are one detection of probability 1. Two objects at the same distance held by
-    # every draw stay apart.
-    rng = np.random.default_rng(4)
-    draws = [[(0, 20.0 if d < 200 else 25.0, 30.0, 8.0, 0.0), (0, 80.0, 80.0, 8.0, 0.0), (0, 85.0, 80.0, 8.0, 0.0)]
-             for d in range(400)]
-    flat = pack(draws, rng)
-    chains = {k: v.reshape(4, 100, *v.shape[1:]) for k, v in flat.items()}
-    apart = summarise_detections(chains, TYPES, PERIODS, merge_alternatives=False)
-    assert sorted(round(d.probability, 3) for d in apart.detections) == [0.5, 0.5, 1.0, 1.0]
-    merged = summarise_detections(chains, TYPES, PERIODS, merge_alternatives=True)
-    assert sorted(round(d.probability, 3) for d in merged.detections) == [1.0, 1.0, 1.0]
-    one = find(merged, 22.5, 30)
-    assert one.chain_probabilities == pytest.approx((1.0,) * 4) and one.num_members == 400
-    assert one.x == pytest.approx(22.5) and one.x_sd == pytest.approx(2.5)
