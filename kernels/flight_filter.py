@@ -216,7 +216,10 @@ Options weighed
   every component (occlusion by depth, a 41-way scatter per evaluation) cost 2x the frame time. The F1
   gain at 0.06 is within the spread the 0.03 run shows, and the evidence and pose say no: off. Merges
   at frame 0 only (weight 0.06, seed 0): F1 0.632 / 0.846 / 0.690 (mean 0.723), log evidence +53,429 /
-  +1,422 / -8,475, pose 0.44 / 0.11 / 0.20 px: no gain either.
+  +1,422 / -8,475, pose 0.44 / 0.11 / 0.20 px: no gain either. Session 10's greedy frame-0 start
+  retried with frame 1's likelihood search in place (bench_flight seed 0): flight 0's pose RMSE 1.80
+  px, heading max 2.27 deg, F1 0.556 / 0.786 / 0.880, as without the search: that flight's pose is
+  lost later than frame 1, so the search is no safeguard for it; not kept.
 
 Approximations, stated
 ----------------------
