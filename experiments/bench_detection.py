@@ -33,8 +33,8 @@ half side 4-10, ~6.6 objects): its probabilities are calibrated to scenes drawn 
 the same scenes with the same keys, under ``simulation_prior()`` given as ``skyscene detect --prior``
 gives a prior (``detect.prepare``; the rest as above), and prints its scores (``sky@sim`` rows) and its
 own calibration table beside the default prior's. The default prior's rows stay the headline detection
-scores (the shipping detector); the simulation prior's table is the calibration claim. It adds 60% to
-the run time (6.1 against 9.8 s per image). ``--details`` records, per detection, each chain's fraction
+scores (the shipping detector); the simulation prior's table is the calibration claim. It adds about half to
+the run time (quiet: 3.75 against 7.37 s per image). ``--details`` records, per detection, each chain's fraction
 of draws holding it (``chain_probabilities``): a detection held by one chain of ``M`` for all its draws
 has probability ``1/M``, the mark of chains that disagree rather than of posterior uncertainty.
 """
@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calibration-prior", choices=("simulation", "none"), default="simulation",
                         help="simulation (default): also run skyscene under the scenes' own prior "
                              "(simulation_prior(), given as skyscene detect --prior gives one) and print its scores "
-                             "and calibration table as 'sky@sim' beside the default prior's (1.6x the run time); "
+                             "and calibration table as 'sky@sim' beside the default prior's (about 1.5x the run time); "
                              "none: the default prior only")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--details", default=None, metavar="PATH",
