@@ -95,9 +95,7 @@ The algorithm per frame (annealed resample-move)
    reversible-jump *exploration* of newly visible pixels: births (data-driven: blob-detector
    candidates, whole-object candidates for objects cut by the frame's edge, contrast-weighted pixels,
    uniform), deaths, local moves (location, size, angle), an
-   independence "jump" of one object to a fresh proposal, an equal-area type morph, an "absorb" (one
-   object dies while an overlapping neighbour takes a random-walk step in centre and size) with its
-   reverse "emit" (``absorb_emit_weight``) and (``merge_split_weight >
+   independence "jump" of one object to a fresh proposal, an equal-area type morph and (``merge_split_weight >
    0``, off by default) a likelihood-refitted merge of two overlapping objects with its split, all on *movable*
    objects -- those whose bounding disc meets a lag frame but misses frame ``t - L``, so their pixels
    are all in the lag frames, which are re-rendered (windowed renderer
@@ -223,25 +221,34 @@ Options weighed
   px, heading max 2.27 deg, F1 0.556 / 0.786 / 0.880, as without the search: that flight's pose is
   lost later than frame 1, so the search is no safeguard for it; not kept.
 
-* Session 12: what the map errors are (``experiments.bench_flight --trace`` and a per-frame record of the
-  best particle's map; seeds 0 and 3 and, with the retiring focus below, seed 6: 59 false positives,
-  every one held by all particles and every one made and frozen before the last frame). 25 sit on objects
-  in view at frame 0 (frame 0's maps; 20 beside a correct detection of the same object), 34 on objects
-  entering the view (15 born while the object was under half in view, 19 later; 27 of the 34 froze while
-  their object was still partly outside the frame, and 30 are beside a correct detection: the rest of an
-  object frozen early, with a wrong type or size, filled in by fragments). 43 of the 59 were still being
-  changed by the exploration when they froze. Of 17 misses, 6 are faint (contrast < 0.06), 6 are
-  fragmented, 5 have no detection near; 9 matched detections have the wrong type. An object can be born
-  whole only while its disc misses frame ``t - L`` (``L`` frames after it first touches the view); after
-  that only fragments inside the newer frames can be born. Measured on bench_flight seeds 0, 3 and 6
-  (flights 0-8; baseline map F1 mean 0.685): (a) choosing the one-object moves' object with weight
-  ``rho = 4`` for those the next frame freezes (exact: the choice probabilities enter every ratio; the
-  count passed a prior-recovery check on a translated lag): F1 mean 0.691, flight 0's pose RMSE 0.68 px,
-  log evidence lower on 6 of 9; not kept. (b) ``lag = 8`` (twice the renders, 1.45 frames per CPU
-  second): seed 0 F1 0.556 / 0.957 / 0.621 against 0.649 / 0.880 / 0.643, evidence +38,395 / +7,416 /
-  -8,885; stopped, too slow to keep. (c) ``explore_steps = 16``: seed 0 F1 0.571 / 0.846 / 0.714,
-  flight 0's pose 0.63 px, evidence lower on all three (-99,441 / -25,665 / -10,296); stopped. (d) The
-  absorb/emit pair at 0.06 each (``absorb_emit_weight``; its docstring has the figures).
+* Session 12: what the map errors are, and where they are made. ``experiments.bench_flight --trace``
+  plus a record of every frame's best particle (when an object near each error first entered the map,
+  when it stopped changing, when it froze), bench_flight seeds 0, 3 and 6 (flights 0-8, map F1 0.649 /
+  0.880 / 0.643 / 0.667 / 0.636 / 0.857 / 0.609 / 0.688 / 0.538, mean 0.685). 60 false positives, every
+  one held by all particles and every one frozen before the last frame: 25 on objects in view at frame 0
+  (in the best map by frame 4; 20 of them beside a correct detection of the same object), 35 on objects
+  entering the view (18 born while their object was under half in view, 17 later; 26 beside a correct
+  detection; 31 froze while their object was still partly outside the frame). 46 of the 60 were still
+  being changed by the exploration when they froze. Of 17 misses, 6 are faint (contrast < 0.06), 6
+  fragmented (best IoU 0.2-0.5), 5 with no detection near; 8 matched detections have the wrong type.
+  The mechanism for the entering ones: an object can be born whole only while its disc misses frame
+  ``t - L``, i.e. within ``L`` frames of first touching the view (4-10 px in, often under half of it);
+  what is frozen then with a wrong type or size is later completed by fragments inside the newer
+  frames, which are all that can still be born there. Measured against this baseline (quality is
+  deterministic per seed; the reruns matched to the last digit), none kept: (a) the one-object moves
+  choosing, with weight ``rho = 4`` against 1, the recent objects the next frame freezes (the choice
+  probabilities ``w_i / W`` in every ratio): F1 mean 0.691, flight 0's pose RMSE 0.68 px (heading 2.9
+  deg), log evidence lower on 6 of 9. (b) ``lag = 8`` (twice the renders: 1.45 frames per CPU second):
+  flights 0-2 F1 0.556 / 0.957 / 0.621, evidence +38,395 / +7,416 / -8,885 nats; stopped there. (c)
+  ``explore_steps = 16``: flights 0-2 F1 0.571 / 0.846 / 0.714, flight 0's pose 0.63 px, evidence lower
+  on all three (-99,441 / -25,665 / -10,296). (d) An absorb move (a recent object dies while an
+  overlapping recent neighbour takes a random-walk step in centre and size, so it can take over the
+  dead one's pixels) with its reverse, emit (the neighbour steps back, a new object from the birth
+  proposal; exact ratio, prior-recovery tests, committed then reverted on branch c12, d71829e), at
+  0.06 each: flights 0-8 F1 mean 0.685 -> 0.719 (6 better, 3 worse), but with seed 9's flights 9-11
+  (0.667 / 0.727 / 0.889 -> 0.625 / 0.800 / 0.600) 0.704 -> 0.708 over twelve, evidence higher on 3
+  of 12, pose <= 0.39 px throughout. Every change moved single flights' F1 by up to +-0.15 either way:
+  on these flights an F1 difference under ~0.05 in the mean of nine is not a measurement.
 
 Approximations, stated
 ----------------------
@@ -319,15 +326,11 @@ INITIAL_DRAWS = 48
 FRAME_ZERO_KEY = 2**30
 """``fold_in`` index of the key that prepares frame 0 (frames use ``0 .. T-1``)."""
 
-# Exploration move schedule (the switch in ``_explore_step``: these seven, then the optional pairs).
-BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH = range(7)
+# Exploration move schedule (indices into the switch in ``_explore_step``).
+BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH, MERGE, SPLIT = range(9)
 EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08))
 """Relative probabilities of the exploration moves up to ``MORPH``; merge and split, when on, each weigh
-``FlightFilterConfig.merge_split_weight``, absorb and emit ``absorb_emit_weight`` (each pair equally
-often: their ratios assume it). The switch holds the pairs that are on, in that order."""
-ABSORB_SIZE_SCALE = 0.4
-"""Size random-walk scale of the absorb/emit pair's neighbour (times the step's ``LOCAL_SCALE_FACTORS``),
-as the resize move's; its centre's is the location move's 0.7."""
+``FlightFilterConfig.merge_split_weight`` (equally often: their ratios assume it)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -387,11 +390,6 @@ class FlightFilterConfig:
         default: at 0.06 bench_flight's six flights (seeds 0 and 3) gave map F1 0.722 -> 0.776 mean but
         pose RMSE worse on four (flight 3: 0.146 -> 0.61 px) and log evidence lower on four; at 0.03
         F1 0.681 (Options weighed).
-    absorb_emit_weight : relative probability of the exploration's absorb move (a recent object dies while
-        one overlapping recent neighbour takes a random-walk step in centre and size, so the neighbour
-        can take over the pixels the dead one held) and of its reverse, emit, each (0: left out).
-        Measured at 0.06 on bench_flight seeds 0, 3, 6 and 9 (flights 0-11): map F1 mean 0.704 -> 0.708
-        (7 flights better, 5 worse, per-flight differences -0.29 .. +0.15), log evidence higher on 3 of 12.
     refit_merge_sd : ``S``, the refitted merge's perturbation sd around its mode (px, px, size units, rad;
         ``kernels.refit_merge``): any value keeps the move exact; the prior-recovery test widens it so
         the move is accepted without a likelihood.
@@ -440,7 +438,6 @@ class FlightFilterConfig:
     initial_anneal: float = INITIAL_ANNEAL
     fitted_candidates: int = 64
     merge_split_weight: float = 0.0
-    absorb_emit_weight: float = 0.06
     refit_merge_sd: tuple[float, float, float, float] = refit_merge.PERTURBATION_SD
 
     def __post_init__(self) -> None:
@@ -454,21 +451,19 @@ class FlightFilterConfig:
             raise ValueError("particle_chunk must be >= 0")
         if not 0 < self.fitted_birth_fraction < 1:
             raise ValueError("fitted_birth_fraction must lie in (0, 1)")
-        if self.merge_split_weight < 0 or self.absorb_emit_weight < 0:
-            raise ValueError("merge_split_weight and absorb_emit_weight must be >= 0")
+        if self.merge_split_weight < 0:
+            raise ValueError("merge_split_weight must be >= 0")
         if not 0 < self.target_ess < 1 or not 0 < self.resample_threshold <= 1:
             raise ValueError("target_ess must lie in (0, 1) and resample_threshold in (0, 1]")
         object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
 
     @property
     def explore_log_weights(self) -> tuple[float, ...]:
-        """Log relative probabilities of the exploration's moves (``BIRTH .. MORPH``, then merge and split
-        when ``merge_split_weight > 0``, then absorb and emit when ``absorb_emit_weight > 0``)."""
-        weights = EXPLORE_LOG_WEIGHTS
-        for pair in (self.merge_split_weight, self.absorb_emit_weight):
-            if pair > 0:
-                weights = weights + (math.log(pair),) * 2
-        return weights
+        """Log relative probabilities of the exploration's moves (``BIRTH .. MORPH``, then ``MERGE`` and
+        ``SPLIT`` when ``merge_split_weight > 0``)."""
+        if self.merge_split_weight == 0:
+            return EXPLORE_LOG_WEIGHTS
+        return EXPLORE_LOG_WEIGHTS + (math.log(self.merge_split_weight),) * 2
 
     @property
     def dilation(self) -> float:
@@ -1134,7 +1129,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     Location / size / angle moves are symmetric random walks (scale ``0.7 / 0.4 / 0.15`` times one of
     ``LOCAL_SCALE_FACTORS``) on one uniformly chosen recent object (for the angle, one with an angle):
     ``log r = dL`` when the result stays in the prior's support and the recent region. Jump, morph,
-    the refitted merge and its split, absorb and emit derive their ratios in their own docstrings.
+    the refitted merge and its split derive their ratios in their own docstrings.
     """
     prior = config.prior
     part = work.particle
@@ -1410,78 +1405,11 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
                  - jnp.log(num_recent + 1.0) + jnp.log(jnp.maximum(num_recent, 1.0)))
         return new_world, ok, extra
 
-    def absorb_step():
-        """The neighbour's random-walk step ``e`` (centre ``0.7 s``, size ``ABSORB_SIZE_SCALE s``, ``s`` the
-        step's scale): symmetric, ``g(e) = g(-e)``, drawn the same way by absorb and emit."""
-        k = jax.random.fold_in(ks[9], 41)
-        return jnp.concatenate([0.7 * scale * jax.random.normal(k, (2,)),
-                                ABSORB_SIZE_SCALE * scale * jax.random.normal(jax.random.fold_in(k, 1), (1,))])
-
-    def shifted(wd, slot, e):
-        """``wd`` with ``slot``'s centre and size moved by ``e`` (the second size follows a one-size type's)."""
-        kind = wd.kind[slot]
-        size = wd.size[slot] + e[2]
-        size2 = jnp.where(tab["has_size2"][kind], wd.size2[slot], size)
-        moved = wd._replace(x=wd.x.at[slot].add(e[0]), y=wd.y.at[slot].add(e[1]), size=wd.size.at[slot].set(size),
-                            size2=wd.size2.at[slot].set(size2))
-        r = circumradius(prior, kind, size, size2)
-        x, y = moved.x[slot], moved.y[slot]
-        ok = in_support(kind, size, size2) & _recent(config, part, t, x, y, r) & _relevant(config, part, t, x, y, r)
-        return moved, ok
-
-    def absorb():
-        """A recent object ``i`` (uniform among the ``K`` recent) dies and a neighbour ``j`` (uniform among
-        the ``n_i`` recent objects whose bounding disc meets ``i``'s) steps by ``e ~ g`` in centre and size,
-        so it may cover the pixels ``i`` held (a fragment beside the object it belongs to). The reverse,
-        ``emit``, picks ``j'`` uniformly among the ``K - 1`` recent objects left, steps it by ``-e`` and
-        draws ``i`` from the birth proposal ``q``. The Poisson density changes by ``1 / (Lambda f(i))``
-        (``j``'s marks stay uniform while in the support), ``g`` cancels, so with ``g_q = log[q(i) / f(i)]``
-        (``_log_birth_density``)
-
-            log r = dL - log Lambda + g_q(i) + log K - log(K - 1) + log n_i,
-
-        rejected unless ``j`` stays recent, relevant and in the prior's support."""
-        i = pick_recent(ks[0])
-        near = neighbours(world, radius, i, recent)
-        j = jax.random.categorical(ks[1], jnp.where(near, 0.0, -jnp.inf))
-        moved, ok = shifted(world, j, absorb_step())
-        new_world = moved._replace(active=moved.active.at[i].set(False))
-        extra = (-log_rate + log_q_over_f(world, i) + jnp.log(jnp.maximum(num_recent, 2.0))
-                 - jnp.log(jnp.maximum(num_recent - 1.0, 1.0)) + jnp.log(jnp.maximum(jnp.sum(near), 1.0)))
-        return new_world, ok & (num_recent >= 2) & jnp.any(near), extra
-
-    def emit():
-        """The reverse of ``absorb``: ``j`` uniform among the ``K`` recent objects steps by ``-e`` and an
-        object ``i`` is drawn from the birth proposal into the first free slot; rejected unless ``i`` is
-        recent, relevant and in the support, ``j`` stays so, and their bounding discs meet (else no absorb
-        could undo it). With ``n_i`` counted in the new state (``K + 1`` recent objects),
-
-            log r = dL + log Lambda - g_q(i) - log(K + 1) + log K - log n_i."""
-        j = pick_recent(ks[0])
-        free = jnp.argmin(world.active.astype(jnp.int32))
-        has_free = ~world.active[free]
-        moved, ok = shifted(world, j, -absorb_step())
-        obj = draw_birth_object(jax.random.fold_in(ks[9], 43), config, proposal)
-        new_world, wx, wy = place(moved, free, obj)
-        kind, _, _, size, size2, _, _ = obj
-        r_new = circumradius(prior, kind, size, size2)
-        ok = (ok & has_free & (num_recent > 0) & in_support(kind, size, size2)
-              & _recent(config, part, t, wx, wy, r_new) & _relevant(config, part, t, wx, wy, r_new))
-        new_radius = _radius(config, new_world)
-        near = neighbours(new_world, new_radius, free, recent.at[free].set(True))
-        ok = ok & near[j]
-        extra = (log_rate - log_q_over_f(new_world, free) - jnp.log(num_recent + 1.0)
-                 + jnp.log(jnp.maximum(num_recent, 1.0)) - jnp.log(jnp.maximum(jnp.sum(near), 1.0)))
-        return new_world, ok, extra
-
     valid = _lag_valid(config, t)
-    branches = [birth, death, location, resize, rotate, jump, morph]
-    if config.merge_split_weight > 0:
-        branches += [merge, split]
-    if config.absorb_emit_weight > 0:
-        branches += [absorb, emit]
+    branches = [birth, death, location, resize, rotate, jump, morph, merge, split]
     weights = config.explore_log_weights
     move = jax.random.categorical(select_key, jnp.asarray(weights))
+    branches = branches[:len(weights)]
     new_world, ok, extra = lax.switch(move, branches)
     new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
     before, now = _split_lag(part.lag_stats, part.frozen_stats)

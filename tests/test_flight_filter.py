@@ -208,8 +208,7 @@ def test_pose_step_schedule_spends_the_budget_whatever_the_stage_count():
 def test_exploration_recovers_the_poisson_prior_without_likelihood():
     """At frame 0 and ``b = 0`` the exploration's target is the world prior restricted to ``D_0`` (no
     earlier frame, the likelihood tempered away), whatever the data-driven birth proposal: from empty
-    worlds, the moves (every one of ``config.explore_log_weights``, the refitted merge and split and the
-    absorb and emit on) keep the object count Poisson with mean
+    worlds, the moves (every one of ``config.explore_log_weights``, the refitted merge and split on) keep the object count Poisson with mean
     ``sum_m lambda_m E[|frame + disc(r)|]`` (``r`` the circumradius), and the circles' share of it. The
     move type is shared by all chains (one switch branch runs), so the chains' mean count moves
     together: the tolerance is 4 MCSE from batch means over the steps after burn-in. The refitted merge's
@@ -220,9 +219,9 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
 
     from kernels.flight_filter import _explore_step, _initial_particles, _start_frame, birth_proposal
 
-    # merge and split, absorb and emit on, tried often: without the likelihood few are accepted
+    # merge and split on, tried often: without the likelihood few are accepted
     config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16,
-                                refit_merge_sd=(6.0, 6.0, 2.0, 0.5), merge_split_weight=0.3, absorb_emit_weight=0.3)
+                                refit_merge_sd=(6.0, 6.0, 2.0, 0.5), merge_split_weight=0.3)
     frame = jnp.asarray(simulate_flight(jax.random.PRNGKey(3), PRIOR, SHAPE, 1).frames[0])
     padded = pad_frame(config, frame)
     lag_frames = jnp.zeros((config.lag,) + padded.shape, jnp.float32).at[-1].set(padded)
@@ -265,95 +264,3 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
         batches = series[burn:].reshape(20, -1).mean(axis=1)
         mcse = batches.std(ddof=1) / math.sqrt(batches.size)
         assert abs(batches.mean() - expected) < 4 * mcse, (batches.mean(), expected, mcse)
-
-
-@pytest.mark.slow
-def test_absorb_and_emit_recover_a_dense_poisson_prior(monkeypatch):
-    """The absorb/emit pair where it acts: a dense prior (~8 objects on the 40 x 48 frame, most with
-    an overlapping neighbour, so ``n_i > 1`` is common) at frame 0 and ``b = 0`` (no likelihood), the
-    pair drawn most often (the base moves' weights are patched down, still all on). The count must stay
-    Poisson with mean ``sum_m lambda_m E[|frame + disc(r)|]``, truncated at the capacity. The chains
-    start from exact draws of that prior (no burn-in): type and size tilted by the dilated frame's area
-    ``hw + 2(h + w) r + pi r^2``, the centre uniform on it. The count wanders slowly (every chain runs
-    the same move type at a step): over 1,000 steps the batch means understate its MCSE (a correct run
-    read 6.88 against 7.92), over 4,000 they hold (7.94). The test bounds gross errors of the pair only:
-    dropping ``log n_i`` from absorb's ratio moved the mean to 8.66, 2.9 MCSE, not caught at 4 MCSE."""
-    from jax import lax
-
-    import kernels.flight_filter as ff
-
-    monkeypatch.setattr(ff, "EXPLORE_LOG_WEIGHTS", tuple(math.log(p) for p in (0.1, 0.1, 0.1, 0.05, 0.05, 0.05, 0.05)))
-    prior = ScenePrior(types=(circle(rate=1.6e-3, radius=(3.0, 8.0)), square(rate=1e-3, half_side=(3.0, 6.0))),
-                       capacity=16)
-    config = FlightFilterConfig(prior=prior, shape=SHAPE, capacity=16, max_visible=16, absorb_emit_weight=0.25)
-    h, w = SHAPE
-    frame = jnp.asarray(simulate_flight(jax.random.PRNGKey(3), prior, SHAPE, 1).frames[0])
-    padded = pad_frame(config, frame)
-    lag_frames = jnp.zeros((config.lag,) + padded.shape, jnp.float32).at[-1].set(padded)
-    chains, steps, t, cap = 64, 4000, jnp.int32(0), config.capacity
-    weights = config.explore_log_weights
-    scales = [math.sqrt(2.0) if spec.name == "square" else 1.0 for spec in prior.types]
-
-    def area(r):
-        return h * w + 2 * (h + w) * r + math.pi * r * r
-
-    def mean_area(spec, s):
-        lo, hi = spec.size_range
-        return h * w + 2 * (h + w) * s * (lo + hi) / 2 + math.pi * s * s * (lo * lo + lo * hi + hi * hi) / 3
-
-    rates = np.array([spec.rate * mean_area(spec, s) for spec, s in zip(prior.types, scales)])
-    counts = np.arange(cap + 1)
-    log_p = counts * math.log(rates.sum()) - np.array([math.lgamma(n + 1) for n in counts])
-    p = np.exp(log_p - log_p.max())
-    expected = float(np.sum(counts * p) / np.sum(p))  # Poisson truncated at the capacity
-
-    rng = np.random.default_rng(4)
-    table = {name: np.zeros((chains, cap), np.float32) for name in ("x", "y", "size", "angle", "depth")}
-    kind, active = np.zeros((chains, cap), np.int32), np.zeros((chains, cap), bool)
-    for c in range(chains):
-        for j in range(rng.choice(counts, p=p / p.sum())):
-            m = rng.choice(len(rates), p=rates / rates.sum())
-            spec, s = prior.types[m], scales[m]
-            while True:  # the size prior tilted by the dilated frame's area
-                size = rng.uniform(*spec.size_range)
-                if rng.uniform(0, area(s * spec.size_range[1])) < area(s * size):
-                    break
-            r = s * size
-            while True:  # a centre uniform on the frame dilated by r
-                x, y = rng.uniform(-r, w + r), rng.uniform(-r, h + r)
-                if max(-x, x - w, 0.0) ** 2 + max(-y, y - h, 0.0) ** 2 <= r * r:
-                    break
-            kind[c, j], active[c, j] = m, True
-            for name, value in (("x", x), ("y", y), ("size", size), ("angle", rng.uniform(0, math.pi / 2) * m),
-                                ("depth", rng.uniform())):
-                table[name][c, j] = value
-    worlds = Scene(kind=jnp.asarray(kind), x=jnp.asarray(table["x"]), y=jnp.asarray(table["y"]),
-                   size=jnp.asarray(table["size"]), size2=jnp.asarray(table["size"]), angle=jnp.asarray(table["angle"]),
-                   depth=jnp.asarray(table["depth"]), active=jnp.asarray(active))
-
-    @jax.jit
-    def run(key):
-        proposal = ff.birth_proposal(config, padded, jnp.ones(SHAPE, bool))
-        parts = ff._initial_particles(jax.random.PRNGKey(0), config, chains, 1)._replace(world=worlds)
-        work = ff._start_frame(config, parts, t, lag_frames)
-
-        def body(wk, i):
-            k_sel, k_run = jax.random.split(jax.random.fold_in(key, i))
-            wk, a = jax.vmap(lambda k, x: ff._explore_step(k_sel, k, config, x, t, jnp.float32(0.0), lag_frames,
-                                                            proposal, 1))(jax.random.split(k_run, chains), wk)
-            return wk, (jnp.mean(jnp.sum(wk.particle.world.active, axis=1)), jnp.sum(a),
-                        jax.random.categorical(k_sel, jnp.asarray(weights)))
-
-        return lax.scan(body, work, jnp.arange(steps))[1]
-
-    optimisations_off = jax.config.read(QUICK_FLAG)
-    jax.config.update(QUICK_FLAG, False)
-    try:
-        count, accepted, move = (np.asarray(a, np.float64) for a in run(jax.random.PRNGKey(7)))
-    finally:
-        jax.config.update(QUICK_FLAG, optimisations_off)
-    absorb, emit = len(weights) - 2, len(weights) - 1
-    assert accepted[move == absorb].sum() > 100 and accepted[move == emit].sum() > 100
-    batches = count.reshape(20, -1).mean(axis=1)
-    mcse = batches.std(ddof=1) / math.sqrt(batches.size)
-    assert abs(batches.mean() - expected) < 4 * mcse, (batches.mean(), expected, mcse)
