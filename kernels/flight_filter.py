@@ -247,7 +247,9 @@ Options weighed
   proposal; exact ratio, prior-recovery tests, committed then reverted on branch c12, d71829e), at
   0.06 each: flights 0-8 F1 mean 0.685 -> 0.719 (6 better, 3 worse), but with seed 9's flights 9-11
   (0.667 / 0.727 / 0.889 -> 0.625 / 0.800 / 0.600) 0.704 -> 0.708 over twelve, evidence higher on 3
-  of 12, pose <= 0.39 px throughout. Every change moved single flights' F1 by up to +-0.15 either way:
+  of 12, pose <= 0.39 px throughout. (e) ``lag = 5`` with 10 exploration steps (the same renders as 4
+  with 12): flights 0-8 F1 mean 0.687, flight 6's pose RMSE 1.32 px (heading 3.4 deg), log evidence
+  lower on 8 of 9. Every change moved single flights' F1 by up to +-0.15 either way:
   on these flights an F1 difference under ~0.05 in the mean of nine is not a measurement.
 
 Approximations, stated
