@@ -49,6 +49,9 @@ import time
 import numpy as np
 
 
+from experiments.track import REJUVENATION_PARTICLES, REJUVENATION_STEPS
+
+
 def _footprint_contains(poses: np.ndarray, shape, x: float, y: float) -> bool:
     """Whether some frame (``poses`` ``(T, 3)``) sees the world point ``(x, y)`` (``model.flight.in_frame``)."""
     from model.flight import Pose, in_frame
@@ -150,19 +153,23 @@ def map_trace(objects: list[dict], truth_objects: list[dict], poses: np.ndarray,
             "truth": truth_rows, "false_positives": false_rows}
 
 
-def run_filter(name: str, config, flight, truth_objects, num_particles: int, seed: int, trace: bool = False) -> dict:
-    """Filter one flight and score it (with ``trace``, also ``map_trace``'s per-object trace)."""
+def run_filter(name: str, config, flight, truth_objects, num_particles: int, seed: int, trace: bool = False,
+               rejuvenation: tuple[int, int] | None = None) -> dict:
+    """Filter one flight and score it (with ``trace``, also ``map_trace``'s per-object trace). With
+    ``rejuvenation = (steps, particles)`` the map is scored after the final map rejuvenation
+    (``kernels.map_smoothing.rejuvenate_map``; ``map_f1_filter`` is the filter's own map before it)."""
     import jax
     import jax.numpy as jnp
 
-    from experiments.track import map_objects
+    from experiments.track import FINAL_REJUVENATION_KEY, map_objects
     from kernels.flight_filter import FRAME_ZERO_KEY, flight_filter_init, flight_filter_step, prepare_frame_zero
 
     key = jax.random.PRNGKey(seed)
     frames = flight.frames
     t0, c0 = time.perf_counter(), time.process_time()
     start = prepare_frame_zero(jax.random.fold_in(key, FRAME_ZERO_KEY), config, jnp.asarray(frames[0]))
-    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]), start)
+    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num_particles, jnp.asarray(frames[0]), start,
+                                     max_frames=len(frames) if rejuvenation else 0)
     infos = [jax.device_get(info)]
     frame0_s = time.perf_counter() - t0
     wall, cpu, best_maps = [], [], []
@@ -179,9 +186,24 @@ def run_filter(name: str, config, flight, truth_objects, num_particles: int, see
     true = flight.poses
     err = np.hypot(est[1:, 0] - true[1:, 0], est[1:, 1] - true[1:, 1])
     head = np.degrees(np.abs(est[1:, 2] - true[1:, 2]))
+    background = float(np.asarray(flight.appearance.background)[0])
+    extra = {}
+    if rejuvenation:
+        from kernels.map_smoothing import rejuvenate_map
+
+        filter_objects = map_objects(config.prior, state, seed)
+        extra["map_f1_filter"], _ = map_scores(filter_objects, truth_objects, true, config.shape, background, 0.02)
+        t0, c0 = time.perf_counter(), time.process_time()
+        smoothed, smooth_info = rejuvenate_map(jax.random.fold_in(key, FINAL_REJUVENATION_KEY), config, state,
+                                               jnp.asarray(frames), *rejuvenation)
+        jax.block_until_ready(smoothed)
+        extra.update(rejuvenation_s=time.perf_counter() - t0, rejuvenation_cpu_s=time.process_time() - c0,
+                     filter_s=sum(wall),
+                     rejuvenation_log_likelihood_gain=float(np.mean(np.asarray(smooth_info.log_likelihood_after)
+                                                                    - np.asarray(smooth_info.log_likelihood_before))))
+        state = smoothed
     objects = map_objects(config.prior, state, seed)
-    f1, f1_d = map_scores(objects, truth_objects, true, config.shape,
-                          float(np.asarray(flight.appearance.background)[0]), 0.02)
+    f1, f1_d = map_scores(objects, truth_objects, true, config.shape, background, 0.02)
     ess = np.array([float(i.ess) for i in infos[1:]]) / num_particles
     stage_ess = np.array([float(i.ess_min_stage) for i in infos[1:]]) / num_particles
     row = {"filter": name, "pose_rmse": float(np.sqrt(np.mean(err ** 2))), "pose_max_error": float(err.max()),
@@ -193,7 +215,8 @@ def run_filter(name: str, config, flight, truth_objects, num_particles: int, see
             "blocks_exchanged": float(np.mean([int(i.blocks_exchanged) for i in infos[1:]])),
             "frames_per_s": float((len(wall) - 1) / max(sum(wall[1:]), 1e-9)),
             "frames_per_cpu_s": float((len(cpu) - 1) / max(sum(cpu[1:]), 1e-9)),
-            "frame0_s": frame0_s, "frame1_s": wall[0], "log_evidence": float(sum(float(i.log_evidence_increment) for i in infos))}
+            "frame0_s": frame0_s, "frame1_s": wall[0], "log_evidence": float(sum(float(i.log_evidence_increment) for i in infos)),
+            **extra}
     if trace:
         row["trace"] = map_trace(objects, truth_objects, true, est, config.shape, best_maps)
     return row
@@ -208,6 +231,10 @@ def main(argv=None) -> int:
     parser.add_argument("--filters", default="rbpf,rbpf_local,sir", help="comma-separated subset of rbpf,rbpf_local,sir")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--trace", action="store_true", help="add each flight's per-object error trace (map_trace)")
+    parser.add_argument("--no-final-rejuvenation", action="store_true",
+                        help="score the filter's own map, without the final map rejuvenation (kernels.map_smoothing)")
+    parser.add_argument("--rejuvenation-steps", type=int, default=None, help="steps of the final map rejuvenation")
+    parser.add_argument("--rejuvenation-particles", type=int, default=None, help="particles it moves")
     args = parser.parse_args(argv)
 
     import jax
@@ -224,12 +251,15 @@ def main(argv=None) -> int:
     local = dataclasses.replace(rbpf, local_resampling=True)
     chosen = args.filters.split(",")
     filters = [(name, c) for name, c in (("rbpf", rbpf), ("rbpf_local", local), ("sir", sir)) if name in chosen]
+    steps = REJUVENATION_STEPS if args.rejuvenation_steps is None else args.rejuvenation_steps
+    moved = REJUVENATION_PARTICLES if args.rejuvenation_particles is None else args.rejuvenation_particles
     rows = []
     for k in range(args.flights):
         flight = simulate_flight(jax.random.PRNGKey(1000 + args.seed + k), prior, shape, args.frames)
         truth_objects = object_records(prior, flight, shape)
         for name, config in filters:
-            row = run_filter(name, config, flight, truth_objects, args.particles, args.seed + k, args.trace)
+            smooth = None if args.no_final_rejuvenation or name == "sir" else (steps, moved)
+            row = run_filter(name, config, flight, truth_objects, args.particles, args.seed + k, args.trace, smooth)
             row["flight"] = k
             rows.append(row)
             if not args.json:
@@ -238,7 +268,9 @@ def main(argv=None) -> int:
             "min_ess_frac", "min_stage_ess_frac", "mean_stages", "blocks_exchanged", "frames_per_s",
             "frames_per_cpu_s", "frame0_s", "frame1_s"]
     names = [name for name, _ in filters]
-    summary = {name: {k: float(np.mean([r[k] for r in rows if r["filter"] == name])) for k in keys} for name in names}
+    keys += [k for k in ("map_f1_filter", "rejuvenation_s", "filter_s") if any(k in r for r in rows)]
+    summary = {name: {k: float(np.mean([r.get(k, np.nan) for r in rows if r["filter"] == name])) for k in keys}
+               for name in names}
     if args.json:
         print(json.dumps({"flights": rows, "summary": summary}))
     else:

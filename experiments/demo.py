@@ -229,7 +229,10 @@ def run(args: argparse.Namespace) -> int:
                                     truth=str(out / "flight" / "truth.json"), prior=None, capacity=CAPACITY,
                                     checkpoint_every=None, resume=None, devices=1, frame0_chains=0,
                                     landing_radius=LANDING_RADIUS,
-                                    landing_margin=LANDING_MARGIN, seed=args.seed, out=str(out))
+                                    landing_margin=LANDING_MARGIN, seed=args.seed, out=str(out),
+                                    # its ahead-of-time executables keep no pose paths, and the pass
+                                    # would add its own compilation to the demo's minute
+                                    no_final_rejuvenation=True)
     track.run(track_args, on_frame=recorder, layout=layout)
     print("drawing the animation ...", flush=True)
     truth = json.loads((out / "flight" / "truth.json").read_text())

@@ -2,11 +2,15 @@
 
     skyscene track FRAMES... [--particles N] [--seed S] [--truth truth.json] [--prior PRIOR.toml]
                    [--checkpoint-every K] [--resume DIR] [--devices K] [--landing-radius R]
-                   [--landing-margin M] --out DIR
+                   [--landing-margin M] [--no-final-rejuvenation] --out DIR
 
 ``FRAMES`` are image files taken in name order, or one ``.npy`` of shape ``(T, H, W)``; at least two
 frames of one size. The Rao-Blackwellised flight filter (``kernels.flight_filter``) runs frame by
-frame with keys ``fold_in(PRNGKey(seed), t)``. Writes into ``DIR``:
+frame with keys ``fold_in(PRNGKey(seed), t)``; after the last frame the map is rejuvenated against all
+frames (``kernels.map_smoothing.rejuvenate_map``: ``REJUVENATION_STEPS`` reversible-jump steps on
+``REJUVENATION_PARTICLES`` particles drawn from the final population, every object movable, each
+particle's own pose path; a resample-move step for the final filtering target, so the map and the
+landing decision summarise those particles), unless ``--no-final-rejuvenation``. Writes into ``DIR``:
 
 * ``track.json`` (DESIGN.md): ``{"frames": [{"index", "x", "y", "heading", "x_sd", "y_sd",
   "heading_sd", "ess", "log_evidence_increment", "resampled"}], "log_evidence", "map": {"objects":
@@ -51,6 +55,12 @@ from experiments.cli_support import (UserError, add_common_options, atomic_path,
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
 LANDING_ALPHA = 0.9
+REJUVENATION_STEPS = 100
+"""Steps of the final map rejuvenation (``kernels.map_smoothing.rejuvenate_map``)."""
+REJUVENATION_PARTICLES = 16
+"""Particles it draws from the final population and moves."""
+FINAL_REJUVENATION_KEY = 2**30 + 1
+"""``fold_in`` index of its key (frames use ``0 .. T-1``, frame 0's preparation ``2**30``)."""
 
 
 def default_landing_costs():
@@ -79,6 +89,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="radius in pixels of the crash-landing disc (default 6)")
     parser.add_argument("--landing-margin", type=non_negative_int, default=0, metavar="M",
                         help="also consider landing up to M pixels beyond the last frame's edges (default 0)")
+    parser.add_argument("--no-final-rejuvenation", action="store_true",
+                        help="map from the filter's last particles as they stand, without the final map "
+                             "rejuvenation against all frames (kernels.map_smoothing)")
     add_common_options(parser, default_out="track")
 
 
@@ -461,14 +474,19 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
     init_fn, step_fn, place = layout or particle_layout(args.particles, args.devices)
     config = filter_config(prior, tuple(int(v) for v in shape), args.capacity, args.frame0_chains)
     key = jax.random.PRNGKey(args.seed)
+    # the final map rejuvenation needs every particle's pose path (``FlightParticles.pose_path``); the
+    # demo's executables (``layout``) decide for themselves whether their states carry it
+    rejuvenate = not getattr(args, "no_final_rejuvenation", False)
+    max_frames = num_frames if rejuvenate else 0
     meta = {"version": CHECKPOINT_VERSION, "seed": args.seed, "particles": args.particles,
-            "shape": list(shape), "capacity": args.capacity}
+            "shape": list(shape), "capacity": args.capacity, "max_frames": max_frames}
     bar = tqdm(total=num_frames, desc="frames", unit="frame")
     if resume is not None:
-        template = jax.eval_shape(lambda f: flight_filter_init(key, config, args.particles, f)[0], jnp.asarray(frames[0]))
+        template = jax.eval_shape(lambda f: flight_filter_init(key, config, args.particles, f, max_frames=max_frames)[0],
+                                  jnp.asarray(frames[0]))
         state, records, saved = load_checkpoint(resume, template)
         state = place(state)
-        for name in ("seed", "particles", "shape", "capacity"):
+        for name in ("seed", "particles", "shape", "capacity", "max_frames"):
             if saved.get(name) != meta[name]:
                 raise UserError(f"checkpoint {str(resume)!r} was made with {name} = {saved.get(name)}, not {meta[name]}")
         start = len(records)
@@ -479,7 +497,8 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
         first = jnp.asarray(frames[0])
         if layout is None:  # frame 0's maps from the scene kernel (``prepare_frame_zero``, host side)
             start_maps = prepare_frame_zero(jax.random.fold_in(key, FRAME_ZERO_KEY), config, first)
-            state, info = init_fn(jax.random.fold_in(key, 0), config, args.particles, first, start=start_maps)
+            state, info = init_fn(jax.random.fold_in(key, 0), config, args.particles, first, start=start_maps,
+                                  max_frames=max_frames)
         else:  # the demo's executables, compiled ahead of time for its own fast configuration
             state, info = init_fn(jax.random.fold_in(key, 0), config, args.particles, first)
         records = [frame_record(0, jax.device_get(info))]
@@ -502,6 +521,13 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
     bar.close()
     if args.checkpoint_every:
         save_checkpoint(out / CHECKPOINT, state, records, meta)
+    if rejuvenate and state.particles.pose_path is not None:
+        from kernels.map_smoothing import rejuvenate_map
+
+        print(f"final map rejuvenation: {REJUVENATION_STEPS} steps on {REJUVENATION_PARTICLES} particles against "
+              f"all {num_frames} frames", flush=True)
+        state, _ = rejuvenate_map(jax.random.fold_in(key, FINAL_REJUVENATION_KEY), config, state, jnp.asarray(frames),
+                                  REJUVENATION_STEPS, REJUVENATION_PARTICLES)
     objects = map_objects(prior, state, args.seed)
     num_world = int(np.asarray(state.particles.world.active).sum(axis=1).max())
     if num_world >= args.capacity:

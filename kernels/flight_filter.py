@@ -455,6 +455,10 @@ class FlightParticles(NamedTuple):
     lag_poses : (L + 1, 3) ``(x, y, heading)`` of frames ``t - L .. t`` (oldest first).
     lag_stats : per-frame component statistics of frames ``t - L + 1 .. t``, leaves ``(L, C + 1, ...)``.
     frozen_stats : accumulated component statistics of frames ``0 .. t - L``.
+    pose_path : ``(T_max, 3)`` poses of frames ``0 .. t`` (rows after ``t`` are zero), or ``None``: the
+        particle's whole pose path, for the final map rejuvenation (``kernels.map_smoothing``); kept only
+        when ``flight_filter_init`` is given ``max_frames``. Frame ``t``'s row is written when the frame
+        ends (pose moves change the current pose only), so resampling carries each lineage's path.
     """
 
     flight: FlightState
@@ -462,6 +466,7 @@ class FlightParticles(NamedTuple):
     lag_poses: Array
     lag_stats: ComponentStatistics
     frozen_stats: ComponentStatistics
+    pose_path: Array | None = None
 
 
 class FlightFilterState(NamedTuple):
@@ -1627,7 +1632,8 @@ def _prior_world(key: PRNGKey, config: FlightFilterConfig) -> Scene:
 
 
 def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: int, channels: int,
-                       candidates: ObjectProposal | None = None, worlds: Scene | None = None) -> FlightParticles:
+                       candidates: ObjectProposal | None = None, worlds: Scene | None = None,
+                       max_frames: int = 0) -> FlightParticles:
     h, w = config.shape
     k_v, k_o = jax.random.split(key)
     vel = config.initial_speed_sd * jax.random.normal(k_v, (num_particles, 2))
@@ -1655,7 +1661,10 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     cap = config.capacity + 1
     stats = lambda lead: ComponentStatistics(jnp.zeros(lead + (cap,)), jnp.zeros(lead + (cap, channels)),  # noqa: E731
                                              jnp.zeros(lead + (cap, channels)))
-    return FlightParticles(flight, world, lag_poses, stats((num_particles, config.lag)), stats((num_particles,)))
+    path = None
+    if max_frames > 0:
+        path = jnp.zeros((num_particles, max_frames, 3), jnp.float32).at[:, 0].set(row)
+    return FlightParticles(flight, world, lag_poses, stats((num_particles, config.lag)), stats((num_particles,)), path)
 
 
 class FrameZeroStart(NamedTuple):
@@ -1701,20 +1710,21 @@ def frame_zero_candidates(config: FlightFilterConfig, frame: Image) -> ObjectPro
     return as_arrays(table)
 
 
-@partial(jax.jit, static_argnums=(1, 2))
+@partial(jax.jit, static_argnums=(1, 2), static_argnames=("max_frames",))
 def flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: int, frame: Image,
-                       start: FrameZeroStart | None = None) -> tuple[FlightFilterState, FrameInfo]:
+                       start: FrameZeroStart | None = None, max_frames: int = 0) -> tuple[FlightFilterState, FrameInfo]:
     """Assimilate frame 0: pose ``(W/2, H/2, 0)``, velocity from its prior, the world explored by
     independent annealed reversible-jump chains from empty, or (``config.initial_smc``) by the tempered
     SMC sampler from the world prior (module docstring, "Frame 0"). ``start``
     (``prepare_frame_zero(key, config, frame)``) starts the chains from the scene kernel's maps (or from
     draws of the fitted candidates) and adds whole fitted objects to the births; the chains then run at
-    ``b = 1`` without annealing."""
+    ``b = 1`` without annealing. ``max_frames > 0`` keeps every particle's pose path for that many
+    frames (``FlightParticles.pose_path``, the final map rejuvenation's input)."""
     candidates = None if start is None else start.candidates
     k_init, k_run = jax.random.split(key)
     frame = as_channels(frame)
     particles = _initial_particles(k_init, config, num_particles, frame.shape[-1], candidates,
-                                   None if start is None else start.worlds)
+                                   None if start is None else start.worlds, max_frames)
     padded = pad_frame(config, frame)
     lag_frames = jnp.zeros((config.lag,) + padded.shape, jnp.float32).at[-1].set(padded)
     t = jnp.int32(0)
@@ -1768,11 +1778,12 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
     on = (t == 1) & config.first_shift_proposal
     flight, previous, log_bridge, centre = lax.cond(
         on, lambda: _first_shift_proposal(k_first, config, flight, previous, lag_frames,
-                                          FlightParticles(previous, parts.world, lag_poses, lag_stats, frozen)),
+                                          FlightParticles(previous, parts.world, lag_poses, lag_stats, frozen,
+                                                          parts.pose_path)),
         lambda: (flight, previous, jnp.zeros((num,), jnp.float32), jnp.zeros((3,), jnp.float32)))
     row = jnp.stack([flight.pose.x, flight.pose.y, flight.pose.heading], axis=-1)
     lag_poses = jnp.concatenate([parts.lag_poses[:, 1:], row[:, None]], axis=1)
-    moved = FlightParticles(flight, parts.world, lag_poses, lag_stats, frozen)
+    moved = FlightParticles(flight, parts.world, lag_poses, lag_stats, frozen, parts.pose_path)
     work = _start_frame(config, moved, t, lag_frames, previous)._replace(log_bridge=log_bridge)
     log_weights = state.log_weights
     fresh = _new_pixels(config, moved, log_weights, t)
@@ -1780,6 +1791,9 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
     work, log_w, info = _assimilate(k_run, config, work, log_weights, t, lag_frames, fresh, True, config.lag,
                                     config.stage_explore_steps, config.explore_steps, config.max_stages, bridge)
     particles = work.particle
+    if particles.pose_path is not None:  # the frame's final poses join each lineage's path
+        particles = particles._replace(pose_path=lax.dynamic_update_slice_in_dim(
+            particles.pose_path, particles.lag_poses[:, -1:], jnp.minimum(t, particles.pose_path.shape[1] - 1), axis=1))
     if config.local_resampling:
         # only on an equally weighted population (the last stage resampled): the exchange replaces the
         # copying of whole particles for the retired blocks

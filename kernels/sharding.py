@@ -137,21 +137,23 @@ def _sharded_filter(mesh: Mesh) -> tuple[Callable, Callable]:
     """``(init, step)``: the flight filter's jitted functions with outputs laid over ``mesh`` (one pair
     per mesh, so each compiles once per configuration)."""
     out = (flight_state_shardings(mesh), replicated(mesh))
-    init = jax.jit(flight_filter_init, static_argnums=(1, 2), out_shardings=out)
+    init = jax.jit(flight_filter_init, static_argnums=(1, 2), static_argnames=("max_frames",), out_shardings=out)
     step = jax.jit(flight_filter_step, static_argnums=(1,), out_shardings=out)
     return init, step
 
 
 def sharded_flight_filter_init(key: PRNGKey, config: FlightFilterConfig, num_particles: int, frame: Image,
-                               mesh: Mesh, start: FrameZeroStart | None = None) -> tuple[FlightFilterState, FrameInfo]:
+                               mesh: Mesh, start: FrameZeroStart | None = None, max_frames: int = 0
+                               ) -> tuple[FlightFilterState, FrameInfo]:
     """``kernels.flight_filter.flight_filter_init`` with the particles laid over ``mesh`` (``N / K``
     per device); frame 0's exploration runs on each device's own particles (``start``, from
     ``prepare_frame_zero`` on the host, is replicated)."""
     check_layout(num_particles, mesh.size)
     init, _ = _sharded_filter(mesh)
     if start is None:
-        return init(replicate(key, mesh), config, num_particles, replicate(frame, mesh))
-    return init(replicate(key, mesh), config, num_particles, replicate(frame, mesh), replicate(start, mesh))
+        return init(replicate(key, mesh), config, num_particles, replicate(frame, mesh), max_frames=max_frames)
+    return init(replicate(key, mesh), config, num_particles, replicate(frame, mesh), replicate(start, mesh),
+                max_frames=max_frames)
 
 
 def sharded_flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFilterState, frame: Image,

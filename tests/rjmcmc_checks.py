@@ -131,6 +131,20 @@ def count_moments(prior: ScenePrior, shape: tuple[int, int]) -> tuple[float, flo
     return mean, float(((k - mean) ** 2 * pk).sum())
 
 
+def dilated_frame_means(prior: ScenePrior, shape: tuple[int, int]) -> list[float]:
+    """Per type, the Poisson mean count of objects whose bounding disc meets an ``H x W`` frame (the
+    flight filter's ``D_0``): ``lambda_m E[|frame + disc(r)|] = lambda_m (H W + 2 (H + W) E[r] + pi E[r^2])``
+    with the circumradius ``r`` of a uniform size."""
+    h, w = shape
+    means = []
+    for spec in prior.types:
+        lo, hi = spec.size_range
+        scale = math.sqrt(2.0) if spec.name == "square" else 1.0
+        e_r, e_r2 = scale * (lo + hi) / 2, scale ** 2 * (lo * lo + lo * hi + hi * hi) / 3
+        means.append(spec.rate * (h * w + 2 * (h + w) * e_r + math.pi * e_r2))
+    return means
+
+
 def assert_consistent_state(ctx: MoveContext, states: SceneState) -> None:
     """The carried log prior equals a fresh evaluation (the moves keep ``SceneState`` consistent)."""
     from model.prior import log_prior

@@ -251,13 +251,9 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
         count, circles, accepted, move = (np.asarray(a, np.float64) for a in run(jax.random.PRNGKey(11)))
     finally:
         jax.config.update(QUICK_FLAG, optimisations_off)
-    h, w = SHAPE
-    means = []
-    for spec in PRIOR.types:
-        lo, hi = spec.size_range
-        scale = math.sqrt(2.0) if spec.name == "square" else 1.0
-        e_r, e_r2 = scale * (lo + hi) / 2, scale ** 2 * (lo * lo + lo * hi + hi * hi) / 3
-        means.append(spec.rate * (h * w + 2 * (h + w) * e_r + math.pi * e_r2))
+    from rjmcmc_checks import dilated_frame_means
+
+    means = dilated_frame_means(PRIOR, SHAPE)
     per_move = [accepted[move == m].sum() for m in range(len(weights))]
     assert min(per_move) > 20, per_move  # every move type was tried and accepted
     for series, expected in ((count, sum(means)), (circles, means[0])):

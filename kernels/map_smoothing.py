@@ -1,0 +1,216 @@
+"""Final map rejuvenation: every object movable, every frame of the flight in the likelihood.
+
+Why
+---
+The flight filter (``kernels.flight_filter``) moves an object only while its pixels lie in the last
+``L`` lag frames; older objects are frozen, so an error made when an object first appears (a fragment
+at the frame's edge, a square taken for a circle) stays in the map although later frames show the
+object whole. After the last frame ``T - 1`` the whole flight is at hand, and one pass of
+reversible-jump MCMC over the map against all frames can correct it.
+
+The target and why the pass is valid
+------------------------------------
+With ``x_{0:T-1}`` a particle's pose path, ``X`` its world and ``S_c(0:T-1)`` the accumulated
+statistics of component ``c`` over all frames, the filter's target after the last frame is
+
+    pi_T(x_{0:T-1}, X) propto p(x_{0:T-1}) PP_Lambda(X cap D_T) prod_c m(S_c(0:T-1))
+
+(``kernels.flight_filter``, "The filtering target"). A Metropolis-Hastings kernel ``K_x`` on ``X``
+alone, with the pose path held fixed and the acceptance ratio using the exact change of
+``sum_c log m(S_c(0:T-1))`` over ALL frames and the Poisson prior's change, leaves the conditional
+``pi_T(X | x_{0:T-1})`` invariant, hence ``pi_T`` itself. A particle system targeting ``pi_T`` (the
+filter's final weighted particles) therefore still targets it after (i) drawing ``M`` of them by
+systematic resampling (unbiased; equally weighted copies) and (ii) moving each with ``K_x``: a
+resample-move step (Gilks & Berzuini 2001). The map summary of the moved, equally weighted particles
+(``experiments.track.map_objects``) is again a particle approximation of the map's posterior.
+
+The kernel
+----------
+Each step is the flight filter's own exploration move (``flight_filter._explore_step``: births,
+deaths, location / size / angle random walks, the independence jump, the equal-area type morph and,
+here on, the likelihood-refitted merge of two overlapping objects with its split,
+``kernels.refit_merge``), run with the lag stretched over the whole flight (``lag = T``, ``b = 1``):
+
+* every object is *movable* (``t - L < 0``: recent), the prior's region is ``D_T`` (its disc meets some
+  frame of the path), and each move re-renders all ``T`` frames of the new world (the windowed renderer,
+  ``render_frame_statistics``) for the exact change of ``sum_c log m`` over the flight -- a sum of
+  per-frame differences against the cached per-frame statistics, so float32 does not cancel;
+* the data-driven parts of a move (the birth and jump proposal's candidates and contrast-weighted
+  pixels, the refitted merge's mode) come from one *reference frame* ``f`` drawn uniformly from the
+  flight with a key shared by all particles and independent of the state. For fixed ``f`` the move is
+  an exact reversible-jump move (its ratio derived in ``_explore_step`` and ``kernels.refit_merge``,
+  with the birth density ``q_f`` of frame ``f``'s proposal in frame ``f``'s coordinates: a rigid map of
+  the world, unit Jacobian; an object outside ``q_f``'s support can be neither born nor killed by
+  that move, which keeps birth and death a reversible pair); the ``b = 1`` target does not depend on
+  which frame is the reference (all frames enter ``sum_c log m``), so the step is a state-independent
+  mixture over ``f`` and move type of ``pi_T``-invariant kernels, itself invariant.
+
+The reference frame is put last in the (rotated) lag the exploration sees; the other frames' order
+does not enter the ``b = 1`` ratio. Cost: ``M x steps x T`` frame renders (``rejuvenate_map``'s
+``num_particles`` and ``num_steps`` bound it). The pass may run on a subset (``M < N``) because the
+final particles mostly share one map lineage (``kernels.flight_filter``, "Options weighed").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import lru_cache, partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from kernels import flight_filter as ff
+from kernels.resampling import systematic
+from model.render import ComponentStatistics
+from model.types import Array, PRNGKey
+
+MERGE_SPLIT_WEIGHT = 0.06
+"""Relative probability of the refitted merge and of its split in the pass (each; the filter's others sum
+to 1). Off in the filter, where it hurt the pose; here the poses are fixed."""
+
+
+class MapRejuvenationInfo(NamedTuple):
+    """Diagnostics of the pass.
+
+    acceptance : (num_moves,) acceptance rate of each exploration move type (``NaN`` if never tried).
+    tried : (num_moves,) steps that tried each move type.
+    log_likelihood_before, log_likelihood_after : (M,) ``sum_c log m(S_c(0:T-1))`` of each moved particle.
+    num_objects_before, num_objects_after : (M,) active world objects of each moved particle.
+    overflow : some particle showed more than ``max_visible`` objects in some frame before the pass
+        (its moves that keep it so are rejected: the filter's truncation of the prior).
+    """
+
+    acceptance: Array
+    tried: Array
+    log_likelihood_before: Array
+    log_likelihood_after: Array
+    num_objects_before: Array
+    num_objects_after: Array
+    overflow: Array
+
+
+@lru_cache(maxsize=16)
+def smoothing_config(config: ff.FlightFilterConfig, num_frames: int,
+                     merge_split_weight: float = MERGE_SPLIT_WEIGHT) -> ff.FlightFilterConfig:
+    """The filter's configuration with the lag over the whole flight (``lag = num_frames``) and the refitted
+    merge/split on (one shared instance per choice, so the pass compiles once)."""
+    return dataclasses.replace(config, lag=int(num_frames), merge_split_weight=float(merge_split_weight))
+
+
+def _total(stats: ComponentStatistics) -> ComponentStatistics:
+    return ComponentStatistics(*(jnp.sum(s, axis=0) for s in stats))
+
+
+def _log_likelihood(prior, per_frame: ComponentStatistics) -> Array:
+    """``sum_c log m(S_c)`` of a particle's per-frame statistics ``(T, C + 1, ...)``."""
+    total = _total(per_frame)
+    zero = jax.tree.map(jnp.zeros_like, total)
+    return ff.log_marginal_change(prior, ComponentStatistics(*zero), total)
+
+
+def render_flight_statistics(config: ff.FlightFilterConfig, world, poses: Array, padded: Array
+                             ) -> tuple[ComponentStatistics, Array]:
+    """Per-frame component statistics ``(T, C + 1, ...)`` of a world seen along ``poses`` ``(T, 3)`` in the
+    padded frames ``(T, H + 2P, W + 2P, Ch)``, and whether some frame overflowed ``max_visible``."""
+    stats, overflow = jax.vmap(lambda p, f: ff.render_frame_statistics(config, world, ff._pose_of(p), f))(poses, padded)
+    return stats, jnp.any(overflow)
+
+
+def rejuvenate_map(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFilterState, frames: Array,
+                   num_steps: int = 100, num_particles: int = 16, merge_split_weight: float = MERGE_SPLIT_WEIGHT
+                   ) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
+    """The final map rejuvenation (module docstring): ``num_particles`` particles drawn from ``state`` by
+    systematic resampling, each world moved ``num_steps`` reversible-jump steps against all ``frames``
+    (``(T, H, W[, Ch])``, the frames ``0 .. T-1`` the state has assimilated) along its own pose path.
+
+    Returns a filter state of ``num_particles`` equally weighted particles (worlds moved, statistics
+    re-rendered: its lag and frozen sums are those of the moved worlds, so it could go on filtering; the
+    flight states, poses and evidence are the input's) and the pass's diagnostics. ``ValueError`` if the
+    state holds no pose path (``flight_filter_init(..., max_frames=)``) or another number of frames."""
+    path = state.particles.pose_path
+    if path is None:
+        raise ValueError("rejuvenate_map needs the particles' pose paths: start the filter with "
+                         "flight_filter_init(..., max_frames=T)")
+    num_frames = int(frames.shape[0])
+    if int(state.t) + 1 != num_frames or path.shape[1] < num_frames:
+        raise ValueError(f"rejuvenate_map: the state has assimilated {int(state.t) + 1} frames (paths of "
+                         f"{path.shape[1]}), {num_frames} frames were given")
+    if num_steps < 0 or num_particles < 1:
+        raise ValueError("rejuvenate_map: num_steps must be >= 0 and num_particles >= 1")
+    return _rejuvenate(key, config, state, jnp.asarray(frames, jnp.float32), int(num_steps), int(num_particles),
+                       float(merge_split_weight))
+
+
+@partial(jax.jit, static_argnums=(1, 4, 5, 6, 7))
+def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFilterState, frames: Array,
+                num_steps: int, num_particles: int, merge_split_weight: float, likelihood: bool = True
+                ) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
+    """``rejuvenate_map``'s jitted core. ``likelihood = False`` runs the exploration at ``b = 0``, whose
+    target is the reference frame's tempered-away likelihood times the others': with ONE frame, the
+    world prior alone (the prior-recovery test's case)."""
+    num_frames = frames.shape[0]
+    beta = jnp.float32(1.0 if likelihood else 0.0)
+    smooth = smoothing_config(config, num_frames, merge_split_weight)
+    prior, chunk, lag = config.prior, config.particle_chunk, config.lag
+    k_pick, k_run = jax.random.split(key)
+    idx = systematic(k_pick, jnp.exp(state.log_weights), num_particles)
+    parts = jax.tree.map(lambda leaf: leaf[idx], state.particles)
+    padded = jax.vmap(lambda f: ff.pad_frame(config, f))(frames)  # (T, H + 2P, W + 2P, Ch)
+    poses = parts.pose_path[:, :num_frames]  # (M, T, 3)
+    stats, overflow = ff.map_particles(lambda w, p: render_flight_statistics(config, w, p, padded), chunk,
+                                       parts.world, poses)
+    everywhere = jnp.ones(config.shape, bool)
+    proposals = jax.vmap(lambda f: ff.birth_proposal(smooth, f, everywhere))(padded)
+    zero = jax.tree.map(lambda s: jnp.zeros_like(s[:, 0]), stats)
+    # the exploration's lag: row 0 of its poses is frame t - L, never consulted before frame L (t - L < 0)
+    lag_poses = jnp.concatenate([poses[:, :1], poses], axis=1)
+    work = ff._Work(ff.FlightParticles(parts.flight, parts.world, lag_poses, stats, ComponentStatistics(*zero)),
+                    parts.flight, jnp.zeros((num_particles,), jnp.float32), overflow,
+                    jnp.zeros((num_particles,), jnp.float32))
+    t_last = jnp.int32(num_frames - 1)
+    weights = jnp.asarray(smooth.explore_log_weights)
+    frame_index = jnp.arange(num_frames)
+
+    def rotate(part: ff.FlightParticles, order: Array) -> ff.FlightParticles:
+        return part._replace(lag_poses=jnp.concatenate([part.lag_poses[:1], part.lag_poses[1:][order]]),
+                             lag_stats=jax.tree.map(lambda s: s[order], part.lag_stats))
+
+    def body(w, i):
+        k_sel, k_ref, k_move = jax.random.split(jax.random.fold_in(k_run, i), 3)
+        ref = jax.random.randint(k_ref, (), 0, num_frames)
+        order = jnp.mod(frame_index + ref + 1, num_frames)  # the reference frame last
+        back = jnp.mod(frame_index - ref - 1, num_frames)
+        proposal = jax.tree.map(lambda leaf: leaf[ref], proposals)
+        rotated_frames = padded[order]
+
+        def one(k, wk):
+            moved, accepted = ff._explore_step(k_sel, k, smooth, wk._replace(particle=rotate(wk.particle, order)),
+                                               t_last, beta, rotated_frames, proposal, num_frames)
+            return moved._replace(particle=rotate(moved.particle, back)), accepted
+
+        w, accepted = ff.map_particles(one, chunk, jax.random.split(k_move, num_particles), w)
+        return w, (jax.random.categorical(k_sel, weights), jnp.mean(accepted))
+
+    work, (moves, rates) = lax.scan(body, work, jnp.arange(num_steps))
+    one_hot = moves[:, None] == jnp.arange(weights.shape[0])[None, :]
+    tried = jnp.sum(one_hot, axis=0)
+    acceptance = jnp.sum(one_hot * rates[:, None], axis=0) / jnp.where(tried > 0, tried, jnp.nan)
+    moved_stats = work.particle.lag_stats
+    like = jax.vmap(lambda s: _log_likelihood(prior, s))
+    info = MapRejuvenationInfo(acceptance, tried, like(stats), like(moved_stats), jnp.sum(parts.world.active, axis=1),
+                               jnp.sum(work.particle.world.active, axis=1), jnp.any(overflow))
+    # back to the filter's layout: the last L frames' statistics in the lag, the earlier ones frozen
+    if num_frames >= lag:
+        lag_stats = jax.tree.map(lambda s: s[:, num_frames - lag:], moved_stats)
+        frozen = jax.tree.map(lambda s: jnp.sum(s[:, :num_frames - lag], axis=1), moved_stats)
+    else:
+        lag_stats = jax.tree.map(lambda s: jnp.concatenate([jnp.zeros((num_particles, lag - num_frames) + s.shape[2:],
+                                                                      s.dtype), s], axis=1), moved_stats)
+        frozen = ComponentStatistics(*zero)
+    particles = parts._replace(world=work.particle.world, lag_stats=ComponentStatistics(*lag_stats),
+                               frozen_stats=ComponentStatistics(*frozen))
+    log_w = jnp.full((num_particles,), -math.log(num_particles), jnp.float32)
+    return ff.FlightFilterState(particles, log_w, state.log_evidence, state.t, state.lag_frames), info
