@@ -55,9 +55,9 @@ from experiments.cli_support import (UserError, add_common_options, atomic_path,
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
 LANDING_ALPHA = 0.9
-REJUVENATION_STEPS = 100
+REJUVENATION_STEPS = 800
 """Steps of the final map rejuvenation (``kernels.map_smoothing.rejuvenate_map``)."""
-REJUVENATION_PARTICLES = 16
+REJUVENATION_PARTICLES = 4
 """Particles it draws from the final population and moves."""
 FINAL_REJUVENATION_KEY = 2**30 + 1
 """``fold_in`` index of its key (frames use ``0 .. T-1``, frame 0's preparation ``2**30``)."""

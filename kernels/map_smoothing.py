@@ -120,7 +120,7 @@ def render_flight_statistics(config: ff.FlightFilterConfig, world, poses: Array,
 
 
 def rejuvenate_map(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFilterState, frames: Array,
-                   num_steps: int = 100, num_particles: int = 16, merge_split_weight: float = MERGE_SPLIT_WEIGHT
+                   num_steps: int = 800, num_particles: int = 4, merge_split_weight: float = MERGE_SPLIT_WEIGHT
                    ) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
     """The final map rejuvenation (module docstring): ``num_particles`` particles drawn from ``state`` by
     systematic resampling, each world moved ``num_steps`` reversible-jump steps against all ``frames``

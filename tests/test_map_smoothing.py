@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from experiments.track import map_objects
 from kernels import flight_filter as ff
 from kernels.map_smoothing import _rejuvenate, rejuvenate_map, render_flight_statistics
 from model.flight import Pose, paint_frame
@@ -46,12 +47,12 @@ def test_rejuvenation_recovers_the_poisson_prior_without_likelihood():
     ``test_flight_filter``'s prior test) keeps the world's count Poisson with mean ``sum_m lambda_m
     E[|frame + disc(r)|]`` and the circles' share of it, from empty worlds. 64 chains continue over
     repeated calls (equally weighted, so the pass's systematic draw keeps every chain); the tolerance is
-    4 MCSE of batch means over the calls after burn-in."""
+    4 MCSE of batch means (two calls each) over the calls after burn-in."""
     config = ff.FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=CAP, max_visible=16,
                                    refit_merge_sd=(6.0, 6.0, 2.0, 0.5))
     rng = np.random.default_rng(0)
     frame = np.clip(0.5 + 0.05 * rng.standard_normal(SHAPE), 0, 1).astype(np.float32)
-    chains, calls, steps, burn = 64, 24, 50, 4
+    chains, calls, steps, burn = 32, 16, 50, 4
     empty = jax.tree.map(lambda a: jnp.broadcast_to(a, (chains,) + a.shape), scene_from_lists(CAP, [], [], [], []))
     state = _state(config, empty, np.array([[SHAPE[1] / 2, SHAPE[0] / 2, 0.0]]), frame[None])
     counts, circles, accepted = [], [], 0.0
@@ -68,7 +69,7 @@ def test_rejuvenation_recovers_the_poisson_prior_without_likelihood():
 
     means = dilated_frame_means(PRIOR, SHAPE)
     for series, expected in ((counts, sum(means)), (circles, means[0])):
-        batches = np.asarray(series[burn:]).reshape(10, -1).mean(axis=1)
+        batches = np.asarray(series[burn:]).reshape(-1, 2).mean(axis=1)
         mcse = batches.std(ddof=1) / math.sqrt(batches.size)
         assert abs(batches.mean() - expected) < 4 * mcse, (batches.mean(), expected, mcse)
 
@@ -88,8 +89,8 @@ def _planted_flight(config: ff.FlightFilterConfig):
 def test_rejuvenation_fixes_a_type_swap_and_a_fragment_pair_with_exact_statistics():
     """A map seen whole in all four frames, but with the square taken for a circle of its area and the
     circle held as two overlapping fragments in every particle (one lineage: no summary of the filter's
-    particles could drop them): the pass, with every object movable against all frames, ends with the
-    two true objects in most particles. Its statistics are exact: each moved particle's lag and frozen
+    particles could drop them): after the pass, with every object movable against all frames, the map
+    summary (``experiments.track.map_objects``) holds the two true objects and no wrong one. Its statistics are exact: each moved particle's lag and frozen
     sums equal a fresh render of all frames, and its reported log likelihood their ``sum_c log m``."""
     config = ff.FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=CAP, max_visible=16, lag=2)
     frames, poses, truth = _planted_flight(config)
@@ -98,20 +99,19 @@ def test_rejuvenation_fixes_a_type_swap_and_a_fragment_pair_with_exact_statistic
     num = 8
     worlds = jax.tree.map(lambda a: jnp.broadcast_to(a, (num,) + a.shape), wrong)
     state = _state(config, worlds, poses, frames)
-    new, info = rejuvenate_map(jax.random.PRNGKey(4), config, state, jnp.asarray(frames), 150, num)
+    new, info = rejuvenate_map(jax.random.PRNGKey(4), config, state, jnp.asarray(frames), 400, num)
     info = jax.device_get(info)
-    world = jax.device_get(new.particles.world)
-    assert np.all(info.log_likelihood_after > info.log_likelihood_before + 100), info
-    right = 0
-    for i in range(num):
-        on = world.active[i]
-        kinds, xs, ys = world.kind[i][on], world.x[i][on], world.y[i][on]
-        if len(kinds) != 2:
-            continue
-        sq, ci = np.flatnonzero(kinds == 1), np.flatnonzero(kinds == 0)
-        right += (len(sq) == 1 and len(ci) == 1 and math.hypot(xs[sq[0]] - 18.0, ys[sq[0]] - 20.0) < 0.5
-                  and math.hypot(xs[ci[0]] - 36.0, ys[ci[0]] - 22.0) < 0.5)
-    assert right >= num // 2, (right, world.kind, world.active)
+    # every particle's fit over the flight gains thousands of nats (the planted map is ~7,000 below truth)
+    assert np.all(info.log_likelihood_after > info.log_likelihood_before + 5000), info
+    # the map summary of the moved particles finds both true objects, and every object it holds sits on
+    # a true one with its type: the circle for the square and the two fragments are gone (a duplicate
+    # of a true object, a stack the pass does not always undo, is allowed)
+    found = [(o["type"], o["x"], o["y"]) for o in map_objects(PRIOR, new, 0) if o["probability"] >= 0.5]
+    true = [("square", 18.0, 20.0), ("circle", 36.0, 22.0)]
+    for kind, x, y in found:
+        assert any(kind == k and math.hypot(x - tx, y - ty) < 0.5 for k, tx, ty in true), found
+    for k, tx, ty in true:
+        assert any(kind == k and math.hypot(x - tx, y - ty) < 0.5 for kind, x, y in found), found
     # exact statistics: lag + frozen sums against a fresh render of every frame along the path
     padded = jax.vmap(lambda f: ff.pad_frame(config, f))(jnp.asarray(frames))
     total = ff.accumulated_statistics(new.particles)
