@@ -49,6 +49,31 @@ The reference frame is put last in the (rotated) lag the exploration sees; the o
 does not enter the ``b = 1`` ratio. Cost: ``M x steps x T`` frame renders (``rejuvenate_map``'s
 ``num_particles`` and ``num_steps`` bound it). The pass may run on a subset (``M < N``) because the
 final particles mostly share one map lineage (``kernels.flight_filter``, "Options weighed").
+
+Options weighed (session 12, on the final states of bench_flight's nine flights, seeds 0 / 3 / 6,
+whose filter maps score F1 0.649 0.880 0.643 / 0.667 0.636 0.857 / 0.609 0.688 0.538, mean 0.685)
+-------------------------------------------------------------------------------------------------
+* Steps x particles (mean F1 after the pass; pass time per flight, 2 shared cores, compiled): 100 x 16:
+  0.703 (3.0-4.2 s); 400 x 4: 0.725 (2.2-4.2 s); 400 x 8: 0.724 (3.5-4.2 s); 800 x 4: 0.744 (3.3-6.6
+  s; kept as ``experiments.track``'s default); merge/split weight 0.2 instead of 0.06 at 400 x 4: 0.722.
+  The filter's frames 1..29 take 11-21 s on these flights.
+* Random-walk Metropolis on every frame's pose in turn (frame 0 fixed), with the path's prior in
+  closed form (velocities integrated out: a Gaussian with a banded precision), one frame render per
+  move: at 400 x 4, F1 0.705 and 6.5-8.9 s per flight; not kept. It raised the likelihood and brought
+  the path closer to the truth only slowly (flight 3: path RMSE 0.133 -> 0.113-0.125 px; flight 8:
+  0.082 -> 0.061-0.080 px).
+* A mode-jumping refit of one object (``refit_merge.refit`` from the object itself, any type, the
+  reverse ascent evaluated from the new object; exact ratio), 30% of the steps: at 800 x 4, F1 0.732,
+  4.3-7.8 s, more likelihood gained on eight of nine flights (flight 0: +66,656 against +56,166 nats);
+  not kept.
+* Why more likelihood does not give more F1: the pass holds each particle's pose path, and the maps
+  fit THAT path. Against all 30 frames (``sum_c log m``), the true world at the true poses scores
+  688,799 / 689,205 / 689,248 nats on flights 3 / 4 / 8, the best particle's map at its own path
+  681,539 / 670,295 / 656,566, but the true world at that particle's path only 652,015 / 656,443 /
+  644,302: path errors of 0.08-0.13 px RMS cost the true world 30,000-45,000 nats, so the likelihood
+  the pass climbs rewards the map's compensating errors (stacks along edges) as much as the truth.
+  At 800 x 4 the pass raised F1 on flights 0, 1, 2, 6, 7, 8, left 4 and 5 and lowered 3 (0.667 ->
+  0.643); a map F1 of 0.9 needs better pose paths, or moves of the path and the map together.
 """
 
 from __future__ import annotations
