@@ -192,6 +192,15 @@ def save_checkpoint(path: Path, state, records: list[dict], meta: dict) -> None:
             np.savez(fh, **arrays)
 
 
+def checkpoint_meta(path: Path) -> dict:
+    """The ``meta`` record of a checkpoint (``save_checkpoint``), read alone."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return json.loads(bytes(data["meta"]).decode())
+    except (OSError, ValueError, KeyError) as err:
+        raise UserError(f"checkpoint {str(path)!r} cannot be read: {err}") from None
+
+
 def load_checkpoint(path: Path, template) -> tuple[object, list[dict], dict]:
     """Inverse of ``save_checkpoint``; ``template`` is a state of the right structure."""
     import jax
@@ -482,16 +491,27 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
             "shape": list(shape), "capacity": args.capacity, "max_frames": max_frames}
     bar = tqdm(total=num_frames, desc="frames", unit="frame")
     if resume is not None:
-        template = jax.eval_shape(lambda f: flight_filter_init(key, config, args.particles, f, max_frames=max_frames)[0],
+        # the checkpoint's pose paths were sized for its own run's frames: load them so, then lengthen
+        # them to this run's (the rows of frames still to come are written as they are assimilated)
+        saved_frames = int(checkpoint_meta(resume).get("max_frames", 0))
+        if rejuvenate and saved_frames == 0:
+            raise UserError(f"checkpoint {str(resume)!r} holds no pose paths for the final map rejuvenation; "
+                            "resume with --no-final-rejuvenation")
+        template = jax.eval_shape(lambda f: flight_filter_init(key, config, args.particles, f, max_frames=saved_frames)[0],
                                   jnp.asarray(frames[0]))
         state, records, saved = load_checkpoint(resume, template)
-        state = place(state)
-        for name in ("seed", "particles", "shape", "capacity", "max_frames"):
+        for name in ("seed", "particles", "shape", "capacity"):
             if saved.get(name) != meta[name]:
                 raise UserError(f"checkpoint {str(resume)!r} was made with {name} = {saved.get(name)}, not {meta[name]}")
         start = len(records)
-        if start > num_frames:
-            raise UserError(f"checkpoint {str(resume)!r} covers {start} frames but only {num_frames} were given")
+        if start > num_frames or saved_frames > num_frames:
+            raise UserError(f"checkpoint {str(resume)!r} covers {max(start, saved_frames)} frames but only "
+                            f"{num_frames} were given")
+        path = None
+        if rejuvenate:
+            path = state.particles.pose_path
+            path = jnp.concatenate([path, jnp.zeros((path.shape[0], num_frames - saved_frames, 3), path.dtype)], axis=1)
+        state = place(state._replace(particles=state.particles._replace(pose_path=path)))
         bar.update(start)
     else:
         first = jnp.asarray(frames[0])
