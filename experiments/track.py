@@ -61,6 +61,14 @@ REJUVENATION_PARTICLES = 4
 """Particles it draws from the final population and moves."""
 FINAL_REJUVENATION_KEY = 2**30 + 1
 """``fold_in`` index of its key (frames use ``0 .. T-1``, frame 0's preparation ``2**30``)."""
+PATH_BLOCK = 32
+"""The particles' pose paths are kept in multiples of this many frames (``pose_path_length``)."""
+
+
+def pose_path_length(num_frames: int) -> int:
+    """Rows of the particles' pose paths for a run of ``num_frames``: rounded up to ``PATH_BLOCK``, so
+    runs of nearby lengths (a run and its resumption with more frames) share the compiled filter step."""
+    return PATH_BLOCK * max(1, -(-num_frames // PATH_BLOCK))
 
 
 def default_landing_costs():
@@ -483,10 +491,11 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
     init_fn, step_fn, place = layout or particle_layout(args.particles, args.devices)
     config = filter_config(prior, tuple(int(v) for v in shape), args.capacity, args.frame0_chains)
     key = jax.random.PRNGKey(args.seed)
-    # the final map rejuvenation needs every particle's pose path (``FlightParticles.pose_path``); the
-    # demo's executables (``layout``) decide for themselves whether their states carry it
+    # the final map rejuvenation needs every particle's pose path (``FlightParticles.pose_path``), kept
+    # either way so that checkpoints resume with or without it; the demo's executables (``layout``)
+    # decide for themselves whether their states carry one
     rejuvenate = not getattr(args, "no_final_rejuvenation", False)
-    max_frames = num_frames if rejuvenate else 0
+    max_frames = pose_path_length(num_frames)
     meta = {"version": CHECKPOINT_VERSION, "seed": args.seed, "particles": args.particles,
             "shape": list(shape), "capacity": args.capacity, "max_frames": max_frames}
     bar = tqdm(total=num_frames, desc="frames", unit="frame")
@@ -494,9 +503,8 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
         # the checkpoint's pose paths were sized for its own run's frames: load them so, then lengthen
         # them to this run's (the rows of frames still to come are written as they are assimilated)
         saved_frames = int(checkpoint_meta(resume).get("max_frames", 0))
-        if rejuvenate and saved_frames == 0:
-            raise UserError(f"checkpoint {str(resume)!r} holds no pose paths for the final map rejuvenation; "
-                            "resume with --no-final-rejuvenation")
+        if saved_frames == 0:
+            raise UserError(f"checkpoint {str(resume)!r} holds no pose paths (made by an older skyscene)")
         template = jax.eval_shape(lambda f: flight_filter_init(key, config, args.particles, f, max_frames=saved_frames)[0],
                                   jnp.asarray(frames[0]))
         state, records, saved = load_checkpoint(resume, template)
@@ -504,13 +512,12 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
             if saved.get(name) != meta[name]:
                 raise UserError(f"checkpoint {str(resume)!r} was made with {name} = {saved.get(name)}, not {meta[name]}")
         start = len(records)
-        if start > num_frames or saved_frames > num_frames:
-            raise UserError(f"checkpoint {str(resume)!r} covers {max(start, saved_frames)} frames but only "
-                            f"{num_frames} were given")
-        path = None
-        if rejuvenate:
-            path = state.particles.pose_path
-            path = jnp.concatenate([path, jnp.zeros((path.shape[0], num_frames - saved_frames, 3), path.dtype)], axis=1)
+        if start > num_frames:
+            raise UserError(f"checkpoint {str(resume)!r} covers {start} frames but only {num_frames} were given")
+        path = state.particles.pose_path
+        extra = max(max_frames - path.shape[1], 0)
+        meta["max_frames"] = path.shape[1] + extra
+        path = jnp.concatenate([path, jnp.zeros((path.shape[0], extra, 3), path.dtype)], axis=1)
         state = place(state._replace(particles=state.particles._replace(pose_path=path)))
         bar.update(start)
     else:

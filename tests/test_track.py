@@ -90,8 +90,9 @@ def test_resume_equals_uninterrupted(first_run, flight, tmp_path):
     frames = np.load(flight / "frames.npy")
     np.save(tmp_path / "first3.npy", frames[:3])
     crashed = tmp_path / "crashed"
+    # an interrupted run never reaches the final map rejuvenation
     assert main(["track", str(tmp_path / "first3.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5",
-                 "--checkpoint-every", "2", "--out", str(crashed)]) == 0
+                 "--checkpoint-every", "2", "--no-final-rejuvenation", "--out", str(crashed)]) == 0
     assert (crashed / "checkpoint.npz").exists()
     resumed = tmp_path / "resumed"
     assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5",
@@ -110,7 +111,7 @@ def test_the_track_filter_keeps_healthy_weights(flight, first_run):
     import jax.numpy as jnp
 
     from experiments.simulate_flight import default_flight_prior
-    from experiments.track import filter_config, read_frames
+    from experiments.track import filter_config, pose_path_length, read_frames
     from kernels.flight_filter import FRAME_ZERO_KEY, flight_filter_init, flight_filter_step, prepare_frame_zero
 
     frames = read_frames([str(flight / "frames.npy")])
@@ -120,7 +121,8 @@ def test_the_track_filter_keeps_healthy_weights(flight, first_run):
     first = jnp.asarray(frames[0])
     start = prepare_frame_zero(jax.random.fold_in(key, FRAME_ZERO_KEY), config, first)
     num = int(PARTICLES)
-    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num, first, start=start)
+    state, info = flight_filter_init(jax.random.fold_in(key, 0), config, num, first, start=start,
+                                     max_frames=pose_path_length(len(frames)))
     infos = [info]
     for t in range(1, len(frames)):
         state, info = flight_filter_step(jax.random.fold_in(key, t), config, state, jnp.asarray(frames[t]))
@@ -141,7 +143,8 @@ def test_the_track_filter_keeps_healthy_weights(flight, first_run):
         assert err < 5.0, (t, err)
     np.testing.assert_allclose(float(state.log_evidence), sum(float(i.log_evidence_increment) for i in infos),
                                rtol=1e-5)
-    again, _ = flight_filter_init(jax.random.fold_in(key, 0), config, num, first, start=start)
+    again, _ = flight_filter_init(jax.random.fold_in(key, 0), config, num, first, start=start,
+                                  max_frames=pose_path_length(len(frames)))
     assert float(again.log_evidence) == float(infos[0].log_evidence_increment)
 
 
