@@ -152,13 +152,18 @@ def annealed_target(iteration: Array, num_warmup: int | Array, annealing: Anneal
 def build_step(moves: Sequence[Callable], log_weights: Array, adapt: Array, num_warmup: int | Array,
                target_accept: float, annealing: Annealing = Annealing()
                ) -> Callable[[PRNGKey, RJMCMCState], RJMCMCState]:
-    """The pure kernel ``step(select_key, state) -> state``; ``select_key`` picks the move; ``annealing``
-    the warm-up's target schedule (module docstring; the default: the posterior throughout)."""
+    """The pure kernel ``step(select_key, state, power=1) -> state``; ``select_key`` picks the move;
+    ``annealing`` the warm-up's target schedule (module docstring; the default: the posterior throughout);
+    ``power`` a further likelihood power of the Metropolis-Hastings moves' target, ``p(scene) p(y | scene)^(
+    beta_t power) exp(-gamma_t K)``: a tempered replica's (``kernels.replica_exchange``; 1: the kernel's own
+    target)."""
     annealed = annealing.fraction > 0 and (annealing.beta != 1.0 or annealing.count_penalty != 0.0)
 
-    def step(select_key: PRNGKey, state: RJMCMCState) -> RJMCMCState:
+    def step(select_key: PRNGKey, state: RJMCMCState, power: float | Array = 1.0) -> RJMCMCState:
         rng_key, move_key = jax.random.split(state.rng_key)
         beta, gamma = annealed_target(state.iteration, num_warmup, annealing) if annealed else (1.0, 0.0)
+        if not (isinstance(power, (int, float)) and power == 1.0):
+            beta = beta * power  # a tempered replica (kernels.replica_exchange)
         chain, info = mixture_step(select_key, move_key, state.z, moves, log_weights, jnp.exp(state.log_scales),
                                    beta, gamma)
         m = info.move_id
@@ -326,6 +331,18 @@ class SceneRJMCMC(MCMCKernel):
             # an unbatched predicate (the shared counter): only every resync_every-th step renders
             state = jax.lax.cond((iteration + 1) % self._resync_every == 0, resync, lambda s: s, state)
         return state
+
+    @property
+    def annealing(self) -> Annealing:
+        """The annealed warm-up's schedule (``annealed_target``)."""
+        return self._annealing
+
+    @property
+    def tempers_every_move(self) -> bool:
+        """Whether every move of the mixture is a Metropolis-Hastings move of the ``ProposalMove`` group, whose
+        target takes the step's likelihood ``power`` (the slice moves keep the posterior: a tempered replica must
+        not use them, ``kernels.replica_exchange``)."""
+        return all(MOVES[m].module != "slice" for m in self._moves)
 
     def step_for(self, ctx: MoveContext, tables: ImageTables) -> tuple[MoveContext, Callable]:
         """The move context and the pure ``step(select_key, state)`` for ``ctx``'s (possibly traced) image
