@@ -23,6 +23,15 @@ branches and its own move schedule), with the image and the run's tables as trac
   (``states.z``; its own key, scales and counters kept). The copy is the first operation of the chunk
   program, behind a traced flag, so it adds no compilation and no dispatch of its own.
 
+Parallel tempering (``replicas = R > 1``, ``kernels.replica_exchange``): every chain carries ``R`` replicas
+of its state at likelihood powers ``1 = b_0 > ... > b_{R-1}``, stepped in lockstep inside the same compiled
+iteration (a ``lax.map`` over the replicas, each with its own move schedule and its own adapted proposal
+scales), and every ``swap_every`` iterations adjacent replicas propose to exchange their scenes (the
+``SceneState`` ``z``; scales, keys and counters stay with the temperature). The ladder starts geometric
+down to ``min_beta`` and adapts its gaps towards ``TARGET_SWAP_ACCEPT`` during warm-up only; only replica 0's
+(``b = 1``) draws are kept, and warm-up restarts compare and copy replica 0 only. The tempered replicas'
+moves must all take the likelihood power (``SceneRJMCMC.tempers_every_move``: no slice moves).
+
 Every chain is a mixture-kernel chain for ``p(scene | image)``: its move schedule is drawn from a key
 independent of its state (``fold_in(fold_in(select_key, chain), iteration)``), each move is invariant, and
 proposal scales adapt only during warm-up (``SceneRJMCMC``). A full re-render of every chain's likelihood
@@ -42,7 +51,9 @@ import numpy as np
 
 from experiments.compiled_program import CompiledProgram, signature
 from kernels.chain_restart import DEFAULT_GAP, restart_stuck_chains
-from kernels.rjmcmc import SceneRJMCMC, scene_sites
+from kernels.replica_exchange import (TARGET_SWAP_ACCEPT, Ladder, init_ladder, ladder_betas, permute_replicas,
+                                      swap_round)
+from kernels.rjmcmc import RJMCMCState, SceneRJMCMC, annealed_target, scene_sites
 from kernels.scene_state import MoveContext, init_state
 from model.prior import ScenePrior
 from model.scene import Scene, scene_to_sites
@@ -51,6 +62,17 @@ from model.types import PRNGKey
 RESYNC_EVERY = 1000
 """Full re-render of every chain's cache this often (``SceneRJMCMC``'s ``resync_every``)."""
 EXTRA_FIELDS = ("move_id", "accepted", "log_accept_ratio")
+
+
+class TemperedChains(NamedTuple):
+    """The chains of a parallel-tempering run (module docstring).
+
+    replicas : ``RJMCMCState`` with leading axes ``(chains, R)``; replica 0 is the ``b = 1`` one.
+    ladder : every chain's ``kernels.replica_exchange.Ladder`` (leading axis ``chains``).
+    """
+
+    replicas: RJMCMCState
+    ladder: Ladder
 
 
 class ChainRun(NamedTuple):
@@ -62,6 +84,9 @@ class ChainRun(NamedTuple):
     seconds : wall time of the run (initial states, compilation if it happened now, sampling).
     restarts : ``{iteration: (chains,) source chain of every chain}`` of the warm-up restarts made (a chain
         whose source is itself was left alone).
+    betas : with parallel tempering, ``(chains, R)`` every chain's final ladder (else ``None``).
+    swap_acceptance : with parallel tempering, ``(chains, R-1)`` the fraction of the kept phase's swaps of
+        each adjacent pair that were accepted (else ``None``).
     """
 
     sampler: SceneRJMCMC
@@ -69,6 +94,8 @@ class ChainRun(NamedTuple):
     extra: dict
     seconds: float
     restarts: Mapping[int, np.ndarray] = MappingProxyType({})
+    betas: np.ndarray | None = None
+    swap_acceptance: np.ndarray | None = None
 
     @property
     def num_restarted(self) -> int:
@@ -105,13 +132,26 @@ class SequentialSampler:
         computes (only float32 rounding of fused arithmetic may differ): level 0 compiles a 128 x 128
         detector program ~2-3x faster and samples up to ~2x slower (``experiments.detect.LEVEL0_MAX_WORK``),
         a gain where one image pays the compilation.
+    replicas : tempered replicas per chain (1: no parallel tempering; module docstring).
+    swap_every : iterations between swap rounds of the replicas.
+    min_beta : the initial ladder's lowest likelihood power (geometric ladder).
     """
 
     def __init__(self, kernel: SceneRJMCMC, prior: ScenePrior, *, chains: int, chunk: int = 250, thin: int = 1,
-                 restart_gap: float = DEFAULT_GAP, optimization_level: int | None = None):
+                 restart_gap: float = DEFAULT_GAP, optimization_level: int | None = None, replicas: int = 1,
+                 swap_every: int = 10, min_beta: float = 0.3):
         self.kernel = kernel
         self.prior = prior
         self.chains = int(chains)
+        self.replicas = int(replicas)
+        self.swap_every = int(swap_every)
+        self.min_beta = float(min_beta)
+        if self.replicas < 1 or self.swap_every < 1:
+            raise ValueError(f"replicas and swap_every must be >= 1, got {replicas!r}, {swap_every!r}")
+        if self.replicas > 1:
+            init_ladder(self.replicas, self.min_beta)  # checks min_beta
+            if not kernel.tempers_every_move:
+                raise ValueError("parallel tempering needs moves that all take the likelihood power (no slice moves)")
         self.restart_gap = float(restart_gap)
         self.thin = max(1, int(thin))
         self.chunk = max(self.thin, (int(chunk) // self.thin) * self.thin)
@@ -125,6 +165,8 @@ class SequentialSampler:
         """First, where ``restart``, the warm-up restart of stuck chains; then ``chunk`` iterations of every
         chain, one chain after another. Returns the states, the kept blocks' sites and the ``(chains,)``
         restart sources (each chain itself where nothing was restarted)."""
+        if self.replicas > 1:
+            return self._tempered_chunk(states, image, select_key, t0, restart)
         prior, kernel = self.prior, self.kernel
         own = jnp.arange(self.chains)
 
@@ -159,6 +201,81 @@ class SequentialSampler:
         states, sites = jax.lax.map(one_chain, (own, states))
         return states, sites, sources
 
+    def _tempered_chunk(self, states: TemperedChains, image, select_key, t0, restart):
+        """``_chunk`` with parallel tempering (module docstring): per iteration every replica of a chain takes
+        one step at its likelihood power; every ``swap_every``-th a swap round; replica 0's sites are kept."""
+        prior, kernel, num = self.prior, self.kernel, self.replicas
+        own = jnp.arange(self.chains)
+        cold = lambda tree: jax.tree_util.tree_map(lambda a: a[:, 0], tree)  # noqa: E731
+
+        def restarted(s: TemperedChains):
+            z0, src = restart_stuck_chains(cold(s.replicas.z), s.replicas.z.log_prior[:, 0]
+                                           + s.replicas.z.log_likelihood[:, 0], self.restart_gap)
+            z = jax.tree_util.tree_map(lambda a, b: a.at[:, 0].set(b), s.replicas.z, z0)
+            return s._replace(replicas=s.replicas._replace(z=z)), src
+
+        states, sources = jax.lax.cond(restart, restarted, lambda s: (s, own), states)
+        shape = tuple(image.shape[:2])
+        tables = jax.tree_util.tree_map(lambda a: a[0, 0], states.replicas.tables)
+        ctx, step = kernel.step_for(MoveContext(prior, image, shape), tables)
+        annealing = kernel.annealing
+        annealed = annealing.fraction > 0 and (annealing.beta != 1.0 or annealing.count_penalty != 0.0)
+        resync = jax.vmap(lambda u: u._replace(z=init_state(ctx, u.z.scene)))
+
+        def one_chain(args):
+            chain, reps, ladder = args
+            chain_key = jax.random.fold_in(select_key, chain)
+            swap_key = jax.random.split(chain_key)[1]
+
+            def iteration(carry, t):
+                reps, ladder = carry
+                betas = ladder_betas(ladder)
+
+                def one_replica(a):
+                    j, s, b = a
+                    return step(jax.random.fold_in(chain_key, t * num + j), s, b)
+
+                reps = jax.lax.map(one_replica, (jnp.arange(num), reps, betas))
+                reps = jax.lax.cond((t + 1) % RESYNC_EVERY == 0, resync, lambda u: u, reps)
+
+                def swapped(c):
+                    reps, ladder = c
+                    power = annealed_target(t, tables.num_warmup, annealing)[0] if annealed else 1.0
+                    perm, ladder = swap_round(jax.random.fold_in(swap_key, t), ladder, reps.z.log_likelihood,
+                                              power=power, adapt=t < tables.num_warmup,
+                                              target_accept=TARGET_SWAP_ACCEPT)
+                    return reps._replace(z=permute_replicas(reps.z, perm)), ladder
+
+                carry = jax.lax.cond((t + 1) % self.swap_every == 0, swapped, lambda c: c, (reps, ladder))
+                return carry, None
+
+            def block(c, b):
+                ts = t0 + b * self.thin + jnp.arange(self.thin)
+                c, _ = jax.lax.scan(iteration, c, ts)
+                s = jax.tree_util.tree_map(lambda a: a[0], c[0])
+                kept = scene_sites(prior, s.z)
+                kept.update(move_id=s.move_id, accepted=s.accepted, log_accept_ratio=s.log_accept_ratio)
+                return c, kept
+
+            return jax.lax.scan(block, (reps, ladder), jnp.arange(self.chunk // self.thin))
+
+        (reps, ladder), sites = jax.lax.map(one_chain, (own, states.replicas, states.ladder))
+        return TemperedChains(reps, ladder), sites, sources
+
+    def _initial_states(self, kernel: SceneRJMCMC, key, warmup: int, params, image):
+        """The chains' initial states (``kernel.init``); with replicas, every replica of a chain starts from the
+        chain's start, on its own key, and every chain's ladder is the initial geometric one."""
+        if self.replicas == 1:
+            return kernel.init(jax.random.split(key, self.chains), warmup, params, (image, self.prior), {})
+        n = self.chains * self.replicas
+        if params is not None:
+            params = jax.tree_util.tree_map(lambda a: jnp.repeat(a, self.replicas, axis=0), params)
+        flat = kernel.init(jax.random.split(key, n), warmup, params, (image, self.prior), {})
+        reps = jax.tree_util.tree_map(lambda a: a.reshape((self.chains, self.replicas) + a.shape[1:]), flat)
+        ladder = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (self.chains,) + a.shape),
+                                        init_ladder(self.replicas, self.min_beta))
+        return TemperedChains(reps, ladder)
+
     def _initial_params(self, initial: Scene | None):
         if initial is None:
             return None
@@ -172,12 +289,12 @@ class SequentialSampler:
         the image itself (``SceneRJMCMC(proposal=...)``); otherwise nothing starts and ``False`` is
         returned (``run`` compiles as usual). ``initial`` only matters by its shapes (any ``Scene``)."""
         params = self._initial_params(initial)
-        keys = jax.eval_shape(lambda: jax.random.split(jax.random.PRNGKey(0), self.chains))
+        key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
         select_key = jax.eval_shape(lambda: jax.random.PRNGKey(0))
         image_spec = jax.ShapeDtypeStruct(np.shape(image), jnp.float32)
-        init = lambda k, p, im: self.kernel.init(k, warmup, p, (im, self.prior), {})  # noqa: E731
+        init = lambda k, p, im: self._initial_states(self.kernel, k, warmup, p, im)  # noqa: E731
         try:
-            states = jax.eval_shape(init, keys, params, image_spec)
+            states = jax.eval_shape(init, key, params, image_spec)
         except jax.errors.TracerArrayConversionError:
             return False  # the kernel fits its proposal to the concrete image in init
         args = (states, image_spec, select_key, jax.ShapeDtypeStruct((), jnp.int32),
@@ -232,7 +349,7 @@ class SequentialSampler:
         params = self._initial_params(initial)
         kernel = self.kernel if init_kernel is None else init_kernel
         # eager: the image tables (the fitted proposal is NumPy) once, the chains' initial states
-        states = kernel.init(jax.random.split(k_init, self.chains), warmup, params, (image, self.prior), {})
+        states = self._initial_states(kernel, k_init, warmup, params, image)
         total = warmup + draws * self.thin
         kept = []
         bar = _progress(total * self.chains, progress, description)
@@ -253,7 +370,12 @@ class SequentialSampler:
         bar.close()
         merged = {k: np.concatenate([c[k] for c in kept], axis=1)[:, :draws] for k in kept[0]}
         extra = {k: merged.pop(k) for k in EXTRA_FIELDS}
-        return ChainRun(kernel, merged, extra, time.perf_counter() - start, restarts)
+        betas = swaps = None
+        if self.replicas > 1:
+            ladder = jax.tree_util.tree_map(np.asarray, states.ladder)
+            betas = np.asarray(jax.vmap(ladder_betas)(states.ladder))
+            swaps = ladder.accepted / np.maximum(ladder.attempted, 1)
+        return ChainRun(kernel, merged, extra, time.perf_counter() - start, restarts, betas, swaps)
 
 
 def check_restart_iterations(restart_at: Sequence[int], *, warmup: int, chunk: int) -> tuple[int, ...]:
