@@ -145,7 +145,8 @@ def _inside_fraction(obj: dict) -> float:
 
 def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, draws: int, thin: int,
                  progress: bool, moves: dict[str, float] | None = None, restart: bool = True,
-                 prior=None) -> tuple[list[list[dict]], float, int]:
+                 prior=None, replicas: int = 1, swap_every: int = 10, min_beta: float = 0.3,
+                 swap_log: list | None = None) -> tuple[list[list[dict]], float, int]:
     """Detections of every scene (one compiled sampler for all scenes), the wall time per image and the
     number of warm-up restarts of stuck chains made (``restart``: as ``skyscene detect`` does). ``prior``:
     a given prior, passed as ``skyscene detect --prior`` passes one (``detect.prepare``); by default the
@@ -163,7 +164,8 @@ def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, dra
     prior = prepared[0][1]
     power = prior.likelihood_power
     sampler = SequentialSampler(detect.build_kernel(seed, moves, likelihood_power=power), prior, chains=chains,
-                                thin=thin, chunk=detect.SEQUENTIAL_CHUNK)
+                                thin=thin, chunk=detect.SEQUENTIAL_CHUNK, replicas=replicas, swap_every=swap_every,
+                                min_beta=min_beta)
     detections, restarted = [], 0
     for b, ((image, _), scene) in enumerate(zip(prepared, scenes)):
         # the object proposal is fitted once per image and shared by the greedy start and the chains' tables
@@ -177,6 +179,8 @@ def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, dra
                           init_kernel=detect.build_kernel(seed, moves, proposal=proposal,
                                                           likelihood_power=power))
         restarted += run.num_restarted
+        if swap_log is not None and run.betas is not None:
+            swap_log.append((run.betas, run.swap_acceptance))
         summary = summarise_scene_posterior(run.samples, prior, min_probability=detect.MIN_REPORTED_PROBABILITY)
         # the per-chain probabilities travel along (for --details: chain disagreement); scoring ignores them
         detections.append([dict(detection_record(d), chain_probabilities=list(d.chain_probabilities))
@@ -217,13 +221,30 @@ def score(scenes: list[dict], detections: list[list[dict]], seconds: float, type
 
 
 def calibration(matches) -> tuple[list[dict], float]:
-    """skyscene's calibration table over all scenes and its largest gap to the diagonal."""
+    """skyscene's calibration table over all scenes and its largest gap to the diagonal (the table's extra
+    entries: ``calibration_summary``)."""
     from experiments.detection_metrics import calibration_error, calibration_table
 
     probabilities = np.concatenate([m.probabilities for m in matches]) if matches else np.zeros(0)
     real = np.concatenate([m.real for m in matches]) if matches else np.zeros(0, bool)
     table = calibration_table(probabilities, real, num_bins=10)
     return table, calibration_error(table)
+
+
+def calibration_summary(table: list[dict]) -> dict:
+    """The calibration table's ECE (count-weighted mean gap) and its middle bins (0.1-0.9) pooled: count,
+    mean probability, fraction real and that fraction's Wilson 95% interval."""
+    from experiments.detection_metrics import expected_calibration_error, pooled_bins
+
+    return {"ece": expected_calibration_error(table), "middle": pooled_bins(table, 0.1, 0.9)}
+
+
+def tempering_summary(log: list) -> dict:
+    """Parallel tempering over a run's scenes: the mean final ladder and the mean kept-phase swap acceptance
+    of each adjacent pair (over chains and scenes)."""
+    betas = np.concatenate([b for b, _ in log])
+    accept = np.concatenate([a for _, a in log])
+    return {"betas": betas.mean(axis=0).round(4).tolist(), "swap_acceptance": accept.mean(axis=0).round(4).tolist()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -248,6 +269,12 @@ def main(argv: list[str] | None = None) -> int:
                              "(simulation_prior(), given as skyscene detect --prior gives one) and print its scores "
                              "and calibration table as 'sky@sim' beside the default prior's (about 1.5x the run time); "
                              "none: the default prior only")
+    parser.add_argument("--replicas", type=int, default=detect.DEFAULT_REPLICAS,
+                        help=f"parallel tempering: tempered replicas per chain (default {detect.DEFAULT_REPLICAS}; 1: none)")
+    parser.add_argument("--swap-every", type=int, default=detect.SWAP_EVERY,
+                        help=f"iterations between replica swap rounds (default {detect.SWAP_EVERY})")
+    parser.add_argument("--min-beta", type=float, default=detect.MIN_BETA,
+                        help=f"the initial ladder's lowest likelihood power (default {detect.MIN_BETA})")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--details", default=None, metavar="PATH",
                         help="also write every scene's true objects and skyscene's detections to this JSON file")
@@ -256,6 +283,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.scenes < len(NOISE_LEVELS):
         parser.error(f"--scenes must be >= {len(NOISE_LEVELS)}")
+    if args.replicas < 1 or args.swap_every < 1 or not 0.0 < args.min_beta < 1.0:
+        parser.error("--replicas and --swap-every must be >= 1 and --min-beta in (0, 1)")
+    tempering = {"replicas": args.replicas, "swap_every": args.swap_every, "min_beta": args.min_beta}
+    swaps: dict[str, list] = {"skyscene": [], SIMULATION_PRIOR_RUN: []}
 
     moves = detect.parse_moves(args.moves) if args.moves else None
     scenes = simulate_scenes(args.seed, args.scenes)
@@ -272,7 +303,8 @@ def main(argv: list[str] | None = None) -> int:
         py_warnings.simplefilter("ignore")
         sky_detections, sky_seconds, restarted = run_skyscene(
             scenes, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws // args.thin,
-            thin=args.thin, progress=not args.json, moves=moves, restart=not args.no_restart)
+            thin=args.thin, progress=not args.json, moves=moves, restart=not args.no_restart, **tempering,
+            swap_log=swaps["skyscene"])
     results = {"skyscene": score(scenes, sky_detections, sky_seconds, typed=True)}
     restarted = {"skyscene": restarted}
     details = {"skyscene": sky_detections}
@@ -282,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
             sim_detections, sim_seconds, sim_restarted = run_skyscene(
                 scenes, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws // args.thin,
                 thin=args.thin, progress=not args.json, moves=moves, restart=not args.no_restart,
-                prior=simulation_prior())
+                prior=simulation_prior(), **tempering, swap_log=swaps[SIMULATION_PRIOR_RUN])
         results[SIMULATION_PRIOR_RUN] = score(scenes, sim_detections, sim_seconds, typed=True)
         details[SIMULATION_PRIOR_RUN] = sim_detections
         restarted[SIMULATION_PRIOR_RUN] = sim_restarted
@@ -296,14 +328,18 @@ def main(argv: list[str] | None = None) -> int:
         "difficult_objects": sum(t["difficult"] for s in scenes for t in s["truth"]),
         "settings": {"chains": args.chains, "warmup": args.warmup, "draws": args.draws, "thin": args.thin,
                      "seed": args.seed, "moves": moves or detect.kernel_moves(),
-                     "restarts": [] if args.no_restart else list(detect.restart_schedule(args.warmup))},
+                     "restarts": [] if args.no_restart else list(detect.restart_schedule(args.warmup)),
+                     **tempering},
         "chains_restarted": restarted,
         "detectors": {k: {kk: vv for kk, vv in v.items() if kk != "matches"} for k, v in results.items()},
         "calibration": table, "calibration_max_gap": gap,
+        "calibration_summary": calibration_summary(table),
+        "tempering": {name: tempering_summary(log) for name, log in swaps.items() if log},
     }
     if SIMULATION_PRIOR_RUN in calibrations:
         report["calibration_simulation_prior"], report["calibration_simulation_prior_max_gap"] = \
             calibrations[SIMULATION_PRIOR_RUN]
+        report["calibration_simulation_prior_summary"] = calibration_summary(calibrations[SIMULATION_PRIOR_RUN][0])
     if args.details:
         from experiments.cli_support import write_json
 
@@ -370,22 +406,34 @@ def format_report(report: dict) -> str:
             lines.append(f"{name:<9} {level:>5} {f(row['precision']):>6} {f(row['recall']):>6} {f(row['f1']):>6} {f(row['f1_all']):>6} "
                          f"{f(row['type_accuracy']):>6} {f(row['count_error'], 2):>6} "
                          f"{res['seconds_per_image']:>7.2f}")
-    tables = [("skyscene, default prior", report["calibration"], report["calibration_max_gap"])]
+    tables = [("skyscene, default prior", report["calibration"], report["calibration_max_gap"],
+               report.get("calibration_summary"))]
     if "calibration_simulation_prior" in report:
         tables.append((f"{SIMULATION_PRIOR_RUN}: skyscene under the scenes' own prior, simulation_prior()",
-                       report["calibration_simulation_prior"], report["calibration_simulation_prior_max_gap"]))
-    for title, table, largest in tables:
+                       report["calibration_simulation_prior"], report["calibration_simulation_prior_max_gap"],
+                       report.get("calibration_simulation_prior_summary")))
+    for title, table, largest, summary in tables:
         lines += ["", f"calibration ({title}; all detections): bin, count, mean probability, fraction real, gap, "
                       "its standard error if calibrated (se_cal = sqrt(sum p(1-p))/n), the measured fraction's "
-                      "binomial se, gap beyond 2 se_cal"]
+                      "binomial se, gap beyond 2 se_cal, Wilson 95% interval of the fraction real"]
         for row in table:
             gap = None if not row["count"] else row["fraction_real"] - row["mean_probability"]
             flag = "" if not row["count"] else ("  BEYOND 2 SE" if row["beyond_2se"] else "  within 2 SE")
             lines.append(f"  [{row['bin_lo']:.1f}, {row['bin_hi']:.1f})  {row['count']:>4}  "
                          f"{f(row['mean_probability'])}  {f(row['fraction_real'])}  {f(gap):>6}  "
-                         f"{f(row['se_calibrated'])}  {f(row['se_observed'])}{flag}")
+                         f"{f(row['se_calibrated'])}  {f(row['se_observed'])}{flag}"
+                         + ("" if not row["count"] else f"  [{row['wilson_lo']:.3f}, {row['wilson_hi']:.3f}]"))
         beyond = [f"[{r['bin_lo']:.1f}, {r['bin_hi']:.1f})" for r in table if r["beyond_2se"]]
         lines.append(f"largest gap to the diagonal: {largest:.3f}; bins beyond 2 se_cal: {', '.join(beyond) or 'none'}")
+        if summary is not None:
+            mid = summary["middle"]
+            pooled = ("no detections" if not mid["count"] else
+                      f"{mid['count']} detections, mean p {mid['mean_probability']:.3f}, fraction real "
+                      f"{mid['fraction_real']:.3f} (Wilson 95% [{mid['wilson_lo']:.3f}, {mid['wilson_hi']:.3f}])")
+            lines.append(f"ECE (count-weighted mean gap): {summary['ece']:.3f}; middle bins [0.1, 0.9) pooled: {pooled}")
+    for name, t in report.get("tempering", {}).items():
+        lines.append(f"parallel tempering ({name}): mean ladder {t['betas']}, mean swap acceptance per pair "
+                     f"{t['swap_acceptance']}")
     restarted = ", ".join(f"{name} {n}" for name, n in report["chains_restarted"].items())
     lines.append(f"warm-up restarts at {report['settings']['restarts']}: chains restarted over {report['scenes']} "
                  f"scenes: {restarted}")

@@ -33,7 +33,7 @@ def coins_image() -> np.ndarray:
 
 
 def run_coins(out: Path, *, seed: int = 0, progress: bool = True, chains: int | None = None,
-              warmup: int | None = None, draws: int | None = None) -> dict:
+              warmup: int | None = None, draws: int | None = None, replicas: int | None = None) -> dict:
     """Detect circles on the coins photograph, write the outputs into ``out``, and score them."""
     from experiments import detect
     from experiments.coins_truth import coin_objects
@@ -44,7 +44,8 @@ def run_coins(out: Path, *, seed: int = 0, progress: bool = True, chains: int | 
     prepared, prior = detect.prepare(image, types=("circle",))
     result = detect.detect(prepared, prior, seed=seed, progress=progress,
                            chains=chains or detect.DEFAULT_CHAINS, warmup=warmup if warmup is not None else
-                           detect.DEFAULT_WARMUP, draws=draws or detect.DEFAULT_DRAWS)
+                           detect.DEFAULT_WARMUP, draws=draws or detect.DEFAULT_DRAWS,
+                           replicas=replicas or detect.DEFAULT_REPLICAS)
     seconds = time.perf_counter() - start
     truth = coin_objects()
     match = evaluate_image(result.document["objects"], truth)

@@ -58,6 +58,12 @@ from experiments.cli_support import (UserError, add_common_options, atomic_path,
 DEFAULT_CHAINS = 4
 DEFAULT_WARMUP = 1500
 DEFAULT_DRAWS = 1000
+DEFAULT_REPLICAS = 1
+"""Tempered replicas per chain (``experiments.sequential_sampler``'s parallel tempering; 1: none)."""
+SWAP_EVERY = 10
+"""Iterations between the replicas' swap rounds."""
+MIN_BETA = 0.3
+"""The initial geometric ladder's lowest likelihood power (adapted in warm-up)."""
 RHAT_LIMIT = 1.01
 MIN_REPORTED_PROBABILITY = 0.01
 """Detections rarer than this (transient births) are left out of ``detections.json``."""
@@ -428,10 +434,12 @@ def optimization_level(prior, chains: int, warmup: int, draws: int) -> int | Non
 
 def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS,
                       warmup: int = DEFAULT_WARMUP, draws: int = DEFAULT_DRAWS,
-                      moves: Mapping[str, float] | None = None, progress: bool = False, restart: bool = True):
+                      moves: Mapping[str, float] | None = None, progress: bool = False, restart: bool = True,
+                      replicas: int = DEFAULT_REPLICAS):
     """Run the kernel's chains one after another in one compiled loop (``experiments.sequential_sampler``):
     a ``ChainRun`` with ``get_samples``/``get_extra_fields`` like a finished ``numpyro.infer.MCMC``; with
-    ``restart``, stuck chains restart from the best one at ``restart_schedule(warmup)``."""
+    ``restart``, stuck chains restart from the best one at ``restart_schedule(warmup)``; ``replicas > 1``:
+    parallel tempering (``SWAP_EVERY``, ``MIN_BETA``)."""
     import jax
 
     from experiments.sequential_sampler import SequentialSampler
@@ -446,7 +454,8 @@ def sample_sequential(image: np.ndarray, prior, *, seed: int = 0, chains: int = 
     shapes_only = prior_only_proposal(default_num_candidates(prior))
     stand_in = build_kernel(seed, moves, init, shapes_only, likelihood_power=power)
     sampler = SequentialSampler(stand_in, prior, chains=chains, chunk=SEQUENTIAL_CHUNK,
-                                optimization_level=optimization_level(prior, chains, warmup, draws))
+                                optimization_level=optimization_level(prior, chains * replicas, warmup, draws),
+                                replicas=replicas, swap_every=SWAP_EVERY, min_beta=MIN_BETA)
     sampler.precompile(image, warmup=warmup, initial=empty_scene(prior.capacity))
     proposal = fitted_proposal(image, prior)
     kernel = build_kernel(seed, moves, init, proposal, likelihood_power=power)
@@ -470,7 +479,8 @@ def _import_summary_modules() -> None:
 
 def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHAINS, warmup: int = DEFAULT_WARMUP,
            draws: int = DEFAULT_DRAWS, moves: Mapping[str, float] | None = None,
-           progress: bool = False, devices: int = 1, restart: bool = True) -> DetectionResult:
+           progress: bool = False, devices: int = 1, restart: bool = True,
+           replicas: int = DEFAULT_REPLICAS) -> DetectionResult:
     """Sample the posterior of ``image`` under ``prior`` and summarise it (module docstring, steps 3-4);
     ``restart``: warm-up restarts of stuck chains (``RESTART_FRACTIONS``; the one-device sampler only)."""
     start = time.perf_counter()
@@ -479,7 +489,7 @@ def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
                       progress=progress, devices=devices)
     else:
         mcmc = sample_sequential(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
-                                 progress=progress, restart=restart)
+                                 progress=progress, restart=restart, replicas=replicas)
     from kernels.arviz_conversion import to_inference_data
     from kernels.detection_summary import detections_document, summarise_scene_posterior
     from kernels.occupancy import occupancy_map

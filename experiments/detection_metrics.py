@@ -193,7 +193,8 @@ def calibration_table(probabilities: np.ndarray, real: np.ndarray, num_bins: int
     and a gap ``|f - pbar|`` beyond ``2 se`` is evidence of miscalibration rather than of a small bin
     (``beyond_2se``). ``se_observed = sqrt(f (1 - f) / n)`` is the usual binomial error of the measured
     fraction. (A bin whose probabilities are all 1 has ``se_calibrated = 0``: any false positive there is
-    beyond it.) Bins with no predictions are listed with ``count = 0`` and ``None`` for the other fields.
+    beyond it.) ``wilson_lo``, ``wilson_hi``: the Wilson 95% interval of the fraction real (``wilson_interval``).
+    Bins with no predictions are listed with ``count = 0`` and ``None`` for the other fields.
     """
     probabilities = np.asarray(probabilities, float).reshape(-1)
     real = np.asarray(real, bool).reshape(-1)
@@ -206,7 +207,8 @@ def calibration_table(probabilities: np.ndarray, real: np.ndarray, num_bins: int
         mask = which == b
         n = int(mask.sum())
         row = {"bin_lo": float(edges[b]), "bin_hi": float(edges[b + 1]), "count": n, "mean_probability": None,
-               "fraction_real": None, "se_calibrated": None, "se_observed": None, "beyond_2se": None}
+               "fraction_real": None, "se_calibrated": None, "se_observed": None, "beyond_2se": None,
+               "wilson_lo": None, "wilson_hi": None}
         if n:
             p, f = probabilities[mask], float(real[mask].mean())
             se = float(math.sqrt(np.sum(p * (1.0 - p)))) / n
@@ -214,6 +216,7 @@ def calibration_table(probabilities: np.ndarray, real: np.ndarray, num_bins: int
             row.update(mean_probability=float(p.mean()), fraction_real=f, se_calibrated=se,
                        se_observed=float(math.sqrt(f * (1.0 - f) / n)),
                        beyond_2se=bool(gap > 2.0 * se + 1e-12))
+            row["wilson_lo"], row["wilson_hi"] = wilson_interval(int(real[mask].sum()), n)
         rows.append(row)
     return rows
 
@@ -222,6 +225,39 @@ def calibration_error(table: Sequence[Mapping]) -> float:
     """Largest ``|fraction_real - mean_probability|`` over the non-empty bins (0 if all are empty)."""
     gaps = [abs(r["fraction_real"] - r["mean_probability"]) for r in table if r["count"]]
     return max(gaps, default=0.0)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95% for the default ``z``):
+    ``(f + z^2/2n -+ z sqrt(f (1 - f)/n + z^2/4n^2)) / (1 + z^2/n)``, ``f = successes / n``; it stays inside
+    [0, 1] and keeps its coverage for small ``n`` and ``f`` near 0 or 1, where ``f -+ 2 se`` does not."""
+    if n <= 0:
+        raise ValueError("wilson_interval needs n >= 1")
+    f, z2 = successes / n, z * z
+    centre = (f + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(f * (1 - f) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def expected_calibration_error(table: Sequence[Mapping]) -> float:
+    """ECE: the count-weighted mean over the bins of ``|fraction_real - mean_probability|`` (0 if empty)."""
+    n = sum(r["count"] for r in table)
+    if not n:
+        return 0.0
+    return sum(r["count"] * abs(r["fraction_real"] - r["mean_probability"]) for r in table if r["count"]) / n
+
+
+def pooled_bins(table: Sequence[Mapping], lo: float = 0.1, hi: float = 0.9) -> dict:
+    """The bins inside ``[lo, hi)`` pooled: ``count``, ``mean_probability``, ``fraction_real`` (``None``
+    when they are empty) and the Wilson 95% interval of the pooled fraction."""
+    rows = [r for r in table if r["count"] and r["bin_lo"] >= lo - 1e-9 and r["bin_hi"] <= hi + 1e-9]
+    n = sum(r["count"] for r in rows)
+    if not n:
+        return {"count": 0, "mean_probability": None, "fraction_real": None, "wilson_lo": None, "wilson_hi": None}
+    real = round(sum(r["count"] * r["fraction_real"] for r in rows))
+    lo_w, hi_w = wilson_interval(real, n)
+    return {"count": n, "mean_probability": sum(r["count"] * r["mean_probability"] for r in rows) / n,
+            "fraction_real": real / n, "wilson_lo": lo_w, "wilson_hi": hi_w}
 
 
 # -- rasterising -------------------------------------------------------------------------------------
