@@ -270,7 +270,8 @@ def main(argv: list[str] | None = None) -> int:
                              "and calibration table as 'sky@sim' beside the default prior's (about 1.5x the run time); "
                              "none: the default prior only")
     parser.add_argument("--replicas", type=int, default=detect.DEFAULT_REPLICAS,
-                        help=f"parallel tempering: tempered replicas per chain (default {detect.DEFAULT_REPLICAS}; 1: none)")
+                        help="parallel tempering: tempered replicas per chain "
+                             f"(default {detect.DEFAULT_REPLICAS}; 1: none)")
     parser.add_argument("--swap-every", type=int, default=detect.SWAP_EVERY,
                         help=f"iterations between replica swap rounds (default {detect.SWAP_EVERY})")
     parser.add_argument("--min-beta", type=float, default=detect.MIN_BETA,
@@ -430,7 +431,8 @@ def format_report(report: dict) -> str:
             pooled = ("no detections" if not mid["count"] else
                       f"{mid['count']} detections, mean p {mid['mean_probability']:.3f}, fraction real "
                       f"{mid['fraction_real']:.3f} (Wilson 95% [{mid['wilson_lo']:.3f}, {mid['wilson_hi']:.3f}])")
-            lines.append(f"ECE (count-weighted mean gap): {summary['ece']:.3f}; middle bins [0.1, 0.9) pooled: {pooled}")
+            lines.append(f"ECE (count-weighted mean gap): {summary['ece']:.3f}; "
+                         f"middle bins [0.1, 0.9) pooled: {pooled}")
     for name, t in report.get("tempering", {}).items():
         lines.append(f"parallel tempering ({name}): mean ladder {t['betas']}, mean swap acceptance per pair "
                      f"{t['swap_acceptance']}")

@@ -18,19 +18,21 @@ Pipeline
    residual texture would otherwise be explained by dozens of background-coloured discs.
 3. **Sampling.** The kernel (``SceneRJMCMC`` with the mixture ``kernel_moves()``, the kernel's default) runs
    its chains one after another in one compiled loop (``experiments.sequential_sampler``; vectorised chains
-   would run every branch of the window engine for every chain), with one tqdm progress bar on stderr.
-   Every chain starts from the greedy scene of the fitted object candidates (``KERNEL_INIT``,
-   ``experiments.greedy_start``; the proposal is fitted once and shared with the kernel) and warms up
-   annealed (``KERNEL_OPTIONS``); where the annealing ends, chains stuck more than 10 nats of log joint below
-   the best chain continue from a copy of it (``RESTART_FRACTIONS``, ``kernels.chain_restart``; warm-up
-   only, ``--no-restart`` turns it off). The sampler's program compiles in a background thread while the start
-   and the chains' initial states are built (``SequentialSampler.precompile``). The command line keeps
-   compiled programs in a persistent cache
-   (``enable_compilation_cache``), so a second image of the same shape skips compilation. With
-   ``--devices K`` the chains instead run vectorised (``numpyro.infer.MCMC``, ``chain_method="vectorized"``)
-   with the chain axis laid over a mesh of ``K`` local devices (``kernels.sharding``): the per-chain keys
-   numpyro would split itself are placed ``chains / K`` per device and the compiled sampler is partitioned
-   along them, so each device advances its own chains (the same draws as on one device).
+   would run every branch of the window engine for every chain), with one tqdm progress bar on stderr. Every
+   chain starts from the greedy scene of the fitted object candidates (``KERNEL_INIT``,
+   ``experiments.greedy_start``; the proposal is fitted once and shared with the kernel) and warms up annealed
+   (``KERNEL_OPTIONS``); where the annealing ends, chains stuck more than 10 nats of log joint below the best
+   chain continue from a copy of it (``RESTART_FRACTIONS``, ``kernels.chain_restart``; warm-up only,
+   ``--no-restart`` turns it off). With ``--replicas R > 1`` each chain is a parallel-tempering chain (``R``
+   replicas at likelihood powers adapted in warm-up, swapping scenes every ``SWAP_EVERY`` iterations,
+   ``kernels.replica_exchange``; off by default: ``DEFAULT_REPLICAS``). The sampler's program compiles in a
+   background thread while the start and the chains' initial states are built
+   (``SequentialSampler.precompile``). The command line keeps compiled programs in a persistent cache
+   (``enable_compilation_cache``), so a second image of the same shape skips compilation. With ``--devices K``
+   the chains instead run vectorised (``numpyro.infer.MCMC``, ``chain_method="vectorized"``) with the chain
+   axis laid over a mesh of ``K`` local devices (``kernels.sharding``): the per-chain keys numpyro would split
+   itself are placed ``chains / K`` per device and the compiled sampler is partitioned along them, so each
+   device advances its own chains (the same draws as on one device; no tempering).
 4. **Summaries.** Label-invariant detections (``kernels.detection_summary``: Hungarian clustering of the
    object samples across draws and chains), the occupancy map (``kernels.occupancy``), ArviZ
    ``InferenceData`` and its R-hat/ESS of the object count and the log likelihood.
@@ -59,11 +61,18 @@ DEFAULT_CHAINS = 4
 DEFAULT_WARMUP = 1500
 DEFAULT_DRAWS = 1000
 DEFAULT_REPLICAS = 1
-"""Tempered replicas per chain (``experiments.sequential_sampler``'s parallel tempering; 1: none)."""
+"""Tempered replicas per chain (``experiments.sequential_sampler``'s parallel tempering; 1: none). Off by
+default, as measured in session 12 (``bench_detection``, 40 scenes, and the coins photograph): two chains of
+four replicas, 1000 warm-up iterations and 500 draws (12,000 replica-iterations against the default's 4 x
+2,500 = 10,000) gave, against the untempered default, middle bins 0.1-0.9 pooled at mean probability 0.353
+with 0.194 real (default 0.243 / 0.105), largest gap 0.660 (0.462), ECE 0.032 (0.035); under the simulation
+prior 0.361 / 0.218 (0.333 / 0.229), largest gap 0.367 (0.507), ECE 0.041 (0.049). 90% of its middle-bin
+detections were still held by one chain for >= 90% of the draws, and on the coins photograph seed 1 it made
+4 false positives (the target allows 1). ``--replicas R`` (and ``bench_detection --replicas``) runs it."""
 SWAP_EVERY = 10
 """Iterations between the replicas' swap rounds."""
-MIN_BETA = 0.3
-"""The initial geometric ladder's lowest likelihood power (adapted in warm-up)."""
+MIN_BETA = 0.2
+"""The initial geometric ladder's lowest likelihood power (adapted in warm-up towards 30% swap acceptance)."""
 RHAT_LIMIT = 1.01
 MIN_REPORTED_PROBABILITY = 0.01
 """Detections rarer than this (transient births) are left out of ``detections.json``."""
@@ -104,7 +113,7 @@ background discs than the others, and copying it raised the false positives from
 found either way): that posterior itself prefers them."""
 LEVEL0_MAX_WORK = 30e6
 """The one-image sampler's program compiles at XLA optimisation level 0 (``SequentialSampler``'s
-``optimization_level``) when its sampling work -- ``chains (warmup + draws) (2 R)^2`` pixel-iterations,
+``optimization_level``) when its sampling work -- ``chains replicas (warmup + draws) (2 R)^2`` pixel-iterations,
 ``R`` the prior's largest circumradius (the side of the likelihood windows scales with it) -- is below this;
 else at XLA's default (2). Level 0 compiles ~2-3x faster and samples up to ~2x slower, computing the same
 kernel (only float32 rounding of fused arithmetic may differ), so it pays where compilation dominates, as
@@ -168,6 +177,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-restart", action="store_true",
                         help="do not restart stuck chains from the best chain during warm-up (restarts are "
                              "on by default; one-device runs only)")
+    parser.add_argument("--replicas", type=positive_int, default=DEFAULT_REPLICAS, metavar="R",
+                        help=f"parallel tempering: tempered replicas per chain (default {DEFAULT_REPLICAS}; 1 turns it "
+                             "off; one-device runs only)")
     parser.add_argument("--devices", type=positive_int, default=1, metavar="K",
                         help="lay the chains over K local devices (default 1; --chains must be a multiple of K)")
     add_common_options(parser, default_out="detect_out")
@@ -182,6 +194,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("give either --types (for the default prior) or --prior, not both")
     types = parse_types(args.types) if args.types is not None else None
     moves = parse_moves(args.moves) if args.moves is not None else None
+    if args.replicas > 1 and moves is not None and any(m.startswith("slice") for m in moves):
+        raise UserError("--moves: the slice moves ignore the tempered replicas' likelihood power; "
+                        "give --replicas 1 with them")
     user_prior = load_prior_or_fail(args.prior) if args.prior is not None else None
     out = output_folder(args.out)
     check_devices(args.chains, args.devices)
@@ -189,7 +204,8 @@ def run(args: argparse.Namespace) -> int:
 
     enable_compilation_cache()
     result = detect(prepared, prior, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws,
-                    moves=moves, progress=True, devices=args.devices, restart=not args.no_restart)
+                    moves=moves, progress=True, devices=args.devices, restart=not args.no_restart,
+                    replicas=args.replicas)
     write_outputs(out, image, result, source=str(args.image))
     count = sum(1 for o in result.document["objects"] if o["probability"] >= 0.5)
     print(f"{count} objects with probability >= 0.5 (posterior mean count {result.document['count_mean']:.2f}); "
@@ -426,8 +442,8 @@ def restart_schedule(warmup: int, chunk: int = SEQUENTIAL_CHUNK) -> tuple[int, .
 
 
 def optimization_level(prior, chains: int, warmup: int, draws: int) -> int | None:
-    """0 when the sampling work ``chains (warmup + draws) (2 R)^2`` is below ``LEVEL0_MAX_WORK``, else
-    ``None`` (XLA's default level)."""
+    """0 when the sampling work ``chains (warmup + draws) (2 R)^2`` (``chains``: all replicas of all chains) is
+    below ``LEVEL0_MAX_WORK``, else ``None`` (XLA's default level)."""
     work = chains * (warmup + draws) * (2.0 * prior.max_circumradius()) ** 2
     return 0 if work < LEVEL0_MAX_WORK else None
 
@@ -505,14 +521,26 @@ def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     seconds = time.perf_counter() - start
     diagnostics = diagnostics_dict(idata, samples, extra, move_names, prior.capacity, warmup=warmup, seconds=seconds,
                                    likelihood_power=prior.likelihood_power,
-                                   restarts={int(t): src.tolist() for t, src in getattr(mcmc, "restarts", {}).items()})
+                                   restarts={int(t): src.tolist() for t, src in getattr(mcmc, "restarts", {}).items()},
+                                   tempering=tempering_dict(mcmc))
     document = detections_document(summary, shape, diagnostics)
     return DetectionResult(document, summary, samples, occupancy, idata, diagnostics, np.asarray(image), prior, seconds)
 
 
+def tempering_dict(run) -> dict | None:
+    """Parallel tempering of a ``ChainRun``: replicas, every chain's final ladder and kept-phase swap
+    acceptance per adjacent pair (``None`` without tempering)."""
+    betas = getattr(run, "betas", None)
+    if betas is None:
+        return None
+    return {"replicas": int(betas.shape[1]), "betas": np.round(betas, 4).tolist(),
+            "swap_acceptance": np.round(run.swap_acceptance, 4).tolist()}
+
+
 def diagnostics_dict(idata, samples: Mapping[str, np.ndarray], extra: Mapping[str, np.ndarray],
                      move_names: Sequence[str], capacity: int, *, warmup: int, seconds: float,
-                     likelihood_power: float = 1.0, restarts: Mapping[int, Sequence[int]] | None = None) -> dict:
+                     likelihood_power: float = 1.0, restarts: Mapping[int, Sequence[int]] | None = None,
+                     tempering: Mapping[str, Any] | None = None) -> dict:
     """R-hat and bulk ESS (ArviZ, rank-normalised) of the count and the log likelihood, acceptance per move
     over the collected draws, each chain's most frequent count, capacity hits, the likelihood power the
     posterior was sampled under, the warm-up restarts (``{iteration: source chain of each chain}``), and
@@ -542,6 +570,7 @@ def diagnostics_dict(idata, samples: Mapping[str, np.ndarray], extra: Mapping[st
         "capacity": int(capacity), "capacity_reached": bool(counts.max() >= capacity),
         "seconds": float(seconds), "likelihood_power": float(likelihood_power),
         "restarts": {str(t): [int(c) for c in src] for t, src in (restarts or {}).items()},
+        "tempering": None if tempering is None else dict(tempering),
     }
     if chains > 1 and all(np.all(c == c[0]) for c in counts) and len(set(modes)) == 1:
         # every chain sat at the same count: R-hat is undefined (no variance) but the chains agree
@@ -639,6 +668,16 @@ def restart_text(restarts: Mapping[str, Sequence[int]]) -> str:
     return "warm-up restarts of stuck chains: " + "; ".join(parts)
 
 
+def tempering_text(tempering: Mapping[str, Any] | None) -> str:
+    """One line on parallel tempering: each chain's ladder and swap acceptance per adjacent pair."""
+    if not tempering:
+        return "parallel tempering: off (one replica per chain)"
+    parts = [f"chain {c}: powers {', '.join(f'{b:.3g}' for b in betas)}, swaps accepted "
+             f"{', '.join(f'{a:.2f}' for a in acc)}"
+             for c, (betas, acc) in enumerate(zip(tempering["betas"], tempering["swap_acceptance"]))]
+    return f"parallel tempering, {tempering['replicas']} replicas per chain (replica 1.0 kept): " + "; ".join(parts)
+
+
 def diagnostics_text(diag: Mapping[str, Any], source: str = "image") -> str:
     """The ``diagnostics.txt`` report."""
 
@@ -657,6 +696,7 @@ def diagnostics_text(diag: Mapping[str, Any], source: str = "image") -> str:
              + (" (coarsened: the background residual is spatially correlated)"
                 if diag.get("likelihood_power", 1.0) < 1.0 else " (exact likelihood)"),
              restart_text(diag.get("restarts", {})),
+             tempering_text(diag.get("tempering")),
              "",
              "acceptance rate per move (collected draws):"]
     for name, rate in diag["acceptance"].items():
