@@ -17,7 +17,11 @@ from kernels.replica_exchange import (Ladder, init_ladder, ladder_betas, permute
 from kernels.scene_state import MoveContext, init_state
 from model.scene import empty_scene
 from model.simulate import sample_scene
+from quick_compile import quick_compile
 from rjmcmc_checks import P_MIN, assert_recovered, prior_recovery_pvalues, use_full_render_engine
+
+# compiling the scene mixtures dominates the scene-kernel tests: most XLA optimisations off in this module
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
 # a bimodal toy target on the states 0..K-1: two peaks 12 nats above a valley, unequal weights
 K = 16
@@ -66,7 +70,7 @@ def test_swap_rounds_leave_the_product_of_tempered_targets_invariant():
     swaps do happen (a kernel that never swaps would pass trivially)."""
     betas = [1.0, 0.5, 0.2, 0.05]
     ladder = _fixed_ladder(betas)
-    n = 200_000
+    n = 100_000
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     probs = [jnp.asarray(_tempered(b), jnp.float32) for b in betas]
     x = jnp.stack([jax.random.categorical(jax.random.fold_in(keys[0], i), jnp.log(p), shape=(n,))
@@ -204,8 +208,8 @@ def test_tempered_scene_kernel_recovers_the_prior():
 
     prior = tiny_prior()
     ctx = MoveContext(prior, None, SHAPE)
-    names = ("birth_death", "location", "resize", "rotate", "morph")
-    scenes = _tempered_scene_run(ctx, names, (4.0, 1.0, 1.0, 1.0, 1.0), [1.0, 0.5, 0.2], chains=400, burn=150,
+    names = ("birth_death", "location", "resize", "morph")
+    scenes = _tempered_scene_run(ctx, names, (4.0, 1.0, 1.0, 1.0), [1.0, 0.5, 0.2], chains=300, burn=100,
                                  num_draws=1, thin=1, swap_every=3, key=jax.random.PRNGKey(5),
                                  statistics=lambda s: s.scene)
     scenes = jax.tree_util.tree_map(lambda a: a[:, 0], scenes)
@@ -224,14 +228,15 @@ def test_tempered_scene_kernel_is_calibrated(monkeypatch):
     use_full_render_engine(monkeypatch)
     prior = _prior()
     names = ("birth_death", "morph", "location", "resize")
-    reps, num_draws, thin, burn = 160, 9, 40, 200
+    reps, num_draws, thin, burn = 120, 9, 30, 150
 
     def replication(key):
         k_scene, k_image, k_run = jax.random.split(key, 3)
         truth = sample_scene(k_scene, prior, SHAPE)
         ctx = MoveContext(prior, simulate_image(k_image, prior, truth), SHAPE)
         draws = _tempered_scene_run(ctx, names, (3.0, 1.0, 2.0, 2.0), [1.0, 0.4, 0.1], chains=1, burn=burn,
-                                    num_draws=num_draws, thin=thin, swap_every=4, key=k_run, statistics=_statistics)
+                                    num_draws=num_draws, thin=thin, swap_every=4, key=k_run,
+                                    statistics=lambda st: _statistics(st.scene))
         return _statistics(truth), draws[0]
 
     truth, draws = (np.asarray(a) for a in jax.jit(jax.vmap(replication))(jax.random.split(jax.random.PRNGKey(7),

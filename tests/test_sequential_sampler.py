@@ -1,5 +1,6 @@
 """The detector's sequential sampler (``experiments.sequential_sampler``): warm-up restarts of stuck chains."""
 
+import contextlib
 import functools
 
 import jax
@@ -10,6 +11,7 @@ import pytest
 from experiments import detect
 from experiments.sequential_sampler import SequentialSampler, restart_iterations
 from model.scene import empty_scene, scene_from_lists, scene_to_sites
+from quick_compile import quick_compile
 from scene_cases import disc_and_square_image
 
 DISC = (10.0, 11.0, 3.5)
@@ -107,24 +109,23 @@ def test_parallel_tempering_steps_replicas_in_lockstep_and_keeps_the_cold_one():
     _, image, prior = _sampler_and_image()
     kernel = detect.build_kernel(0, {"location": 1.0, "birth_death": 1.0})
     sampler = SequentialSampler(kernel, prior, chains=2, chunk=10, replicas=2, swap_every=2, min_beta=0.5)
-    run = sampler.run(jax.random.PRNGKey(0), image, warmup=20, draws=10)
-    assert run.samples["num_objects"].shape == (2, 10)
-    assert run.betas.shape == (2, 2) and np.all(run.betas[:, 0] == 1.0) and np.all(run.betas[:, 1] < 1.0)
-    assert run.swap_acceptance.shape == (2, 1) and np.all((run.swap_acceptance >= 0) & (run.swap_acceptance <= 1))
+    with contextlib.contextmanager(quick_compile)():  # compiling the chunk program is the test's cost
+        run = sampler.run(jax.random.PRNGKey(0), image, warmup=20, draws=10)
+        assert run.samples["num_objects"].shape == (2, 10)
+        assert run.betas.shape == (2, 2) and np.all(run.betas[:, 0] == 1.0) and np.all(run.betas[:, 1] < 1.0)
+        assert run.swap_acceptance.shape == (2, 1)
+        assert np.all((run.swap_acceptance >= 0) & (run.swap_acceptance <= 1))
 
-    states = sampler._initial_states(kernel, jax.random.PRNGKey(4), 20, None, jnp.asarray(image))
-    np.testing.assert_allclose(np.asarray(ladder_betas(jax.tree_util.tree_map(lambda a: a[0], states.ladder))),
-                               [1.0, 0.5], rtol=1e-5)
-    out, sites, _ = sampler._run_chunk(states, jnp.asarray(image), jax.random.PRNGKey(2), jnp.int32(0),
-                                       jnp.bool_(False))
-    assert int(np.asarray(out.replicas.iteration).min()) == 10 == int(np.asarray(out.replicas.iteration).max())
-    ctx = MoveContext(prior, jnp.asarray(image), tuple(image.shape[:2]))
-    for c in range(2):
-        for r in range(2):
-            scene = jax.tree_util.tree_map(lambda a: a[c, r], out.replicas.z.scene)
-            fresh = init_state(ctx, scene)
-            assert float(out.replicas.z.log_likelihood[c, r]) == pytest.approx(float(fresh.log_likelihood), abs=0.05)
-    np.testing.assert_allclose(np.asarray(sites["log_likelihood"][:, -1]),
-                               np.asarray(out.replicas.z.log_likelihood[:, 0]), rtol=1e-6)
+        states = sampler._initial_states(kernel, jax.random.PRNGKey(4), 20, None, jnp.asarray(image))
+        np.testing.assert_allclose(np.asarray(ladder_betas(jax.tree_util.tree_map(lambda a: a[0], states.ladder))),
+                                   [1.0, 0.5], rtol=1e-5)
+        out, sites, _ = sampler._run_chunk(states, jnp.asarray(image), jax.random.PRNGKey(2), jnp.int32(0),
+                                           jnp.bool_(False))
+        assert int(np.asarray(out.replicas.iteration).min()) == 10 == int(np.asarray(out.replicas.iteration).max())
+        ctx = MoveContext(prior, jnp.asarray(image), tuple(image.shape[:2]))
+        fresh = jax.jit(jax.vmap(jax.vmap(lambda sc: init_state(ctx, sc).log_likelihood)))(out.replicas.z.scene)
+        np.testing.assert_allclose(np.asarray(out.replicas.z.log_likelihood), np.asarray(fresh), atol=0.05)
+        np.testing.assert_allclose(np.asarray(sites["log_likelihood"][:, -1]),
+                                   np.asarray(out.replicas.z.log_likelihood[:, 0]), rtol=1e-6)
     with pytest.raises(ValueError, match="slice"):
         SequentialSampler(detect.build_kernel(0, {"location": 1.0, "slice_size": 1.0}), prior, chains=2, replicas=2)
