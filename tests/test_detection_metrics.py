@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from experiments.detection_metrics import (aggregate, calibration_error, calibration_table, evaluate_image,
-                                           iou_matrix, match_objects)
+                                           expected_calibration_error, iou_matrix, match_objects, pooled_bins,
+                                           wilson_interval)
 
 
 def disc(x, y, r, p=1.0):
@@ -111,3 +112,29 @@ def test_calibration_standard_error_matches_calibrated_spread():
     assert abs(z.std() - 1.0) < 4 / np.sqrt(2 * z.size)
     beyond = np.mean(np.abs(z) > 2)
     assert abs(beyond - 0.0455) < 4 * np.sqrt(0.0455 * 0.9545 / z.size)
+
+
+def test_wilson_interval_matches_its_formula_and_stays_in_the_unit_interval():
+    lo, hi = wilson_interval(3, 10)
+    f, z = 0.3, 1.959964
+    centre = (f + z * z / 20) / (1 + z * z / 10)
+    half = z * math.sqrt(f * (1 - f) / 10 + z * z / 400) / (1 + z * z / 10)
+    assert (lo, hi) == pytest.approx((centre - half, centre + half))
+    assert wilson_interval(0, 4)[0] == 0.0 and 0.4 < wilson_interval(0, 4)[1] < 0.6  # f = 0 still has width
+    assert wilson_interval(5, 5)[1] == pytest.approx(1.0)
+    with pytest.raises(ValueError):
+        wilson_interval(0, 0)
+
+
+def test_ece_and_pooled_middle_bins():
+    """ECE is the count-weighted mean gap; the middle bins pool counts, mean probabilities and reals."""
+    p = np.array([0.05, 0.05, 0.15, 0.25, 0.25, 0.95])
+    real = np.array([False, False, True, False, False, True])
+    table = calibration_table(p, real, num_bins=10)
+    assert expected_calibration_error(table) == pytest.approx((2 * 0.05 + 0.85 + 2 * 0.25 + 0.05) / 6)
+    mid = pooled_bins(table, 0.1, 0.9)
+    assert mid["count"] == 3 and mid["mean_probability"] == pytest.approx(0.65 / 3)
+    assert mid["fraction_real"] == pytest.approx(1 / 3)
+    assert (mid["wilson_lo"], mid["wilson_hi"]) == pytest.approx(wilson_interval(1, 3))
+    assert table[2]["wilson_lo"] is not None and table[5]["wilson_lo"] is None
+    assert pooled_bins(calibration_table(np.array([0.95]), np.array([True])))["count"] == 0
