@@ -68,7 +68,11 @@ four replicas, 1000 warm-up iterations and 500 draws (12,000 replica-iterations 
 with 0.194 real (default 0.243 / 0.105), largest gap 0.660 (0.462), ECE 0.032 (0.035); under the simulation
 prior 0.361 / 0.218 (0.333 / 0.229), largest gap 0.367 (0.507), ECE 0.041 (0.049). 90% of its middle-bin
 detections were still held by one chain for >= 90% of the draws, and on the coins photograph seed 1 it made
-4 false positives (the target allows 1). ``--replicas R`` (and ``bench_detection --replicas``) runs it."""
+4 false positives (the target allows 1). On the 20 scenes at sd 0.1 / 0.2 (``--levels 0.1,0.2``) two chains of
+four replicas with the default 1500 + 1000 iterations did best (middle bins 0.335 mean against 0.258 real,
+largest gap 0.245, against 0.232 / 0.040 and 0.732 untempered) at twice the sampling cost; without warm-up
+restarts 0.342 / 0.279, largest gap 0.276: the restarts neither help nor hurt under tempering, within the
+noise. ``--replicas R`` (and ``bench_detection --replicas``) runs it."""
 SWAP_EVERY = 10
 """Iterations between the replicas' swap rounds."""
 MIN_BETA = 0.2

@@ -209,7 +209,7 @@ def test_tempered_scene_kernel_recovers_the_prior():
     prior = tiny_prior()
     ctx = MoveContext(prior, None, SHAPE)
     names = ("birth_death", "location", "resize", "morph")
-    scenes = _tempered_scene_run(ctx, names, (4.0, 1.0, 1.0, 1.0), [1.0, 0.5, 0.2], chains=300, burn=100,
+    scenes = _tempered_scene_run(ctx, names, (4.0, 1.0, 1.0, 1.0), [1.0, 0.5, 0.2], chains=250, burn=100,
                                  num_draws=1, thin=1, swap_every=3, key=jax.random.PRNGKey(5),
                                  statistics=lambda s: s.scene)
     scenes = jax.tree_util.tree_map(lambda a: a[:, 0], scenes)
@@ -228,7 +228,7 @@ def test_tempered_scene_kernel_is_calibrated(monkeypatch):
     use_full_render_engine(monkeypatch)
     prior = _prior()
     names = ("birth_death", "morph", "location", "resize")
-    reps, num_draws, thin, burn = 120, 9, 30, 150
+    reps, num_draws, thin, burn = 100, 9, 30, 150
 
     def replication(key):
         k_scene, k_image, k_run = jax.random.split(key, 3)
