@@ -219,7 +219,7 @@ class SequentialSampler:
         tables = jax.tree_util.tree_map(lambda a: a[0, 0], states.replicas.tables)
         ctx, step = kernel.step_for(MoveContext(prior, image, shape), tables)
         annealing = kernel.annealing
-        annealed = annealing.fraction > 0 and (annealing.beta != 1.0 or annealing.count_penalty != 0.0)
+        annealed = annealing.active
         resync = jax.vmap(lambda u: u._replace(z=init_state(ctx, u.z.scene)))
 
         def one_chain(args):

@@ -140,6 +140,12 @@ class Annealing(NamedTuple):
     beta: float = 1.0
     count_penalty: float = 0.0
 
+    @property
+    def active(self) -> bool:
+        """Whether any iteration's target differs from the posterior (``beta_0 != 1`` or ``gamma_0 != 0``
+        over a positive fraction)."""
+        return self.fraction > 0 and (self.beta != 1.0 or self.count_penalty != 0.0)
+
 
 def annealed_target(iteration: Array, num_warmup: int | Array, annealing: Annealing) -> tuple[Array, Array]:
     """``(beta_t, gamma_t)`` of iteration ``t`` (0-based) (module docstring): ``(1, 0)`` from ``t + 1 >= n_a``
@@ -157,7 +163,7 @@ def build_step(moves: Sequence[Callable], log_weights: Array, adapt: Array, num_
     ``power`` a further likelihood power of the Metropolis-Hastings moves' target, ``p(scene) p(y | scene)^(
     beta_t power) exp(-gamma_t K)``: a tempered replica's (``kernels.replica_exchange``; 1: the kernel's own
     target)."""
-    annealed = annealing.fraction > 0 and (annealing.beta != 1.0 or annealing.count_penalty != 0.0)
+    annealed = annealing.active
 
     def step(select_key: PRNGKey, state: RJMCMCState, power: float | Array = 1.0) -> RJMCMCState:
         rng_key, move_key = jax.random.split(state.rng_key)
