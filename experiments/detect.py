@@ -201,6 +201,8 @@ def run(args: argparse.Namespace) -> int:
     if args.replicas > 1 and moves is not None and any(m.startswith("slice") for m in moves):
         raise UserError("--moves: the slice moves ignore the tempered replicas' likelihood power; "
                         "give --replicas 1 with them")
+    if args.replicas > 1 and args.devices > 1:
+        raise UserError("--replicas: parallel tempering runs on one device only; give --devices 1 with it")
     user_prior = load_prior_or_fail(args.prior) if args.prior is not None else None
     out = output_folder(args.out)
     check_devices(args.chains, args.devices)
@@ -504,6 +506,8 @@ def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     """Sample the posterior of ``image`` under ``prior`` and summarise it (module docstring, steps 3-4);
     ``restart``: warm-up restarts of stuck chains (``RESTART_FRACTIONS``; the one-device sampler only)."""
     start = time.perf_counter()
+    if devices > 1 and replicas > 1:
+        raise ValueError("parallel tempering (replicas > 1) runs on one device only")
     if devices > 1:
         mcmc = sample(image, prior, seed=seed, chains=chains, warmup=warmup, draws=draws, moves=moves,
                       progress=progress, devices=devices)

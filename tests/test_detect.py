@@ -110,12 +110,15 @@ def _bad_inputs(tmp_path):
         "unknown type": ([str(good), "--types", "circle,blob"], "blob"),
         "types and prior": ([str(good), "--types", "circle", "--prior", str(inverted)], "not both"),
         "unknown move": ([str(good), "--moves", "teleport:1"], "teleport"),
+        "tempering with slice": ([str(good), "--replicas", "2", "--moves", "slice_location:1"], "slice"),
+        "tempering on devices": ([str(good), "--replicas", "2", "--devices", "2"], "one device"),
     }
 
 
 @pytest.mark.parametrize("case", ["missing file", "not an image", "NaN pixels", "inf pixels", "1x1 image",
                                   "4-D array", "negative rate", "invalid TOML", "min > max", "missing prior",
-                                  "unknown type", "types and prior", "unknown move"])
+                                  "unknown type", "types and prior", "unknown move", "tempering with slice",
+                                  "tempering on devices"])
 def test_bad_input_is_one_line_and_no_output(tmp_path, capsys, case):
     argv, needle = _bad_inputs(tmp_path)[case]
     out = tmp_path / "out"
