@@ -1,6 +1,7 @@
 """Benchmark: the Rao-Blackwellised flight filter against the plain SIR filter on simulated flights.
 
     python -m experiments.bench_flight [--flights K] [--frames T] [--particles N] [--filters F,..] [--json] [--trace]
+                                       [--oracle]
 
 Each flight: 96 x 96 frames, ``T = 30``, speed ``U(1.5, 2.5)`` px/frame, turn rate ``N(0, 0.005^2)``
 rad/frame (``model.flight.simulate_flight`` with the default flight prior), noise sd 0.02. For each filter
@@ -33,6 +34,14 @@ the share of particles holding it (``probability``: 1.0 means every particle sha
 summary of the map can drop it), the frames the true object is in view and first fully in view, and
 the first frame an object within 1.5 px of the false positive was in the best particle's map (that
 frame's best particle, not the final lineage: a guide to when the error was made).
+
+With ``--oracle`` (a diagnosis of the final map pass, ``kernels.map_smoothing``; the truth enters only
+here, never the product) every rbpf row also holds ``oracle`` (``oracle_passes``): the pass run from the
+filter's final particles as they are (``own``), with every particle's pose path replaced by the true
+one (``true_path``), with every world replaced by the true one seen along the particle's own path
+(``true_world``) and along the true path (``truth``): each with its F1 after the pass (``map_scores``)
+and the largest ``sum_c log m`` over all frames of the moved particles before and after it; and
+``path_rmse``, the weighted RMS over the particles of their paths' position error (frames 1..T-1).
 
 ``--json`` prints one line ``{"flights": [...], "summary": {"rbpf": {...}, "rbpf_local": {...}, "sir": {...}}}``.
 """
@@ -153,11 +162,65 @@ def map_trace(objects: list[dict], truth_objects: list[dict], poses: np.ndarray,
             "truth": truth_rows, "false_positives": false_rows}
 
 
+def true_world_slots(config, world, poses: np.ndarray):
+    """The true world's objects whose bounding disc meets some frame at ``poses`` ``(T, 3)`` (the others
+    touch no pixel), in ``config.capacity`` slots (``ValueError`` if they do not fit)."""
+    import jax
+    import jax.numpy as jnp
+
+    from kernels.flight_filter import _pose_of, disc_meets_frame
+    from model.prior import circumradius
+    from model.scene import scene_from_lists
+
+    w = jax.tree.map(np.asarray, world)
+    radius = np.asarray(circumradius(config.prior, jnp.asarray(w.kind), jnp.asarray(w.size), jnp.asarray(w.size2)))
+    meets = jax.vmap(lambda p: disc_meets_frame(config, _pose_of(p), jnp.asarray(w.x), jnp.asarray(w.y),
+                                                jnp.asarray(radius)))(jnp.asarray(poses, jnp.float32))
+    k = np.flatnonzero(w.active & np.asarray(jnp.any(meets, axis=0)))
+    return scene_from_lists(config.capacity, w.kind[k].tolist(), w.x[k].tolist(), w.y[k].tolist(), w.size[k].tolist(),
+                            w.size2[k].tolist(), w.angle[k].tolist(), w.depth[k].tolist())
+
+
+def oracle_passes(key, config, state, frames: np.ndarray, flight, truth_objects, seed: int,
+                  rejuvenation: tuple[int, int]) -> dict:
+    """The ``--oracle`` diagnosis (module docstring) of the final pass from the filter's final ``state``."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.track import map_objects
+    from kernels.map_smoothing import rejuvenate_map
+
+    num, frames_n = state.log_weights.shape[0], len(frames)
+    background = float(np.asarray(flight.appearance.background)[0])
+    path = state.particles.pose_path
+    true_path = path.at[:, :frames_n].set(jnp.broadcast_to(jnp.asarray(flight.poses, jnp.float32),
+                                                           (num, frames_n, 3)))
+    world = true_world_slots(config, flight.world, flight.poses)
+    true_worlds = jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a), (num,) + a.shape), world)
+    parts = state.particles
+    variants = {"own": parts, "true_path": parts._replace(pose_path=true_path),
+                "true_world": parts._replace(world=true_worlds),
+                "truth": parts._replace(world=true_worlds, pose_path=true_path)}
+    own = np.asarray(path[:, 1:frames_n])
+    error2 = np.mean((own[..., 0] - flight.poses[None, 1:, 0]) ** 2 + (own[..., 1] - flight.poses[None, 1:, 1]) ** 2,
+                     axis=1)
+    weights = np.exp(np.asarray(state.log_weights, np.float64))
+    out = {"path_rmse": float(np.sqrt(np.sum(weights * error2) / np.sum(weights)))}
+    for name, particles in variants.items():
+        moved, info = rejuvenate_map(key, config, state._replace(particles=particles), jnp.asarray(frames), *rejuvenation)
+        f1, _ = map_scores(map_objects(config.prior, moved, seed), truth_objects, flight.poses, config.shape,
+                           background, 0.02)
+        out[name] = {"map_f1": f1, "log_likelihood_before": float(np.max(np.asarray(info.log_likelihood_before))),
+                     "log_likelihood_after": float(np.max(np.asarray(info.log_likelihood_after)))}
+    return out
+
+
 def run_filter(name: str, config, flight, truth_objects, num_particles: int, seed: int, trace: bool = False,
-               rejuvenation: tuple[int, int] | None = None) -> dict:
+               rejuvenation: tuple[int, int] | None = None, oracle: bool = False) -> dict:
     """Filter one flight and score it (with ``trace``, also ``map_trace``'s per-object trace). With
     ``rejuvenation = (steps, particles)`` the map is scored after the final map rejuvenation
-    (``kernels.map_smoothing.rejuvenate_map``; ``map_f1_filter`` is the filter's own map before it)."""
+    (``kernels.map_smoothing.rejuvenate_map``; ``map_f1_filter`` is the filter's own map before it; with
+    ``oracle`` too, ``oracle_passes``' diagnosis, outside the timed spans)."""
     import jax
     import jax.numpy as jnp
 
@@ -191,6 +254,9 @@ def run_filter(name: str, config, flight, truth_objects, num_particles: int, see
     if rejuvenation:
         from kernels.map_smoothing import rejuvenate_map
 
+        if oracle:
+            extra["oracle"] = oracle_passes(jax.random.fold_in(key, FINAL_REJUVENATION_KEY), config, state, frames,
+                                            flight, truth_objects, seed, rejuvenation)
         filter_objects = map_objects(config.prior, state, seed)
         extra["map_f1_filter"], _ = map_scores(filter_objects, truth_objects, true, config.shape, background, 0.02)
         t0, c0 = time.perf_counter(), time.process_time()
@@ -231,6 +297,8 @@ def main(argv=None) -> int:
     parser.add_argument("--filters", default="rbpf,rbpf_local,sir", help="comma-separated subset of rbpf,rbpf_local,sir")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--trace", action="store_true", help="add each flight's per-object error trace (map_trace)")
+    parser.add_argument("--oracle", action="store_true",
+                        help="diagnose the final map pass with the true path / world (oracle_passes; rbpf rows)")
     parser.add_argument("--no-final-rejuvenation", action="store_true",
                         help="score the filter's own map, without the final map rejuvenation (kernels.map_smoothing)")
     parser.add_argument("--rejuvenation-steps", type=int, default=None, help="steps of the final map rejuvenation")
@@ -259,7 +327,8 @@ def main(argv=None) -> int:
         truth_objects = object_records(prior, flight, shape)
         for name, config in filters:
             smooth = None if args.no_final_rejuvenation or name == "sir" else (steps, moved)
-            row = run_filter(name, config, flight, truth_objects, args.particles, args.seed + k, args.trace, smooth)
+            row = run_filter(name, config, flight, truth_objects, args.particles, args.seed + k, args.trace, smooth,
+                             args.oracle and name == "rbpf")
             row["flight"] = k
             rows.append(row)
             if not args.json:

@@ -74,6 +74,59 @@ whose filter maps score F1 0.649 0.880 0.643 / 0.667 0.636 0.857 / 0.609 0.688 0
   the pass climbs rewards the map's compensating errors (stacks along edges) as much as the truth.
   At 800 x 4 the pass raised F1 on flights 0, 1, 2, 6, 7, 8, left 4 and 5 and lowered 3 (0.667 ->
   0.643); a map F1 of 0.9 needs better pose paths, or moves of the path and the map together.
+
+Oracle diagnosis (session 13; ``python -m experiments.bench_flight --filters rbpf --seed S --oracle``,
+S = 0, 3, 6; the truth enters the diagnosis only, never the product)
+-----------------------------------------------------------------------------------------------------
+The pass (800 x 4, from the filter's final particles of the nine flights) run from: ``own``, the
+particles as they are (the product); ``true_path``, every particle's pose path replaced by the true
+one, its map the filter's; ``true_world``, every world replaced by the true one, seen along the
+particle's own path; ``truth``, the true world along the true path. Map F1 after the pass; the largest
+``sum_c log m`` over all frames after it (``log m``, nats minus 600,000); ``path``, the particles'
+weighted RMS position error (px, frames 1..29; the pass does not move it):
+
+    flight          0     1     2     3     4     5     6     7     8    mean
+    path px      .165  .125  .161  .134  .063  .143  .244  .068  .083
+    own          .703  1.00  .741  .643  .636  .857  .667  .828  .621   .744
+    true_path    .667  .917  .741  .741  .636  .923  .667  .800  .643   .748
+    true_world   .903  .917  .923  .759  .762  .800  .720  1.00  .857   .849
+    truth        1.00  1.00  1.00  1.00  .941  1.00  1.00  1.00  1.00   .993
+    log m own   34043 56944 63949 83613 73752 82596 76178 78659 67610
+     true_path  24761 56675 62415 82715 73553 84038 77693 78635 70475
+     true_world 56442 57916 68370 82370 78376 84447 72381 78143 69937
+     truth      89087 89036 88523 88809 89221 89161 89316 88962 89251
+
+* The path is not THE bottleneck: given the true path the pass's map moves leave F1 where it was
+  (mean .748 against .744) and the likelihood 4,000-64,000 nats below the true world's at that same
+  path (flight 0: 624,761 against 689,087): from the filter's maps they cannot reach the mode the
+  data prefer even when the path is right. Longer runs only creep up: 4,000 steps at the true path
+  give flights 3 / 8 F1 .769 / .714, log m 685,871 / 681,145 (truth 688,809 / 689,251).
+* Local surgery on the best particle after the true-path pass (the map objects whose discs overlap a
+  true object's replaced by that object, the rest kept): +9,515 / +6,867 / +5,709 / +5,471 / +2,744 /
+  +2,318 nats for flight 0's six best, +1,592 / +774 for flight 3's, +5,119 / +5,104 / +2,488 / +1,228
+  for flight 8's, most of them 1-3 objects replaced by one. The same surgery at the particle's OWN path
+  after its own pass gains at most +1,535 (flight 0), +166 (3), +2,761 (8) and loses on most objects
+  (session 12's finding: at the own path the map's compensating pieces are as good as the truth).
+* Without the truth in the fit: the same stacks (the pieces overlapping a true object) replaced by ONE
+  object whose type (circle or square, the better) and ``(x, y, size, angle)`` come from a compass
+  ascent of ``sum_c log m`` over ALL 30 frames (24 rounds, steps 1 px / 1 px / 1 / 0.25 rad halving,
+  from the pieces' area-weighted centre and enclosing radius): +5,440 / +4,262 / +4,178 / +1,771 / +547
+  nats on flight 0 (centres 0.00-0.32 px from the true object's), +1,503 / +1,150 / +502 / +223 on
+  flight 8, +532 / +472 / +332 / +178 on flight 3 (0.01-0.03 px); clusters of overlapping true
+  objects lose (-2,539 to -7,027: one object cannot explain two).
+* So two obstacles, in this order: the map moves lack one that replaces a stack of 1-3 pieces by one
+  object fitted to the pixels of ALL frames (``refit_merge`` merges two, refitted on one reference
+  frame; session 12's one-object refit also used one frame); and such a move would gain little at the
+  particle's own path, where the truth is not locally better, so it needs moves of the path with it.
+  The ``true_world`` row (.849) bounds what map moves alone can reach at the filter's paths.
+* Measured on the same final states (map moves only; not kept): 3,200 steps x 4 at b = 1: F1 .684 /
+  .957 / .815 / .621 / .636 / .857 / .762 / .857 / .741 (mean .770; better on 4 flights, worse on 3),
+  log m higher on all nine, 16-19 s per flight against 3.6-4.8 s for 800 steps (same minutes, shared
+  machine); a tempered start (the power likelihood ``ScenePrior.likelihood_power`` at b = 0.03 for
+  400 steps, 0.15 for 400, then 2,400 at b = 1: an MCMC run from a chosen start, exact at b = 1 only):
+  .650 / .957 / .846 / .720 / .583 / .800 / .900 / .923 / .593 (mean .775; better on 4, worse on 5),
+  log m higher on all nine, 11-20 s per flight. More likelihood, no clear F1: the pass climbs within
+  the compensating mode.
 """
 
 from __future__ import annotations

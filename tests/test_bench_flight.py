@@ -37,3 +37,22 @@ def test_trace_names_the_false_positive_the_miss_and_when_the_error_appeared():
     (fp,) = trace["false_positives"]  # the 0.3-probability detection is not in the map
     assert fp["nearest_truth"] == 0 and fp["nearest_truth_found"] and fp["probability"] == 0.9
     assert fp["first_frame_in_best_map"] == 2 and fp["truth_in_view_then"] == 1.0
+
+
+def test_true_world_slots_keeps_the_objects_some_frame_can_see():
+    """The oracle's true world (``true_world_slots``): objects whose disc misses every frame are dropped,
+    the others keep their marks in the first slots; more than the capacity is an error."""
+    import pytest
+
+    from experiments.bench_flight import true_world_slots
+    from experiments.simulate_flight import default_flight_prior
+    from experiments.track import filter_config
+
+    config = filter_config(default_flight_prior(), SHAPE, 4)
+    poses = np.array([[48.0, 48.0, 0.0], [52.0, 48.0, 0.1]])
+    world = _world([(30.0, 40.0), (99.5, 48.0), (200.0, 48.0), (48.0, -3.0)])  # the third misses both frames
+    kept = true_world_slots(config, world, poses)
+    assert kept.active.tolist() == [True, True, True, False]
+    assert np.allclose(kept.x[:3], [30.0, 99.5, 48.0]) and np.allclose(kept.y[:3], [40.0, 48.0, -3.0])
+    with pytest.raises(ValueError):
+        true_world_slots(filter_config(default_flight_prior(), SHAPE, 2), world, poses)
