@@ -112,8 +112,10 @@ weighted RMS position error (px, frames 1..29; the pass does not move it):
   ascent of ``sum_c log m`` over ALL 30 frames (24 rounds, steps 1 px / 1 px / 1 / 0.25 rad halving,
   from the pieces' area-weighted centre and enclosing radius): +5,440 / +4,262 / +4,178 / +1,771 / +547
   nats on flight 0 (centres 0.00-0.32 px from the true object's), +1,503 / +1,150 / +502 / +223 on
-  flight 8, +532 / +472 / +332 / +178 on flight 3 (0.01-0.03 px); clusters of overlapping true
-  objects lose (-2,539 to -7,027: one object cannot explain two).
+  flight 8, +532 / +472 / +332 / +178 on flight 3 (0.01-0.03 px). Others lose: ascents from a start
+  too large ending in a worse optimum (-466 to -3,454 on three of flight 0's single objects; an MH
+  move would reject them) and clusters of overlapping true objects (-2,539 to -7,027: one object
+  cannot explain two).
 * So two obstacles, in this order: the map moves lack one that replaces a stack of 1-3 pieces by one
   object fitted to the pixels of ALL frames (``refit_merge`` merges two, refitted on one reference
   frame; session 12's one-object refit also used one frame); and such a move would gain little at the
