@@ -392,6 +392,10 @@ class FlightFilterConfig:
         default: at 0.06 bench_flight's six flights (seeds 0 and 3) gave map F1 0.722 -> 0.776 mean but
         pose RMSE worse on four (flight 3: 0.146 -> 0.61 px) and log evidence lower on four; at 0.03
         F1 0.681 (Options weighed).
+    lag_shift_steps : lag shifts per frame at ``b = 1`` (``_lag_shift_step``: the poses of frames ``t - L + 1
+        .. t`` and the movable objects translated together; 0: off).
+    lag_shift_sd : base sd (px per axis) of the lag shift's translation; each step scales it by one of
+        ``LOCAL_SCALE_FACTORS`` (a key shared by all particles).
     refit_merge_sd : ``S``, the refitted merge's perturbation sd around its mode (px, px, size units, rad;
         ``kernels.refit_merge``): any value keeps the move exact; the prior-recovery test widens it so
         the move is accepted without a likelihood.
@@ -440,6 +444,8 @@ class FlightFilterConfig:
     initial_anneal: float = INITIAL_ANNEAL
     fitted_candidates: int = 64
     merge_split_weight: float = 0.0
+    lag_shift_steps: int = 4
+    lag_shift_sd: float = 0.03
     refit_merge_sd: tuple[float, float, float, float] = refit_merge.PERTURBATION_SD
 
     def __post_init__(self) -> None:
@@ -489,7 +495,11 @@ class FlightParticles(NamedTuple):
     pose_path : ``(T_max, 3)`` poses of frames ``0 .. t`` (rows after ``t`` are zero), or ``None``: the
         particle's whole pose path, for the final map rejuvenation (``kernels.map_smoothing``); kept only
         when ``flight_filter_init`` is given ``max_frames``. Frame ``t``'s row is written when the frame
-        ends (pose moves change the current pose only), so resampling carries each lineage's path.
+        ends (the lag shift moves frames ``t - L + 1 .. t``: their rows are rewritten then too), so
+        resampling carries each lineage's path.
+    lag_velocities : (L + 1, 2) ``(vx, vy)`` of frames ``t - L .. t`` (row ``L`` is written when the next
+        frame starts: within a frame the current velocity is ``flight``'s), or ``None``: what the lag
+        shift's motion term needs (``_lag_shift_step``); ``None`` switches the move off.
     """
 
     flight: FlightState
@@ -498,6 +508,7 @@ class FlightParticles(NamedTuple):
     lag_stats: ComponentStatistics
     frozen_stats: ComponentStatistics
     pose_path: Array | None = None
+    lag_velocities: Array | None = None
 
 
 class FlightFilterState(NamedTuple):
@@ -531,6 +542,7 @@ class FrameInfo(NamedTuple):
     resampled : whether any stage resampled.
     num_stages : tempering stages used.
     pose_acceptance, explore_acceptance : mean acceptance rates of the pose and exploration moves.
+    lag_shift_acceptance : mean acceptance rate of the lag shifts (``_lag_shift_step``; 0 when none ran).
     pose_steps : pose Metropolis steps the frame ran (``pose_budget`` from frame 1 on with a budget).
     num_objects_mean : weighted mean number of world objects.
     overflow : some particle showed more than ``max_visible`` objects in a frame.
@@ -547,6 +559,7 @@ class FrameInfo(NamedTuple):
     num_stages: Array
     pose_acceptance: Array
     explore_acceptance: Array
+    lag_shift_acceptance: Array
     pose_steps: Array
     num_objects_mean: Array
     overflow: Array
@@ -745,6 +758,19 @@ def _split_lag(stats: ComponentStatistics, frozen: ComponentStatistics) -> tuple
     return before, jax.tree.map(lambda s: s[-1], stats)
 
 
+def _tempered_lag_change(prior: ScenePrior, part: FlightParticles, new_lag: ComponentStatistics, beta: Array
+                         ) -> tuple[Array, Array]:
+    """``((1 - b) D(0:t-1) + b D(0:t), l_t')`` when the lag frames' statistics become ``new_lag``: the
+    change of ``sum_c log m`` in the tempered target and the new increment ``l_t``. A sum of per-frame
+    differences, not a difference of sums: no large cancellation."""
+    before, now = _split_lag(part.lag_stats, part.frozen_stats)
+    new_before, new_now = _split_lag(new_lag, part.frozen_stats)
+    d_before = ComponentStatistics(*jax.tree.map(lambda a, b: jnp.sum(a[:-1] - b[:-1], axis=0), new_lag, part.lag_stats))
+    change_before = log_marginal_change(prior, before, d_before)
+    change_all = log_marginal_change(prior, _add(before, now), _add(d_before, _sub(new_now, now)))
+    return (1.0 - beta) * change_before + beta * change_all, log_marginal_change(prior, new_before, new_now)
+
+
 # ------------------------------------------------------------------------------------------------
 # Regions: which objects are recent (movable) and relevant (touch a lag frame)
 # ------------------------------------------------------------------------------------------------
@@ -830,6 +856,74 @@ def _pose_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, 
     out = _Work(jax.tree.map(pick, new_particle, part), work.previous, pick(new_increment, work.increment),
                 work.overflow | (accept & overflow), pick(new_bridge, work.log_bridge))
     return out, accept
+
+
+# ------------------------------------------------------------------------------------------------
+# Lag shift: the recent block of poses and objects translated together (tempered)
+# ------------------------------------------------------------------------------------------------
+def _lag_shift_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, beta: Array, scale: Array,
+                    lag_frames: Array) -> tuple[_Work, Array]:
+    """Translate the poses of lag frames ``t - L + 1 .. t`` (those after frame 0) and every movable
+    object by one ``d ~ N(0, s^2 I_2)`` (``s = config.lag_shift_sd * scale``), the velocities and headings kept.
+
+    Why: a pose error made at frame ``t'`` is copied into the objects born then (they fit the pixels
+    under the wrong pose) and they pin the next poses to it; a pose move alone would misplace those
+    objects, a move of one object alone misfit it in the other lag frames. Moved together, the recent
+    block keeps its own fit and only its registration against the frozen map changes.
+
+    Ratio. The map ``(x_{lag}, X_R) -> (x_{lag} + d, X_R + d)`` is a translation: unit Jacobian, and
+    ``d`` and ``-d`` are equally likely, so the proposal cancels (a symmetric deterministic-plus-noise
+    move, a mixture over ``scale`` drawn from a key shared by all particles). The target ``pi_{t,b}``
+    changes in three places only:
+
+    * the motion prior: with velocities fixed, every term ``p(x_s | x_{s-1}, v_s) = N(x_s - x_{s-1} -
+      v_s; sigma_p^2)`` between two moved frames keeps its residual; the boundary one, ``s = f`` the
+      first moved frame (``max(t - L + 1, 1)``), changes: ``dlog p = log N(e + d) - log N(e)`` per axis,
+      ``e = x_f - x_{f-1} - v_f`` (``v_f`` from ``lag_velocities``). Headings and velocities are
+      unchanged, so no other motion term moves;
+    * the Poisson prior of the movable objects: uniform centres, so it does not change while the
+      translated objects stay in the support and the SET of movable objects is the same after the move
+      (recent: its disc misses frame ``t - L``, which does not move; relevant: meets a moved lag frame;
+      the check covers every active object, so frozen ones cannot become movable): otherwise the move is
+      rejected, which keeps it its own reverse;
+    * the pixels of the lag frames: re-rendered, ``dL = (1 - b) D(0:t-1) + b D(0:t)`` exactly as the
+      exploration (frames up to ``t - L`` are unchanged: movable objects have no pixel there).
+
+    So ``log r = dL + dlog p``. Frame 1's bridge ``c`` is not a function of this move's state from
+    frame 2 on; the move runs from ``t = 2`` (at ``t = 1`` it would be a pose move with the objects).
+    The void probability ``exp(-Lambda |D_t|)`` is ignored as for the pose moves ("Approximations")."""
+    prior, dyn, lag = config.prior, config.dynamics, config.lag
+    part = work.particle
+    world = part.world
+    k_d, k_acc = jax.random.split(key)
+    d = config.lag_shift_sd * scale * jax.random.normal(k_d, (2,))
+    frames = t - lag + jnp.arange(lag + 1)  # frame index of each lag row
+    moved_rows = (jnp.arange(lag + 1) >= 1) & (frames >= 1)
+    offset = jnp.concatenate([d, jnp.zeros((1,))])
+    new_poses = part.lag_poses + moved_rows[:, None] * offset
+    radius = _radius(config, world)
+    movable = world.active & _movable(config, part, t, world.x, world.y, radius)
+    new_world = world._replace(x=jnp.where(movable, world.x + d[0], world.x), y=jnp.where(movable, world.y + d[1], world.y))
+    shifted = part._replace(world=new_world, lag_poses=new_poses)
+    still = new_world.active & _movable(config, shifted, t, new_world.x, new_world.y, radius)
+    same_set = jnp.all(still == movable)
+    first = jnp.maximum(1, lag - t + 1)  # row of the first moved frame (t >= 2: a past frame, <= L - 1)
+    e = part.lag_poses[first, :2] - part.lag_poses[first - 1, :2] - part.lag_velocities[first]
+    log_motion = jnp.sum(-0.5 * ((e + d) / dyn.position_sd) ** 2 + 0.5 * (e / dyn.position_sd) ** 2)
+    valid = _lag_valid(config, t)
+    new_lag, overflow = _render_lag(config, new_world, new_poses, lag_frames, valid, lag)
+    change, new_increment = _tempered_lag_change(prior, part, new_lag, beta)
+    log_ratio = change + log_motion
+    ok = (t >= 2) & same_set & ~overflow & ~jnp.isnan(log_ratio)
+    log_ratio = jnp.where(ok, log_ratio, -jnp.inf)
+    accept = jnp.log(jax.random.uniform(k_acc)) < log_ratio
+    f, prev = part.flight, work.previous
+    new_flight = f._replace(pose=Pose(f.pose.x + d[0], f.pose.y + d[1], f.pose.heading))
+    new_previous = prev._replace(pose=Pose(prev.pose.x + d[0], prev.pose.y + d[1], prev.pose.heading))
+    new_particle = shifted._replace(flight=new_flight, lag_stats=new_lag)
+    pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
+    return _Work(jax.tree.map(pick, new_particle, part), jax.tree.map(pick, new_previous, prev),
+                 pick(new_increment, work.increment), work.overflow | (accept & overflow), work.log_bridge), accept
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1419,20 +1513,13 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     branches = branches[:len(weights)]
     new_world, ok, extra = lax.switch(move, branches)
     new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
-    before, now = _split_lag(part.lag_stats, part.frozen_stats)
-    new_before, new_now = _split_lag(new_lag, part.frozen_stats)
-    # a sum of per-frame differences, not a difference of sums: no large cancellation
-    d_before = jax.tree.map(lambda a, b: jnp.sum(a[:-1] - b[:-1], axis=0), new_lag, part.lag_stats)
-    d_before = ComponentStatistics(*d_before)
-    change_before = log_marginal_change(prior, before, d_before)
-    change_all = log_marginal_change(prior, _add(before, now), _add(d_before, _sub(new_now, now)))
-    log_ratio = (1.0 - beta) * change_before + beta * change_all + extra
+    change, new_increment = _tempered_lag_change(prior, part, new_lag, beta)
+    log_ratio = change + extra
     # more than max_visible objects in a frame would not all be rendered: such a state is outside the
     # filter's support (a truncation of the prior), so the move is rejected rather than mis-scored
     log_ratio = jnp.where(ok & ~overflow & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
     accept = jnp.log(jax.random.uniform(jax.random.fold_in(key, 7))) < log_ratio
     new_particle = part._replace(world=new_world, lag_stats=new_lag)
-    new_increment = log_marginal_change(prior, new_before, new_now)
     pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
     return _Work(jax.tree.map(pick, new_particle, part), work.previous, pick(new_increment, work.increment),
                  work.overflow | (accept & overflow), work.log_bridge), accept
@@ -1561,7 +1648,28 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         else:
             steps = jnp.where(final, final_explore_steps, stage_explore_steps).astype(jnp.int32)
             moved, explore_acc = explore(k_explore, moved, beta, steps)
-        return moved, pose_acc, explore_acc
+        if shift_enabled:
+            moved, shift_acc = lag_shift(jax.random.fold_in(k, 3), moved, beta, jnp.where(final, config.lag_shift_steps, 0))
+        else:
+            shift_acc = jnp.float32(0.0)
+        return moved, pose_acc, explore_acc, shift_acc
+
+    shift_enabled = (pose_moves and config.lag_shift_steps > 0 and not frame_zero
+                     and work.particle.lag_velocities is not None)
+
+    def lag_shift(k, w, beta, steps):
+        """``steps`` lag shifts (``_lag_shift_step``), each with a scale from a key shared by all particles."""
+
+        def body(i, carry):
+            w, acc = carry
+            k_fac, k_run = jax.random.split(jax.random.fold_in(k, i))
+            scale = jnp.asarray(LOCAL_SCALE_FACTORS, jnp.float32)[jax.random.randint(k_fac, (), 0, len(LOCAL_SCALE_FACTORS))]
+            w, a = map_particles(lambda kk, wk: _lag_shift_step(kk, config, wk, t, beta, scale, lag_frames), chunk,
+                                 jax.random.split(k_run, num), w)
+            return w, acc + jnp.mean(a)
+
+        w, acc = lax.fori_loop(0, steps, body, (w, jnp.float32(0.0)))
+        return w, acc / jnp.maximum(steps, 1)
 
     pose_enabled = pose_moves and config.move_pose and config.pose_steps + (config.pose_budget or 0) > 0
 
@@ -1580,6 +1688,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         pose_acc: Array
         pose_used: Array
         explore_acc: Array
+        shift_acc: Array
 
     def cond(c):
         return c.beta < 1.0
@@ -1611,20 +1720,20 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
 
         work, log_w = lax.cond(do_resample, resample, lambda a: a, (c.work, log_w))
         pose_count = pose_step_schedule(config, c.pose_used, final)
-        work, pose_acc, explore_acc = mcmc(k_mcmc, work, beta, log_w, final, pose_count)
+        work, pose_acc, explore_acc, shift_acc = mcmc(k_mcmc, work, beta, log_w, final, pose_count)
         return Carry(k_next, work, log_w, beta, c.stage + 1, jnp.minimum(c.min_ess, ess), ess, c.log_increment + total,
                      c.resampled | do_resample, mean, sd, c.pose_acc + pose_acc, c.pose_used + pose_count,
-                     jnp.where(final, explore_acc, c.explore_acc))
+                     jnp.where(final, explore_acc, c.explore_acc), jnp.where(final, shift_acc, c.shift_acc))
 
     init = Carry(key, work, log_weights, jnp.float32(0.0), jnp.int32(0), jnp.float32(num), jnp.float32(num),
                  jnp.float32(0.0), jnp.bool_(False), jnp.zeros(3), jnp.zeros(3), jnp.float32(0.0), jnp.int32(0),
-                 jnp.float32(0.0))
+                 jnp.float32(0.0), jnp.float32(0.0))
     out = lax.while_loop(cond, body, init)
     count = jnp.sum(jnp.exp(out.log_weights) * jnp.sum(out.work.particle.world.active, axis=-1))
     info = FrameInfo(pose_mean=out.pose_mean, pose_sd=out.pose_sd, ess=out.final_ess, ess_min_stage=out.min_ess,
                      ess_one_step=one_step_ess, log_evidence_increment=out.log_increment, resampled=out.resampled,
                      num_stages=out.stage, pose_acceptance=out.pose_acc / jnp.maximum(out.pose_used, 1),
-                     explore_acceptance=out.explore_acc,
+                     explore_acceptance=out.explore_acc, lag_shift_acceptance=out.shift_acc,
                      pose_steps=jnp.where(pose_enabled, out.pose_used, 0),
                      num_objects_mean=count, overflow=jnp.any(out.work.overflow), blocks_exchanged=jnp.int32(0))
     return out.work, out.log_weights, info
@@ -1695,7 +1804,9 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     path = None
     if max_frames > 0:
         path = jnp.zeros((num_particles, max_frames, 3), jnp.float32).at[:, 0].set(row)
-    return FlightParticles(flight, world, lag_poses, stats((num_particles, config.lag)), stats((num_particles,)), path)
+    lag_velocities = jnp.broadcast_to(vel[:, None], (num_particles, config.lag + 1, 2))
+    return FlightParticles(flight, world, lag_poses, stats((num_particles, config.lag)), stats((num_particles,)), path,
+                           lag_velocities)
 
 
 class FrameZeroStart(NamedTuple):
@@ -1810,11 +1921,15 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
     flight, previous, log_bridge, centre = lax.cond(
         on, lambda: _first_shift_proposal(k_first, config, flight, previous, lag_frames,
                                           FlightParticles(previous, parts.world, lag_poses, lag_stats, frozen,
-                                                          parts.pose_path)),
+                                                          parts.pose_path, parts.lag_velocities)),
         lambda: (flight, previous, jnp.zeros((num,), jnp.float32), jnp.zeros((3,), jnp.float32)))
     row = jnp.stack([flight.pose.x, flight.pose.y, flight.pose.heading], axis=-1)
     lag_poses = jnp.concatenate([parts.lag_poses[:, 1:], row[:, None]], axis=1)
-    moved = FlightParticles(flight, parts.world, lag_poses, lag_stats, frozen, parts.pose_path)
+    lag_velocities = parts.lag_velocities
+    if lag_velocities is not None:  # frame t - 1's velocity is final now (frame 1 may have redrawn frame 0's)
+        lag_velocities = jnp.concatenate([lag_velocities[:, 1:-1], jnp.stack([previous.vx, previous.vy], -1)[:, None],
+                                          jnp.stack([flight.vx, flight.vy], -1)[:, None]], axis=1)
+    moved = FlightParticles(flight, parts.world, lag_poses, lag_stats, frozen, parts.pose_path, lag_velocities)
     work = _start_frame(config, moved, t, lag_frames, previous)._replace(log_bridge=log_bridge)
     log_weights = state.log_weights
     fresh = _new_pixels(config, moved, log_weights, t)
@@ -1823,8 +1938,11 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
                                     config.stage_explore_steps, config.explore_steps, config.max_stages, bridge)
     particles = work.particle
     if particles.pose_path is not None:  # the frame's final poses join each lineage's path
-        particles = particles._replace(pose_path=lax.dynamic_update_slice_in_dim(
-            particles.pose_path, particles.lag_poses[:, -1:], jnp.minimum(t, particles.pose_path.shape[1] - 1), axis=1))
+        # rows of frames t - L + 1 .. t (the lag shift may have moved them all); frame 0's never moves
+        rows = t - config.lag + 1 + jnp.arange(config.lag)
+        rows = jnp.where((rows >= 1) & (rows < particles.pose_path.shape[1]), rows, particles.pose_path.shape[1])
+        particles = particles._replace(pose_path=particles.pose_path.at[:, rows].set(particles.lag_poses[:, 1:],
+                                                                                        mode="drop"))
     if config.local_resampling:
         # only on an equally weighted population (the last stage resampled): the exchange replaces the
         # copying of whole particles for the retired blocks

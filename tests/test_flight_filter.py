@@ -260,3 +260,116 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
         batches = series[burn:].reshape(20, -1).mean(axis=1)
         mcse = batches.std(ddof=1) / math.sqrt(batches.size)
         assert abs(batches.mean() - expected) < 4 * mcse, (batches.mean(), expected, mcse)
+
+
+def _lag_shift_work(config, world, lag_poses, lag_velocities, frames, t):
+    """A ``_Work`` of one particle with the given world and lag poses, its lag statistics rendered."""
+    from kernels.flight_filter import FlightParticles, _Work, _lag_valid, _render_lag, _split_lag
+    from kernels.flight_filter import log_marginal_change as change
+    from model.flight import FlightState
+    from model.render import ComponentStatistics
+
+    lag = config.lag
+    stats, _ = _render_lag(config, world, lag_poses, frames, _lag_valid(config, t), lag)
+    zero = jax.tree.map(lambda s: jnp.zeros_like(s[0]), stats)
+    row, prev = lag_poses[-1], lag_poses[-2]
+    flight = FlightState(Pose(row[0], row[1], row[2]), lag_velocities[-1, 0], lag_velocities[-1, 1], jnp.float32(0.0))
+    previous = FlightState(Pose(prev[0], prev[1], prev[2]), lag_velocities[-2, 0], lag_velocities[-2, 1], jnp.float32(0.0))
+    part = FlightParticles(flight, world, lag_poses, ComponentStatistics(*stats), ComponentStatistics(*zero), None,
+                           lag_velocities)
+    before, now = _split_lag(part.lag_stats, part.frozen_stats)
+    return _Work(part, previous, change(config.prior, before, now), jnp.bool_(False), jnp.float32(0.0))
+
+
+@pytest.mark.slow
+def test_lag_shift_keeps_the_motion_prior():
+    """With an empty world every frame is background whatever the poses, so the lag shift's target is
+    the motion prior alone, in which the translated block changes only the boundary residual
+    ``e = x_f - x_{f-1} - v_f ~ N(0, sigma_p^2)`` per axis (``_lag_shift_step``). Chains started at
+    ``e = 0.3`` px (6 sd off) must end with ``e``'s mean and variance within 4 standard errors of the
+    target's over independent chains; a missing or mis-signed motion term leaves ``e`` drifting."""
+    from jax import lax
+
+    from kernels.flight_filter import LOCAL_SCALE_FACTORS, _lag_shift_step
+    from model.scene import empty_scene
+
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16)
+    sp = config.dynamics.position_sd
+    lag, t, chains, steps = config.lag, jnp.int32(7), 512, 300
+    frame = jnp.asarray(simulate_flight(jax.random.PRNGKey(3), PRIOR, SHAPE, 1).frames[0])
+    frames = jnp.broadcast_to(pad_frame(config, frame), (lag,) + pad_frame(config, frame).shape)
+    velocities = jnp.tile(jnp.asarray([[1.5, -0.5]], jnp.float32), (lag + 1, 1))
+    steps_xy = velocities.at[1].add(0.3)  # the boundary residual 0.3 px on both axes, the others 0
+    poses = jnp.concatenate([jnp.asarray([[24.0, 20.0]]) + jnp.cumsum(steps_xy.at[0].set(0.0), axis=0),
+                             jnp.zeros((lag + 1, 1))], axis=1).astype(jnp.float32)
+    work = _lag_shift_work(config, empty_scene(16), poses, velocities, frames, t)
+    works = jax.tree.map(lambda a: jnp.broadcast_to(a, (chains,) + jnp.shape(a)), work)
+
+    @jax.jit
+    def run(key):
+        def body(w, i):
+            k_fac, k_run = jax.random.split(jax.random.fold_in(key, i))
+            scale = jnp.asarray(LOCAL_SCALE_FACTORS, jnp.float32)[jax.random.randint(k_fac, (), 0, 3)]
+            w, a = jax.vmap(lambda k, wk: _lag_shift_step(k, config, wk, t, jnp.float32(1.0), scale, frames)
+                            )(jax.random.split(k_run, chains), w)
+            return w, jnp.mean(a)
+
+        return lax.scan(body, works, jnp.arange(steps))
+
+    out, accepted = run(jax.random.PRNGKey(5))
+    lp, v = np.asarray(out.particle.lag_poses, np.float64), np.asarray(velocities, np.float64)
+    e = (lp[:, 1, :2] - lp[:, 0, :2] - v[1]).ravel()
+    inner = lp[:, 2:, :2] - lp[:, 1:-1, :2] - v[2:]  # residuals between moved frames: untouched
+    assert np.allclose(inner, 0.0, atol=1e-4)
+    assert np.allclose(np.asarray(out.particle.flight.pose.x), lp[:, -1, 0], atol=1e-5)
+    assert np.allclose(np.asarray(out.previous.pose.y), lp[:, -2, 1], atol=1e-5)
+    assert float(np.mean(accepted)) > 0.1
+    n = e.size
+    assert abs(e.mean()) < 4 * sp / math.sqrt(n), e.mean()
+    assert abs(e.var() - sp ** 2) < 4 * sp ** 2 * math.sqrt(2.0 / n), (e.var(), sp ** 2)
+
+
+def test_lag_shift_carries_the_recent_objects_and_keeps_the_statistics_exact():
+    """An accepted lag shift moves every movable object with the lag poses (their place in frame ``t`` is
+    unchanged), leaves frozen ones, and its cached lag statistics and ``l_t`` equal a fresh render."""
+    from kernels.flight_filter import (_lag_shift_step, _lag_valid, _movable, _radius, _render_lag, _split_lag,
+                                       log_marginal_change as change)
+    from model.flight import world_to_frame
+
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16)
+    lag, t = config.lag, jnp.int32(6)
+    flight = simulate_flight(jax.random.PRNGKey(4), PRIOR, SHAPE, 7)
+    frames = jax.vmap(lambda f: pad_frame(config, f))(jnp.asarray(flight.frames[-lag:]))
+    poses = jnp.asarray(flight.poses[-lag - 1:], jnp.float32)
+    velocities = jnp.asarray(flight.velocities[-lag - 1:, :2], jnp.float32)
+    # candidates around frame t: keep the first five movable ones and five that are not
+    pool = _random_world(np.random.default_rng(2), n=64, cap=64)
+    x, y = pool.x + float(flight.poses[-1, 0]) - 25.0, pool.y + float(flight.poses[-1, 1]) - 20.0
+    probe = _lag_shift_work(config, pool._replace(x=x, y=y), poses, velocities, frames, t).particle
+    can_move = np.asarray(_movable(config, probe, t, x, y, _radius(config, pool)))
+    slots = np.concatenate([np.flatnonzero(can_move)[:5], np.flatnonzero(~can_move)[:5]])
+    world = jax.tree.map(lambda a: a[slots], pool._replace(x=x, y=y))
+    config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=slots.size, max_visible=16)
+    work = _lag_shift_work(config, world, poses, velocities, frames, t)
+    movable = np.asarray(world.active & _movable(config, work.particle, t, world.x, world.y, _radius(config, world)))
+    assert movable.any() and (np.asarray(world.active) & ~movable).any()
+    keys = jax.random.split(jax.random.PRNGKey(0), 64)
+    outs, accepted = jax.vmap(lambda k: _lag_shift_step(k, config, work, t, jnp.float32(1.0), jnp.float32(2.0), frames))(keys)
+    accepted = np.asarray(accepted)
+    assert accepted.any() and not accepted.all()
+    i = int(np.flatnonzero(accepted)[0])
+    out = jax.tree.map(lambda a: a[i], outs)
+    part = out.particle
+    d = np.asarray(part.lag_poses[-1, :2] - poses[-1, :2])
+    assert np.all(np.abs(d) > 0) and np.allclose(np.asarray(part.lag_poses[1:, :2] - poses[1:, :2]), d, atol=1e-5)
+    assert np.allclose(np.asarray(part.lag_poses[0]), np.asarray(poses[0]))
+    fx0, fy0 = world_to_frame(Pose(*poses[-1]), SHAPE, world.x, world.y)
+    fx1, fy1 = world_to_frame(Pose(*part.lag_poses[-1]), SHAPE, part.world.x, part.world.y)
+    assert np.allclose(np.asarray(fx1)[movable], np.asarray(fx0)[movable], atol=1e-4)
+    assert np.allclose(np.asarray(fy1)[movable], np.asarray(fy0)[movable], atol=1e-4)
+    assert np.allclose(np.asarray(part.world.x)[~movable], np.asarray(world.x)[~movable])
+    fresh, _ = _render_lag(config, part.world, part.lag_poses, frames, _lag_valid(config, t), lag)
+    for a, b in zip(fresh, part.lag_stats):
+        assert np.allclose(np.asarray(a), np.asarray(b), atol=1e-4)
+    before, now = _split_lag(part.lag_stats, part.frozen_stats)
+    assert np.isclose(float(change(config.prior, before, now)), float(out.increment), rtol=1e-5, atol=1e-2)
