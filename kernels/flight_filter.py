@@ -101,7 +101,13 @@ The algorithm per frame (annealed resample-move)
    are all in the lag frames, which are re-rendered (windowed renderer
    below, in frame coordinates: object at ``c + R(-heading)(w - (x, y))``, angle ``- heading``) to get
    the exact change of ``sum_c log m``. Older objects are frozen: moving them would need frames no
-   longer held.
+   longer held. Last at ``b = 1``, ``lag_shift_steps`` *lag shifts* (``_lag_shift_step``): the poses
+   of frames ``t - L + 1 .. t`` (after frame 0) and every movable object translated by one common
+   random ``d``, so a block of recent objects born under a wrong pose can be re-registered against
+   the frozen map without being misfitted in its own frames. The particle's path is a state of
+   ``pi_t`` like its current pose, so moving past lag poses is a move on the target's path space; its
+   motion term needs the velocities of the lag frames, kept in ``lag_velocities``, and every moved
+   row is copied into ``pose_path`` when the frame ends.
 5. ESS (of the last stage's weights: the particle approximation of ``pi_t``), the evidence increment
    and the weighted pose moments are reported.
 6. *Optional local resampling* (``local_resampling``, off by default): on an equally weighted
@@ -118,7 +124,8 @@ Why it targets the filtering distribution: steps 2-3 are sequential importance s
 through the tempered bridge, each stage an exact importance reweighting from ``pi_{t,b_k}`` to
 ``pi_{t,b_{k+1}}`` (frame 1: from ``q x`` the rates' prior conditional, along its bridge; frame 0: from
 the prior); resampling is unbiased; every MCMC kernel leaves the stage's target invariant (each pose or
-local move picks its scale from a key independent of the state, a mixture of invariant kernels), so
+local move, and the lag shift, whose target includes the lag frames' past poses, picks its scale from a
+key independent of the state, a mixture of invariant kernels), so
 a particle system targeting ``pi_{t,b_k}`` still targets it after the move (Gilks & Berzuini 2001;
 Del Moral, Doucet & Jasra 2006 for adaptive tempering). The product of the stage normalisers is an
 unbiased estimate of ``p(y_t | y_{0:t-1})`` up to the adaptivity of the ``b``'s.
@@ -251,6 +258,17 @@ Options weighed
   with 12): flights 0-8 F1 mean 0.687, flight 6's pose RMSE 1.32 px (heading 3.4 deg), log evidence
   lower on 8 of 9. Every change moved single flights' F1 by up to +-0.15 either way:
   on these flights an F1 difference under ~0.05 in the mean of nine is not a measurement.
+* Session 13, where the pose error comes from (a diagnosis; bench_flight seed 0, flights 0-2, 128
+  particles). The filter with the TRUE world in every particle (all of the flight's objects in the
+  slots from frame 0, the exploration off, everything else as configured): pose RMSE 0.020 / 0.015 /
+  0.016 px, of which the 5-frame moving average of the error vector (drift) 0.011 / 0.008 / 0.007 px
+  RMS and the rest (jitter) 0.017 / 0.013 / 0.013, heading RMS 0.02 deg, the particles' spread
+  0.005-0.006 px, log evidence 663,713 / 662,172 / 664,244 nats. The filter itself: 0.166 / 0.127 /
+  0.159 px, drift 0.126 / 0.116 / 0.145, jitter 0.084 / 0.049 / 0.054 (lag-1 autocorrelation of the
+  error 0.58 / 0.16 / 0.48), log evidence 510,685 / 615,474 / 620,857. So the pose moves mix (given
+  the right map they find the pose to 0.02 px: a better pose proposal has nothing to gain), and the
+  error is the map's: mostly a slow drift of the path, which the objects mapped under it agree with
+  (chicken and egg). Hence the lag shift (step 4), a coupling move.
 
 Approximations, stated
 ----------------------
@@ -765,7 +783,8 @@ def _tempered_lag_change(prior: ScenePrior, part: FlightParticles, new_lag: Comp
     differences, not a difference of sums: no large cancellation."""
     before, now = _split_lag(part.lag_stats, part.frozen_stats)
     new_before, new_now = _split_lag(new_lag, part.frozen_stats)
-    d_before = ComponentStatistics(*jax.tree.map(lambda a, b: jnp.sum(a[:-1] - b[:-1], axis=0), new_lag, part.lag_stats))
+    d_before = ComponentStatistics(*jax.tree.map(lambda a, b: jnp.sum(a[:-1] - b[:-1], axis=0), new_lag,
+                                                 part.lag_stats))
     change_before = log_marginal_change(prior, before, d_before)
     change_all = log_marginal_change(prior, _add(before, now), _add(d_before, _sub(new_now, now)))
     return (1.0 - beta) * change_before + beta * change_all, log_marginal_change(prior, new_before, new_now)
@@ -903,7 +922,8 @@ def _lag_shift_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Ar
     new_poses = part.lag_poses + moved_rows[:, None] * offset
     radius = _radius(config, world)
     movable = world.active & _movable(config, part, t, world.x, world.y, radius)
-    new_world = world._replace(x=jnp.where(movable, world.x + d[0], world.x), y=jnp.where(movable, world.y + d[1], world.y))
+    new_world = world._replace(x=jnp.where(movable, world.x + d[0], world.x),
+                               y=jnp.where(movable, world.y + d[1], world.y))
     shifted = part._replace(world=new_world, lag_poses=new_poses)
     still = new_world.active & _movable(config, shifted, t, new_world.x, new_world.y, radius)
     same_set = jnp.all(still == movable)
@@ -1649,7 +1669,8 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
             steps = jnp.where(final, final_explore_steps, stage_explore_steps).astype(jnp.int32)
             moved, explore_acc = explore(k_explore, moved, beta, steps)
         if shift_enabled:
-            moved, shift_acc = lag_shift(jax.random.fold_in(k, 3), moved, beta, jnp.where(final, config.lag_shift_steps, 0))
+            moved, shift_acc = lag_shift(jax.random.fold_in(k, 3), moved, beta,
+                                         jnp.where(final, config.lag_shift_steps, 0))
         else:
             shift_acc = jnp.float32(0.0)
         return moved, pose_acc, explore_acc, shift_acc
@@ -1663,7 +1684,8 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         def body(i, carry):
             w, acc = carry
             k_fac, k_run = jax.random.split(jax.random.fold_in(k, i))
-            scale = jnp.asarray(LOCAL_SCALE_FACTORS, jnp.float32)[jax.random.randint(k_fac, (), 0, len(LOCAL_SCALE_FACTORS))]
+            scale = jnp.asarray(LOCAL_SCALE_FACTORS, jnp.float32)[
+                jax.random.randint(k_fac, (), 0, len(LOCAL_SCALE_FACTORS))]
             w, a = map_particles(lambda kk, wk: _lag_shift_step(kk, config, wk, t, beta, scale, lag_frames), chunk,
                                  jax.random.split(k_run, num), w)
             return w, acc + jnp.mean(a)

@@ -1,6 +1,6 @@
 """The flight filter: its windowed renderer against the full render, its collapsed increments against a
-float64 reference, the phase-correlation shift, the birth proposal's density, the pose budget and the
-exploration moves' prior recovery. The short run of the whole filter is in ``test_track.py`` (``test_the_track_filter_keeps_healthy_weights``),
+float64 reference, the phase-correlation shift, the birth proposal's density, the pose budget, the
+exploration moves' prior recovery and the lag shift's (its motion-prior invariance and exact statistics). The short run of the whole filter is in ``test_track.py`` (``test_the_track_filter_keeps_healthy_weights``),
 where it shares the programs the ``track`` runs compile."""
 
 from __future__ import annotations
@@ -274,7 +274,8 @@ def _lag_shift_work(config, world, lag_poses, lag_velocities, frames, t):
     zero = jax.tree.map(lambda s: jnp.zeros_like(s[0]), stats)
     row, prev = lag_poses[-1], lag_poses[-2]
     flight = FlightState(Pose(row[0], row[1], row[2]), lag_velocities[-1, 0], lag_velocities[-1, 1], jnp.float32(0.0))
-    previous = FlightState(Pose(prev[0], prev[1], prev[2]), lag_velocities[-2, 0], lag_velocities[-2, 1], jnp.float32(0.0))
+    previous = FlightState(Pose(prev[0], prev[1], prev[2]), lag_velocities[-2, 0], lag_velocities[-2, 1],
+                           jnp.float32(0.0))
     part = FlightParticles(flight, world, lag_poses, ComponentStatistics(*stats), ComponentStatistics(*zero), None,
                            lag_velocities)
     before, now = _split_lag(part.lag_stats, part.frozen_stats)
@@ -354,7 +355,8 @@ def test_lag_shift_carries_the_recent_objects_and_keeps_the_statistics_exact():
     movable = np.asarray(world.active & _movable(config, work.particle, t, world.x, world.y, _radius(config, world)))
     assert movable.any() and (np.asarray(world.active) & ~movable).any()
     keys = jax.random.split(jax.random.PRNGKey(0), 64)
-    outs, accepted = jax.vmap(lambda k: _lag_shift_step(k, config, work, t, jnp.float32(1.0), jnp.float32(2.0), frames))(keys)
+    outs, accepted = jax.vmap(lambda k: _lag_shift_step(k, config, work, t, jnp.float32(1.0), jnp.float32(2.0),
+                                                        frames))(keys)
     accepted = np.asarray(accepted)
     assert accepted.any() and not accepted.all()
     i = int(np.flatnonzero(accepted)[0])
