@@ -101,13 +101,7 @@ The algorithm per frame (annealed resample-move)
    are all in the lag frames, which are re-rendered (windowed renderer
    below, in frame coordinates: object at ``c + R(-heading)(w - (x, y))``, angle ``- heading``) to get
    the exact change of ``sum_c log m``. Older objects are frozen: moving them would need frames no
-   longer held. Last at ``b = 1``, ``lag_shift_steps`` *lag shifts* (``_lag_shift_step``): the poses
-   of frames ``t - L + 1 .. t`` (after frame 0) and every movable object translated by one common
-   random ``d``, so a block of recent objects born under a wrong pose can be re-registered against
-   the frozen map without being misfitted in its own frames. The particle's path is a state of
-   ``pi_t`` like its current pose, so moving past lag poses is a move on the target's path space; its
-   motion term needs the velocities of the lag frames, kept in ``lag_velocities``, and every moved
-   row is copied into ``pose_path`` when the frame ends.
+   longer held.
 5. ESS (of the last stage's weights: the particle approximation of ``pi_t``), the evidence increment
    and the weighted pose moments are reported.
 6. *Optional local resampling* (``local_resampling``, off by default): on an equally weighted
@@ -124,8 +118,7 @@ Why it targets the filtering distribution: steps 2-3 are sequential importance s
 through the tempered bridge, each stage an exact importance reweighting from ``pi_{t,b_k}`` to
 ``pi_{t,b_{k+1}}`` (frame 1: from ``q x`` the rates' prior conditional, along its bridge; frame 0: from
 the prior); resampling is unbiased; every MCMC kernel leaves the stage's target invariant (each pose or
-local move, and the lag shift, whose target includes the lag frames' past poses, picks its scale from a
-key independent of the state, a mixture of invariant kernels), so
+local move picks its scale from a key independent of the state, a mixture of invariant kernels), so
 a particle system targeting ``pi_{t,b_k}`` still targets it after the move (Gilks & Berzuini 2001;
 Del Moral, Doucet & Jasra 2006 for adaptive tempering). The product of the stage normalisers is an
 unbiased estimate of ``p(y_t | y_{0:t-1})`` up to the adaptivity of the ``b``'s.
@@ -260,7 +253,10 @@ Options weighed
   on these flights an F1 difference under ~0.05 in the mean of nine is not a measurement.
 * Session 13, where the pose error comes from (a diagnosis; bench_flight seed 0, flights 0-2, 128
   particles). The filter with the TRUE world in every particle (all of the flight's objects in the
-  slots from frame 0, the exploration off, everything else as configured): pose RMSE 0.020 / 0.015 /
+  slots from frame 0, the exploration off, everything else as configured: ``flight_filter_init`` with
+  ``explore_steps = initial_explore_steps = initial_stage_explore_steps = initial_kernel_chains = 0``
+  and ``max_visible = 32``, then ``flight.world`` written into every particle and frame 0's
+  statistics re-rendered): pose RMSE 0.020 / 0.015 /
   0.016 px, of which the 5-frame moving average of the error vector (drift) 0.011 / 0.008 / 0.007 px
   RMS and the rest (jitter) 0.017 / 0.013 / 0.013, heading RMS 0.02 deg, the particles' spread
   0.005-0.006 px, log evidence 663,713 / 662,172 / 664,244 nats. The filter itself: 0.166 / 0.127 /
@@ -268,7 +264,32 @@ Options weighed
   error 0.58 / 0.16 / 0.48), log evidence 510,685 / 615,474 / 620,857. So the pose moves mix (given
   the right map they find the pose to 0.02 px: a better pose proposal has nothing to gain), and the
   error is the map's: mostly a slow drift of the path, which the objects mapped under it agree with
-  (chicken and egg). Hence the lag shift (step 4), a coupling move.
+  (chicken and egg).
+* Session 13, measured and reverted (the code is in branch c13's history, 3bf5e62 / 954d16a): a *lag
+  shift*, the coupling move the diagnosis asks for. At ``b = 1`` the poses of frames ``t - L + 1 .. t``
+  (after frame 0) and every movable object are translated by one ``d ~ N(0, s^2 I_2)``, velocities
+  and headings kept: unit Jacobian, symmetric in ``d``; the target changes by the lag frames'
+  re-rendered ``sum_c log m`` and by the one motion term at the block's boundary, ``log N(e + d;
+  sigma_p^2) - log N(e; sigma_p^2)`` with ``e = x_f - x_{f-1} - v_f`` (the lag frames' velocities
+  kept in the particle for it); rejected unless the set of movable objects is unchanged (so the move
+  is its own reverse). Tests: with an empty world the chains recover ``e ~ N(0, sigma_p^2)`` from 6 sd
+  off, and an accepted shift's cached statistics equal a fresh render. bench_flight seeds 0, 3, 6
+  (flights 0-8) against this baseline in the same minutes, 4 shifts per frame at ``s = 0.03`` px x
+  (1, 0.2, 0.04): pose RMSE 0.166 / 0.127 / 0.159 / 0.146 / 0.069 / 0.143 / 0.247 / 0.070 / 0.077 ->
+  0.279 / 0.113 / 0.149 / 0.202 / 0.086 / 0.448 / 0.218 / 0.142 / 0.340 px (mean 0.134 -> 0.220;
+  heading max 2.5 deg on flight 0), ``map_f1_filter`` mean 0.685 -> 0.693, after the final pass
+  0.744 -> 0.723, log evidence lower on 8 of 9 (flight 0 -11,011, flight 8 -23,013 nats), frames per
+  CPU second 3.84 -> 2.98. At ``s = 0.1`` px, 2 shifts per frame: pose mean 0.169 (flight 0 0.437 px),
+  ``map_f1_filter`` 0.693, final 0.731, evidence higher on 4 of 9 (flight 0 -55,356, flight 2
+  -19,405 nats), 3.42 frames per CPU second. At ``s = 0.1`` px, 4 shifts (flights 0-2 only): pose
+  0.737 / 0.112 / 0.136 px, log evidence -80,224 / +7,595 / -1,012. Seen in flight 0's error trace
+  there: the shift registers the recent block better for a while (frames 1-21 within 0.14 px of the
+  truth, the baseline up to 0.25 px), then slides it, map and path together, along the frozen map's
+  own errors (to 2 px by frame 29): the frozen map it registers against is what is wrong, so a better
+  fit to it does not bring the path nearer the truth. Also tried (not committed): half of ``b = 1``'s
+  pose steps after the exploration, so the pose answers the objects born in the frame: flights 0-2
+  pose 0.221 / 0.083 / 0.164 px (heading max 1.9 deg on flight 0), ``map_f1_filter`` 0.647 / 0.917
+  / 0.571, log evidence lower on all three (-62,974 / -26,562 / -2,051); stopped there.
 
 Approximations, stated
 ----------------------
@@ -410,10 +431,6 @@ class FlightFilterConfig:
         default: at 0.06 bench_flight's six flights (seeds 0 and 3) gave map F1 0.722 -> 0.776 mean but
         pose RMSE worse on four (flight 3: 0.146 -> 0.61 px) and log evidence lower on four; at 0.03
         F1 0.681 (Options weighed).
-    lag_shift_steps : lag shifts per frame at ``b = 1`` (``_lag_shift_step``: the poses of frames ``t - L + 1
-        .. t`` and the movable objects translated together; 0: off).
-    lag_shift_sd : base sd (px per axis) of the lag shift's translation; each step scales it by one of
-        ``LOCAL_SCALE_FACTORS`` (a key shared by all particles).
     refit_merge_sd : ``S``, the refitted merge's perturbation sd around its mode (px, px, size units, rad;
         ``kernels.refit_merge``): any value keeps the move exact; the prior-recovery test widens it so
         the move is accepted without a likelihood.
@@ -462,8 +479,6 @@ class FlightFilterConfig:
     initial_anneal: float = INITIAL_ANNEAL
     fitted_candidates: int = 64
     merge_split_weight: float = 0.0
-    lag_shift_steps: int = 4
-    lag_shift_sd: float = 0.03
     refit_merge_sd: tuple[float, float, float, float] = refit_merge.PERTURBATION_SD
 
     def __post_init__(self) -> None:
@@ -513,11 +528,7 @@ class FlightParticles(NamedTuple):
     pose_path : ``(T_max, 3)`` poses of frames ``0 .. t`` (rows after ``t`` are zero), or ``None``: the
         particle's whole pose path, for the final map rejuvenation (``kernels.map_smoothing``); kept only
         when ``flight_filter_init`` is given ``max_frames``. Frame ``t``'s row is written when the frame
-        ends (the lag shift moves frames ``t - L + 1 .. t``: their rows are rewritten then too), so
-        resampling carries each lineage's path.
-    lag_velocities : (L + 1, 2) ``(vx, vy)`` of frames ``t - L .. t`` (row ``L`` is written when the next
-        frame starts: within a frame the current velocity is ``flight``'s), or ``None``: what the lag
-        shift's motion term needs (``_lag_shift_step``); ``None`` switches the move off.
+        ends (pose moves change the current pose only), so resampling carries each lineage's path.
     """
 
     flight: FlightState
@@ -526,7 +537,6 @@ class FlightParticles(NamedTuple):
     lag_stats: ComponentStatistics
     frozen_stats: ComponentStatistics
     pose_path: Array | None = None
-    lag_velocities: Array | None = None
 
 
 class FlightFilterState(NamedTuple):
@@ -560,7 +570,6 @@ class FrameInfo(NamedTuple):
     resampled : whether any stage resampled.
     num_stages : tempering stages used.
     pose_acceptance, explore_acceptance : mean acceptance rates of the pose and exploration moves.
-    lag_shift_acceptance : mean acceptance rate of the lag shifts (``_lag_shift_step``; 0 when none ran).
     pose_steps : pose Metropolis steps the frame ran (``pose_budget`` from frame 1 on with a budget).
     num_objects_mean : weighted mean number of world objects.
     overflow : some particle showed more than ``max_visible`` objects in a frame.
@@ -577,7 +586,6 @@ class FrameInfo(NamedTuple):
     num_stages: Array
     pose_acceptance: Array
     explore_acceptance: Array
-    lag_shift_acceptance: Array
     pose_steps: Array
     num_objects_mean: Array
     overflow: Array
@@ -776,20 +784,6 @@ def _split_lag(stats: ComponentStatistics, frozen: ComponentStatistics) -> tuple
     return before, jax.tree.map(lambda s: s[-1], stats)
 
 
-def _tempered_lag_change(prior: ScenePrior, part: FlightParticles, new_lag: ComponentStatistics, beta: Array
-                         ) -> tuple[Array, Array]:
-    """``((1 - b) D(0:t-1) + b D(0:t), l_t')`` when the lag frames' statistics become ``new_lag``: the
-    change of ``sum_c log m`` in the tempered target and the new increment ``l_t``. A sum of per-frame
-    differences, not a difference of sums: no large cancellation."""
-    before, now = _split_lag(part.lag_stats, part.frozen_stats)
-    new_before, new_now = _split_lag(new_lag, part.frozen_stats)
-    d_before = ComponentStatistics(*jax.tree.map(lambda a, b: jnp.sum(a[:-1] - b[:-1], axis=0), new_lag,
-                                                 part.lag_stats))
-    change_before = log_marginal_change(prior, before, d_before)
-    change_all = log_marginal_change(prior, _add(before, now), _add(d_before, _sub(new_now, now)))
-    return (1.0 - beta) * change_before + beta * change_all, log_marginal_change(prior, new_before, new_now)
-
-
 # ------------------------------------------------------------------------------------------------
 # Regions: which objects are recent (movable) and relevant (touch a lag frame)
 # ------------------------------------------------------------------------------------------------
@@ -875,75 +869,6 @@ def _pose_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, 
     out = _Work(jax.tree.map(pick, new_particle, part), work.previous, pick(new_increment, work.increment),
                 work.overflow | (accept & overflow), pick(new_bridge, work.log_bridge))
     return out, accept
-
-
-# ------------------------------------------------------------------------------------------------
-# Lag shift: the recent block of poses and objects translated together (tempered)
-# ------------------------------------------------------------------------------------------------
-def _lag_shift_step(key: PRNGKey, config: FlightFilterConfig, work: _Work, t: Array, beta: Array, scale: Array,
-                    lag_frames: Array) -> tuple[_Work, Array]:
-    """Translate the poses of lag frames ``t - L + 1 .. t`` (those after frame 0) and every movable
-    object by one ``d ~ N(0, s^2 I_2)`` (``s = config.lag_shift_sd * scale``), the velocities and headings kept.
-
-    Why: a pose error made at frame ``t'`` is copied into the objects born then (they fit the pixels
-    under the wrong pose) and they pin the next poses to it; a pose move alone would misplace those
-    objects, a move of one object alone misfit it in the other lag frames. Moved together, the recent
-    block keeps its own fit and only its registration against the frozen map changes.
-
-    Ratio. The map ``(x_{lag}, X_R) -> (x_{lag} + d, X_R + d)`` is a translation: unit Jacobian, and
-    ``d`` and ``-d`` are equally likely, so the proposal cancels (a symmetric deterministic-plus-noise
-    move, a mixture over ``scale`` drawn from a key shared by all particles). The target ``pi_{t,b}``
-    changes in three places only:
-
-    * the motion prior: with velocities fixed, every term ``p(x_s | x_{s-1}, v_s) = N(x_s - x_{s-1} -
-      v_s; sigma_p^2)`` between two moved frames keeps its residual; the boundary one, ``s = f`` the
-      first moved frame (``max(t - L + 1, 1)``), changes: ``dlog p = log N(e + d) - log N(e)`` per axis,
-      ``e = x_f - x_{f-1} - v_f`` (``v_f`` from ``lag_velocities``). Headings and velocities are
-      unchanged, so no other motion term moves;
-    * the Poisson prior of the movable objects: uniform centres, so it does not change while the
-      translated objects stay in the support and the SET of movable objects is the same after the move
-      (recent: its disc misses frame ``t - L``, which does not move; relevant: meets a moved lag frame;
-      the check covers every active object, so frozen ones cannot become movable): otherwise the move is
-      rejected, which keeps it its own reverse;
-    * the pixels of the lag frames: re-rendered, ``dL = (1 - b) D(0:t-1) + b D(0:t)`` exactly as the
-      exploration (frames up to ``t - L`` are unchanged: movable objects have no pixel there).
-
-    So ``log r = dL + dlog p``. Frame 1's bridge ``c`` is not a function of this move's state from
-    frame 2 on; the move runs from ``t = 2`` (at ``t = 1`` it would be a pose move with the objects).
-    The void probability ``exp(-Lambda |D_t|)`` is ignored as for the pose moves ("Approximations")."""
-    prior, dyn, lag = config.prior, config.dynamics, config.lag
-    part = work.particle
-    world = part.world
-    k_d, k_acc = jax.random.split(key)
-    d = config.lag_shift_sd * scale * jax.random.normal(k_d, (2,))
-    frames = t - lag + jnp.arange(lag + 1)  # frame index of each lag row
-    moved_rows = (jnp.arange(lag + 1) >= 1) & (frames >= 1)
-    offset = jnp.concatenate([d, jnp.zeros((1,))])
-    new_poses = part.lag_poses + moved_rows[:, None] * offset
-    radius = _radius(config, world)
-    movable = world.active & _movable(config, part, t, world.x, world.y, radius)
-    new_world = world._replace(x=jnp.where(movable, world.x + d[0], world.x),
-                               y=jnp.where(movable, world.y + d[1], world.y))
-    shifted = part._replace(world=new_world, lag_poses=new_poses)
-    still = new_world.active & _movable(config, shifted, t, new_world.x, new_world.y, radius)
-    same_set = jnp.all(still == movable)
-    first = jnp.maximum(1, lag - t + 1)  # row of the first moved frame (t >= 2: a past frame, <= L - 1)
-    e = part.lag_poses[first, :2] - part.lag_poses[first - 1, :2] - part.lag_velocities[first]
-    log_motion = jnp.sum(-0.5 * ((e + d) / dyn.position_sd) ** 2 + 0.5 * (e / dyn.position_sd) ** 2)
-    valid = _lag_valid(config, t)
-    new_lag, overflow = _render_lag(config, new_world, new_poses, lag_frames, valid, lag)
-    change, new_increment = _tempered_lag_change(prior, part, new_lag, beta)
-    log_ratio = change + log_motion
-    ok = (t >= 2) & same_set & ~overflow & ~jnp.isnan(log_ratio)
-    log_ratio = jnp.where(ok, log_ratio, -jnp.inf)
-    accept = jnp.log(jax.random.uniform(k_acc)) < log_ratio
-    f, prev = part.flight, work.previous
-    new_flight = f._replace(pose=Pose(f.pose.x + d[0], f.pose.y + d[1], f.pose.heading))
-    new_previous = prev._replace(pose=Pose(prev.pose.x + d[0], prev.pose.y + d[1], prev.pose.heading))
-    new_particle = shifted._replace(flight=new_flight, lag_stats=new_lag)
-    pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
-    return _Work(jax.tree.map(pick, new_particle, part), jax.tree.map(pick, new_previous, prev),
-                 pick(new_increment, work.increment), work.overflow | (accept & overflow), work.log_bridge), accept
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1533,13 +1458,20 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     branches = branches[:len(weights)]
     new_world, ok, extra = lax.switch(move, branches)
     new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
-    change, new_increment = _tempered_lag_change(prior, part, new_lag, beta)
-    log_ratio = change + extra
+    before, now = _split_lag(part.lag_stats, part.frozen_stats)
+    new_before, new_now = _split_lag(new_lag, part.frozen_stats)
+    # a sum of per-frame differences, not a difference of sums: no large cancellation
+    d_before = jax.tree.map(lambda a, b: jnp.sum(a[:-1] - b[:-1], axis=0), new_lag, part.lag_stats)
+    d_before = ComponentStatistics(*d_before)
+    change_before = log_marginal_change(prior, before, d_before)
+    change_all = log_marginal_change(prior, _add(before, now), _add(d_before, _sub(new_now, now)))
+    log_ratio = (1.0 - beta) * change_before + beta * change_all + extra
     # more than max_visible objects in a frame would not all be rendered: such a state is outside the
     # filter's support (a truncation of the prior), so the move is rejected rather than mis-scored
     log_ratio = jnp.where(ok & ~overflow & ~jnp.isnan(log_ratio), log_ratio, -jnp.inf)
     accept = jnp.log(jax.random.uniform(jax.random.fold_in(key, 7))) < log_ratio
     new_particle = part._replace(world=new_world, lag_stats=new_lag)
+    new_increment = log_marginal_change(prior, new_before, new_now)
     pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
     return _Work(jax.tree.map(pick, new_particle, part), work.previous, pick(new_increment, work.increment),
                  work.overflow | (accept & overflow), work.log_bridge), accept
@@ -1668,30 +1600,7 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         else:
             steps = jnp.where(final, final_explore_steps, stage_explore_steps).astype(jnp.int32)
             moved, explore_acc = explore(k_explore, moved, beta, steps)
-        if shift_enabled:
-            moved, shift_acc = lag_shift(jax.random.fold_in(k, 3), moved, beta,
-                                         jnp.where(final, config.lag_shift_steps, 0))
-        else:
-            shift_acc = jnp.float32(0.0)
-        return moved, pose_acc, explore_acc, shift_acc
-
-    shift_enabled = (pose_moves and config.lag_shift_steps > 0 and not frame_zero
-                     and work.particle.lag_velocities is not None)
-
-    def lag_shift(k, w, beta, steps):
-        """``steps`` lag shifts (``_lag_shift_step``), each with a scale from a key shared by all particles."""
-
-        def body(i, carry):
-            w, acc = carry
-            k_fac, k_run = jax.random.split(jax.random.fold_in(k, i))
-            scale = jnp.asarray(LOCAL_SCALE_FACTORS, jnp.float32)[
-                jax.random.randint(k_fac, (), 0, len(LOCAL_SCALE_FACTORS))]
-            w, a = map_particles(lambda kk, wk: _lag_shift_step(kk, config, wk, t, beta, scale, lag_frames), chunk,
-                                 jax.random.split(k_run, num), w)
-            return w, acc + jnp.mean(a)
-
-        w, acc = lax.fori_loop(0, steps, body, (w, jnp.float32(0.0)))
-        return w, acc / jnp.maximum(steps, 1)
+        return moved, pose_acc, explore_acc
 
     pose_enabled = pose_moves and config.move_pose and config.pose_steps + (config.pose_budget or 0) > 0
 
@@ -1710,7 +1619,6 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
         pose_acc: Array
         pose_used: Array
         explore_acc: Array
-        shift_acc: Array
 
     def cond(c):
         return c.beta < 1.0
@@ -1742,20 +1650,20 @@ def _assimilate(key: PRNGKey, config: FlightFilterConfig, work: _Work, log_weigh
 
         work, log_w = lax.cond(do_resample, resample, lambda a: a, (c.work, log_w))
         pose_count = pose_step_schedule(config, c.pose_used, final)
-        work, pose_acc, explore_acc, shift_acc = mcmc(k_mcmc, work, beta, log_w, final, pose_count)
+        work, pose_acc, explore_acc = mcmc(k_mcmc, work, beta, log_w, final, pose_count)
         return Carry(k_next, work, log_w, beta, c.stage + 1, jnp.minimum(c.min_ess, ess), ess, c.log_increment + total,
                      c.resampled | do_resample, mean, sd, c.pose_acc + pose_acc, c.pose_used + pose_count,
-                     jnp.where(final, explore_acc, c.explore_acc), jnp.where(final, shift_acc, c.shift_acc))
+                     jnp.where(final, explore_acc, c.explore_acc))
 
     init = Carry(key, work, log_weights, jnp.float32(0.0), jnp.int32(0), jnp.float32(num), jnp.float32(num),
                  jnp.float32(0.0), jnp.bool_(False), jnp.zeros(3), jnp.zeros(3), jnp.float32(0.0), jnp.int32(0),
-                 jnp.float32(0.0), jnp.float32(0.0))
+                 jnp.float32(0.0))
     out = lax.while_loop(cond, body, init)
     count = jnp.sum(jnp.exp(out.log_weights) * jnp.sum(out.work.particle.world.active, axis=-1))
     info = FrameInfo(pose_mean=out.pose_mean, pose_sd=out.pose_sd, ess=out.final_ess, ess_min_stage=out.min_ess,
                      ess_one_step=one_step_ess, log_evidence_increment=out.log_increment, resampled=out.resampled,
                      num_stages=out.stage, pose_acceptance=out.pose_acc / jnp.maximum(out.pose_used, 1),
-                     explore_acceptance=out.explore_acc, lag_shift_acceptance=out.shift_acc,
+                     explore_acceptance=out.explore_acc,
                      pose_steps=jnp.where(pose_enabled, out.pose_used, 0),
                      num_objects_mean=count, overflow=jnp.any(out.work.overflow), blocks_exchanged=jnp.int32(0))
     return out.work, out.log_weights, info
@@ -1826,9 +1734,7 @@ def _initial_particles(key: PRNGKey, config: FlightFilterConfig, num_particles: 
     path = None
     if max_frames > 0:
         path = jnp.zeros((num_particles, max_frames, 3), jnp.float32).at[:, 0].set(row)
-    lag_velocities = jnp.broadcast_to(vel[:, None], (num_particles, config.lag + 1, 2))
-    return FlightParticles(flight, world, lag_poses, stats((num_particles, config.lag)), stats((num_particles,)), path,
-                           lag_velocities)
+    return FlightParticles(flight, world, lag_poses, stats((num_particles, config.lag)), stats((num_particles,)), path)
 
 
 class FrameZeroStart(NamedTuple):
@@ -1943,15 +1849,11 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
     flight, previous, log_bridge, centre = lax.cond(
         on, lambda: _first_shift_proposal(k_first, config, flight, previous, lag_frames,
                                           FlightParticles(previous, parts.world, lag_poses, lag_stats, frozen,
-                                                          parts.pose_path, parts.lag_velocities)),
+                                                          parts.pose_path)),
         lambda: (flight, previous, jnp.zeros((num,), jnp.float32), jnp.zeros((3,), jnp.float32)))
     row = jnp.stack([flight.pose.x, flight.pose.y, flight.pose.heading], axis=-1)
     lag_poses = jnp.concatenate([parts.lag_poses[:, 1:], row[:, None]], axis=1)
-    lag_velocities = parts.lag_velocities
-    if lag_velocities is not None:  # frame t - 1's velocity is final now (frame 1 may have redrawn frame 0's)
-        lag_velocities = jnp.concatenate([lag_velocities[:, 1:-1], jnp.stack([previous.vx, previous.vy], -1)[:, None],
-                                          jnp.stack([flight.vx, flight.vy], -1)[:, None]], axis=1)
-    moved = FlightParticles(flight, parts.world, lag_poses, lag_stats, frozen, parts.pose_path, lag_velocities)
+    moved = FlightParticles(flight, parts.world, lag_poses, lag_stats, frozen, parts.pose_path)
     work = _start_frame(config, moved, t, lag_frames, previous)._replace(log_bridge=log_bridge)
     log_weights = state.log_weights
     fresh = _new_pixels(config, moved, log_weights, t)
@@ -1960,11 +1862,8 @@ def flight_filter_step(key: PRNGKey, config: FlightFilterConfig, state: FlightFi
                                     config.stage_explore_steps, config.explore_steps, config.max_stages, bridge)
     particles = work.particle
     if particles.pose_path is not None:  # the frame's final poses join each lineage's path
-        # rows of frames t - L + 1 .. t (the lag shift may have moved them all); frame 0's never moves
-        rows = t - config.lag + 1 + jnp.arange(config.lag)
-        rows = jnp.where((rows >= 1) & (rows < particles.pose_path.shape[1]), rows, particles.pose_path.shape[1])
-        particles = particles._replace(pose_path=particles.pose_path.at[:, rows].set(particles.lag_poses[:, 1:],
-                                                                                        mode="drop"))
+        particles = particles._replace(pose_path=lax.dynamic_update_slice_in_dim(
+            particles.pose_path, particles.lag_poses[:, -1:], jnp.minimum(t, particles.pose_path.shape[1] - 1), axis=1))
     if config.local_resampling:
         # only on an equally weighted population (the last stage resampled): the exchange replaces the
         # copying of whole particles for the retired blocks
