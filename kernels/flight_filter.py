@@ -264,7 +264,14 @@ Options weighed
   error 0.58 / 0.16 / 0.48), log evidence 510,685 / 615,474 / 620,857. So the pose moves mix (given
   the right map they find the pose to 0.02 px: a better pose proposal has nothing to gain), and the
   error is the map's: mostly a slow drift of the path, which the objects mapped under it agree with
-  (chicken and egg).
+  (chicken and egg). The other half, measured on all nine flights (seeds 0, 3, 6): the filter with
+  every particle flying the TRUE path (pose and velocity set to the truth after the propagation,
+  ``move_pose = False``, the exploration as configured) gives ``map_f1_filter`` 0.629 / 0.833 /
+  0.733 / 0.720 / 0.700 / 1.000 / 0.640 / 0.733 / 0.538 (mean 0.725) against its own path's 0.649 /
+  0.880 / 0.643 / 0.667 / 0.636 / 0.857 / 0.609 / 0.688 / 0.538 (0.685): a perfect path buys
+  at most ~0.04 of map F1, within the noise. The map's errors are made by the exploration whatever
+  the path (they are what the pose errors follow), so a precise pose path alone cannot give a clean
+  map: the lever is the map moves (births, type and size of entering objects), not the pose kernel.
 * Session 13, measured and reverted (the code is in branch c13's history, 3bf5e62 / 954d16a): a *lag
   shift*, the coupling move the diagnosis asks for. At ``b = 1`` the poses of frames ``t - L + 1 .. t``
   (after frame 0) and every movable object are translated by one ``d ~ N(0, s^2 I_2)``, velocities
