@@ -251,6 +251,52 @@ Options weighed
   with 12): flights 0-8 F1 mean 0.687, flight 6's pose RMSE 1.32 px (heading 3.4 deg), log evidence
   lower on 8 of 9. Every change moved single flights' F1 by up to +-0.15 either way:
   on these flights an F1 difference under ~0.05 in the mean of nine is not a measurement.
+* Session 13, where the pose error comes from (a diagnosis; bench_flight seed 0, flights 0-2, 128
+  particles). The filter with the TRUE world in every particle (all of the flight's objects in the
+  slots from frame 0, the exploration off, everything else as configured: ``flight_filter_init`` with
+  ``explore_steps = initial_explore_steps = initial_stage_explore_steps = initial_kernel_chains = 0``
+  and ``max_visible = 32``, then ``flight.world`` written into every particle and frame 0's
+  statistics re-rendered): pose RMSE 0.020 / 0.015 /
+  0.016 px, of which the 5-frame moving average of the error vector (drift) 0.011 / 0.008 / 0.007 px
+  RMS and the rest (jitter) 0.017 / 0.013 / 0.013, heading RMS 0.02 deg, the particles' spread
+  0.005-0.006 px, log evidence 663,713 / 662,172 / 664,244 nats. The filter itself: 0.166 / 0.127 /
+  0.159 px, drift 0.126 / 0.116 / 0.145, jitter 0.084 / 0.049 / 0.054 (lag-1 autocorrelation of the
+  error 0.58 / 0.16 / 0.48), log evidence 510,685 / 615,474 / 620,857. So the pose moves mix (given
+  the right map they find the pose to 0.02 px: a better pose proposal has nothing to gain), and the
+  error is the map's: mostly a slow drift of the path, which the objects mapped under it agree with
+  (chicken and egg). The other half, measured on all nine flights (seeds 0, 3, 6): the filter with
+  every particle flying the TRUE path (pose and velocity set to the truth after the propagation,
+  ``move_pose = False``, the exploration as configured) gives ``map_f1_filter`` 0.629 / 0.833 /
+  0.733 / 0.720 / 0.700 / 1.000 / 0.640 / 0.733 / 0.538 (mean 0.725) against its own path's 0.649 /
+  0.880 / 0.643 / 0.667 / 0.636 / 0.857 / 0.609 / 0.688 / 0.538 (0.685): a perfect path buys
+  at most ~0.04 of map F1, within the noise. The map's errors are made by the exploration whatever
+  the path (they are what the pose errors follow), so a precise pose path alone cannot give a clean
+  map: the lever is the map moves (births, type and size of entering objects), not the pose kernel.
+* Session 13, measured and reverted (the code is in branch c13's history, 3bf5e62 / 954d16a): a *lag
+  shift*, the coupling move the diagnosis asks for. At ``b = 1`` the poses of frames ``t - L + 1 .. t``
+  (after frame 0) and every movable object are translated by one ``d ~ N(0, s^2 I_2)``, velocities
+  and headings kept: unit Jacobian, symmetric in ``d``; the target changes by the lag frames'
+  re-rendered ``sum_c log m`` and by the one motion term at the block's boundary, ``log N(e + d;
+  sigma_p^2) - log N(e; sigma_p^2)`` with ``e = x_f - x_{f-1} - v_f`` (the lag frames' velocities
+  kept in the particle for it); rejected unless the set of movable objects is unchanged (so the move
+  is its own reverse). Tests: with an empty world the chains recover ``e ~ N(0, sigma_p^2)`` from 6 sd
+  off, and an accepted shift's cached statistics equal a fresh render. bench_flight seeds 0, 3, 6
+  (flights 0-8) against this baseline in the same minutes, 4 shifts per frame at ``s = 0.03`` px x
+  (1, 0.2, 0.04): pose RMSE 0.166 / 0.127 / 0.159 / 0.146 / 0.069 / 0.143 / 0.247 / 0.070 / 0.077 ->
+  0.279 / 0.113 / 0.149 / 0.202 / 0.086 / 0.448 / 0.218 / 0.142 / 0.340 px (mean 0.134 -> 0.220;
+  heading max 2.5 deg on flight 0), ``map_f1_filter`` mean 0.685 -> 0.693, after the final pass
+  0.744 -> 0.723, log evidence lower on 8 of 9 (flight 0 -11,011, flight 8 -23,013 nats), frames per
+  CPU second 3.84 -> 2.98. At ``s = 0.1`` px, 2 shifts per frame: pose mean 0.169 (flight 0 0.437 px),
+  ``map_f1_filter`` 0.693, final 0.731, evidence higher on 4 of 9 (flight 0 -55,356, flight 2
+  -19,405 nats), 3.42 frames per CPU second. At ``s = 0.1`` px, 4 shifts (flights 0-2 only): pose
+  0.737 / 0.112 / 0.136 px, log evidence -80,224 / +7,595 / -1,012. Seen in flight 0's error trace
+  there: the shift registers the recent block better for a while (frames 1-21 within 0.14 px of the
+  truth, the baseline up to 0.25 px), then slides it, map and path together, along the frozen map's
+  own errors (to 2 px by frame 29): the frozen map it registers against is what is wrong, so a better
+  fit to it does not bring the path nearer the truth. Also tried (not committed): half of ``b = 1``'s
+  pose steps after the exploration, so the pose answers the objects born in the frame: flights 0-2
+  pose 0.221 / 0.083 / 0.164 px (heading max 1.9 deg on flight 0), ``map_f1_filter`` 0.647 / 0.917
+  / 0.571, log evidence lower on all three (-62,974 / -26,562 / -2,051); stopped there.
 
 Approximations, stated
 ----------------------
