@@ -64,6 +64,9 @@ RATE = 2e-4
 """Per type, objects per pixel^2: ~6.6 objects expected in a 128 x 128 image."""
 SIMULATION_PRIOR_RUN = "sky@sim"
 """The name of skyscene's run under the scenes' own prior (``--calibration-prior simulation``)."""
+FREQUENCY_RUNS = {"skyscene": "sky-freq", SIMULATION_PRIOR_RUN: "sim-freq"}
+"""Rows of the skyscene runs scored with each detection's share of draws as its probability (the
+``frequency`` the bridge estimate of ``kernels.existence_odds`` replaces): the same run's baseline."""
 
 
 def simulation_prior():
@@ -182,9 +185,11 @@ def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, dra
         if swap_log is not None and run.betas is not None:
             swap_log.append((run.betas, run.swap_acceptance))
         summary = summarise_scene_posterior(run.samples, prior, min_probability=detect.MIN_REPORTED_PROBABILITY)
-        # the per-chain probabilities travel along (for --details: chain disagreement); scoring ignores them
-        detections.append([dict(detection_record(d), chain_probabilities=list(d.chain_probabilities))
-                           for d in summary.detections])
+        summary = detect.existence_probabilities(summary, run.samples, image, prior, seed)
+        # the per-chain probabilities and the share of draws travel along (for --details: chain
+        # disagreement; the frequency's own scores, FREQUENCY_RUN); scoring ignores them
+        detections.append([dict(detection_record(d), chain_probabilities=list(d.chain_probabilities),
+                                frequency=d.frequency, overlap=d.overlap) for d in summary.detections])
     return detections, (time.perf_counter() - start) / len(scenes), restarted
 
 
@@ -319,9 +324,16 @@ def main(argv: list[str] | None = None) -> int:
         results[SIMULATION_PRIOR_RUN] = score(scenes, sim_detections, sim_seconds, typed=True)
         details[SIMULATION_PRIOR_RUN] = sim_detections
         restarted[SIMULATION_PRIOR_RUN] = sim_restarted
+    # the same runs scored with the share of draws as the probability (the summary's own, before
+    # kernels.existence_odds): a same-run baseline of the existence probabilities
+    frequency_runs = {}
+    for name in list(details):
+        as_frequency = [[dict(d, probability=d["frequency"]) for d in found] for found in details[name]]
+        frequency_runs[FREQUENCY_RUNS[name]] = name
+        results[FREQUENCY_RUNS[name]] = score(scenes, as_frequency, results[name]["seconds_per_image"], typed=True)
     for name, (found, seconds) in classical.items():
         results[name] = score(scenes, found, seconds, typed=False)
-    calibrations = {name: calibration(results[name]["matches"]) for name in details}
+    calibrations = {name: calibration(results[name]["matches"]) for name in (*details, *frequency_runs)}
     table, gap = calibrations["skyscene"]
     report = {
         "scenes": len(scenes), "shape": list(SHAPE), "objects": sum(len(s["truth"]) for s in scenes),
@@ -341,6 +353,9 @@ def main(argv: list[str] | None = None) -> int:
         report["calibration_simulation_prior"], report["calibration_simulation_prior_max_gap"] = \
             calibrations[SIMULATION_PRIOR_RUN]
         report["calibration_simulation_prior_summary"] = calibration_summary(calibrations[SIMULATION_PRIOR_RUN][0])
+    report["calibration_frequency"] = {name: {"table": calibrations[name][0], "max_gap": calibrations[name][1],
+                                              "summary": calibration_summary(calibrations[name][0])}
+                                       for name in frequency_runs}
     if args.details:
         from experiments.cli_support import write_json
 
@@ -413,6 +428,9 @@ def format_report(report: dict) -> str:
         tables.append((f"{SIMULATION_PRIOR_RUN}: skyscene under the scenes' own prior, simulation_prior()",
                        report["calibration_simulation_prior"], report["calibration_simulation_prior_max_gap"],
                        report.get("calibration_simulation_prior_summary")))
+    for name, entry in report.get("calibration_frequency", {}).items():
+        tables.append((f"{name}: the same run, probability = share of draws with the detection (before "
+                       "kernels.existence_odds)", entry["table"], entry["max_gap"], entry["summary"]))
     for title, table, largest, summary in tables:
         lines += ["", f"calibration ({title}; all detections): bin, count, mean probability, fraction real, gap, "
                       "its standard error if calibrated (se_cal = sqrt(sum p(1-p))/n), the measured fraction's "

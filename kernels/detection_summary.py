@@ -83,6 +83,9 @@ class Detection(NamedTuple):
         leading axis is the chain when they have two or more leading axes; else one chain). Their mean is
         ``probability`` (every chain has as many draws); a detection held by one chain of ``M`` has
         ``probability = chain_probabilities[c] / M``.
+    frequency : the share of draws with a member (``probability`` as this module computes it; it stays when
+        ``kernels.existence_odds`` replaces ``probability`` by its bridge estimate).
+    overlap : the bridge's overlap in [0, 1] when ``probability`` is ``kernels.existence_odds``'s estimate.
     """
 
     type: str
@@ -99,6 +102,8 @@ class Detection(NamedTuple):
     angle_sd: float
     num_members: int
     chain_probabilities: tuple[float, ...] = ()
+    frequency: float | None = None
+    overlap: float | None = None
 
 
 class PosteriorSummary(NamedTuple):
@@ -108,12 +113,19 @@ class PosteriorSummary(NamedTuple):
     count_distribution : ``{"k": P(K = k)}`` for ``k = 0..max observed count``.
     count_mean : posterior mean of the number of objects.
     num_draws : ``S``, the number of posterior draws summarised (chains x draws).
+    member_slots : ``(D, S)`` int, per detection (in the order of ``detections``) and flattened draw, the
+        slot of the draw's compacted arrays that is the detection's member, -1 where the draw has none
+        (what ``kernels.existence_odds`` splits the draws by).
+    centres : ``(D, 3)`` the clusters' centres ``(x, y, size)``: the means over all members, as the
+        assignment's cost uses them.
     """
 
     detections: list[Detection]
     count_distribution: dict[str, float]
     count_mean: float
     num_draws: int
+    member_slots: np.ndarray | None = None
+    centres: np.ndarray | None = None
 
 
 def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence[str],
@@ -170,13 +182,18 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
             break
         labels = new_labels
 
+    num_clusters = labels.max() + 1 if labels.size else 0
     detections = [_describe(objects, labels == k, num_draws, type_names, angle_periods, num_chains)
-                  for k in range(labels.max() + 1 if labels.size else 0)]
-    detections = [d for d in detections if d.probability >= min_probability]
-    detections.sort(key=lambda d: (-d.probability, d.x, d.y))
+                  for k in range(num_clusters)]
+    members = np.full((num_clusters, num_draws), -1, np.int64)
+    members[labels, draw_of] = slot_of
+    centres = _cluster_means(objects, labels)
+    kept = [k for k in range(num_clusters) if detections[k].probability >= min_probability]
+    kept.sort(key=lambda k: (-detections[k].probability, detections[k].x, detections[k].y))
     hist = np.bincount(counts, minlength=1) / num_draws
     distribution = {str(k): float(p) for k, p in enumerate(hist)}
-    return PosteriorSummary(detections, distribution, float(counts.mean()), num_draws)
+    return PosteriorSummary([detections[k] for k in kept], distribution, float(counts.mean()), num_draws,
+                            members[kept].reshape(len(kept), num_draws), centres[kept].reshape(len(kept), 3))
 
 
 def summarise_scene_posterior(samples: Mapping[str, np.ndarray], prior: ScenePrior, **options) -> PosteriorSummary:
@@ -323,7 +340,7 @@ def _describe(objects: Mapping[str, np.ndarray], mask: np.ndarray, num_draws: in
     return Detection(
         type=str(type_names[best]), x=float(objects["x"][mask].mean()), y=float(objects["y"][mask].mean()),
         size=float(size.mean()), size2=float(size2.mean()), angle=float(angle),
-        probability=float(mask.sum() / num_draws),
+        probability=float(mask.sum() / num_draws), frequency=float(mask.sum() / num_draws),
         type_probabilities={str(name): float(p) for name, p in zip(type_names, type_probs)},
         x_sd=float(objects["x"][mask].std()), y_sd=float(objects["y"][mask].std()),
         size_sd=float(size.std()), angle_sd=float(angle_sd), num_members=int(mask.sum()),
