@@ -249,9 +249,10 @@ def _in_region(centre: Array, gate: float, x: Array, y: Array, size: Array) -> A
 
 def log_bridge_ratio(key: PRNGKey, prior: ScenePrior, image: Image | None, shape: tuple[int, int], scene: Scene,
                      cache: LikelihoodCache | None, g: ObjectProposals, centre: Array, member: Array,
-                     gate: float) -> Array:
+                     gate: float) -> tuple[Array, Array]:
     """``lambda`` (module docstring) of one draw ``scene`` for one detection: with ``member = -1`` (an
-    absent draw) at ``(scene, o)``, ``o ~ g``; else at ``(scene - o_member, o_member)``."""
+    absent draw) at ``(scene, o)``, ``o ~ g``; else at ``(scene - o_member, o_member)``; and whether the draw
+    lies in its side (``A_0``: no object in ``R``; ``A_1``: the member alone in ``R``)."""
     capacity = scene.active.shape[0]
     present = member >= 0
     free = jnp.argmin(scene.active).astype(jnp.int32)
@@ -279,8 +280,10 @@ def log_bridge_ratio(key: PRNGKey, prior: ScenePrior, image: Image | None, shape
         log_lik_change = jnp.where(present, -change, change)  # log L(x u o) - log L(x)
     lam = (log_lik_change + log_prior_change + jnp.log(count + 1.0)
            - _log_proposal(prior, g, o["kind"], o["x"], o["y"], o["size"], o["size2"], o["angle"]))
-    ok = (count < capacity) & _in_region(centre, gate, o["x"], o["y"], o["size"]) & ~jnp.any(others)
-    return jnp.where(ok & ~jnp.isnan(lam), lam, -jnp.inf)
+    inside = _in_region(centre, gate, o["x"], o["y"], o["size"])
+    lam = jnp.where((count < capacity) & inside & ~jnp.isnan(lam), lam, -jnp.inf)
+    # the draw is a draw of its side's q only when no other object lies in R (and a member does)
+    return lam, ~jnp.any(others) & (inside | ~present)
 
 
 def bridge_log_odds(absent: np.ndarray, present: np.ndarray, iterations: int = MAX_BRIDGE_ITERATIONS,
@@ -368,23 +371,29 @@ def existence_odds(key: PRNGKey, prior: ScenePrior, image: Image | None, samples
     chosen = _choose_draws(member_slots, pool, min_side)
     det_of = np.concatenate([np.full(c.size, d) for d, c in enumerate(chosen)])
     draw_of = np.concatenate(chosen)
-    lam = _evaluate(key, prior, image, shape, flat, counts, g, np.asarray(centres, np.float32), gate,
-                    det_of, draw_of, member_slots[det_of, draw_of])
-    log_odds, overlap = np.zeros(num), np.zeros(num)
+    lam, in_side = _evaluate(key, prior, image, shape, flat, counts, g, np.asarray(centres, np.float32), gate,
+                             det_of, draw_of, member_slots[det_of, draw_of])
+    log_odds, overlap = np.full(num, np.nan), np.zeros(num)
     num_absent, num_present = np.zeros(num, int), np.zeros(num, int)
     for d in range(num):
         mine = det_of == d
         present = member_slots[d, draw_of[mine]] >= 0
-        log_odds[d], overlap[d] = bridge_log_odds(lam[mine][~present], lam[mine][present])
-        num_absent[d], num_present[d] = int((~present).sum()), int(present.sum())
-    probability = expit(log_odds)
+        absent_ok, present_ok = in_side[mine] & ~present, in_side[mine] & present
+        num_absent[d], num_present[d] = int(absent_ok.sum()), int(present_ok.sum())
+        if num_present[d] == 0 and present.any() or num_absent[d] + num_present[d] == 0:
+            continue  # every present draw holds copies (or no draw is on a side): the frequency stands
+        log_odds[d], overlap[d] = bridge_log_odds(lam[mine][absent_ok], lam[mine][present_ok])
+        # Z(>= 1 in R) / Z(1 in R): the present draws' share with copies, a ratio within the present side
+        log_odds[d] += math.log(present.sum() / num_present[d]) if num_present[d] else 0.0
+    probability = np.where(np.isnan(log_odds), frequency, expit(np.nan_to_num(log_odds)))
     return ExistenceOdds(log_odds, probability, frequency, num_absent, num_present, overlap)
 
 
 def _evaluate(key: PRNGKey, prior: ScenePrior, image: Image | None, shape: tuple[int, int],
               flat: Mapping[str, np.ndarray], counts: np.ndarray, g: ObjectProposals, centres: np.ndarray,
-              gate: float, det_of: np.ndarray, draw_of: np.ndarray, member: np.ndarray) -> np.ndarray:
-    """``lambda`` of every (detection, draw) pair: each draw rendered once (``init_cache``, shared by the
+              gate: float, det_of: np.ndarray, draw_of: np.ndarray, member: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """``lambda`` of every (detection, draw) pair and whether the draw lies in its side: each draw rendered once (``init_cache``, shared by the
     detections evaluated on it), then the pairs in fixed-size compiled batches."""
     capacity = flat["x"].shape[1]
     img = None if image is None else jnp.asarray(image, jnp.float32)
@@ -410,9 +419,10 @@ def _evaluate(key: PRNGKey, prior: ScenePrior, image: Image | None, shape: tuple
     for b, idx in enumerate(batches(np.arange(total), BATCH)):
         cache = None if caches is None else jax.tree_util.tree_map(lambda a: a[position[idx]], caches)
         params = ObjectProposals(*(np.asarray(p)[det_of[idx]] for p in g))
-        out.append(np.asarray(step(keys[b * BATCH:(b + 1) * BATCH], img, sites(draw_of[idx]), cache, params,
-                                   centres[det_of[idx]], member[idx].astype(np.int32))))
-    return np.concatenate(out)[:total].astype(np.float64)
+        out.append(jax.device_get(step(keys[b * BATCH:(b + 1) * BATCH], img, sites(draw_of[idx]), cache, params,
+                                       centres[det_of[idx]], member[idx].astype(np.int32))))
+    lam = np.concatenate([o[0] for o in out])[:total].astype(np.float64)
+    return lam, np.concatenate([o[1] for o in out])[:total]
 
 
 _COMPILED: dict = {}

@@ -211,3 +211,18 @@ def test_detections_document_has_the_contract_fields():
     assert doc["width"] == 160 and doc["height"] == 120 and len(doc["objects"]) == 5
     assert doc["count_distribution"]["5"] == 0.5
     json.dumps(doc, allow_nan=False)
+
+
+def test_member_slots_and_centres_point_at_each_detections_members():
+    rng = np.random.default_rng(4)
+    samples = pack(known_posterior(), rng)
+    summary = summarise_detections(samples, TYPES, PERIODS)
+    assert summary.member_slots.shape == (5, 400) and summary.centres.shape == (5, 3)
+    for det, members, centre in zip(summary.detections, summary.member_slots, summary.centres):
+        draws = np.nonzero(members >= 0)[0]
+        assert draws.size / 400 == det.probability == det.frequency
+        slots = members[draws]
+        assert np.all(slots < samples["num_objects"][draws])
+        np.testing.assert_allclose(samples["x"][draws, slots].mean(), det.x, atol=1e-9)
+        np.testing.assert_allclose(centre, [samples[n][draws, slots].mean() for n in ("x", "y", "size")],
+                                   atol=1e-9)
