@@ -37,6 +37,9 @@ scores (the shipping detector); the simulation prior's table is the calibration 
 the run time (quiet: 3.75 against 7.37 s per image). ``--details`` records, per detection, each chain's fraction
 of draws holding it (``chain_probabilities``): a detection held by one chain of ``M`` for all its draws
 has probability ``1/M``, the mark of chains that disagree rather than of posterior uncertainty.
+``--existence-odds`` reports ``kernels.existence_odds``'s bridge-sampling estimate as each detection's
+probability and scores the share of draws too, from the same run (rows and tables ``sky-freq``,
+``sim-freq``); off by default, as measured (that module's docstring).
 """
 
 from __future__ import annotations
@@ -65,8 +68,11 @@ RATE = 2e-4
 SIMULATION_PRIOR_RUN = "sky@sim"
 """The name of skyscene's run under the scenes' own prior (``--calibration-prior simulation``)."""
 FREQUENCY_RUNS = {"skyscene": "sky-freq", SIMULATION_PRIOR_RUN: "sim-freq"}
-"""Rows of the skyscene runs scored with each detection's share of draws as its probability (the
-``frequency`` the bridge estimate of ``kernels.existence_odds`` replaces): the same run's baseline."""
+"""With ``--existence-odds``, rows of the skyscene runs scored with each detection's share of draws as its
+probability (the ``frequency`` the bridge estimate of ``kernels.existence_odds`` replaces): the same run's
+baseline."""
+EXISTENCE_ODDS_STREAM = 0x0DD5
+"""``fold_in`` tag of the key of ``--existence-odds``'s proposals (apart from the sampler's keys)."""
 
 
 def simulation_prior():
@@ -149,16 +155,18 @@ def _inside_fraction(obj: dict) -> float:
 def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, draws: int, thin: int,
                  progress: bool, moves: dict[str, float] | None = None, restart: bool = True,
                  prior=None, replicas: int = 1, swap_every: int = 10, min_beta: float = 0.3,
-                 swap_log: list | None = None) -> tuple[list[list[dict]], float, int]:
+                 swap_log: list | None = None, existence_odds: bool = False) -> tuple[list[list[dict]], float, int]:
     """Detections of every scene (one compiled sampler for all scenes), the wall time per image and the
     number of warm-up restarts of stuck chains made (``restart``: as ``skyscene detect`` does). ``prior``:
     a given prior, passed as ``skyscene detect --prior`` passes one (``detect.prepare``); by default the
-    detector's default prior for the image."""
+    detector's default prior for the image. ``existence_odds``: each detection's probability is
+    ``kernels.existence_odds``'s bridge estimate (the share of draws stays as ``frequency``)."""
     import jax
 
     from experiments import detect
     from experiments.sequential_sampler import SequentialSampler
     from kernels.detection_summary import detection_record, summarise_scene_posterior
+    from kernels.existence_odds import with_existence_odds
 
     start = time.perf_counter()
     prepared = [detect.prepare(s["image"], prior=prior) for s in scenes]
@@ -185,7 +193,9 @@ def run_skyscene(scenes: list[dict], *, seed: int, chains: int, warmup: int, dra
         if swap_log is not None and run.betas is not None:
             swap_log.append((run.betas, run.swap_acceptance))
         summary = summarise_scene_posterior(run.samples, prior, min_probability=detect.MIN_REPORTED_PROBABILITY)
-        summary = detect.existence_probabilities(summary, run.samples, image, prior, seed)
+        if existence_odds:
+            summary = with_existence_odds(jax.random.fold_in(jax.random.PRNGKey(seed), EXISTENCE_ODDS_STREAM), prior,
+                                          np.asarray(image, np.float32), run.samples, summary)
         # the per-chain probabilities and the share of draws travel along (for --details: chain
         # disagreement; the frequency's own scores, FREQUENCY_RUN); scoring ignores them
         detections.append([dict(detection_record(d), chain_probabilities=list(d.chain_probabilities),
@@ -281,6 +291,10 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"iterations between replica swap rounds (default {detect.SWAP_EVERY})")
     parser.add_argument("--min-beta", type=float, default=detect.MIN_BETA,
                         help=f"the initial ladder's lowest likelihood power (default {detect.MIN_BETA})")
+    parser.add_argument("--existence-odds", action="store_true",
+                        help="probabilities from kernels.existence_odds (bridge-sampling Bayes factors of adding or "
+                             "deleting each detection) instead of the share of draws; the share of draws is then "
+                             "scored too, as the same run's sky-freq / sim-freq rows and tables")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--details", default=None, metavar="PATH",
                         help="also write every scene's true objects and skyscene's detections to this JSON file")
@@ -310,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
         sky_detections, sky_seconds, restarted = run_skyscene(
             scenes, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws // args.thin,
             thin=args.thin, progress=not args.json, moves=moves, restart=not args.no_restart, **tempering,
-            swap_log=swaps["skyscene"])
+            swap_log=swaps["skyscene"], existence_odds=args.existence_odds)
     results = {"skyscene": score(scenes, sky_detections, sky_seconds, typed=True)}
     restarted = {"skyscene": restarted}
     details = {"skyscene": sky_detections}
@@ -320,14 +334,15 @@ def main(argv: list[str] | None = None) -> int:
             sim_detections, sim_seconds, sim_restarted = run_skyscene(
                 scenes, seed=args.seed, chains=args.chains, warmup=args.warmup, draws=args.draws // args.thin,
                 thin=args.thin, progress=not args.json, moves=moves, restart=not args.no_restart,
-                prior=simulation_prior(), **tempering, swap_log=swaps[SIMULATION_PRIOR_RUN])
+                prior=simulation_prior(), **tempering, swap_log=swaps[SIMULATION_PRIOR_RUN],
+                existence_odds=args.existence_odds)
         results[SIMULATION_PRIOR_RUN] = score(scenes, sim_detections, sim_seconds, typed=True)
         details[SIMULATION_PRIOR_RUN] = sim_detections
         restarted[SIMULATION_PRIOR_RUN] = sim_restarted
     # the same runs scored with the share of draws as the probability (the summary's own, before
     # kernels.existence_odds): a same-run baseline of the existence probabilities
     frequency_runs = {}
-    for name in list(details):
+    for name in list(details) if args.existence_odds else ():
         as_frequency = [[dict(d, probability=d["frequency"]) for d in found] for found in details[name]]
         frequency_runs[FREQUENCY_RUNS[name]] = name
         results[FREQUENCY_RUNS[name]] = score(scenes, as_frequency, results[name]["seconds_per_image"], typed=True)

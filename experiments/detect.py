@@ -78,8 +78,6 @@ SWAP_EVERY = 10
 MIN_BETA = 0.2
 """The initial geometric ladder's lowest likelihood power (adapted in warm-up towards 30% swap acceptance)."""
 RHAT_LIMIT = 1.01
-EXISTENCE_ODDS_STREAM = 0x0DD5
-"""``fold_in`` tag of the key of the existence-odds proposals (apart from the sampler's keys)."""
 MIN_REPORTED_PROBABILITY = 0.01
 """Detections rarer than this (transient births) are left out of ``detections.json``."""
 
@@ -526,7 +524,6 @@ def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
     # the occupancy map comes from kernels.occupancy (windowed rasterisation), not a full render per draw
     idata = to_inference_data(mcmc, occupancy=False)
     summary = summarise_scene_posterior(samples, prior, min_probability=MIN_REPORTED_PROBABILITY)
-    summary = existence_probabilities(summary, samples, image, prior, seed)
     shape = tuple(image.shape[:2])
     occupancy = occupancy_map(prior, samples, shape)
     seconds = time.perf_counter() - start
@@ -536,18 +533,6 @@ def detect(image: np.ndarray, prior, *, seed: int = 0, chains: int = DEFAULT_CHA
                                    tempering=tempering_dict(mcmc))
     document = detections_document(summary, shape, diagnostics)
     return DetectionResult(document, summary, samples, occupancy, idata, diagnostics, np.asarray(image), prior, seconds)
-
-
-def existence_probabilities(summary, samples: Mapping[str, np.ndarray], image: np.ndarray, prior, seed: int):
-    """The summary with each detection's probability the bridge-sampling estimate from the local odds of
-    adding or deleting it (``kernels.existence_odds``; the share of draws stays as ``frequency``), not the
-    share of draws that hold it, which chains stuck with or without the object quantise."""
-    import jax
-
-    from kernels.existence_odds import with_existence_odds
-
-    return with_existence_odds(jax.random.fold_in(jax.random.PRNGKey(seed), EXISTENCE_ODDS_STREAM), prior,
-                               np.asarray(image, np.float32), samples, summary)
 
 
 def tempering_dict(run) -> dict | None:

@@ -18,10 +18,14 @@ region ``R = {o : [(x_o - c_x)^2 + (y_o - c_y)^2 + (s_o - c_s)^2] / c_s^2 <= gat
 matching gate. ``A_1`` is the set of scenes with exactly one object in ``R`` ("present"), ``A_0`` the
 scenes with none ("absent"); ``Z_1, Z_0`` their posterior masses, and the existence probability is
 ``Z_1 / (Z_0 + Z_1)`` (scenes with two objects in ``R`` are copies, which the summary counts once; they
-are neither side here). The draws the summary assigns a member of ``d`` are the present draws, the
-others the absent ones; a present draw whose member has another object of its scene in ``R`` beside it,
-or an absent draw with an object in ``R`` (matched to another cluster), lies outside ``A_1`` / ``A_0``
-and gets weight 0 below (the indicators).
+are neither side of the bridge). The draws the summary assigns a member of ``d`` are the present draws,
+the others the absent ones; a present draw whose member has another object of its scene in ``R`` beside
+it (a stacked copy, which the summary merges), or an absent draw with an object in ``R`` (matched to
+another cluster), lies in neither ``A_1`` nor ``A_0`` and is left out of the bridge. The copies come
+back as a ratio inside the present side: ``Z(>= 1 in R) = Z_1 * n_present / n_single``, the present
+draws' count over those with the member alone (a consistent estimate of ``Z(>= 1) / Z(= 1)``, from draws
+that all hold the object, so chains stuck without it do not bias it). Where every present draw holds
+copies the bridge has no present side and the frequency is kept.
 
 The bridge between them
 -----------------------
@@ -72,6 +76,29 @@ two sides to overlap: ``g`` covers the members (widened fit), and the likelihood
 object to an absent scene is not negligible. It is when the absent scenes explain the same pixels by
 another object (an alternative explanation, another cluster); then both averages are small and
 dominated by rare draws, and ``ExistenceOdds.overlap`` (the bridge's effective share, below) says so.
+
+Measured: not the detector's probability
+----------------------------------------
+``python -m experiments.bench_detection --existence-odds`` (40 scenes, seed 0) scores this estimate and the
+share of draws from the same run. Default prior: F1 0.962 (0.979 with the frequency), largest calibration
+gap 0.671 (0.462), ECE 0.048 (0.036), middle bins 0.1-0.9 pooled 16 detections at mean p 0.439 with 0.188
+real (38 at 0.243 / 0.105). Under the scenes' own prior: F1 0.945 (0.969), gap 0.878 (0.507), ECE 0.075
+(0.049), middle 10 at 0.450 / 0.300 (35 at 0.333 / 0.229). The estimate is decisive -- the local odds of
+one object are ``e^{+-5}`` or more -- and moves the frequency's middle detections to ~0 or ~1, but its
+choice is often wrong: of the detections with frequency < 0.5 it puts at >= 0.5, 25% are real (default
+prior, 12) and 42% (simulation prior, 19). Why: the bridge needs draws of ``pi`` restricted to each side,
+and a chain stuck in a local mode gives draws of a local mode of one side, where the *other* objects
+differ (the region explained by one object in three chains, by two in the fourth). Adding ``o`` to the
+three chains' scenes gains little (its pixels are explained), deleting it from the fourth's loses a lot
+(its context was built around it), so both sides are right about their own context and the bridge
+(overlap 0.05-0.3 for most of them) reports the context of whichever side it weighs more. The frequency
+fails the same way, but its errors are bounded by ``1/M`` steps; these are not. Gating on the overlap
+(the frequency below a threshold) did not beat the frequency at any threshold 0.1-0.7 under the
+simulation prior. Where the two sides do overlap (>= 0.5) the estimate is the better one: of the
+frequency's middle detections, default prior 13 at mean frequency 0.195 get mean p 0.089 with 0.077 real
+(10 put below 0.1, one of them real); simulation prior 8 at 0.175 get 0.229, 0.250 real -- too few to
+ship a rule on. Below 0.5: 25 at 0.268 -> 0.461, 0.120 real; 27 at 0.380 -> 0.585, 0.222 real. And the
+exact cases of ``tests/test_existence_odds.py`` hold (stuck chains, frequency 0.25, exact 0.64).
 
 The proposal ``g``
 ------------------

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from experiments.bench_detection import SIMULATION_PRIOR_RUN, calibration, format_report
+from experiments.bench_detection import SIMULATION_PRIOR_RUN, calibration, calibration_summary, format_report
 from experiments.detection_metrics import ImageMatch
 
 
@@ -32,3 +32,17 @@ def test_report_prints_both_calibration_tables_with_their_own_gaps():
     assert "skyscene 1, sky@sim 2" in text
     del report["calibration_simulation_prior"]
     assert f"calibration ({SIMULATION_PRIOR_RUN}" not in format_report(report)
+
+
+def test_report_prints_the_same_runs_frequency_tables():
+    default, default_matches = run_scores([0.15, 0.95], [False, True])
+    table, gap = calibration(default_matches)
+    freq_table, freq_gap = calibration(run_scores([0.35, 0.95], [False, True])[1])
+    report = {"scenes": 1, "shape": [128, 128], "objects": 2, "occluded_objects": 0, "difficult_objects": 0,
+              "settings": {"restarts": []}, "chains_restarted": {"skyscene": 0},
+              "detectors": {"skyscene": default}, "calibration": table, "calibration_max_gap": gap,
+              "calibration_frequency": {"sky-freq": {"table": freq_table, "max_gap": freq_gap,
+                                                     "summary": calibration_summary(freq_table)}}}
+    text = format_report(report)
+    assert "calibration (sky-freq: the same run" in text
+    assert "largest gap to the diagonal: 0.150" in text and "largest gap to the diagonal: 0.350" in text
