@@ -117,11 +117,11 @@ from typing import Mapping, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.special import expit
+from scipy.special import expit, logsumexp
 
 from kernels.detection_summary import DEFAULT_GATE, PosteriorSummary
 from model.prior import ScenePrior, log_prior, type_table
-from model.render import coverage, owner_from_coverage, pixel_centres
+from model.render import coverage, owner_from_coverage
 from model.scene import SLOT_FIELDS, Scene
 from model.types import Array, Image, PRNGKey
 from model.window import LikelihoodCache, bounding_boxes, fixed_window_change, init_cache
@@ -172,8 +172,10 @@ class ExistenceOdds(NamedTuple):
     probability : (D,) ``Z_1 / (Z_0 + Z_1)``.
     frequency : (D,) share of draws with a member (the summary's probability).
     num_absent, num_present : (D,) draws evaluated on each side.
-    overlap : (D,) the bridge's overlap ``sum over both sides of 4 s_0 s_1 r e^l / (s_1 e^l + s_0 r)^2 / n``
-        (1: the two sides' values agree, 0: no draw of either side is plausible under the other).
+    overlap : (D,) the bridge's overlap, the mean over the draws of both sides of
+        ``4 s_0 s_1 x / (s_1 x + s_0)^2``, ``x = e^lambda / r``: in [0, 1] (1 at ``x = s_0 / s_1``), near 0
+        when every draw's ``lambda`` lies far from ``log r`` on either side (no draw of one side is
+        plausible under the other); 0 with one side empty.
     """
 
     log_odds: np.ndarray
@@ -317,8 +319,6 @@ def bridge_log_odds(absent: np.ndarray, present: np.ndarray, iterations: int = M
                     tolerance: float = 1e-10) -> tuple[float, float]:
     """Meng & Wong's optimal bridge ``log r`` (``r -> Z_1 / Z_0``) from the ``lambda`` values of the absent
     and present draws (module docstring), and the bridge's overlap in [0, 1]."""
-    from scipy.special import logsumexp
-
     l0 = np.asarray(absent, np.float64)
     l1 = np.asarray(present, np.float64)
     n0, n1 = l0.size, l1.size
@@ -369,7 +369,8 @@ def _choose_draws(member_slots: np.ndarray, pool: int, min_side: int) -> list[np
 
 
 def existence_odds(key: PRNGKey, prior: ScenePrior, image: Image | None, samples: Mapping[str, np.ndarray],
-                   member_slots: np.ndarray, centres: np.ndarray, *, gate: float = DEFAULT_GATE, shape=None,
+                   member_slots: np.ndarray, centres: np.ndarray, *, gate: float = DEFAULT_GATE,
+                   shape: tuple[int, int] | None = None,
                    pool: int = POOL_DRAWS, min_side: int = MIN_SIDE_DRAWS) -> ExistenceOdds:
     """Bridge-sampling existence probabilities of detections (module docstring).
 
