@@ -83,7 +83,10 @@ Measured: not the detector's probability
 share of draws from the same run. Default prior: F1 0.962 (0.979 with the frequency), largest calibration
 gap 0.671 (0.462), ECE 0.048 (0.036), middle bins 0.1-0.9 pooled 16 detections at mean p 0.439 with 0.188
 real (38 at 0.243 / 0.105). Under the scenes' own prior: F1 0.945 (0.969), gap 0.878 (0.507), ECE 0.075
-(0.049), middle 10 at 0.450 / 0.300 (35 at 0.333 / 0.229). The estimate is decisive -- the local odds of
+(0.049), middle 10 at 0.450 / 0.300 (35 at 0.333 / 0.229). On 120 scenes (``--scenes 120``): default
+prior F1 0.953 (0.965), gap 0.671 (0.876, a one-detection bin), ECE 0.056 (0.036), middle 32 at 0.349 /
+0.125 (98 at 0.247 / 0.122); scenes' prior F1 0.950 (0.965), gap 0.677 (0.518), ECE 0.063 (0.034),
+middle 25 at 0.497 / 0.280 (109 at 0.336 / 0.220). The estimate is decisive -- the local odds of
 one object are ``e^{+-5}`` or more -- and moves the frequency's middle detections to ~0 or ~1, but its
 choice is often wrong: of the detections with frequency < 0.5 it puts at >= 0.5, 25% are real (default
 prior, 12) and 42% (simulation prior, 19). Why: the bridge needs draws of ``pi`` restricted to each side,
