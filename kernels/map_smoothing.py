@@ -129,6 +129,58 @@ weighted RMS position error (px, frames 1..29; the pass does not move it):
   .650 / .957 / .846 / .720 / .583 / .800 / .900 / .923 / .593 (mean .775; better on 4, worse on 5),
   log m higher on all nine, 11-20 s per flight. More likelihood, no clear F1: the pass climbs within
   the compensating mode.
+
+Joint climb of path and map (session 13, diagnosis only; a deterministic greedy ascent, an upper bound on
+what an MCMC version could find; the truth enters the scores only; scratch scripts, not in the product)
+-----------------------------------------------------------------------------------------------------
+From the best particle after the pass above (800 x 4, own path), rounds of: (1) every frame's pose
+(1..29, frame 0 fixed) by a compass search of ``sum_c log m`` over all frames given the map plus the
+constant-velocity path prior (velocities integrated out), two Gauss-Seidel sweeps, steps 0.1 px / 1e-3
+rad halving; (2) every candidate stack (an object alone, with one overlapping neighbour, or with its two
+most-overlapping ones: overlap depth > 0.3 x the smaller circumradius) replaced by ONE object refitted by
+a compass ascent of ``sum_c log m`` over ALL frames (circle and square, two starts each), accepted
+greedily when the exact gain in ``sum_c log m`` + the Poisson prior's change is positive on the current
+world; then this pass (800 x 4) at the new path. Map F1 of the pass's output after each round (round 0
+= the pass alone); for flights 0 / 3 / 4 / 8 rounds 4-6 (the best particle's world scored alone):
+
+    flight          0     1     2     3     4     5     6     7     8    mean
+    round 0      .703  1.00  .741  .643  .636  .857  .667  .828  .621   .744
+    round 1      .897  .917  .800  .783  .700  .923  .842  .960  .750   .841
+    round 2      .839  1.00  .880  .783  .800  .923  .889  1.00  .720   .870
+    round 3      .867  .957  .846  .750  .800  .923  .947  1.00  .720   .868
+    round 6      .903              .720  .800                    .750
+    log m r0    34047 56941 63946 83610 73752 82600 76178 78659 67608   (nats - 600,000)
+    log m r3    78805 75578 80942 87117 83810 86916 84380 86412 81998   (truth at the true path
+    log m r6    82533             87370 86541                   82790    88522-89291)
+    path r0      .165  .125  .161  .134  .063  .143  .244  .069  .083   (RMS px, frames 1..29)
+    path r3      .082  .121  .139  .110  .047  .051  .184  .053  .056
+    path r6      .072              .110  .047                    .051
+
+* The gain is the map step's, not the alternation's: the same rounds without the pose step give F1
+  .867 / .750 / .762 / .783 on flights 0 / 3 / 4 / 8 at round 3 (joint: .867 / .750 / .800 / .720),
+  log m 74-10,600 nats lower. Most accepted replacements are single objects refitted over all
+  frames (+8,477 / +5,583 / +4,733 nats on flight 0's first three, +4,355 on flight 8's), the rest
+  2-3 -> 1 merges. The pose step lowers the path error (above) and raises log m, but F1 no more.
+* It stalls on flights 3, 4, 8 (round 6: +107 to +616 nats, F1 no higher than at round 2, path error
+  flat). What is left (flights 0 / 3 / 4 / 8 after round 6: 3 / 5 / 3 / 3 false and 0 / 2 / 1 / 3
+  missed objects):
+  (a) duplicate pieces beside a matched true object: their best merge (on flight 0 it lands 0.04-0.4
+  px from the true object's centre) loses 1,362 / 1,449 / 2,566 nats on flight 0 and 496 / 402 on
+  flight 4 at the climbed path, but -387 / +6,688 / +1,708 and +697 / +245 at the true path (map
+  held); re-fitting every frame's pose after the merge (three sweeps) does not recover it (-1,259 to
+  -2,527 on flight 0): the path's remaining 0.05-0.11 px error is held by the whole map, not one stack; the
+  truth at the climbed path is still 18,000-33,000 nats below the climbed map (given the true world
+  the same pose step reaches 0.022-0.027 px, 0.077 on flight 3; a rigid move of map and path together,
+  frame 0 fixed, gains 0-11 nats, so it is not a gauge drift); (b) clusters of 2-3 overlapping true
+  objects (flight 3's three circles carry four unmatched pieces, a circle and three squares, beside
+  two matched ones; flight 8's two circles are missed and a small circle is two squares; flight 4's
+  two squares have a third piece): one object cannot explain them, a k -> m refit could; (c) objects
+  at the flight's edge seen in 4-7 frames. The pass after the map step re-adds pieces (1-3 objects) and
+  sometimes costs F1 (flight 0 round 3, best particle: .897 -> .839).
+* So: an exact all-frames refit move (one object, and a stack of 2-3 merged into one) is the largest
+  F1 gain measured on these states (mean .868 from .744 as a greedy bound); per-frame pose moves in
+  the pass are not worth building for F1; reaching 0.9 on every flight needs moves of the path that
+  are not per-frame given the map, and k -> m refits of clusters.
 """
 
 from __future__ import annotations
