@@ -120,6 +120,7 @@ from typing import Mapping, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.scipy.stats import norm
 from scipy.special import expit, logsumexp
 
 from kernels.detection_summary import DEFAULT_GATE, PosteriorSummary
@@ -239,13 +240,7 @@ def _wrapped_log_normal(theta: Array, mean: Array, sd: Array, period: Array) -> 
     """Log density on ``[0, period)`` of ``N(mean, sd)`` wrapped modulo ``period`` (5 wraps; sd <= period/3)."""
     p = jnp.where(period > 0, period, 1.0)
     shifts = jnp.arange(-2, 3, dtype=jnp.float32) * p
-    z = (theta + shifts - mean) / sd
-    return jax.scipy.special.logsumexp(-0.5 * z * z) - jnp.log(sd) - 0.5 * math.log(2 * math.pi)
-
-
-def _log_normal(value: Array, mean: Array, sd: Array) -> Array:
-    z = (value - mean) / sd
-    return -0.5 * z * z - jnp.log(sd) - 0.5 * math.log(2 * math.pi)
+    return jax.scipy.special.logsumexp(norm.logpdf(theta + shifts, mean, sd))
 
 
 def _log_proposal(prior: ScenePrior, g: ObjectProposals, kind: Array, x: Array, y: Array, size: Array,
@@ -253,9 +248,9 @@ def _log_proposal(prior: ScenePrior, g: ObjectProposals, kind: Array, x: Array, 
     """``log g(o)`` for one detection's parameters ``g`` (leaves of shape ``(M,)`` / scalars)."""
     tab = type_table(prior)
     period = jnp.asarray(tab["angle_period"])[kind]
-    lp = g.log_type[kind] + _log_normal(x, g.x, g.x_sd) + _log_normal(y, g.y, g.y_sd)
-    lp = lp + _log_normal(size, g.size[kind], g.size_sd[kind])
-    lp = lp + jnp.where(jnp.asarray(tab["has_size2"])[kind], _log_normal(size2, g.size2[kind], g.size2_sd[kind]), 0.0)
+    lp = g.log_type[kind] + norm.logpdf(x, g.x, g.x_sd) + norm.logpdf(y, g.y, g.y_sd)
+    lp = lp + norm.logpdf(size, g.size[kind], g.size_sd[kind])
+    lp = lp + jnp.where(jnp.asarray(tab["has_size2"])[kind], norm.logpdf(size2, g.size2[kind], g.size2_sd[kind]), 0.0)
     return lp + jnp.where(period > 0, _wrapped_log_normal(angle, g.angle[kind], g.angle_sd[kind], period), 0.0)
 
 
