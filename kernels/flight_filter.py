@@ -375,10 +375,11 @@ FRAME_ZERO_KEY = 2**30
 """``fold_in`` index of the key that prepares frame 0 (frames use ``0 .. T-1``)."""
 
 # Exploration move schedule (indices into the switch in ``_explore_step``).
-BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH, MERGE, SPLIT = range(9)
+BIRTH, DEATH, LOCATION, SIZE, ANGLE, JUMP, MORPH, MERGE, SPLIT, REFIT = range(10)
 EXPLORE_LOG_WEIGHTS = tuple(math.log(p) for p in (0.2, 0.2, 0.22, 0.1, 0.08, 0.12, 0.08))
 """Relative probabilities of the exploration moves up to ``MORPH``; merge and split, when on, each weigh
-``FlightFilterConfig.merge_split_weight`` (equally often: their ratios assume it)."""
+``FlightFilterConfig.merge_split_weight`` (equally often: their ratios assume it), the one-object refit
+``FlightFilterConfig.refit_weight``."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -438,6 +439,11 @@ class FlightFilterConfig:
         default: at 0.06 bench_flight's six flights (seeds 0 and 3) gave map F1 0.722 -> 0.776 mean but
         pose RMSE worse on four (flight 3: 0.146 -> 0.61 px) and log evidence lower on four; at 0.03
         F1 0.681 (Options weighed).
+    refit_weight : relative probability of the one-object refit (``REFIT``: an object replaced by one drawn
+        around the ascent of its own pixels, ``_explore_step``); 0 (the default) leaves it out.
+    refit_all_frames : score the refits' ascents (merge, split, one-object refit) on every lag frame
+        (``kernels.refit_merge``: the all-frames change of ``sum_c log m``; the final pass's choice,
+        ``kernels.map_smoothing``), not on the newest frame only (the default).
     refit_merge_sd : ``S``, the refitted merge's perturbation sd around its mode (px, px, size units, rad;
         ``kernels.refit_merge``): any value keeps the move exact; the prior-recovery test widens it so
         the move is accepted without a likelihood.
@@ -487,6 +493,8 @@ class FlightFilterConfig:
     fitted_candidates: int = 64
     merge_split_weight: float = 0.0
     refit_merge_sd: tuple[float, float, float, float] = refit_merge.PERTURBATION_SD
+    refit_weight: float = 0.0
+    refit_all_frames: bool = False
 
     def __post_init__(self) -> None:
         if self.prior.intensity is not None:
@@ -499,19 +507,25 @@ class FlightFilterConfig:
             raise ValueError("particle_chunk must be >= 0")
         if not 0 < self.fitted_birth_fraction < 1:
             raise ValueError("fitted_birth_fraction must lie in (0, 1)")
-        if self.merge_split_weight < 0:
-            raise ValueError("merge_split_weight must be >= 0")
+        if self.merge_split_weight < 0 or self.refit_weight < 0:
+            raise ValueError("merge_split_weight and refit_weight must be >= 0")
         if not 0 < self.target_ess < 1 or not 0 < self.resample_threshold <= 1:
             raise ValueError("target_ess must lie in (0, 1) and resample_threshold in (0, 1]")
         object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
 
     @property
+    def explore_moves(self) -> tuple[int, ...]:
+        """The exploration's moves that are on (``BIRTH .. MORPH``, then ``MERGE`` and ``SPLIT`` when
+        ``merge_split_weight > 0``, ``REFIT`` when ``refit_weight > 0``), in switch order."""
+        return (tuple(range(MERGE)) + ((MERGE, SPLIT) if self.merge_split_weight > 0 else ())
+                + ((REFIT,) if self.refit_weight > 0 else ()))
+
+    @property
     def explore_log_weights(self) -> tuple[float, ...]:
-        """Log relative probabilities of the exploration's moves (``BIRTH .. MORPH``, then ``MERGE`` and
-        ``SPLIT`` when ``merge_split_weight > 0``)."""
-        if self.merge_split_weight == 0:
-            return EXPLORE_LOG_WEIGHTS
-        return EXPLORE_LOG_WEIGHTS + (math.log(self.merge_split_weight),) * 2
+        """Log relative probabilities of ``explore_moves``, in their order."""
+        extra = (((math.log(self.merge_split_weight),) * 2 if self.merge_split_weight > 0 else ())
+                 + ((math.log(self.refit_weight),) if self.refit_weight > 0 else ()))
+        return EXPLORE_LOG_WEIGHTS + extra
 
     @property
     def dilation(self) -> float:
@@ -1200,6 +1214,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
     # changing owner costs ~ (contrast / noise)^2 / 2 ~ 100 nats
     scale = jnp.asarray(LOCAL_SCALE_FACTORS, jnp.float32)[
         jax.random.randint(jax.random.fold_in(select_key, 1), (), 0, len(LOCAL_SCALE_FACTORS))]
+    valid = _lag_valid(config, t)
 
     def propose_object():
         return draw_birth_object(jax.random.fold_in(ks[9], 13), config, proposal)
@@ -1360,22 +1375,33 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         choose = jnp.log(1.0 / jnp.maximum(n_i, 1) + 1.0 / jnp.maximum(n_j, 1))
         return math.log(2.0) - choose + log_q_over_f(wd, i) + log_q_over_f(wd, j)
 
-    def merged_mode(wd, rest, pieces, kind):
-        """``mu``: the refitted mode of one object of type ``kind``, ascended from the start of the pieces
-        (slots ``pieces`` of ``wd``) against ``rest``, the world without them (``kernels.refit_merge``: the
-        background's pixels and statistics of the current frame and the frozen ones): a function of
-        ``rest``, the pieces and the data only, so merge and split compute the same ``mu`` for the same pair."""
+    def refit_context(rest):
+        """The refits' score context given ``rest``, the world the move leaves untouched
+        (``kernels.refit_merge``): the background's pixels and statistics of the frames scored (every
+        rendered lag frame with ``refit_all_frames``, else the current one) plus the frozen ones, in the
+        current frame's coordinates. The same on both sides of a move: ``rest`` is."""
+        used = rendered if config.refit_all_frames else 1
+        p, cap = config.window, world.active.shape[0]
+        z = lag_frames[-used:, p:p + h, p:p + w]
+        poses = part.lag_poses[-used:]
+        on = valid[-used:]
+        free = jax.vmap(lambda row: frame_owner_slots(config, rest, _pose_of(row)))(poses) == cap
+        mask = (free & on[:, None, None]).astype(jnp.float32)[..., None]
+        frozen = part.frozen_stats
+        background = ComponentStatistics(frozen.n[cap:] + jnp.sum(mask),
+                                         frozen.s1[cap:] + jnp.sum(mask * z, axis=(0, 1, 2)),
+                                         frozen.s2[cap:] + jnp.sum(mask * z * z, axis=(0, 1, 2)))
+        return refit_merge.RefitContext(free, background, z, poses, part.lag_poses[-1], on)
+
+    def merged_modes(wd, rest, pieces):
+        """``(mu, log p)``: the refitted modes of one object of each type, ascended from the start of the
+        pieces (slots ``pieces`` of ``wd``) against ``rest``, the world without them (``refit_context``),
+        and the type choice (``kernels.refit_merge.typed_modes``): a function of ``rest``, the pieces and
+        the data only, so merge and split compute the same ones for the same pair."""
         fx, fy = world_to_frame(pose_t, (h, w), wd.x[pieces], wd.y[pieces])
         kinds = wd.kind[pieces]
-        start = refit_merge.stack_start(prior, kind, fx, fy, kinds, wd.size[pieces], frame_angle(kinds, wd.angle[pieces]))
-        p, cap = config.window, world.active.shape[0]
-        z = lag_frames[-1][p:p + h, p:p + w]
-        free = frame_owner_slots(config, rest, pose_t) == cap
-        mask = free.astype(jnp.float32)[..., None]
-        frozen = part.frozen_stats
-        background = ComponentStatistics(frozen.n[cap:] + jnp.sum(mask), frozen.s1[cap:] + jnp.sum(mask * z, axis=(0, 1)),
-                                         frozen.s2[cap:] + jnp.sum(mask * z * z, axis=(0, 1)))
-        return refit_merge.refit(prior, refit_merge.RefitContext(free, background, z), kind, start)
+        return refit_merge.typed_modes(prior, refit_context(rest), fx, fy, kinds, wd.size[pieces],
+                                       frame_angle(kinds, wd.angle[pieces]))
 
     def merge():
         """Two overlapping recent objects ``i, j`` (a stack of fragments) become one object ``c`` at the
@@ -1385,10 +1411,10 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         Choice: ``i`` uniform among the ``K`` recent objects, ``j`` uniform among the ``n_i`` recent
         objects whose bounding disc meets ``i``'s; the unordered pair is chosen with probability
         ``(1/n_i + 1/n_j) / K`` (either may be picked first; ``n_i``, ``n_j`` counted in the two-object
-        state). ``c``'s type ``k ~ lambda_k / Lambda`` and depth ``d ~ U(0, 1)``, then ``theta = (x, y,
-        size, angle) ~ N(mu(i, j, k), S^2)``, ``mu`` the deterministic ascent of ``merged_mode`` (no
-        Jacobian: ``c`` is drawn with a density), so ``q_m(c | i, j) = (lambda_k / Lambda) N(theta; mu,
-        S^2)``; ``c`` takes ``i``'s slot, ``j``'s is freed. The reverse, ``split``, picks ``c`` uniformly
+        state). ``c``'s type ``k ~ p(k | i, j)`` (the two ascents' scores, ``merged_modes``) and depth
+        ``d ~ U(0, 1)``, then ``theta = (x, y, size, angle) ~ N(mu_k(i, j), S^2)``, ``mu_k`` the
+        deterministic ascent of ``merged_modes`` (no Jacobian: ``c`` is drawn with a density), so
+        ``q_m(c | i, j) = p(k | i, j) N(theta; mu_k, S^2)``; ``c`` takes ``i``'s slot, ``j``'s is freed. The reverse, ``split``, picks ``c`` uniformly
         among the ``K - 1`` recent objects of the merged state and draws both pieces from the birth
         proposal ``q``: the unordered pair has density ``2 q(i) q(j) / (K - 1)``. With the Poisson
         density ``Lambda^K prod f(nu) L`` (as for births), ``g = log(q / f)`` (``_log_birth_density``,
@@ -1403,18 +1429,18 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         near_i = neighbours(world, radius, i, recent)
         j = jax.random.categorical(ks[1], jnp.where(near_i, 0.0, -jnp.inf))
         k_kind, k_depth, k_theta = jax.random.split(jax.random.fold_in(ks[9], 31), 3)
-        kind = jax.random.categorical(k_kind, tab["log_type_prob"]).astype(jnp.int32)
         depth = jax.random.uniform(k_depth)
         rest = world._replace(active=world.active.at[i].set(False).at[j].set(False))
-        mu = merged_mode(world, rest, jnp.stack([i, j]), kind)
+        modes, log_p = merged_modes(world, rest, jnp.stack([i, j]))
+        kind = jax.random.categorical(k_kind, log_p).astype(jnp.int32)
+        mu = modes[kind]
         theta = refit_merge.draw_perturbation(k_theta, prior, kind, mu, config.refit_merge_sd)
         size = theta[2]
         new_world, wx, wy = place(rest, i, (kind, theta[0], theta[1], size, size, theta[3], depth))
         r_new = circumradius(prior, kind, size, size)
         ok = ((num_recent >= 2) & jnp.any(near_i) & ~tab["has_size2"][kind] & in_support(kind, size, size)
               & _recent(config, part, t, wx, wy, r_new) & _relevant(config, part, t, wx, wy, r_new))
-        log_q_merge = tab["log_type_prob"][kind] + refit_merge.log_perturbation_density(
-            prior, kind, theta, mu, config.refit_merge_sd)
+        log_q_merge = log_p[kind] + refit_merge.log_perturbation_density(prior, kind, theta, mu, config.refit_merge_sd)
         extra = (-log_rate + _log_mark_density(config, kind, size, size, theta[3]) - log_q_merge
                  + pair_terms(world, radius, recent, i, j)
                  + jnp.log(jnp.maximum(num_recent, 2.0)) - jnp.log(jnp.maximum(num_recent - 1.0, 1.0)))
@@ -1424,8 +1450,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         """The reverse of ``merge``: one recent object ``c`` (uniform among ``K``) becomes two objects
         drawn independently from the birth proposal, in ``c``'s slot and the first free one; rejected
         unless they are both recent, relevant and in the support and their bounding discs meet (else no
-        merge could undo it). ``mu`` is recomputed from the drawn pieces against the same rest of the
-        world (``merged_mode``) for ``c``'s own type. With ``n_i``, ``n_j`` counted in the new
+        merge could undo it). ``mu`` and the type choice are recomputed from the drawn pieces against the
+        same rest of the world (``merged_modes``), at ``c``'s own type. With ``n_i``, ``n_j`` counted in the new
         state (``K + 1`` recent objects),
 
             log r = dL + log Lambda - log f(c) + log q_m(c | i, j) - g(i) - g(j) - log 2 - log(K + 1)
@@ -1447,23 +1473,74 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         new_recent = recent.at[c].set(True).at[free].set(True)
         ok = ok & neighbours(new_world, new_radius, c, new_recent)[free]
         kind = world.kind[c]
-        mu = merged_mode(new_world, rest, jnp.stack([c, free]), kind)
+        modes, log_p = merged_modes(new_world, rest, jnp.stack([c, free]))
         fx, fy = world_to_frame(pose_t, (h, w), world.x[c], world.y[c])
         theta = jnp.stack([fx, fy, world.size[c], frame_angle(kind, world.angle[c])])
-        log_q_merge = tab["log_type_prob"][kind] + refit_merge.log_perturbation_density(
-            prior, kind, theta, mu, config.refit_merge_sd)
+        log_q_merge = log_p[kind] + refit_merge.log_perturbation_density(prior, kind, theta, modes[kind],
+                                                                         config.refit_merge_sd)
         ok = ok & ~tab["has_size2"][kind]
         extra = (log_rate - _log_mark_density(config, kind, world.size[c], world.size2[c], world.angle[c]) + log_q_merge
                  - pair_terms(new_world, new_radius, new_recent, c, free)
                  - jnp.log(num_recent + 1.0) + jnp.log(jnp.maximum(num_recent, 1.0)))
         return new_world, ok, extra
 
-    valid = _lag_valid(config, t)
-    branches = [birth, death, location, resize, rotate, jump, morph, merge, split]
-    weights = config.explore_log_weights
-    move = jax.random.categorical(select_key, jnp.asarray(weights))
-    branches = branches[:len(weights)]
-    new_world, ok, extra = lax.switch(move, branches)
+    def refit():
+        """The one-object refit, a mode-jumping proposal (Tjelmeland & Hegstad 2001; ``kernels.refit_merge``):
+        a recent object ``i`` (uniform among the ``K`` recent ones) is replaced by ``c`` drawn around the
+        ascent of its own pixels, in ``i``'s slot with ``i``'s depth.
+
+        Forward: with ``rest`` the world without ``i`` (the same before and after: the score context
+        ``refit_context(rest)`` is shared by both directions), ``typed_modes`` ascends from ``i``'s
+        centre, equal-area size and angle for every type ``k`` (a deterministic start given ``i``), giving
+        modes ``mu_k(i)`` and the type choice ``p(k | i)`` (their scores' softmax mixed with ``e / M``);
+        ``c``'s type ``k ~ p(. | i)`` and ``theta_c ~ N(mu_k(i), S^2)`` (``S = refit_merge_sd``; the current
+        frame's coordinates, a rigid map of the world's: unit Jacobian; no angle for a type without one).
+        The reverse is the same move from ``c``: ``i`` is among ``c``'s choices (``K`` unchanged, ``rest``
+        the same), its type drawn with ``p(kind_i | c)`` and its ``theta_i`` with density ``N(theta_i;
+        mu_{kind_i}(c), S^2)``, both recomputed from ``c``'s side. The count and the uniform location
+        density are unchanged, the depth is kept, so the Poisson prior's ratio is the marks' ``f(c) /
+        f(i)`` (type probability, size and angle densities), and
+
+            log r = dL + log f(c) - log f(i) + log p(kind_i | c) + log N(theta_i; mu_{kind_i}(c), S^2)
+                    - log p(kind_c | i) - log N(theta_c; mu_{kind_c}(i), S^2),
+
+        rejected unless ``c`` is recent, relevant and in the prior's support (one-size types only). The
+        reverse density is what makes a jump out of a poor fit pay: with ``S`` ~ 0.03 px an ``i`` that is
+        ``delta`` away from ``c``'s own mode costs ``delta^2 / 2 S^2`` (~550 nats per px), which the
+        likelihood gain of a stack's fragment refitted over all frames (thousands of nats) covers."""
+        i = pick_recent(jax.random.fold_in(ks[9], 41))
+        k_kind, k_theta = jax.random.split(jax.random.fold_in(ks[9], 43))
+        rest = world._replace(active=world.active.at[i].set(False))
+        context = refit_context(rest)
+        old_kind = world.kind[i]
+        ofx, ofy = world_to_frame(pose_t, (h, w), world.x[i], world.y[i])
+        theta_i = jnp.stack([ofx, ofy, world.size[i], frame_angle(old_kind, world.angle[i])])
+
+        def modes(kind, theta):
+            one = lambda v: jnp.reshape(v, (1,))  # noqa: E731
+            return refit_merge.typed_modes(prior, context, one(theta[0]), one(theta[1]), one(kind), one(theta[2]),
+                                           one(theta[3]))
+
+        mu_i, log_p_i = modes(old_kind, theta_i)
+        kind = jax.random.categorical(k_kind, log_p_i).astype(jnp.int32)
+        theta = refit_merge.draw_perturbation(k_theta, prior, kind, mu_i[kind], config.refit_merge_sd)
+        size = theta[2]
+        mu_c, log_p_c = modes(kind, theta)
+        new_world, wx, wy = place(rest, i, (kind, theta[0], theta[1], size, size, theta[3], world.depth[i]))
+        r_new = circumradius(prior, kind, size, size)
+        ok = ((num_recent > 0) & ~tab["has_size2"][kind] & ~tab["has_size2"][old_kind] & in_support(kind, size, size)
+              & _recent(config, part, t, wx, wy, r_new) & _relevant(config, part, t, wx, wy, r_new))
+        sd = config.refit_merge_sd
+        log_forward = log_p_i[kind] + refit_merge.log_perturbation_density(prior, kind, theta, mu_i[kind], sd)
+        log_reverse = log_p_c[old_kind] + refit_merge.log_perturbation_density(prior, old_kind, theta_i, mu_c[old_kind], sd)
+        extra = (_log_mark_density(config, kind, size, size, theta[3])
+                 - _log_mark_density(config, old_kind, world.size[i], world.size2[i], world.angle[i])
+                 + log_reverse - log_forward)
+        return new_world, ok, extra
+
+    branches = [birth, death, location, resize, rotate, jump, morph, merge, split, refit]
+    move = jax.random.categorical(select_key, jnp.asarray(config.explore_log_weights))
+    new_world, ok, extra = lax.switch(move, [branches[m] for m in config.explore_moves])
     new_lag, overflow = _render_lag(config, new_world, part.lag_poses, lag_frames, valid, rendered)
     before, now = _split_lag(part.lag_stats, part.frozen_stats)
     new_before, new_now = _split_lag(new_lag, part.frozen_stats)

@@ -202,6 +202,8 @@ from model.types import Array, PRNGKey
 MERGE_SPLIT_WEIGHT = 0.06
 """Relative probability of the refitted merge and of its split in the pass (each; the filter's others sum
 to 1). Off in the filter, where it hurt the pose; here the poses are fixed."""
+REFIT_WEIGHT = 0.1
+"""Relative probability of the one-object refit (``flight_filter._explore_step``'s ``refit``) in the pass."""
 
 
 class MapRejuvenationInfo(NamedTuple):
@@ -225,11 +227,13 @@ class MapRejuvenationInfo(NamedTuple):
 
 
 @lru_cache(maxsize=16)
-def smoothing_config(config: ff.FlightFilterConfig, num_frames: int,
-                     merge_split_weight: float = MERGE_SPLIT_WEIGHT) -> ff.FlightFilterConfig:
-    """The filter's configuration with the lag over the whole flight (``lag = num_frames``) and the refitted
-    merge/split on (one shared instance per choice, so the pass compiles once)."""
-    return dataclasses.replace(config, lag=int(num_frames), merge_split_weight=float(merge_split_weight))
+def smoothing_config(config: ff.FlightFilterConfig, num_frames: int, merge_split_weight: float = MERGE_SPLIT_WEIGHT,
+                     refit_weight: float = REFIT_WEIGHT) -> ff.FlightFilterConfig:
+    """The filter's configuration with the lag over the whole flight (``lag = num_frames``), the refitted
+    merge/split and the one-object refit on, their ascents scored on all frames (one shared instance per
+    choice, so the pass compiles once)."""
+    return dataclasses.replace(config, lag=int(num_frames), merge_split_weight=float(merge_split_weight),
+                               refit_weight=float(refit_weight), refit_all_frames=True)
 
 
 def _total(stats: ComponentStatistics) -> ComponentStatistics:
@@ -252,8 +256,8 @@ def render_flight_statistics(config: ff.FlightFilterConfig, world, poses: Array,
 
 
 def rejuvenate_map(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFilterState, frames: Array,
-                   num_steps: int = 800, num_particles: int = 4, merge_split_weight: float = MERGE_SPLIT_WEIGHT
-                   ) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
+                   num_steps: int = 800, num_particles: int = 4, merge_split_weight: float = MERGE_SPLIT_WEIGHT,
+                   refit_weight: float = REFIT_WEIGHT) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
     """The final map rejuvenation (module docstring): ``num_particles`` particles drawn from ``state`` by
     systematic resampling, each world moved ``num_steps`` reversible-jump steps against all ``frames``
     (``(T, H, W[, Ch])``, the frames ``0 .. T-1`` the state has assimilated) along its own pose path.
@@ -273,19 +277,19 @@ def rejuvenate_map(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.Flight
     if num_steps < 0 or num_particles < 1:
         raise ValueError("rejuvenate_map: num_steps must be >= 0 and num_particles >= 1")
     return _rejuvenate(key, config, state, jnp.asarray(frames, jnp.float32), int(num_steps), int(num_particles),
-                       float(merge_split_weight))
+                       float(merge_split_weight), True, float(refit_weight))
 
 
-@partial(jax.jit, static_argnums=(1, 4, 5, 6, 7))
+@partial(jax.jit, static_argnums=(1, 4, 5, 6, 7, 8))
 def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFilterState, frames: Array,
-                num_steps: int, num_particles: int, merge_split_weight: float, likelihood: bool = True
-                ) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
+                num_steps: int, num_particles: int, merge_split_weight: float, likelihood: bool = True,
+                refit_weight: float = REFIT_WEIGHT) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
     """``rejuvenate_map``'s jitted core. ``likelihood = False`` runs the exploration at ``b = 0``, whose
     target is the reference frame's tempered-away likelihood times the others': with ONE frame, the
     world prior alone (the prior-recovery test's case)."""
     num_frames = frames.shape[0]
     beta = jnp.float32(1.0 if likelihood else 0.0)
-    smooth = smoothing_config(config, num_frames, merge_split_weight)
+    smooth = smoothing_config(config, num_frames, merge_split_weight, refit_weight)
     prior, chunk, lag = config.prior, config.particle_chunk, config.lag
     k_pick, k_run = jax.random.split(key)
     idx = systematic(k_pick, jnp.exp(state.log_weights), num_particles)

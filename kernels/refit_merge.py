@@ -13,10 +13,17 @@ needs no Jacobian and no exactness of its own (any deterministic map gives a val
 makes it useful is that it lands within the likelihood's sharp peak (~0.05 px at contrast / noise ~25),
 which a draw from the birth proposal (centre sd 0.6 px) almost never does.
 
-The score (``window_score``) is, on the newest frame only, the change of the collapsed NIG marginals
-(``model.window``) of the candidate's component and the background's when the candidate takes the
-background pixels it covers, given the rest of the world's owner map and the background's statistics
-over the frozen frames and the newest one: two components, on the candidate's window only.
+The score (``window_score``) is the change of the collapsed NIG marginals (``model.window``) of the
+candidate's component and the background's when the candidate takes the background pixels it covers,
+given the rest of the world's owner map and the background's statistics: two components, on the
+candidate's window only. It is scored on ``F`` frames at once (``RefitContext``: each frame's free
+pixels, data and pose; ``theta`` is given in the coordinates of a *reference* frame and carried into
+frame ``f`` by the rigid map ``world_to_frame(pose_f, frame_to_world(ref, .))``): the candidate's and
+the background's changes ``d = sum_f d_f`` are summed over the frames before the two marginals, so
+with ``F`` the lag frames (or, in the final pass, all ``T`` frames) the score is the all-frames change
+of ``sum_c log m`` for a candidate behind the rest, at the cost of ``F`` windows (``vmap``-ed over
+frames; no frame is re-rendered per compass point). ``F = 1`` with the newest frame is the filter's
+original, newest-frame-only score.
 
 The ascent (``refit``) is a compass search: from ``start`` with step ``h`` (``STEP`` per coordinate),
 the ``2 d`` points ``theta +- h e_k`` are scored, the best is taken if it improves, else ``h`` halves;
@@ -32,6 +39,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from model.flight import Pose, frame_to_world, world_to_frame
 from model.prior import ScenePrior, circumradius, inside, type_table
 from model.render import ComponentStatistics, pixel_centres
 from model.types import Array
@@ -46,42 +54,68 @@ PERTURBATION_SD = (0.03, 0.03, 0.03, 0.005)
 
 
 class RefitContext(NamedTuple):
-    """What the score of a candidate object needs (fixed for one move: the rest of the world).
+    """What the score of a candidate object needs (fixed for one move: the rest of the world), on ``F``
+    frames.
 
-    background : (H, W) bool, the newest frame's pixels the rest of the world leaves to the background.
-    stats : the background's statistics (frozen frames plus the rest's newest frame), leaves ``(1, ...)``.
-    frame : (H, W, Ch) the newest frame minus the prior's centre.
+    background : (F, H, W) bool, each frame's pixels the rest of the world leaves to the background.
+    stats : the background's statistics (frozen frames plus the rest's free pixels of the ``F`` frames),
+        leaves ``(1, ...)``.
+    frame : (F, H, W, Ch) the frames minus the prior's centre.
+    poses : (F, 3) each frame's pose ``(x, y, heading)``.
+    reference : (3,) the pose of the frame whose coordinates ``theta`` is given in.
+    valid : (F,) bool, the frames that count (a lag frame before frame 0 does not).
     """
 
     background: Array
     stats: ComponentStatistics
     frame: Array
+    poses: Array
+    reference: Array
+    valid: Array
 
 
-def window_score(prior: ScenePrior, context: RefitContext, kind: Array, theta: Array) -> Array:
-    """``log m(d) - log m(0) + log m(B - d) - log m(B)``: the candidate ``(kind, theta)`` takes the background
-    pixels it covers (``d`` their ``(1, z, z^2)`` sums, its own component starting from the prior, ``B``
-    the background's statistics); ``-inf`` outside the type's size support.
-
-    Pixels the rest's objects own stay theirs (the candidate is scored as behind all of them): a stack's
-    neighbourhood is background once the stack is removed, and two components' marginals are all a
-    candidate costs, no per-component scatter. The candidate's window (``model.window.window_shape``,
-    clipped inside the frame, so it holds every frame pixel the object can cover) is all that is read."""
-    h, w = context.background.shape
+def _covered_sums(prior: ScenePrior, background: Array, frame: Array, kind: Array, fx: Array, fy: Array,
+                  size: Array, angle: Array) -> tuple[Array, Array, Array]:
+    """``(n, sum z, sum z^2)`` of one frame's free pixels that the candidate (frame coordinates) covers,
+    read on its window (``model.window.window_shape``, clipped inside the frame: it holds every frame
+    pixel the object can cover)."""
+    h, w = background.shape
     lh, lw = window_shape(prior, (h, w))
-    tab = {name: jnp.asarray(v) for name, v in type_table(prior).items()}
-    fx, fy, size, angle = theta[0], theta[1], theta[2], theta[3]
     reach = circumradius(prior, kind, size, size) + 1.0
     row0 = jnp.clip(jnp.floor(fy - reach), 0, h - lh).astype(jnp.int32)
     col0 = jnp.clip(jnp.floor(fx - reach), 0, w - lw).astype(jnp.int32)
-    free = lax.dynamic_slice(context.background, (row0, col0), (lh, lw))
-    ch = context.frame.shape[-1]
-    z = lax.dynamic_slice(context.frame, (row0, col0, 0), (lh, lw, ch))
+    free = lax.dynamic_slice(background, (row0, col0), (lh, lw))
+    ch = frame.shape[-1]
+    z = lax.dynamic_slice(frame, (row0, col0, 0), (lh, lw, ch))
     px, py = pixel_centres((lh, lw), row0, col0)
     dx, dy = px - fx, py - fy
     ca, sa = jnp.cos(angle), jnp.sin(angle)
     moved = (inside(prior, kind, ca * dx + sa * dy, -sa * dx + ca * dy, size, size) & free).astype(jnp.float32)
-    d = [jnp.sum(moved), jnp.sum(moved[..., None] * z, axis=(0, 1)), jnp.sum(moved[..., None] * z * z, axis=(0, 1))]
+    return jnp.sum(moved), jnp.sum(moved[..., None] * z, axis=(0, 1)), jnp.sum(moved[..., None] * z * z, axis=(0, 1))
+
+
+def window_score(prior: ScenePrior, context: RefitContext, kind: Array, theta: Array) -> Array:
+    """``log m(d) - log m(0) + log m(B - d) - log m(B)``: the candidate ``(kind, theta)`` (``theta`` in the
+    reference frame's coordinates) takes the background pixels it covers in the context's frames (``d``
+    their ``(1, z, z^2)`` sums over the valid frames, its own component starting from the prior, ``B``
+    the background's statistics); ``-inf`` outside the type's size support.
+
+    Pixels the rest's objects own stay theirs (the candidate is scored as behind all of them): a stack's
+    neighbourhood is background once the stack is removed, and two components' marginals are all a
+    candidate costs, no per-component scatter. Each frame reads the candidate's window only."""
+    tab = {name: jnp.asarray(v) for name, v in type_table(prior).items()}
+    h, w = context.background.shape[1:]
+    ref = context.reference
+    wx, wy = frame_to_world(Pose(ref[0], ref[1], ref[2]), (h, w), theta[0], theta[1])
+    size = theta[2]
+
+    def one(background, frame, pose):
+        fx, fy = world_to_frame(Pose(pose[0], pose[1], pose[2]), (h, w), wx, wy)
+        return _covered_sums(prior, background, frame, kind, fx, fy, size, theta[3] + ref[2] - pose[2])
+
+    n, s1, s2 = jax.vmap(one)(context.background, context.frame, context.poses)
+    on = context.valid.astype(jnp.float32)
+    d = [jnp.sum(on * n), jnp.sum(on[:, None] * s1, axis=0), jnp.sum(on[:, None] * s2, axis=0)]
     zero = jnp.zeros_like(context.stats.s1)
     stats = ComponentStatistics(jnp.concatenate([jnp.zeros((1,), jnp.float32), context.stats.n]),
                                 jnp.concatenate([zero, context.stats.s1]), jnp.concatenate([zero, context.stats.s2]))
@@ -162,3 +196,29 @@ def draw_perturbation(key: Array, prior: ScenePrior, kind: Array, mu: Array,
     period = tab["angle_period"][kind]
     theta = mu + jnp.asarray(sd, jnp.float32) * jax.random.normal(key, (4,))
     return theta.at[3].set(jnp.where(period > 0, jnp.mod(theta[3], jnp.where(period > 0, period, 1.0)), 0.0))
+
+
+TYPE_FLOOR = 0.1
+"""``e``: the share of the one-object refit's type choice spread uniformly over the types (``typed_modes``),
+so the reverse move's type, whatever the scores, has probability at least ``e / M``."""
+
+
+def typed_modes(prior: ScenePrior, context: RefitContext, fx: Array, fy: Array, kinds: Array, sizes: Array,
+                angles: Array) -> tuple[Array, Array]:
+    """The refits' proposal from a stack of pieces (``(k,)`` arrays, reference-frame coordinates; one piece
+    for the one-object refit): for every type ``m``, ``mu_m``, the ascent (``refit``) from
+    ``stack_start(m, pieces)``, and the type choice
+
+        p(m | pieces) = (1 - e) softmax_m(window_score(m, mu_m)) + e / M      (``e = TYPE_FLOOR``).
+
+    Returns ``mu`` ``(M, 4)`` and ``log p`` ``(M,)``: deterministic in the pieces, the context and the
+    data, so a reverse move recomputes both from its own side."""
+    types = jnp.arange(prior.num_types, dtype=jnp.int32)
+
+    def mode(m):
+        mu = refit(prior, context, m, stack_start(prior, m, fx, fy, kinds, sizes, angles))
+        return mu, window_score(prior, context, m, mu)
+
+    mu, scores = jax.vmap(mode)(types)
+    choice = (1.0 - TYPE_FLOOR) * jax.nn.softmax(scores) + TYPE_FLOOR / prior.num_types
+    return mu, jnp.log(choice)
