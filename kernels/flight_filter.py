@@ -1391,7 +1391,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         background = ComponentStatistics(frozen.n[cap:] + jnp.sum(mask),
                                          frozen.s1[cap:] + jnp.sum(mask * z, axis=(0, 1, 2)),
                                          frozen.s2[cap:] + jnp.sum(mask * z * z, axis=(0, 1, 2)))
-        return refit_merge.RefitContext(free, background, z, poses, part.lag_poses[-1], on)
+        return refit_merge.RefitContext(free, background, z, poses, part.lag_poses[-1], on.astype(jnp.float32))
 
     def merged_modes(wd, rest, pieces):
         """``(mu, log p)``: the refitted modes of one object of each type, ascended from the start of the

@@ -63,7 +63,8 @@ class RefitContext(NamedTuple):
     frame : (F, H, W, Ch) the frames minus the prior's centre.
     poses : (F, 3) each frame's pose ``(x, y, heading)``.
     reference : (3,) the pose of the frame whose coordinates ``theta`` is given in.
-    valid : (F,) bool, the frames that count (a lag frame before frame 0 does not).
+    weight : (F,) each frame's weight in the candidate's sums: 1 for a frame that counts, 0 for one that
+        does not (a lag frame before frame 0), ``n / K`` for the ``K`` frames ``focus`` keeps of ``n``.
     """
 
     background: Array
@@ -71,7 +72,7 @@ class RefitContext(NamedTuple):
     frame: Array
     poses: Array
     reference: Array
-    valid: Array
+    weight: Array
 
 
 def _covered_sums(prior: ScenePrior, background: Array, frame: Array, kind: Array, fx: Array, fy: Array,
@@ -97,7 +98,7 @@ def _covered_sums(prior: ScenePrior, background: Array, frame: Array, kind: Arra
 def window_score(prior: ScenePrior, context: RefitContext, kind: Array, theta: Array) -> Array:
     """``log m(d) - log m(0) + log m(B - d) - log m(B)``: the candidate ``(kind, theta)`` (``theta`` in the
     reference frame's coordinates) takes the background pixels it covers in the context's frames (``d``
-    their ``(1, z, z^2)`` sums over the valid frames, its own component starting from the prior, ``B``
+    their ``(1, z, z^2)`` sums over the frames, weighted, its own component starting from the prior, ``B``
     the background's statistics); ``-inf`` outside the type's size support.
 
     Pixels the rest's objects own stay theirs (the candidate is scored as behind all of them): a stack's
@@ -114,7 +115,7 @@ def window_score(prior: ScenePrior, context: RefitContext, kind: Array, theta: A
         return _covered_sums(prior, background, frame, kind, fx, fy, size, theta[3] + ref[2] - pose[2])
 
     n, s1, s2 = jax.vmap(one)(context.background, context.frame, context.poses)
-    on = context.valid.astype(jnp.float32)
+    on = context.weight
     d = [jnp.sum(on * n), jnp.sum(on[:, None] * s1, axis=0), jnp.sum(on[:, None] * s2, axis=0)]
     zero = jnp.zeros_like(context.stats.s1)
     stats = ComponentStatistics(jnp.concatenate([jnp.zeros((1,), jnp.float32), context.stats.n]),
@@ -198,6 +199,41 @@ def draw_perturbation(key: Array, prior: ScenePrior, kind: Array, mu: Array,
     return theta.at[3].set(jnp.where(period > 0, jnp.mod(theta[3], jnp.where(period > 0, period, 1.0)), 0.0))
 
 
+FOCUS_FRAMES = 10
+"""``K``: frames an ascent scores (``focus``); the window sums of the others are represented by theirs."""
+
+
+def focus(prior: ScenePrior, context: RefitContext, fx: Array, fy: Array, kinds: Array, sizes: Array
+          ) -> RefitContext:
+    """The context cut to at most ``K = FOCUS_FRAMES`` frames where a stack (``(k,)`` arrays, reference
+    coordinates) can be seen: of the ``n`` weighted frames whose rectangle, dilated by the prior's largest
+    circumradius plus 2 px, holds the stack's area-weighted centre, the ``K`` at evenly spaced ranks in
+    frame order (all of them if ``n <= K``), each weighted ``n / min(n, K)`` so the candidate's sums stand
+    for the ``n`` frames'. A deterministic function of the pieces, the context and the data, so a move and
+    its reverse use the same one from their own sides; the ascent's cost no longer grows with ``F``."""
+    num = context.frame.shape[0]
+    if num <= FOCUS_FRAMES:
+        return context
+    h, w = context.background.shape[1:]
+    radii = sizes / equal_area_factors(prior)[kinds]
+    area = radii * radii
+    cx, cy = jnp.sum(area * fx) / jnp.sum(area), jnp.sum(area * fy) / jnp.sum(area)
+    ref = context.reference
+    wx, wy = frame_to_world(Pose(ref[0], ref[1], ref[2]), (h, w), cx, cy)
+    px, py = world_to_frame(Pose(context.poses[:, 0], context.poses[:, 1], context.poses[:, 2]), (h, w), wx, wy)
+    reach = prior.max_circumradius() + 2.0
+    seen = ((px >= -reach) & (px <= w + reach) & (py >= -reach) & (py <= h + reach) & (context.weight > 0))
+    count = jnp.sum(seen)
+    order = jnp.argsort(~seen, stable=True)  # the frames that see the stack first, in frame order
+    slots = jnp.arange(FOCUS_FRAMES)
+    ranks = jnp.where(count <= FOCUS_FRAMES, slots, jnp.floor((slots + 0.5) * count / FOCUS_FRAMES).astype(jnp.int32))
+    pick = order[jnp.clip(ranks, 0, num - 1)]
+    kept = slots < count
+    scale = count.astype(jnp.float32) / jnp.maximum(jnp.minimum(count, FOCUS_FRAMES), 1).astype(jnp.float32)
+    return RefitContext(context.background[pick], context.stats, context.frame[pick], context.poses[pick], ref,
+                        jnp.where(kept, scale * context.weight[pick], 0.0))
+
+
 TYPE_FLOOR = 0.1
 """``e``: the share of the one-object refit's type choice spread uniformly over the types (``typed_modes``),
 so the reverse move's type, whatever the scores, has probability at least ``e / M``."""
@@ -211,9 +247,11 @@ def typed_modes(prior: ScenePrior, context: RefitContext, fx: Array, fy: Array, 
 
         p(m | pieces) = (1 - e) softmax_m(window_score(m, mu_m)) + e / M      (``e = TYPE_FLOOR``).
 
-    Returns ``mu`` ``(M, 4)`` and ``log p`` ``(M,)``: deterministic in the pieces, the context and the
+    The ascents score the stack's ``focus`` frames. Returns ``mu`` ``(M, 4)`` and ``log p`` ``(M,)``:
+    deterministic in the pieces, the context and the
     data, so a reverse move recomputes both from its own side."""
     types = jnp.arange(prior.num_types, dtype=jnp.int32)
+    context = focus(prior, context, fx, fy, kinds, sizes)
 
     def mode(m):
         mu = refit(prior, context, m, stack_start(prior, m, fx, fy, kinds, sizes, angles))
