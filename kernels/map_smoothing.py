@@ -28,16 +28,18 @@ The kernel
 ----------
 Each step is the flight filter's own exploration move (``flight_filter._explore_step``: births,
 deaths, location / size / angle random walks, the independence jump, the equal-area type morph and,
-here on, the likelihood-refitted merge of two overlapping objects with its split,
-``kernels.refit_merge``), run with the lag stretched over the whole flight (``lag = T``, ``b = 1``):
+here on, the likelihood-refitted merge of two overlapping objects with its split and the one-object
+refit, ``kernels.refit_merge``, whose ascents score the all-frames change of ``sum_c log m``:
+``refit_all_frames``), run with the lag stretched over the whole flight (``lag = T``, ``b = 1``):
 
 * every object is *movable* (``t - L < 0``: recent), the prior's region is ``D_T`` (its disc meets some
   frame of the path), and each move re-renders all ``T`` frames of the new world (the windowed renderer,
   ``render_frame_statistics``) for the exact change of ``sum_c log m`` over the flight -- a sum of
   per-frame differences against the cached per-frame statistics, so float32 does not cancel;
 * the data-driven parts of a move (the birth and jump proposal's candidates and contrast-weighted
-  pixels, the refitted merge's mode) come from one *reference frame* ``f`` drawn uniformly from the
-  flight with a key shared by all particles and independent of the state. For fixed ``f`` the move is
+  pixels; the refits' coordinates) come from one *reference frame* ``f`` drawn uniformly from the
+  flight (the refits' modes are ascents of the score over the frames that see the stack, all of the
+  flight's: a deterministic function of the stack, the rest of the world and the data for fixed ``f``) with a key shared by all particles and independent of the state. For fixed ``f`` the move is
   an exact reversible-jump move (its ratio derived in ``_explore_step`` and ``kernels.refit_merge``,
   with the birth density ``q_f`` of frame ``f``'s proposal in frame ``f``'s coordinates: a rigid map of
   the world, unit Jacobian; an object outside ``q_f``'s support can be neither born nor killed by
@@ -199,7 +201,7 @@ from kernels.resampling import systematic
 from model.render import ComponentStatistics
 from model.types import Array, PRNGKey
 
-MERGE_SPLIT_WEIGHT = 0.06
+MERGE_SPLIT_WEIGHT = 0.15
 """Relative probability of the refitted merge and of its split in the pass (each; the filter's others sum
 to 1). Off in the filter, where it hurt the pose; here the poses are fixed."""
 REFIT_WEIGHT = 0.1

@@ -208,7 +208,8 @@ def test_pose_step_schedule_spends_the_budget_whatever_the_stage_count():
 def test_exploration_recovers_the_poisson_prior_without_likelihood():
     """At frame 0 and ``b = 0`` the exploration's target is the world prior restricted to ``D_0`` (no
     earlier frame, the likelihood tempered away), whatever the data-driven birth proposal: from empty
-    worlds, the moves (every one of ``config.explore_log_weights``, the refitted merge and split on) keep the object count Poisson with mean
+    worlds, the moves (every one of ``config.explore_log_weights``, the refitted merge and split and the
+    one-object refit on, scored on all lag frames) keep the object count Poisson with mean
     ``sum_m lambda_m E[|frame + disc(r)|]`` (``r`` the circumradius), and the circles' share of it. The
     move type is shared by all chains (one switch branch runs), so the chains' mean count moves
     together: the tolerance is 4 MCSE from batch means over the steps after burn-in. The refitted merge's
@@ -219,9 +220,10 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
 
     from kernels.flight_filter import _explore_step, _initial_particles, _start_frame, birth_proposal
 
-    # merge and split on, tried often: without the likelihood few are accepted
+    # merge, split and refit on, tried often: without the likelihood few are accepted
     config = FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=16, max_visible=16,
-                                refit_merge_sd=(6.0, 6.0, 2.0, 0.5), merge_split_weight=0.3)
+                                refit_merge_sd=(6.0, 6.0, 2.0, 0.5), merge_split_weight=0.3, refit_weight=0.2,
+                                refit_all_frames=True)
     frame = jnp.asarray(simulate_flight(jax.random.PRNGKey(3), PRIOR, SHAPE, 1).frames[0])
     padded = pad_frame(config, frame)
     lag_frames = jnp.zeros((config.lag,) + padded.shape, jnp.float32).at[-1].set(padded)
