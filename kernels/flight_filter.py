@@ -96,7 +96,8 @@ The algorithm per frame (annealed resample-move)
    candidates, whole-object candidates for objects cut by the frame's edge, contrast-weighted pixels,
    uniform), deaths, local moves (location, size, angle), an
    independence "jump" of one object to a fresh proposal, an equal-area type morph and (``merge_split_weight >
-   0``, off by default) a likelihood-refitted merge of two overlapping objects with its split, all on *movable*
+   0``, off by default) a likelihood-refitted merge of two overlapping objects with its split and
+   (``refit_weight > 0``, off by default) a one-object refit, all on *movable*
    objects -- those whose bounding disc meets a lag frame but misses frame ``t - L``, so their pixels
    are all in the lag frames, which are re-rendered (windowed renderer
    below, in frame coordinates: object at ``c + R(-heading)(w - (x, y))``, angle ``- heading``) to get

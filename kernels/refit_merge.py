@@ -1,4 +1,4 @@
-"""The likelihood-refitted merge proposal: a stack of fragments -> one object at a local mode.
+"""The likelihood-refitted proposals: a stack of fragments (or one object) -> one object at a local mode.
 
 A mode-jumping proposal (Tjelmeland & Hegstad 2001): the merged object's continuous parameters
 ``theta = (x, y, size, angle)`` (frame coordinates) are drawn as
@@ -28,6 +28,13 @@ original, newest-frame-only score.
 The ascent (``refit``) is a compass search: from ``start`` with step ``h`` (``STEP`` per coordinate),
 the ``2 d`` points ``theta +- h e_k`` are scored, the best is taken if it improves, else ``h`` halves;
 ``ITERATIONS`` rounds (a fixed count: the same work for every particle under ``vmap``).
+
+The moves use it through ``typed_modes``: one ascent per object type from the stack's start, on the
+stack's ``focus`` frames (at most ``FOCUS_FRAMES`` of those that see it, so the cost does not grow with
+the flight), and a type choice from the ascents' scores mixed with ``TYPE_FLOOR / M`` (so the reverse
+move's type always has probability >= ``TYPE_FLOOR / M``): the merge of two pieces and its split
+reverse, and the one-object refit (a stack of one, its reverse the same move from the new object),
+whose ratios are derived in ``kernels.flight_filter._explore_step``.
 """
 
 from __future__ import annotations
