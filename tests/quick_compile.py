@@ -17,17 +17,31 @@ Use it as a module-scoped, autouse fixture::
 from __future__ import annotations
 
 from collections.abc import Iterator
+from contextlib import AbstractContextManager, contextmanager
 
 import jax
 
 FLAG = "jax_disable_most_optimizations"
 
 
-def quick_compile() -> Iterator[None]:
-    """Compile with most XLA optimisations off while the caller's scope lasts (a generator fixture)."""
+@contextmanager
+def _most_optimisations_disabled(value: bool) -> Iterator[None]:
+    """``jax_disable_most_optimizations`` set to ``value`` while the scope lasts, then restored."""
     before = bool(jax.config.read(FLAG))
-    jax.config.update(FLAG, True)
+    jax.config.update(FLAG, value)
     try:
         yield
     finally:
         jax.config.update(FLAG, before)
+
+
+def quick_compile() -> Iterator[None]:
+    """Compile with most XLA optimisations off while the caller's scope lasts (a generator fixture)."""
+    with _most_optimisations_disabled(True):
+        yield
+
+
+def full_optimisations() -> AbstractContextManager[None]:
+    """XLA's default optimisations inside a ``quick_compile`` scope, for a small program whose long run
+    (thousands of MCMC steps) costs more than its compilation: ``with full_optimisations(): run(...)``."""
+    return _most_optimisations_disabled(False)

@@ -20,7 +20,7 @@ from model.render import component_statistics
 from model.scene import Scene
 from model.shapes import circle, square
 from model.prior import ScenePrior
-from quick_compile import FLAG as QUICK_FLAG, quick_compile
+from quick_compile import full_optimisations, quick_compile
 
 quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 PRIOR = ScenePrior(types=(circle(rate=4e-4, radius=(3.0, 8.0)), square(rate=2.5e-4, half_side=(3.0, 6.0))), capacity=16)
@@ -247,12 +247,8 @@ def test_exploration_recovers_the_poisson_prior_without_likelihood():
         return lax.scan(body, work, jnp.arange(steps))[1]
 
     # the default compilation: this program is small, and its 1,000 steps run 4x slower without optimisations
-    optimisations_off = jax.config.read(QUICK_FLAG)
-    jax.config.update(QUICK_FLAG, False)
-    try:
+    with full_optimisations():
         count, circles, accepted, move = (np.asarray(a, np.float64) for a in run(jax.random.PRNGKey(11)))
-    finally:
-        jax.config.update(QUICK_FLAG, optimisations_off)
     from rjmcmc_checks import dilated_frame_means
 
     means = dilated_frame_means(PRIOR, SHAPE)

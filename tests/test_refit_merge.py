@@ -20,7 +20,7 @@ from model.prior import ScenePrior
 from model.render import ComponentStatistics
 from model.scene import scene_from_lists
 from model.shapes import circle, square
-from quick_compile import FLAG as QUICK_FLAG, quick_compile
+from quick_compile import full_optimisations, quick_compile
 
 quick = pytest.fixture(scope="module", autouse=True)(quick_compile)
 
@@ -154,18 +154,13 @@ def test_refit_moves_pass_a_geweke_joint_test_on_three_frames():
     worlds = jax.vmap(lambda k: ff._prior_world(k, config))(jax.random.split(jax.random.PRNGKey(5), chains))
     worlds = worlds._replace(active=worlds.active & (jnp.cumsum(worlds.active, axis=1) <= config.max_visible))
     counts, circles, sizes, accepted = [], [], [], np.zeros(num_moves)
-    # the default compilation: the program is small and its steps run several times slower without it
-    optimisations_off = jax.config.read(QUICK_FLAG)
-    jax.config.update(QUICK_FLAG, False)
-    try:
+    with full_optimisations():  # a small program whose steps run several times slower without them
         for k in range(iterations):
             worlds, n, c, s, per_move = iteration(jax.random.PRNGKey(100 + k), worlds)
             sizes.append(np.asarray(s, np.float64))
             counts.append(np.asarray(n, np.float64))
             circles.append(np.asarray(c, np.float64))
             accepted += np.asarray(per_move)
-    finally:
-        jax.config.update(QUICK_FLAG, optimisations_off)
     assert np.all(accepted > 10), accepted  # every move type, the refits included, was accepted
     from rjmcmc_checks import dilated_frame_means
 
@@ -219,12 +214,8 @@ def test_one_object_refit_alone_keeps_the_world_prior_at_b0():
 
         return jax.lax.scan(body, work, jnp.arange(steps))[1]
 
-    optimisations_off = jax.config.read(QUICK_FLAG)
-    jax.config.update(QUICK_FLAG, False)
-    try:
+    with full_optimisations():
         circles, sizes, counts, accepted = (np.asarray(a, np.float64) for a in run(jax.random.PRNGKey(7)))
-    finally:
-        jax.config.update(QUICK_FLAG, optimisations_off)
     assert accepted.sum() > 0.02 * chains * steps, accepted.sum()  # the refit moves the worlds
     assert np.all(counts == counts[0]), "the refit changed a count"
     per_chain_count = counts[0]
