@@ -183,6 +183,30 @@ world; then this pass (800 x 4) at the new path. Map F1 of the pass's output aft
   F1 gain measured on these states (mean .868 from .744 as a greedy bound); per-frame pose moves in
   the pass are not worth building for F1; reaching 0.9 on every flight needs moves of the path that
   are not per-frame given the map, and k -> m refits of clusters.
+
+The exact all-frames refits (session 14: the moves the diagnosis above asks for)
+---------------------------------------------------------------------------------
+``refit_all_frames``: the refitted merge / split and the one-object refit (``flight_filter._explore_step``,
+ratios derived there; ``kernels.refit_merge``) ascend the all-frames change of ``sum_c log m`` of a
+candidate behind the rest of the world (each frame's window around the candidate, ``vmap``-ed over
+at most ``FOCUS_FRAMES = 10`` of the frames that see the stack, the background's statistics over all
+frames; no frame is re-rendered per compass point), and choose the type by the two ascents' scores
+(``TYPE_FLOOR`` of it uniform). Measured on the nine saved final states (the pass's key as in
+``experiments.bench_flight``, so these F1 equal the benchmark's; pass seconds on the shared 2 cores
+under load, where the baseline pass took 4.2-4.7 s):
+
+* newest-frame score, merge/split 0.06 (the baseline): flights 0 / 3 / 8 F1 .703 / .643 / .621.
+* all-frames merge/split 0.06 and the one-object refit 0.1, type by the prior (merge) / scores
+  (refit), ascents on all 30 frames: flight 0 F1 .686, log m +22,857 nats; refit at 0.3: .722 / .692
+  / .615, 18-30 s.
+* the merge's type by the scores too: .722 / .692 / .769 (mean .728 against .656), 7-9 s; merge /
+  split 0.15: .839 / .692 / .720 (.750), 14-15 s; ascents focused on 10 frames (kept): .750 / .720 /
+  .750, 8-11 s; all nine flights (kept: merge / split 0.15 each, refit 0.1, 800 x 4): F1 .750 / .957 /
+  .741 / .720 / .667 / .923 / .800 / .857 / .750 (mean .796 against .744; 7 better, 1 worse, 1 the
+  same), the best particle's ``sum_c log m`` higher on all nine (+24,729 / +8,515 / +5,768 / +544 /
+  +3,899 / +1,510 / +2,924 / +2,004 / +9,532 nats), 10.5-14.6 s against 4.2-4.7 s.
+* Acceptance (all nine): one-object refit 7-22%, merge 3-9%, split 0% (its pieces come from the
+  birth proposal, far from a stack that would merge back: it only keeps the merge reversible).
 """
 
 from __future__ import annotations
