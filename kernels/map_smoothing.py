@@ -207,6 +207,17 @@ under load, where the baseline pass took 4.2-4.7 s):
   +3,899 / +1,510 / +2,924 / +2,004 / +9,532 nats), 10.5-14.6 s against 4.2-4.7 s.
 * Acceptance (all nine): one-object refit 7-22%, merge 3-9%, split 0% (its pieces come from the
   birth proposal, far from a stack that would merge back: it only keeps the merge reversible).
+* ``python -m experiments.bench_flight --flights 3 --filters rbpf --seed S --json``, S = 0, 3, 6, this
+  against its base in the same minutes: map F1 as above (the filter's own map, pose, ESS unchanged:
+  the refit is off in the filter); the pass's CPU seconds (flights after the first of a run, whose
+  figure holds the compilation) 2.6-2.9 -> 7.6-8.7 s, wall 7.9-12.8 s on the loaded machine.
+* What the pass leaves (nine flights, predictions against the truth as ``map_scores`` matches them;
+  baseline in brackets): 33 (51) false positives, 30 (48) of them beside a matched true object
+  (duplicates or fragments of it: merges of 2 pieces only, and the split can never help them), 2 (2)
+  on a missed object, 1 (1) alone; 12 (11) misses, 7 (6) in clusters of overlapping true objects (one
+  object cannot replace a cluster: the k -> m refits of the diagnosis above), 3 (3) edge objects seen
+  in <= 7 frames, 2 (2) others; 3 (4) matched with the wrong type. A 3 -> 1 merge and a split whose
+  pieces come from the merge's mode (so it can undo a merge) are the next moves to try.
 """
 
 from __future__ import annotations

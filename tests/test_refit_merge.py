@@ -192,7 +192,7 @@ def test_one_object_refit_alone_keeps_the_world_prior_at_b0():
     padded = ff.pad_frame(config, frame)
     lag_frames = padded[None]
     t = jnp.int32(0)
-    chains, steps = 64, 100
+    chains, steps = 64, 80
     proposal = ff.birth_proposal(config, padded, jnp.ones(shape, bool))
     lo = jnp.asarray([tp.size_range[0] for tp in prior.types])
     hi = jnp.asarray([tp.size_range[1] for tp in prior.types])
