@@ -1415,7 +1415,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         state). ``c``'s type ``k ~ p(k | i, j)`` (the two ascents' scores, ``merged_modes``) and depth
         ``d ~ U(0, 1)``, then ``theta = (x, y, size, angle) ~ N(mu_k(i, j), S^2)``, ``mu_k`` the
         deterministic ascent of ``merged_modes`` (no Jacobian: ``c`` is drawn with a density), so
-        ``q_m(c | i, j) = p(k | i, j) N(theta; mu_k, S^2)``; ``c`` takes ``i``'s slot, ``j``'s is freed. The reverse, ``split``, picks ``c`` uniformly
+        ``q_m(c | i, j) = p(k | i, j) N(theta; mu_k, S^2)``; ``c`` takes ``i``'s slot, ``j``'s is freed.
+        The reverse, ``split``, picks ``c`` uniformly
         among the ``K - 1`` recent objects of the merged state and draws both pieces from the birth
         proposal ``q``: the unordered pair has density ``2 q(i) q(j) / (K - 1)``. With the Poisson
         density ``Lambda^K prod f(nu) L`` (as for births), ``g = log(q / f)`` (``_log_birth_density``,
@@ -1533,7 +1534,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
               & _recent(config, part, t, wx, wy, r_new) & _relevant(config, part, t, wx, wy, r_new))
         sd = config.refit_merge_sd
         log_forward = log_p_i[kind] + refit_merge.log_perturbation_density(prior, kind, theta, mu_i[kind], sd)
-        log_reverse = log_p_c[old_kind] + refit_merge.log_perturbation_density(prior, old_kind, theta_i, mu_c[old_kind], sd)
+        log_reverse = log_p_c[old_kind] + refit_merge.log_perturbation_density(prior, old_kind, theta_i,
+                                                                                mu_c[old_kind], sd)
         extra = (_log_mark_density(config, kind, size, size, theta[3])
                  - _log_mark_density(config, old_kind, world.size[i], world.size2[i], world.angle[i])
                  + log_reverse - log_forward)

@@ -39,7 +39,8 @@ refit, ``kernels.refit_merge``, whose ascents score the all-frames change of ``s
 * the data-driven parts of a move (the birth and jump proposal's candidates and contrast-weighted
   pixels; the refits' coordinates) come from one *reference frame* ``f`` drawn uniformly from the
   flight (the refits' modes are ascents of the score over the frames that see the stack, all of the
-  flight's: a deterministic function of the stack, the rest of the world and the data for fixed ``f``) with a key shared by all particles and independent of the state. For fixed ``f`` the move is
+  flight's: a deterministic function of the stack, the rest of the world and the data for fixed ``f``)
+  with a key shared by all particles and independent of the state. For fixed ``f`` the move is
   an exact reversible-jump move (its ratio derived in ``_explore_step`` and ``kernels.refit_merge``,
   with the birth density ``q_f`` of frame ``f``'s proposal in frame ``f``'s coordinates: a rigid map of
   the world, unit Jacobian; an object outside ``q_f``'s support can be neither born nor killed by
@@ -218,6 +219,13 @@ under load, where the baseline pass took 4.2-4.7 s):
   object cannot replace a cluster: the k -> m refits of the diagnosis above), 3 (3) edge objects seen
   in <= 7 frames, 2 (2) others; 3 (4) matched with the wrong type. A 3 -> 1 merge and a split whose
   pieces come from the merge's mode (so it can undo a merge) are the next moves to try.
+* The same one-object refit inside the filter too (``refit_weight`` on the filter's configuration,
+  ``refit_all_frames``: scored on the 4 lag frames), bench_flight seed 0 (flights 0-2; baseline pose
+  RMSE .166 / .127 / .159 px, heading max .36 / .18 / .24 deg, final F1 .703 / 1.00 / .741): at 0.06,
+  final F1 .897 / .917 / .846 but pose .423 / .242 / .158 px, heading max 1.25 deg on flight 0 (past
+  the 1 deg target), 1.9-2.5 frames per CPU second (from 3.3-3.9), log evidence -46,306 / +4,368 /
+  -3,385 nats; at 0.02: F1 .765 / .917 / .759, pose .745 / .060 / .120 px (heading max 2.2 deg), log
+  evidence lower on all three (-75,115 / -19,545 / -10,112). Off in the filter (the default).
 """
 
 from __future__ import annotations

@@ -120,8 +120,10 @@ def test_refit_moves_pass_a_geweke_joint_test_on_three_frames():
 
     def work_of(world, lag_frames):
         parts = ff._initial_particles(jax.random.PRNGKey(0), config, 1, 1)
-        part = jax.tree.map(lambda a: a[0], parts)._replace(world=world, lag_poses=jnp.broadcast_to(row, (num_frames + 1, 3)))
-        stats, overflow = ff._render_lag(config, world, part.lag_poses, lag_frames, ff._lag_valid(config, t), num_frames)
+        part = jax.tree.map(lambda a: a[0], parts)._replace(world=world,
+                                                            lag_poses=jnp.broadcast_to(row, (num_frames + 1, 3)))
+        stats, overflow = ff._render_lag(config, world, part.lag_poses, lag_frames, ff._lag_valid(config, t),
+                                         num_frames)
         part = part._replace(lag_stats=stats)
         before, now = ff._split_lag(stats, part.frozen_stats)
         return ff._Work(part, part.flight, ff.log_marginal_change(prior, before, now), overflow, jnp.float32(0.0))
