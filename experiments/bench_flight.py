@@ -1,7 +1,7 @@
 """Benchmark: the Rao-Blackwellised flight filter against the plain SIR filter on simulated flights.
 
     python -m experiments.bench_flight [--flights K] [--frames T] [--particles N] [--filters F,..] [--json] [--trace]
-                                       [--oracle]
+                                       [--oracle] [--final-map {mosaic,pass}]
 
 Each flight: 96 x 96 frames, ``T = 30``, speed ``U(1.5, 2.5)`` px/frame, turn rate ``N(0, 0.005^2)``
 rad/frame (``model.flight.simulate_flight`` with the default flight prior), noise sd 0.02. For each filter
@@ -27,6 +27,11 @@ blocks, ``kernels.local_resampling``; ``sir``: ``kernels.bootstrap_flight``) it 
   frame-1 times (``frame0_s``, ``frame1_s``: each includes its compilation when not cached; ``frame0_s``
   also holds frame 0's map from the scene kernel's chains, ``kernels.flight_filter.prepare_frame_zero``,
   which both filters start from).
+
+The map is scored after the final stage (``experiments.track``'s ``--final-map``, default ``FINAL_MAP``):
+with ``mosaic`` (``experiments.mosaic_remap``) a row also holds ``remap_seconds`` (the stage's parts:
+mosaic and detection, climb, pass; ``rejuvenation_s`` is their sum), ``remap_detections`` and
+``remap_path_rmse`` (the re-fitted path's RMS position error against the truth, frames 1..T-1).
 
 With ``--trace`` every row also holds ``trace`` (``map_trace``): the pose error per frame and, per true
 object seen and per false positive, where it is, its IoU with the nearest map detection or true object,
@@ -58,7 +63,7 @@ import time
 import numpy as np
 
 
-from experiments.track import REJUVENATION_PARTICLES, REJUVENATION_STEPS
+from experiments.track import FINAL_MAP, REJUVENATION_PARTICLES, REJUVENATION_STEPS
 
 
 def _footprint_contains(poses: np.ndarray, shape, x: float, y: float) -> bool:
@@ -216,7 +221,7 @@ def oracle_passes(key, config, state, frames: np.ndarray, flight, truth_objects,
 
 
 def run_filter(name: str, config, flight, truth_objects, num_particles: int, seed: int, trace: bool = False,
-               rejuvenation: tuple[int, int] | None = None, oracle: bool = False) -> dict:
+               rejuvenation: tuple[int, int] | None = None, oracle: bool = False, final_map: str = "pass") -> dict:
     """Filter one flight and score it (with ``trace``, also ``map_trace``'s per-object trace). With
     ``rejuvenation = (steps, particles)`` the map is scored after the final map rejuvenation
     (``kernels.map_smoothing.rejuvenate_map``; ``map_f1_filter`` is the filter's own map before it; with
@@ -260,8 +265,18 @@ def run_filter(name: str, config, flight, truth_objects, num_particles: int, see
         filter_objects = map_objects(config.prior, state, seed)
         extra["map_f1_filter"], _ = map_scores(filter_objects, truth_objects, true, config.shape, background, 0.02)
         t0, c0 = time.perf_counter(), time.process_time()
-        smoothed, smooth_info = rejuvenate_map(jax.random.fold_in(key, FINAL_REJUVENATION_KEY), config, state,
-                                               jnp.asarray(frames), *rejuvenation)
+        if final_map == "mosaic":
+            from experiments.mosaic_remap import mosaic_remap
+            from kernels.path_refit import path_rms_error
+
+            smoothed, remap = mosaic_remap(jax.random.fold_in(key, FINAL_REJUVENATION_KEY), config, state,
+                                           np.asarray(frames), seed, *rejuvenation)
+            smooth_info = remap.pass_info
+            extra.update(remap_seconds=remap.seconds, remap_detections=remap.num_detections,
+                         remap_path_rmse=path_rms_error(np.asarray(smoothed.particles.pose_path[0, :len(frames)]), true))
+        else:
+            smoothed, smooth_info = rejuvenate_map(jax.random.fold_in(key, FINAL_REJUVENATION_KEY), config, state,
+                                                   jnp.asarray(frames), *rejuvenation)
         jax.block_until_ready(smoothed)
         extra.update(rejuvenation_s=time.perf_counter() - t0, rejuvenation_cpu_s=time.process_time() - c0,
                      filter_s=sum(wall),
@@ -301,6 +316,8 @@ def main(argv=None) -> int:
                         help="diagnose the final map pass with the true path / world (oracle_passes; rbpf rows)")
     parser.add_argument("--no-final-rejuvenation", action="store_true",
                         help="score the filter's own map, without the final map rejuvenation (kernels.map_smoothing)")
+    parser.add_argument("--final-map", choices=("mosaic", "pass"), default=None,
+                        help="the final map stage (experiments.track's --final-map; default track's FINAL_MAP)")
     parser.add_argument("--rejuvenation-steps", type=int, default=None, help="steps of the final map rejuvenation")
     parser.add_argument("--rejuvenation-particles", type=int, default=None, help="particles it moves")
     args = parser.parse_args(argv)
@@ -321,6 +338,7 @@ def main(argv=None) -> int:
     filters = [(name, c) for name, c in (("rbpf", rbpf), ("rbpf_local", local), ("sir", sir)) if name in chosen]
     steps = REJUVENATION_STEPS if args.rejuvenation_steps is None else args.rejuvenation_steps
     moved = REJUVENATION_PARTICLES if args.rejuvenation_particles is None else args.rejuvenation_particles
+    final_map = FINAL_MAP if args.final_map is None else args.final_map
     rows = []
     for k in range(args.flights):
         flight = simulate_flight(jax.random.PRNGKey(1000 + args.seed + k), prior, shape, args.frames)
@@ -328,7 +346,7 @@ def main(argv=None) -> int:
         for name, config in filters:
             smooth = None if args.no_final_rejuvenation or name == "sir" else (steps, moved)
             row = run_filter(name, config, flight, truth_objects, args.particles, args.seed + k, args.trace, smooth,
-                             args.oracle and name == "rbpf")
+                             args.oracle and name == "rbpf", final_map)
             row["flight"] = k
             rows.append(row)
             if not args.json:

@@ -10,7 +10,10 @@ frame with keys ``fold_in(PRNGKey(seed), t)``; after the last frame the map is r
 frames (``kernels.map_smoothing.rejuvenate_map``: ``REJUVENATION_STEPS`` reversible-jump steps on
 ``REJUVENATION_PARTICLES`` particles drawn from the final population, every object movable, each
 particle's own pose path; a resample-move step for the final filtering target, so the map and the
-landing decision summarise those particles), unless ``--no-final-rejuvenation``. Writes into ``DIR``:
+landing decision summarise those particles), unless ``--no-final-rejuvenation``. With ``--final-map
+mosaic`` (``FINAL_MAP``) the pass starts instead from a map re-detected on the flight's mosaic at a
+re-fitted path (``experiments.mosaic_remap``: the map then targets its posterior given that path; the
+track's poses stay the filter's). Writes into ``DIR``:
 
 * ``track.json`` (DESIGN.md): ``{"frames": [{"index", "x", "y", "heading", "x_sd", "y_sd",
   "heading_sd", "ess", "log_evidence_increment", "resampled"}], "log_evidence", "map": {"objects":
@@ -59,6 +62,10 @@ REJUVENATION_STEPS = 800
 """Steps of the final map rejuvenation (``kernels.map_smoothing.rejuvenate_map``)."""
 REJUVENATION_PARTICLES = 4
 """Particles it draws from the final population and moves."""
+FINAL_MAP = "mosaic"
+"""The final stage's default (``--final-map``): ``"mosaic"``, the map re-detected on the flight's mosaic and the
+path re-fitted before the pass (``experiments.mosaic_remap``, measured there), or ``"pass"``, the pass alone
+from the filter's particles."""
 FINAL_REJUVENATION_KEY = 2**30 + 1
 """``fold_in`` index of its key (frames use ``0 .. T-1``, frame 0's preparation ``2**30``)."""
 PATH_BLOCK = 32
@@ -100,6 +107,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-final-rejuvenation", action="store_true",
                         help="map from the filter's last particles as they stand, without the final map "
                              "rejuvenation against all frames (kernels.map_smoothing)")
+    parser.add_argument("--final-map", choices=("mosaic", "pass"), default=FINAL_MAP,
+                        help="the final map stage: 'mosaic' (re-detect the map on the flight's mosaic, re-fit the path "
+                             "to it, then the pass; experiments.mosaic_remap) or 'pass' (the pass alone from the "
+                             f"filter's particles); default {FINAL_MAP}")
     add_common_options(parser, default_out="track")
 
 
@@ -549,12 +560,27 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
     if args.checkpoint_every:
         save_checkpoint(out / CHECKPOINT, state, records, meta)
     if rejuvenate and state.particles.pose_path is not None:
-        from kernels.map_smoothing import rejuvenate_map
+        final_key = jax.random.fold_in(key, FINAL_REJUVENATION_KEY)
+        remapped = None
+        if getattr(args, "final_map", FINAL_MAP) == "mosaic":
+            from experiments.mosaic_remap import MosaicTooLarge, mosaic_remap
 
-        print(f"final map rejuvenation: {REJUVENATION_STEPS} steps on {REJUVENATION_PARTICLES} particles against "
-              f"all {num_frames} frames", flush=True)
-        state, _ = rejuvenate_map(jax.random.fold_in(key, FINAL_REJUVENATION_KEY), config, state, jnp.asarray(frames),
-                                  REJUVENATION_STEPS, REJUVENATION_PARTICLES)
+            print(f"final map: re-detected on the flight's mosaic, path re-fitted, then {REJUVENATION_STEPS} steps "
+                  f"on {REJUVENATION_PARTICLES} particles against all {num_frames} frames", flush=True)
+            try:
+                remapped, _ = mosaic_remap(final_key, config, state, np.asarray(frames), args.seed, REJUVENATION_STEPS,
+                                           REJUVENATION_PARTICLES)
+            except MosaicTooLarge as err:  # a long flight: the pass alone
+                print(f"note: {err}; the final pass runs from the filter's particles", flush=True)
+        if remapped is not None:
+            state = remapped
+        else:
+            from kernels.map_smoothing import rejuvenate_map
+
+            print(f"final map rejuvenation: {REJUVENATION_STEPS} steps on {REJUVENATION_PARTICLES} particles against "
+                  f"all {num_frames} frames", flush=True)
+            state, _ = rejuvenate_map(final_key, config, state, jnp.asarray(frames), REJUVENATION_STEPS,
+                                      REJUVENATION_PARTICLES)
     objects = map_objects(prior, state, args.seed)
     num_world = int(np.asarray(state.particles.world.active).sum(axis=1).max())
     if num_world >= args.capacity:

@@ -1,0 +1,183 @@
+"""The final map re-detected from the flight's mosaic, the path re-fitted to it, then the final pass.
+
+Why
+---
+The final pass (``kernels.map_smoothing.rejuvenate_map``) moves each particle's world along its own pose
+path. The likelihood is so sharp that a path error of 0.1 px costs the true world 30,000-45,000 nats,
+so at the filter's paths (0.06-0.25 px RMS) the map's posterior prefers compensating pieces (slivers,
+duplicates), and the greedy joint climb of session 13 (one stack at a time, then the poses) stalled at
+F1 .868 because the pieces together hold the path (``kernels.map_smoothing``'s docstring). This stage
+re-initialises the map globally, inheriting none of the filter's pieces:
+
+1. from the best final particle's path ``x^f`` (largest weight), the world mosaic of the frames with its
+   noise equalised to one frame's (``kernels.flight_mosaic``);
+2. the single-image detector on the mosaic (``experiments.detect``'s sampler: the fitted proposal, the
+   greedy start, the annealed warm-up that kills copies, ``MOSAIC_CHAINS`` chains of ``MOSAIC_WARMUP`` +
+   ``MOSAIC_DRAWS`` iterations), its detections of posterior probability >= 1/2 moved into world
+   coordinates (smaller objects in front);
+3. ``ROUNDS`` rounds of: every object refitted to all frames given the path
+   (``kernels.object_refit``), then the path re-fitted given the map (``kernels.path_refit``, three
+   sweeps), giving ``(X*, x*)``;
+4. the normal final pass from ``X*`` at ``x*`` for every particle.
+
+What the final map targets
+--------------------------
+Steps 1-3 are a deterministic function of the frames and ``x^f`` (plus the detector's and the noise's
+keys): ``x*`` is a plug-in estimate of the path (a coordinate-ascent mode of the joint given the start),
+not a draw, and ``X*`` only the pass's starting point. Step 4 is exact: a reversible-jump MCMC kernel
+leaving ``p(X | x*, y_{0:T-1}) propto PP(X) prod_c m(S_c(0:T-1))`` invariant (``map_smoothing``'s
+argument with every particle's path set to ``x*``), so the map reported is an MCMC approximation of the
+map's posterior GIVEN THE RE-FITTED PATH ``x*`` -- not of the filter's joint posterior ``pi_T``, whose
+path uncertainty it drops (the track's poses, sds and evidence stay the filter's).
+
+Measured (session 14; scratch runs on the saved final filter states of ``bench_flight``'s nine flights,
+seeds 0 / 3 / 6; the truth enters the scores only). Map F1 after the normal pass .703 1.00 .741 .643 .636
+.857 .667 .828 .621 (mean .744); of the mosaic's map (step 2) .743 .833 .690 .818 .800 1.00 .778 1.00
+.909 (.841); after step 3 .800 .957 .714 .818 .842 1.00 .824 1.00 .857 (.868, the session-13 greedy
+climb's figure, here without inheriting a piece); after step 4 .848 .815 .741 .750 .696 .923 .800 .923
+.800 (.811). The best particle's path RMS error .165 .126 .161 .134 .063 .143 .246 .069 .083 -> .111
+.095 .147 .127 .048 .082 .204 .039 .061 px; ``sum_c log m`` after step 3 667-683k nats, the truth's at the
+true path 688.5-689.3k. The pass re-adds pieces at ``x*`` (still 0.04-0.2 px off): the posterior given
+that path prefers them, which is why step 4 scores below step 3.
+
+The product (``python -m experiments.bench_flight --flights 3 --filters rbpf --seed S --json
+--final-map mosaic|pass``, S = 0, 3, 6, the two run back to back, shared 2-core machine): map F1
+.933 .846 .714 .750 .667 .857 .818 .889 .833 (mean .812) against .703 1.00 .741 .643 .636 .857 .667
+.828 .621 (.744): better on six flights, equal on one, worse on two (flight 1: 1.00 -> .846, flight 2:
+.741 -> .714). The stage takes 24-37 s a flight once compiled (detection 16-27 s, climb 5-9 s, pass 3-4
+s; 74-83 s on a process's first flight, compilation included) against 2.7-5.2 s for the pass alone; the
+filter itself is unchanged (frames/s as before).
+
+What did not work (same saved states): the filter's own frame-0 kernel chains (no annealed warm-up)
+on the mosaic: 16-36 objects, duplicates and rings, so frames overflowed the renderer's 16 visible
+objects and the pass and the pose search stalled (F1 .40-.84); the mosaic without equal noise: 36
+objects on flight 3, along its one-frame edges; re-fitting the path to the mosaic's map before the
+objects (flight 4: .063 -> .116 px, flight 8: .083 -> .179 px: the map's own errors pull the poses).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from kernels.flight_filter import FlightFilterConfig, FlightFilterState
+    from kernels.map_smoothing import MapRejuvenationInfo
+    from model.scene import Scene
+    from model.types import PRNGKey
+
+MOSAIC_CHAINS = 4
+MOSAIC_WARMUP = 1500
+MOSAIC_DRAWS = 500
+ROUNDS = 2
+PATH_SWEEPS = 3
+
+
+class MosaicTooLarge(ValueError):
+    """The flight's mosaic holds more objects than the scene prior's slots can (``mosaic_world``)."""
+
+
+class RemapInfo(NamedTuple):
+    """Diagnostics of the stage.
+
+    num_detections : objects taken from the mosaic (probability >= 1/2, after the capacity cut).
+    log_likelihood_mosaic, log_likelihood_climbed : ``sum_c log m`` over all frames of the mosaic's map
+        at ``x^f`` and of ``(X*, x*)``.
+    path_change : RMS position change (px) from ``x^f`` to ``x*`` over frames 1..T-1.
+    seconds : wall seconds of the mosaic and detection, the climb, and the pass.
+    pass_info : the final pass's ``MapRejuvenationInfo``.
+    """
+
+    num_detections: int
+    log_likelihood_mosaic: float
+    log_likelihood_climbed: float
+    path_change: float
+    seconds: dict[str, float]
+    pass_info: MapRejuvenationInfo
+
+
+def mosaic_world(key: PRNGKey, config: FlightFilterConfig, frames: np.ndarray, path: np.ndarray, seed: int
+                 ) -> tuple[Scene, int]:
+    """Steps 1-2 (module docstring): the world scene (``config.capacity`` slots) detected on the mosaic of
+    ``frames`` along ``path`` ``(T, 3)``, and how many objects it holds. ``MosaicTooLarge`` when the mosaic is so
+    large that the prior expects more than half its slots' objects in it (a long flight: the detector's
+    scene would fill up)."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.detect import sample_sequential
+    from kernels.detection_summary import summarise_scene_posterior
+    from kernels.flight_mosaic import (equalise_noise, flight_mosaic, footprint_box, frame_noise_sd,
+                                       mosaic_scene_to_world)
+    from model.scene import scene_from_lists
+
+    prior = config.prior
+    box = footprint_box(path, tuple(frames.shape[1:3]))
+    mosaic_shape = (box[3] - box[1], box[2] - box[0])
+    if prior.expected_count(mosaic_shape) > prior.capacity / 2:
+        raise MosaicTooLarge(f"the flight's mosaic ({mosaic_shape[0]} x {mosaic_shape[1]} px) is too large for the scene "
+                         f"prior's {prior.capacity} slots (expected {prior.expected_count(mosaic_shape):.0f} objects)")
+    mosaic = flight_mosaic(frames, path)
+    image = equalise_noise(key, mosaic, frame_noise_sd(frames))
+    run = sample_sequential(image, prior, seed=seed, chains=MOSAIC_CHAINS, warmup=MOSAIC_WARMUP, draws=MOSAIC_DRAWS)
+    samples = {name: np.asarray(value) for name, value in run.get_samples(group_by_chain=True).items()}
+    found = [d for d in summarise_scene_posterior(samples, prior, min_probability=0.5).detections]
+    if len(found) > config.capacity:
+        warnings.warn(f"the mosaic held {len(found)} objects for {config.capacity} world slots: the most probable kept",
+                      RuntimeWarning, stacklevel=2)
+    found = sorted(found, key=lambda d: -d.probability)[:config.capacity]
+    names = [t.name for t in prior.types]
+    rank = np.argsort([d.size for d in found], kind="stable")  # smaller objects in front
+    depth = np.empty(len(found))
+    depth[rank] = (np.arange(len(found)) + 0.5) / max(len(found), 1)
+    scene = scene_from_lists(config.capacity, [names.index(d.type) for d in found], [d.x for d in found],
+                             [d.y for d in found], [d.size for d in found], [d.size2 for d in found],
+                             [d.angle for d in found], depth.tolist())
+    return jax.tree.map(jnp.asarray, mosaic_scene_to_world(scene, mosaic.origin)), len(found)
+
+
+def mosaic_remap(key: PRNGKey, config: FlightFilterConfig, state: FlightFilterState, frames: np.ndarray, seed: int,
+                 num_steps: int, num_particles: int) -> tuple[FlightFilterState, RemapInfo]:
+    """The stage (module docstring) on the filter's final ``state`` (with pose paths) and its ``frames``
+    ``(T, H, W[, Ch])``: returns ``rejuvenate_map``'s state (``num_particles`` equally weighted particles
+    whose worlds the pass moved, all at the path ``x*``) and a ``RemapInfo``."""
+    import jax
+    import jax.numpy as jnp
+
+    from kernels import flight_filter as ff
+    from kernels.map_smoothing import rejuvenate_map
+    from kernels.object_refit import flight_log_likelihood, refit_objects
+    from kernels.path_refit import path_rms_error, refit_path
+
+    num_frames = int(frames.shape[0])
+    if state.particles.pose_path is None:
+        raise ValueError("mosaic_remap needs the particles' pose paths (flight_filter_init(..., max_frames=T))")
+    best = int(np.argmax(np.asarray(state.log_weights)))
+    start = jnp.asarray(state.particles.pose_path[best, :num_frames])
+    k_noise, k_pass = jax.random.split(key)
+    t0 = time.perf_counter()
+    world, found = mosaic_world(k_noise, config, np.asarray(frames, np.float32), np.asarray(start), seed)
+    seconds = {"mosaic_detect": time.perf_counter() - t0}
+    t0 = time.perf_counter()
+    padded = jax.vmap(lambda f: ff.pad_frame(config, f))(jnp.asarray(frames, jnp.float32))
+    ll_mosaic = float(flight_log_likelihood(config, world, start, padded))
+    path = start
+    for _ in range(ROUNDS):
+        world, _ = refit_objects(config, world, path, padded)
+        path = refit_path(config, world, path, padded, PATH_SWEEPS)
+    ll_climbed = float(flight_log_likelihood(config, world, path, padded))
+    seconds["climb"] = time.perf_counter() - t0
+    num = state.log_weights.shape[0]
+    every = lambda a: jnp.broadcast_to(a, (num,) + a.shape)  # noqa: E731
+    paths = state.particles.pose_path.at[:, :num_frames].set(every(path))
+    moved = state._replace(particles=state.particles._replace(world=jax.tree.map(every, world), pose_path=paths),
+                           log_weights=jnp.full((num,), -math.log(num), jnp.float32))
+    t0 = time.perf_counter()
+    out, info = rejuvenate_map(k_pass, config, moved, jnp.asarray(frames), num_steps, num_particles)
+    jax.block_until_ready(out)
+    seconds["pass"] = time.perf_counter() - t0
+    return out, RemapInfo(found, ll_mosaic, ll_climbed, path_rms_error(np.asarray(path), np.asarray(start)), seconds, info)
