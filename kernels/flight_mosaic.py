@@ -15,7 +15,9 @@ see ``w``,
 of ``n`` has sd ``sigma / sqrt(n)``: the mosaic's noise varies with the count, from the flight's
 edges (1 frame) to its middle (30). The scene likelihood's collapsed appearance gives each object its
 own variance, so a single-image detector explains a strip of higher noise with objects (measured on
-the saved flight 3: 36 detections for 12 true objects, most along the mosaic's top and bottom edges).
+session 13's saved final state of ``bench_flight``'s flight 3, with the flight filter's frame-0 kernel
+chains as the detector: 36 detections for 12 true objects, most along the mosaic's top and bottom
+edges; with equal noise 16).
 ``equalise_noise`` adds independent ``N(0, sigma^2 (1 - 1/n))`` to every seen pixel, so each has
 variance ``sigma^2`` -- one frame's, the detector's design point -- and draws the unseen pixels from
 ``N(b, sigma^2)`` with ``b`` the seen pixels' median (the background of a sparse scene): no object is
