@@ -48,6 +48,14 @@ The product (``python -m experiments.bench_flight --flights 3 --filters rbpf --s
 s; 74-83 s on a process's first flight, compilation included) against 2.7-5.2 s for the pass alone; the
 filter itself is unchanged (frames/s as before).
 
+Where the route falls short of 0.9 (same saved states, scratch): (a) the detector on the mosaic, even
+at the TRUE path: F1 of its map .765 .957 .714 .857 .762 1.00 .947 .960 .750 (mean .857), after the
+object refit .874, after the pass .835 (the pass from the true world at the true path: .993), ``sum_c log m``
+3,000-20,000 nats below the truth's -- clusters of overlapping objects and objects at the flight's edge
+(equal noise also discards the mosaic's averaging gain: its pixels carry one frame's noise); (b) the
+path re-fit converges only partly (.134 -> .127 px on flight 3; a third round and a second pass moved it
+by < 0.01 px and gave mean F1 .805); (c) the pass at ``x*`` re-adds pieces (.868 -> .811).
+
 What did not work (same saved states): the filter's own frame-0 kernel chains (no annealed warm-up)
 on the mosaic: 16-36 objects, duplicates and rings, so frames overflowed the renderer's 16 visible
 objects and the pass and the pose search stalled (F1 .40-.84); the mosaic without equal noise: 36
