@@ -62,8 +62,6 @@ for a merge. A split at ``K = C`` or ``K = 0``, or a merge with ``b_j = 0``, is 
 
 from __future__ import annotations
 
-from typing import Callable
-
 import jax
 import jax.numpy as jnp
 
@@ -105,33 +103,23 @@ def build_fitted_birth_death_move(ctx: MoveContext, proposal: ObjectProposal | N
 
     def propose(key: PRNGKey, state: SceneState, scale: Array) -> Proposal:
         del scale  # no tunable width
-        # q depends on the image only: the same density before a birth and after a death
-        return birth_or_death(key, state.scene, lambda k: object_proposal.draw(k, prior, prop, shape),
-                              lambda others, scene, slot: object_proposal.log_density(prior, prop, scene, slot, shape))
+        k_dir, k_new, k_slot, k_acc = jax.random.split(key, 4)
+        is_birth = jax.random.uniform(k_dir) < 0.5
+        scene = state.scene
+        count = num_objects(scene)
+        free = first_free_slot(scene.active)
+        born = replace_slot(scene, free, active=True, **object_proposal.draw(k_new, prior, prop, shape))
+        victim, _ = choose_slot(k_slot, scene.active)
+        died = replace_slot(scene, victim, active=False)
+        new_scene = jax.tree_util.tree_map(lambda b, d: jnp.where(is_birth, b, d), born, died)
+        slot = jnp.where(is_birth, free, victim)
+        log_q = object_proposal.log_density(prior, prop, jax.tree_util.tree_map(
+            lambda b, o: jnp.where(is_birth, b, o), born, scene), slot, shape)
+        log_proposal_ratio = jnp.where(is_birth, -log_q, log_q)
+        valid = jnp.where(is_birth, count < capacity_of(scene), count > 0)
+        return Proposal(k_acc, new_scene, slot_pair(slot), log_proposal_ratio, valid)
 
     return ProposalMove(ctx, propose)
-
-
-def birth_or_death(key: PRNGKey, scene: Scene, draw: Callable[[PRNGKey], dict[str, Array]],
-                   log_birth_density: Callable[[Scene, Scene, Array], Array], min_count: int = 0) -> Proposal:
-    """A fair coin's birth (``draw(key)``'s object into the first free slot) or death (a uniform object), with
-    the log proposal ratio ``-log q(nu)`` (birth) or ``+log q(nu)`` (death) of the module docstring's fitted
-    birth/death. ``log_birth_density(others, scene, slot)`` is the birth density of object ``slot`` of ``scene``
-    given the other objects ``others`` (the state before the birth, the state after the death). A birth needs
-    ``min_count <= K < C`` objects, a death more than ``min_count``; both a finite ``log q``."""
-    k_dir, k_new, k_slot, k_acc = jax.random.split(key, 4)
-    is_birth = jax.random.uniform(k_dir) < 0.5
-    count = num_objects(scene)
-    free = first_free_slot(scene.active)
-    born = replace_slot(scene, free, active=True, **draw(k_new))
-    victim, _ = choose_slot(k_slot, scene.active)
-    died = replace_slot(scene, victim, active=False)
-    new_scene = jax.tree_util.tree_map(lambda b, d: jnp.where(is_birth, b, d), born, died)
-    slot = jnp.where(is_birth, free, victim)
-    log_q = jnp.where(is_birth, log_birth_density(scene, born, free), log_birth_density(died, scene, victim))
-    valid = (jnp.where(is_birth, (count >= min_count) & (count < capacity_of(scene)), count > min_count)
-             & (log_q > -jnp.inf))
-    return Proposal(k_acc, new_scene, slot_pair(slot), jnp.where(is_birth, -log_q, log_q), valid)
 
 
 def build_replace_move(ctx: MoveContext, proposal: ObjectProposal | None = None, p_prior: float = 0.2) -> Move:
