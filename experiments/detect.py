@@ -86,7 +86,35 @@ def kernel_moves() -> dict[str, float]:
     default mixture (``kernels.rjmcmc.DEFAULT_WEIGHTS``) -- births, replacements and refitting merges drawn
     from the image-fitted object proposal, polished by cheap local moves. (Session 1's own mixture, with
     data-driven and uniform births and slice moves, reached F1 0.57-0.86 on the benchmark; a slice move costs
-    20-50 local moves.) Imported when needed, so ``--help`` and input errors do not load JAX."""
+    20-50 local moves.) Imported when needed, so ``--help`` and input errors do not load JAX.
+
+    Session 14 (issue 5's calibration). The not-real detections with p >= 0.1 on ``bench_detection``'s 40
+    scenes were sorted by cause: default prior 39 / scenes' prior 32. (i) A second detection on a true
+    object another one matches: 10 / 17. (ii) A difficult true object matched at IoU < 0.5: 10 / 8.
+    (iii) A small piece inside a matched true object: 13 / 6. (iv) Nothing true near: 6 / 1. 25 / 16 of
+    them are held by one chain. Pieces probed in scenes 5, 26 and 28 were circles behind a correct disc,
+    whose parameters agree to 0.01 px with or without the piece. Each was one spell of 44-61% of a chain's
+    draws, with likelihood +0.7 / +1.3 / -9.6 nats and log prior 14 / 15 / 10 nats (about one object's
+    ``log f``) below that chain's other draws. So they are slow births and deaths of nearly invisible
+    objects, not the summary's clustering. Tried (40 and 120 benchmark scenes; the baselines are main's,
+    which repeat to the digit):
+
+    - ``split_merge_close`` at weight 1. Largest gap .462 -> .626 (default prior) and .507 -> .730 (scenes'
+      prior); ECE .036 -> .039 and .049 -> .052; sky@sim F1 .969 -> .952.
+    - A birth/death behind another object (an anchor drawn uniformly, the centre in its box, depth behind it,
+      no larger than it; exact ratio, prior recovery passed). The code is in branch c14's history (4f3948c);
+      its SBC of the summed centres failed (U-shaped ranks, p 5e-6), left undiagnosed. Over 40 scenes the
+      pieces (iii) fell 13 -> 7 (one chain: 10 -> 3), but type (iv) rose 6 -> 13; largest gap .462 -> .759
+      and .507 -> .750, ECE .036 -> .039 and .049 -> .047. Without the size limit it was worse (type (iv) 16).
+    - That move plus prior births ``birth_death`` at weight 1, over 120 scenes against session 12/13's table:
+      largest gap .876 -> .510 (default prior) and .518 -> .519 (scenes'); ECE .036 -> .045 and .034 -> .038;
+      middle bins pooled 98 / .247 / .122 -> 115 / .324 / .183 (n / mean p / real) and 109 / .336 / .220 ->
+      107 / .338 / .262; F1 .965 -> .959. Over its first 40 scenes: gap .696 / .628, ECE .045 / .047, and
+      F1 at sd 0.02 .950.
+
+    None is better on both priors, so the mixture is unchanged. Across these runs the count of type (iv)
+    moved between 6 and 16 with the random streams alone, which 40 scenes cannot separate from a move's
+    effect."""
     from kernels.rjmcmc import DEFAULT_WEIGHTS
 
     return dict(DEFAULT_WEIGHTS)
