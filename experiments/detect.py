@@ -112,9 +112,12 @@ def kernel_moves() -> dict[str, float]:
       107 / .338 / .262; F1 .965 -> .959. Over its first 40 scenes: gap .696 / .628, ECE .045 / .047, and
       F1 at sd 0.02 .950.
 
-    None is better on both priors, so the mixture is unchanged. Across these runs the count of type (iv)
-    moved between 6 and 16 with the random streams alone, which 40 scenes cannot separate from a move's
-    effect."""
+    - Prior births ``birth_death`` at weight 1 alone, 40 scenes: largest gap .876 / .668, ECE .040 / .044;
+      pieces (iii) 13 -> 7 and type (iv) 6 -> 13 here too.
+
+    None is better on both priors, so the mixture is unchanged. Every changed mixture gave 7-9 pieces
+    and 11-16 of type (iv) on the 40 scenes, where main gives 13 and 6: the change of random streams alone
+    moves these counts that much, so 40 scenes cannot separate a move's effect on them from chance."""
     from kernels.rjmcmc import DEFAULT_WEIGHTS
 
     return dict(DEFAULT_WEIGHTS)
