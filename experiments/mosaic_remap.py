@@ -41,12 +41,15 @@ true path 688.5-689.3k. The pass re-adds pieces at ``x*`` (still 0.04-0.2 px off
 that path prefers them, which is why step 4 scores below step 3.
 
 The product (``python -m experiments.bench_flight --flights 3 --filters rbpf --seed S --json
---final-map mosaic|pass``, S = 0, 3, 6, the two run back to back, shared 2-core machine): map F1
-.933 .846 .714 .750 .667 .857 .818 .889 .833 (mean .812) against .703 1.00 .741 .643 .636 .857 .667
-.828 .621 (.744): better on six flights, equal on one, worse on two (flight 1: 1.00 -> .846, flight 2:
-.741 -> .714). The stage takes 24-37 s a flight once compiled (detection 16-27 s, climb 5-9 s, pass 3-4
-s; 74-83 s on a process's first flight, compilation included) against 2.7-5.2 s for the pass alone; the
-filter itself is unchanged (frames/s as before).
+--final-map mosaic|pass``, S = 0, 3, 6). Helper B's runs, with the pass's newest-frame refit merge of
+session 13: map F1 .933 .846 .714 .750 .667 .857 .818 .889 .833 (mean .812) against the pass alone's
+.703 1.00 .741 .643 .636 .857 .667 .828 .621 (.744). On the merge with the pass's all-frames refits
+(``kernels.map_smoothing``, session 14; the two modes run side by side on the shared 2-core machine):
+**.933 .917 .741 .818 .696 .857 .842 .960 .870 (mean .848)** against the pass alone's .750 .957 .741
+.720 .667 .923 .800 .857 .750 (.796): better on six flights, equal on one, worse on two (flights 1 and
+5). The stage took 18-30 s a flight once compiled (detection 9-17 s, climb 3-7 s, pass 5-9 s; 37-62 s on
+a process's first flight, compilation included) against 7-9 s for the pass alone; the filter itself is
+unchanged (frames/s as before).
 
 Where the route falls short of 0.9 (same saved states, scratch): (a) the detector on the mosaic, even
 at the TRUE path: F1 of its map .765 .957 .714 .857 .762 1.00 .947 .960 .750 (mean .857), after the

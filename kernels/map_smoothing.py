@@ -285,7 +285,7 @@ def _total(stats: ComponentStatistics) -> ComponentStatistics:
     return ComponentStatistics(*(jnp.sum(s, axis=0) for s in stats))
 
 
-def _log_likelihood(prior, per_frame: ComponentStatistics) -> Array:
+def statistics_log_likelihood(prior, per_frame: ComponentStatistics) -> Array:
     """``sum_c log m(S_c)`` of a particle's per-frame statistics ``(T, C + 1, ...)``."""
     total = _total(per_frame)
     zero = jax.tree.map(jnp.zeros_like, total)
@@ -380,7 +380,7 @@ def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFil
     tried = jnp.sum(one_hot, axis=0)
     acceptance = jnp.sum(one_hot * rates[:, None], axis=0) / jnp.where(tried > 0, tried, jnp.nan)
     moved_stats = work.particle.lag_stats
-    like = jax.vmap(lambda s: _log_likelihood(prior, s))
+    like = jax.vmap(lambda s: statistics_log_likelihood(prior, s))
     info = MapRejuvenationInfo(acceptance, tried, like(stats), like(moved_stats), jnp.sum(parts.world.active, axis=1),
                                jnp.sum(work.particle.world.active, axis=1), jnp.any(overflow))
     # back to the filter's layout: the last L frames' statistics in the lag, the earlier ones frozen

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kernels import flight_filter as ff
-from kernels.map_smoothing import _log_likelihood, render_flight_statistics
+from kernels.map_smoothing import render_flight_statistics, statistics_log_likelihood
 from model.prior import type_table
 from model.scene import Scene
 from model.types import Array
@@ -47,7 +47,7 @@ def flight_log_likelihood(config: ff.FlightFilterConfig, world: Scene, path: Arr
     """``sum_c log m(S_c(0:T-1))`` of ``world`` seen along ``path`` ``(T, 3)`` in the padded frames
     (``-inf`` if some frame shows more than ``config.max_visible`` objects)."""
     stats, overflow = render_flight_statistics(config, world, path, padded)
-    return jnp.where(overflow, -jnp.inf, _log_likelihood(config.prior, stats))
+    return jnp.where(overflow, -jnp.inf, statistics_log_likelihood(config.prior, stats))
 
 
 def with_marks(world: Scene, slot: Array, theta: Array) -> Scene:
