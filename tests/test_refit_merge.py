@@ -13,7 +13,7 @@ import pytest
 
 from kernels import flight_filter as ff
 from kernels import refit_merge
-from kernels.map_smoothing import _log_likelihood, render_flight_statistics
+from kernels.map_smoothing import render_flight_statistics, statistics_log_likelihood
 from model.appearance import NormalInverseGamma
 from model.flight import Pose, frame_owner_map
 from model.prior import ScenePrior
@@ -47,14 +47,14 @@ def test_window_score_on_frames_is_the_all_frames_change_for_a_candidate_behind_
                                      jnp.sum(mask * z * z, axis=(0, 1, 2))[None])
     context = refit_merge.RefitContext(free, background, z, jnp.asarray(poses), jnp.asarray(poses[-1]),
                                        jnp.ones((3,), jnp.float32))
-    before = float(_log_likelihood(prior, render_flight_statistics(config, rest, jnp.asarray(poses), padded)[0]))
+    before = float(statistics_log_likelihood(prior, render_flight_statistics(config, rest, jnp.asarray(poses), padded)[0]))
     ref = Pose(*poses[-1])
     for kind, theta in ((0, (18.0, 14.0, 4.5, 0.0)), (1, (27.0, 19.0, 5.0, 0.3))):
         wx, wy = ff.frame_to_world(ref, shape, jnp.float32(theta[0]), jnp.float32(theta[1]))
         with_c = scene_from_lists(8, [0, 1, kind], [14.0, 30.0, float(wx)], [15.0, 18.0, float(wy)],
                                   [5.0, 4.0, theta[2]], angle=[0.0, 0.4, theta[3] + float(poses[-1, 2])],
                                   depth=[0.2, 0.5, 0.99])
-        after = float(_log_likelihood(prior, render_flight_statistics(config, with_c, jnp.asarray(poses), padded)[0]))
+        after = float(statistics_log_likelihood(prior, render_flight_statistics(config, with_c, jnp.asarray(poses), padded)[0]))
         score = float(refit_merge.window_score(prior, context, jnp.int32(kind), jnp.asarray(theta, jnp.float32)))
         assert abs(score - (after - before)) < 1e-3 * abs(after - before) + 0.05, (kind, score, after - before)
         assert abs(after - before) > 1.0  # the candidate changes the fit: the comparison is not vacuous
