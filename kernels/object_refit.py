@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kernels import flight_filter as ff
+from kernels.compass_search import compass_ascent, without_aux
 from kernels.map_smoothing import render_flight_statistics, statistics_log_likelihood
 from model.prior import type_table
 from model.scene import Scene
@@ -73,19 +74,8 @@ def refit_object(config: ff.FlightFilterConfig, world: Scene, slot: Array, path:
         value = flight_log_likelihood(config, with_marks(world, slot, theta), path, padded)
         return jnp.where((theta[2] >= lo) & (theta[2] <= hi), value, -jnp.inf)
 
-    eye = jnp.eye(4) * jnp.asarray(INITIAL_STEP, jnp.float32)
-    directions = jnp.concatenate([eye, -eye])
-
-    def step(_, c):
-        theta, value, scale = c
-        candidates = theta + scale * directions
-        values = jax.vmap(score)(candidates)
-        k = jnp.argmax(values)
-        better = values[k] > value + 1e-3
-        return jnp.where(better, candidates[k], theta), jnp.where(better, values[k], value), jnp.where(better, scale, 0.5 * scale)
-
     theta0 = jnp.stack([world.x[slot], world.y[slot], world.size[slot], world.angle[slot]])
-    theta, value, _ = jax.lax.fori_loop(0, ITERATIONS, step, (theta0, score(theta0), jnp.float32(1.0)))
+    theta, value, _, _ = compass_ascent(without_aux(score), theta0, INITIAL_STEP, ITERATIONS, 1e-3)
     period = jnp.asarray(table["angle_period"])[kind]  # the mark density's support: [0, period) (0: any)
     angle = jnp.where(period > 0, jnp.mod(theta[3], jnp.where(period > 0, period, 1.0)), theta[3])
     return theta.at[3].set(angle), value

@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from kernels import flight_filter as ff
+from kernels.compass_search import compass_ascent
 from kernels.map_smoothing import render_flight_statistics
 from model.flight import FlightDynamics
 from model.scene import Scene
@@ -101,7 +102,6 @@ def pose_sweep(config: ff.FlightFilterConfig, world: Scene, path: Array, padded:
     prior = config.prior
     stats, _ = render_flight_statistics(config, world, path, padded)
     total = jax.tree.map(lambda s: jnp.sum(s, axis=0), stats)
-    directions = jnp.concatenate([jnp.eye(3), -jnp.eye(3)]) * jnp.asarray(INITIAL_STEP, jnp.float32)
 
     def frame(carry, t):
         path, total = carry
@@ -113,20 +113,9 @@ def pose_sweep(config: ff.FlightFilterConfig, world: Scene, path: Array, padded:
             value = ff.log_marginal_change(prior, rest, new) + prior_change(precisions, path, t, pose - start)
             return jnp.where(overflow, -jnp.inf, value), new
 
-        value0, stats0 = score(start)
-
-        def step(_, c):
-            pose, value, scale, new = c
-            candidates = pose + scale * directions
-            values, news = jax.vmap(score)(candidates)
-            k = jnp.argmax(values)
-            better = values[k] > value + 1e-3
-            return (jnp.where(better, candidates[k], pose), jnp.where(better, values[k], value),
-                    jnp.where(better, scale, 0.5 * scale), jax.tree.map(lambda a, b: jnp.where(better, a[k], b), news, new))
-
-        pose, value, _, new = jax.lax.fori_loop(0, ITERATIONS, step, (start, value0, jnp.float32(1.0), stats0))
-        total = jax.tree.map(lambda r, s: r + s, rest, new)
-        return (path.at[t].set(pose), total), value - value0
+        found = compass_ascent(score, start, INITIAL_STEP, ITERATIONS, 1e-3)
+        total = jax.tree.map(lambda r, s: r + s, rest, found.aux)
+        return (path.at[t].set(found.x), total), found.value - found.start_value
 
     (path, _), gains = jax.lax.scan(frame, (path, total), jnp.arange(1, path.shape[0]))
     return path, gains

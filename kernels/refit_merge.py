@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from kernels.compass_search import compass_ascent, without_aux
 from model.flight import Pose, frame_to_world, world_to_frame
 from model.prior import ScenePrior, circumradius, inside, type_table
 from model.render import ComponentStatistics, pixel_centres
@@ -162,24 +163,9 @@ def refit(prior: ScenePrior, context: RefitContext, kind: Array, start: Array) -
     searched only for types with one. Deterministic in its arguments."""
     tab = {name: jnp.asarray(v) for name, v in type_table(prior).items()}
     turnable = tab["angle_period"][kind] > 0
-    eye = jnp.eye(4, dtype=jnp.float32) * jnp.asarray(STEP, jnp.float32)
-    directions = jnp.concatenate([eye, -eye])
     usable = jnp.concatenate([jnp.asarray([True, True, True]), turnable[None]] * 2)
-
-    def score(theta):
-        return window_score(prior, context, kind, theta)
-
-    def body(_, carry):
-        theta, current, h = carry
-        candidates = theta + h * directions
-        scores = jnp.where(usable, jax.vmap(score)(candidates), -jnp.inf)
-        best = jnp.argmax(scores)
-        better = scores[best] > current + 1e-4
-        return (jnp.where(better, candidates[best], theta), jnp.where(better, scores[best], current),
-                jnp.where(better, h, 0.5 * h))
-
-    theta, _, _ = lax.fori_loop(0, ITERATIONS, body, (start, score(start), jnp.float32(1.0)))
-    return theta
+    return compass_ascent(without_aux(lambda th: window_score(prior, context, kind, th)), start, STEP, ITERATIONS,
+                          1e-4, usable).x
 
 
 def log_perturbation_density(prior: ScenePrior, kind: Array, theta: Array, mu: Array,
