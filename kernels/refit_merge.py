@@ -158,14 +158,15 @@ def equal_area_factors(prior: ScenePrior) -> Array:
     return jnp.asarray([math.sqrt(math.pi / float(t.area(1.0, 1.0))) for t in prior.types], jnp.float32)
 
 
-def refit(prior: ScenePrior, context: RefitContext, kind: Array, start: Array) -> Array:
-    """``mu``: the compass ascent of ``window_score`` from ``start`` (module docstring); the angle is
-    searched only for types with one. Deterministic in its arguments."""
+def refit(prior: ScenePrior, context: RefitContext, kind: Array, start: Array) -> tuple[Array, Array]:
+    """``(mu, window_score at mu)``: the compass ascent of ``window_score`` from ``start`` (module docstring);
+    the angle is searched only for types with one. Deterministic in its arguments."""
     tab = {name: jnp.asarray(v) for name, v in type_table(prior).items()}
     turnable = tab["angle_period"][kind] > 0
     usable = jnp.concatenate([jnp.asarray([True, True, True]), turnable[None]] * 2)
-    return compass_ascent(without_aux(lambda th: window_score(prior, context, kind, th)), start, STEP, ITERATIONS,
-                          1e-4, usable).x
+    found = compass_ascent(without_aux(lambda th: window_score(prior, context, kind, th)), start, STEP, ITERATIONS,
+                           1e-4, usable)
+    return found.x, found.value
 
 
 def log_perturbation_density(prior: ScenePrior, kind: Array, theta: Array, mu: Array,
@@ -247,8 +248,7 @@ def typed_modes(prior: ScenePrior, context: RefitContext, fx: Array, fy: Array, 
     context = focus(prior, context, fx, fy, kinds, sizes)
 
     def mode(m):
-        mu = refit(prior, context, m, stack_start(prior, m, fx, fy, kinds, sizes, angles))
-        return mu, window_score(prior, context, m, mu)
+        return refit(prior, context, m, stack_start(prior, m, fx, fy, kinds, sizes, angles))
 
     mu, scores = jax.vmap(mode)(types)
     choice = (1.0 - TYPE_FLOOR) * jax.nn.softmax(scores) + TYPE_FLOOR / prior.num_types
