@@ -28,7 +28,6 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from kernels import flight_filter as ff
 from kernels.compass_search import compass_ascent, without_aux
@@ -61,11 +60,10 @@ def with_marks(world: Scene, slot: Array, theta: Array) -> Scene:
                           angle=world.angle.at[slot].set(theta[3]))
 
 
-@partial(jax.jit, static_argnums=(0,))
 def refit_object(config: ff.FlightFilterConfig, world: Scene, slot: Array, path: Array, padded: Array
                  ) -> tuple[Array, Array]:
     """``(theta (4,), sum_c log m at theta)``: the compass ascent (module docstring) of object ``slot``'s
-    marks from their current values."""
+    marks from their current values (traceable: ``refit_objects`` runs it inside its scan)."""
     table = type_table(config.prior)
     kind = world.kind[slot]
     lo, hi = jnp.asarray(table["size_lo"])[kind], jnp.asarray(table["size_hi"])[kind]
@@ -81,13 +79,21 @@ def refit_object(config: ff.FlightFilterConfig, world: Scene, slot: Array, path:
     return theta.at[3].set(angle), value
 
 
-def refit_objects(config: ff.FlightFilterConfig, world: Scene, path: Array, padded: Array) -> tuple[Scene, int]:
-    """Every active object refitted in turn (module docstring); returns the world and how many refits
-    were kept."""
-    current = float(flight_log_likelihood(config, world, path, padded))
-    kept = 0
-    for slot in np.flatnonzero(np.asarray(world.active)):
-        theta, value = refit_object(config, world, jnp.int32(slot), path, padded)
-        if float(value) > current:
-            world, current, kept = with_marks(world, jnp.int32(slot), theta), float(value), kept + 1
+@partial(jax.jit, static_argnums=(0,))
+def refit_objects(config: ff.FlightFilterConfig, world: Scene, path: Array, padded: Array) -> tuple[Scene, Array]:
+    """Every active object refitted in turn, slot by slot (module docstring), one compiled ``lax.scan`` over
+    the slots (inactive ones skipped by ``lax.cond``); returns the world and how many refits were kept."""
+
+    def visit(carry, slot):
+        def refit(c):
+            world, current, kept = c
+            theta, value = refit_object(config, world, slot, path, padded)
+            better = value > current
+            chosen = jax.tree.map(lambda new, old: jnp.where(better, new, old), with_marks(world, slot, theta), world)
+            return chosen, jnp.where(better, value, current), kept + better.astype(jnp.int32)
+
+        return jax.lax.cond(carry[0].active[slot], refit, lambda c: c, carry), None
+
+    start = (world, flight_log_likelihood(config, world, path, padded), jnp.zeros((), jnp.int32))
+    (world, _, kept), _ = jax.lax.scan(visit, start, jnp.arange(world.active.shape[0]))
     return world, kept
