@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     args = parser.parse_args(argv)
-    from experiments.detect import enable_compilation_cache
+    from experiments.compilation_cache import enable_compilation_cache
 
     enable_compilation_cache()  # as skyscene detect does
     summary = run_coins(Path(args.out), seed=args.seed)

@@ -56,6 +56,7 @@ import numpy as np
 
 from experiments.cli_support import (UserError, add_common_options, atomic_path, load_prior_or_fail,
                                      non_negative_int, output_folder, positive_int, save_figure, write_json)
+from experiments.compilation_cache import enable_compilation_cache
 
 DEFAULT_CHAINS = 4
 DEFAULT_WARMUP = 1500
@@ -131,8 +132,6 @@ Chains started greedily otherwise keep such copies, or one chain keeps a spuriou
 run (a detection of probability ~1/chains that is rarely real). On 12 benchmark scenes: F1 0.913 ->
 0.939, detections in the calibration bin [0.2, 0.3) 26 -> 17."""
 
-CACHE_ENV = "SKYSCENE_COMPILATION_CACHE"
-"""Environment variable naming the compilation cache folder (``compilation_cache_dir``)."""
 SEQUENTIAL_CHUNK = 250
 """Iterations per compiled call of the sequential sampler (the progress bar advances between calls)."""
 RESTART_FRACTIONS = (0.8,)
@@ -250,42 +249,6 @@ def run(args: argparse.Namespace) -> int:
     for line in warning_lines(result.diagnostics):
         print(line)
     return 0
-
-
-def compilation_cache_dir(environ: Mapping[str, str] | None = None) -> Path | None:
-    """Where compiled samplers are kept between runs: ``$SKYSCENE_COMPILATION_CACHE`` if set (``""``,
-    ``"0"`` or ``"off"`` turn the cache off), else ``$XDG_CACHE_HOME/skyscene/jax`` (``~/.cache`` by
-    default)."""
-    import os
-
-    environ = os.environ if environ is None else environ
-    chosen = environ.get(CACHE_ENV)
-    if chosen is not None:
-        return None if chosen.strip().lower() in ("", "0", "off", "no", "false") else Path(chosen).expanduser()
-    base = environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "skyscene" / "jax"
-
-
-def enable_compilation_cache() -> Path | None:
-    """Turn on JAX's persistent compilation cache in ``compilation_cache_dir()``.
-
-    Compiling the sampler is most of a first run's time (one copy of the window engine per move: 40-110 s
-    on a shared 2-core CPU for the default mixture); the program depends only on the prior, the image shape
-    and the settings, so a later run on an image of the same shape loads it from disk instead. The cache
-    changes no result (the same executable runs). An unusable folder just leaves the cache off.
-    """
-    import jax
-
-    folder = compilation_cache_dir()
-    if folder is None:
-        return None
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return None
-    jax.config.update("jax_compilation_cache_dir", str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    return folder
 
 
 def check_devices(chains: int, devices: int) -> None:

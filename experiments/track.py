@@ -492,6 +492,9 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
     resume = Path(args.resume) / CHECKPOINT if args.resume else None
     if resume is not None and not resume.exists():
         raise UserError(f"no checkpoint to resume: {str(resume)!r} does not exist")
+    from experiments.compilation_cache import enable_compilation_cache
+
+    enable_compilation_cache()  # a second flight of the same shapes skips compiling the filter and the final map
 
     import jax
     import jax.numpy as jnp

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from experiments import detect
+from experiments import compilation_cache, detect
 from experiments.cli import main
 from scene_cases import disc_and_square_image
 
@@ -27,7 +27,7 @@ def _scene_image(tmp_path):
 def test_detect_end_to_end_writes_the_contract(tmp_path, capsys, monkeypatch):
     import arviz as az
 
-    monkeypatch.setenv(detect.CACHE_ENV, "off")  # no compilation cache written from the test run
+    monkeypatch.setenv(compilation_cache.CACHE_ENV, "off")  # no compilation cache written from the test run
     out = tmp_path / "out"
     assert main(["detect", str(_scene_image(tmp_path)), *FAST, "--seed", "3", "--out", str(out)]) == 0
     assert {p.name for p in out.iterdir()} == OUTPUTS  # no temporary files left behind
@@ -171,10 +171,10 @@ def test_parse_moves():
 
 
 def test_compilation_cache_folder(tmp_path):
-    assert detect.compilation_cache_dir({detect.CACHE_ENV: str(tmp_path)}) == tmp_path
+    assert compilation_cache.compilation_cache_dir({compilation_cache.CACHE_ENV: str(tmp_path)}) == tmp_path
     for off in ("", "0", "off", "OFF"):
-        assert detect.compilation_cache_dir({detect.CACHE_ENV: off}) is None
-    assert detect.compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "skyscene" / "jax"
+        assert compilation_cache.compilation_cache_dir({compilation_cache.CACHE_ENV: off}) is None
+    assert compilation_cache.compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path)}) == tmp_path / "skyscene" / "jax"
 
 
 def test_optimization_level_follows_the_sampling_work():
