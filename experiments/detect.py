@@ -117,7 +117,21 @@ def kernel_moves() -> dict[str, float]:
 
     None is better on both priors, so the mixture is unchanged. Every changed mixture gave 7-9 pieces
     and 11-16 of type (iv) on the 40 scenes, where main gives 13 and 6: the change of random streams alone
-    moves these counts that much, so 40 scenes cannot separate a move's effect on them from chance."""
+    moves these counts that much, so 40 scenes cannot separate a move's effect on them from chance.
+
+    Session 15: ``birth_death_hidden`` (``kernels.moves.hidden_objects``: births behind existing objects,
+    deaths chosen by how few pixels an object shows; its docstring has the measured death rates of the
+    pieces) at weight 2 beside this mixture, judged on ``bench_detection --seed 0`` and ``--seed 1`` (the
+    seed also draws the scenes: 80 scenes), both priors, against main. Pooled: largest gap .656 -> .516
+    (default prior) and .592 -> .323 (scenes' prior); ECE .041 -> .043 and .043 -> .036; middle bins pooled
+    75 / .266 / .093 -> 81 / .314 / .185 and 71 / .350 / .254 -> 82 / .338 / .268 (n / mean p / real);
+    pieces (a detection's centre inside a matched, larger true object) 28 -> 21 and 25 -> 23. But F1 at
+    sd 0.02 (default prior) fell .965 -> .943 pooled (.964 -> .931 on seed 0), under issue 5's 0.95: on
+    scene 0 three of four chains sat ~100 nats below main's chains (K 8 against 6), each holding a large
+    square behind a true one that shows 2-3 pixels the true square's fit misses -- at sd 0.02 those pixels
+    are worth ~500 nats, so neither object can move alone: a local trap that the hidden births open (the
+    three held copies of one state, the warm-up restart's copy). At weight 1 (seed 0) F1 at sd 0.02 was .937, largest gap .856, ECE .049. So the
+    move stays out of the mixture (registered for ``--moves``)."""
     from kernels.rjmcmc import DEFAULT_WEIGHTS
 
     return dict(DEFAULT_WEIGHTS)

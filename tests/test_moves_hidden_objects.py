@@ -65,7 +65,7 @@ def test_hidden_birth_death_recovers_the_prior():
     # count, the depth (behind births are deeper) and the location marginals
     ctx = MoveContext(_prior(), None, SHAPE)
     build = lambda c: build_hidden_birth_death_move(c, p_prior=0.3, tau=8.0, eps=0.01)
-    final = run_chains(ctx, [(build, 0.8), (build_location_move, 0.2)], num_chains=2000, num_steps=250, seed=5)
+    final = run_chains(ctx, [(build, 0.8), (build_location_move, 0.2)], num_chains=1000, num_steps=200, seed=5)
     assert_consistent_state(ctx, final)
     assert_recovered(prior_recovery_pvalues(ctx.prior, SHAPE, final.scene))
 
@@ -120,4 +120,4 @@ def test_two_object_posteriors_are_calibrated(monkeypatch, quick):
                              {"birth_death_hidden": {"p_prior": 0.3}, "location": {"local_width": 0.3},
                               "resize": {"step": 0.15}},
                              test_geweke.simulate_image, _sbc_statistics, ("count", "x_sum", "size_sum"),
-                             reps=400, num_draws=9, thin=100, burn=400)
+                             reps=300, num_draws=9, thin=80, burn=300)

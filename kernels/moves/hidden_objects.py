@@ -15,7 +15,9 @@ death is 3400 / 710 / 710 iterations (the kept phase is 1000). With this move's 
 (``p_0 = 0.5``) ``log q/f`` = 1.7 / 1.1 / 0.6 at those draws, and with uniform deaths ``log A`` =
 -0.55 / +0.58 / +0.60: the last two are always accepted, so the choice of the victim (``P(j | X) ~ 1`` for a
 piece, against ``1/K``) is what then limits the rate. (Where ``A < 1`` the choice cancels: the rate
-``P(j | X) min(1, A_death)`` is ``L'/L T(K-1)/T(K) q/f / K`` whatever ``P``.)
+``P(j | X) min(1, A_death)`` is ``L'/L T(K-1)/T(K) q/f / K`` whatever ``P``.) In the detector's mixture it
+removed some pieces but opened local traps at low noise, so it is not in the default mixture
+(``experiments.detect.kernel_moves`` has the figures).
 
 Notation as in ``kernels.moves.birth_death``: target on ordered tuples ``T(K) prod_j f(nu_j)`` times the
 likelihood ``L``; slot positions carry no information; ``X`` the current state with ``K`` objects.
