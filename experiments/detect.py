@@ -130,8 +130,11 @@ def kernel_moves() -> dict[str, float]:
     scene 0 three of four chains sat ~100 nats below main's chains (K 8 against 6), each holding a large
     square behind a true one that shows 2-3 pixels the true square's fit misses -- at sd 0.02 those pixels
     are worth ~500 nats, so neither object can move alone: a local trap that the hidden births open (the
-    three held copies of one state, the warm-up restart's copy). At weight 1 (seed 0) F1 at sd 0.02 was .937, largest gap .856, ECE .049. So the
-    move stays out of the mixture (registered for ``--moves``)."""
+    three held copies of one state, the warm-up restart's copy). At weight 1 (seed 0) F1 at sd 0.02 was
+    .937, largest gap .856, ECE .049. With prior births only (``p_prior = 1``: no births behind objects;
+    weight 2, seed 0, default prior) F1 stayed .957 / 1.000 / .989 / .947 but the largest gap went
+    .462 -> .834 and ECE .036 -> .039 (pieces 17 -> 11, nothing near 4 -> 8). So the move stays out of the
+    mixture (registered for ``--moves``)."""
     from kernels.rjmcmc import DEFAULT_WEIGHTS
 
     return dict(DEFAULT_WEIGHTS)
