@@ -120,10 +120,17 @@ def kernel_moves() -> dict[str, float]:
     and 11-16 of type (iv) on the 40 scenes, where main gives 13 and 6: the change of random streams alone
     moves these counts that much, so 40 scenes cannot separate a move's effect on them from chance.
 
-    Session 15: ``birth_death_hidden`` (``kernels.moves.hidden_objects``: births behind existing objects,
-    deaths chosen by how few pixels an object shows; its docstring has the measured death rates of the
-    pieces) at weight 2 beside this mixture, judged on ``bench_detection --seed 0`` and ``--seed 1`` (the
-    seed also draws the scenes: 80 scenes), both priors, against main. Pooled: largest gap .656 -> .516
+    Session 15: ``birth_death_hidden`` (births behind existing objects from q = p0 f + (1 - p0) / K sum_a g_a,
+    g_a's centre uniform in anchor a's box and its depth behind a; deaths choosing object j with probability
+    proportional to eps + exp(-n_j / tau), n_j its visible pixels; exact ratio, prior recovery, Geweke and SBC
+    passed; the module, ``kernels/moves/hidden_objects.py``, and its tests are in main's history, merged with
+    branch c15 and removed right after). Why the pieces stay (kept draws of main's chains, seed 0, default
+    prior; three pieces showing 5-10 / 0 / 0 pixels): the death of a given piece is proposed 0.007-0.015 times
+    an iteration and accepted with log A -3.9 / -2.1 / -1.6, the fitted proposal's prior floor q/f = 0.2 at
+    the piece (no candidate there), so the expected wait, 700-3,400 iterations, is as long as the kept phase;
+    with the behind-births log A would be -0.55 / +0.58 / +0.60. The move at weight 2 beside this mixture,
+    judged on ``bench_detection --seed 0`` and ``--seed 1`` (the seed also draws the scenes: 80 scenes), both
+    priors, against main. Pooled: largest gap .656 -> .516
     (default prior) and .592 -> .323 (scenes' prior); ECE .041 -> .043 and .043 -> .036; middle bins pooled
     75 / .266 / .093 -> 81 / .314 / .185 and 71 / .350 / .254 -> 82 / .338 / .268 (n / mean p / real);
     pieces (a detection's centre inside a matched, larger true object) 28 -> 21 and 25 -> 23. But F1 at
@@ -135,7 +142,9 @@ def kernel_moves() -> dict[str, float]:
     .937, largest gap .856, ECE .049. With prior births only (``p_prior = 1``: no births behind objects;
     weight 2, seed 0, default prior) F1 stayed .957 / 1.000 / .989 / .947 but the largest gap went
     .462 -> .834 and ECE .036 -> .039 (pieces 17 -> 11, nothing near 4 -> 8). So the move stays out of the
-    mixture (registered for ``--moves``)."""
+    mixture and out of the code. Session 14's SBC failure of ``birth_death_behind`` was probably not a wrong
+    ratio: at that test's appearance prior (kappa = 1, capacity 2) the trusted moves alone also give U-shaped
+    ranks of the summed centres (p 4e-11): stuck chains."""
     from kernels.rjmcmc import DEFAULT_WEIGHTS
 
     return dict(DEFAULT_WEIGHTS)

@@ -40,7 +40,6 @@ MOVES: dict[str, MoveSpec] = {
     "birth_death": MoveSpec("birth_death", "build_birth_death_move", False),
     "birth_death_data": MoveSpec("birth_death", "build_data_driven_birth_death_move", False),
     "birth_death_fit": MoveSpec("fitted_objects", "build_fitted_birth_death_move", False),
-    "birth_death_hidden": MoveSpec("hidden_objects", "build_hidden_birth_death_move", False),
     "replace": MoveSpec("fitted_objects", "build_replace_move", False),
     "split_merge_fit": MoveSpec("fitted_objects", "build_fitted_split_merge_move", False),
     "replace_local": MoveSpec("local_refit", "build_local_replace_move", False),
