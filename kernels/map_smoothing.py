@@ -240,7 +240,9 @@ import jax.numpy as jnp
 from jax import lax
 
 from kernels import flight_filter as ff
+from kernels.path_moves import block_sweep, filter_path_precisions, frame_sweep
 from kernels.resampling import systematic
+from model.flight import Pose
 from model.render import ComponentStatistics
 from model.types import Array, PRNGKey
 
@@ -249,17 +251,21 @@ MERGE_SPLIT_WEIGHT = 0.15
 to 1). Off in the filter, where it hurt the pose; here the poses are fixed."""
 REFIT_WEIGHT = 0.1
 """Relative probability of the one-object refit (``flight_filter._explore_step``'s ``refit``) in the pass."""
+BLOCK_SIZE = 5
+"""Frames a block move of the path shifts together (``kernels.path_moves.block_sweep``)."""
 
 
 class MapRejuvenationInfo(NamedTuple):
     """Diagnostics of the pass.
 
-    acceptance : (num_moves,) acceptance rate of each exploration move type (``NaN`` if never tried).
-    tried : (num_moves,) steps that tried each move type.
+    acceptance : (num_moves + 2,) acceptance rate of each exploration move type, then of the frame sweep's
+        and the block sweep's pose moves (``NaN`` if never tried).
+    tried : (num_moves + 2,) steps that tried each move type (a sweep counts once).
     log_likelihood_before, log_likelihood_after : (M,) ``sum_c log m(S_c(0:T-1))`` of each moved particle.
     num_objects_before, num_objects_after : (M,) active world objects of each moved particle.
     overflow : some particle showed more than ``max_visible`` objects in some frame before the pass
         (its moves that keep it so are rejected: the filter's truncation of the prior).
+    path_change : (M,) RMS position change (px, frames 1..T-1) of each particle's path by the pass.
     """
 
     acceptance: Array
@@ -269,6 +275,7 @@ class MapRejuvenationInfo(NamedTuple):
     num_objects_before: Array
     num_objects_after: Array
     overflow: Array
+    path_change: Array
 
 
 @lru_cache(maxsize=16)
@@ -302,10 +309,13 @@ def render_flight_statistics(config: ff.FlightFilterConfig, world, poses: Array,
 
 def rejuvenate_map(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFilterState, frames: Array,
                    num_steps: int = 800, num_particles: int = 4, merge_split_weight: float = MERGE_SPLIT_WEIGHT,
-                   refit_weight: float = REFIT_WEIGHT) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
+                   refit_weight: float = REFIT_WEIGHT, frame_sweep_weight: float = 0.0,
+                   block_sweep_weight: float = 0.0) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
     """The final map rejuvenation (module docstring): ``num_particles`` particles drawn from ``state`` by
     systematic resampling, each world moved ``num_steps`` reversible-jump steps against all ``frames``
-    (``(T, H, W[, Ch])``, the frames ``0 .. T-1`` the state has assimilated) along its own pose path.
+    (``(T, H, W[, Ch])``, the frames ``0 .. T-1`` the state has assimilated) along its own pose path; with
+    ``frame_sweep_weight`` / ``block_sweep_weight`` > 0 that share of the steps are sweeps of pose moves
+    instead (``kernels.path_moves``: the path moves with the map, module docstring "The joint pass").
 
     Returns a filter state of ``num_particles`` equally weighted particles (worlds moved, statistics
     re-rendered: its lag and frozen sums are those of the moved worlds, so it could go on filtering; the
@@ -321,22 +331,28 @@ def rejuvenate_map(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.Flight
                          f"{path.shape[1]}), {num_frames} frames were given")
     if num_steps < 0 or num_particles < 1:
         raise ValueError("rejuvenate_map: num_steps must be >= 0 and num_particles >= 1")
+    if not (0.0 <= frame_sweep_weight and 0.0 <= block_sweep_weight and frame_sweep_weight + block_sweep_weight < 1.0):
+        raise ValueError("rejuvenate_map: the sweep weights must be >= 0 and sum to less than 1")
     return _rejuvenate(key, config, state, jnp.asarray(frames, jnp.float32), int(num_steps), int(num_particles),
-                       float(merge_split_weight), True, float(refit_weight))
+                       float(merge_split_weight), True, float(refit_weight), float(frame_sweep_weight),
+                       float(block_sweep_weight))
 
 
-@partial(jax.jit, static_argnums=(1, 4, 5, 6, 7, 8))
+@partial(jax.jit, static_argnums=(1, 4, 5, 6, 7, 8, 9, 10))
 def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFilterState, frames: Array,
                 num_steps: int, num_particles: int, merge_split_weight: float, likelihood: bool = True,
-                refit_weight: float = REFIT_WEIGHT) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
+                refit_weight: float = REFIT_WEIGHT, frame_sweep_weight: float = 0.0, block_sweep_weight: float = 0.0
+                ) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
     """``rejuvenate_map``'s jitted core. ``likelihood = False`` runs the exploration at ``b = 0``, whose
     target is the reference frame's tempered-away likelihood times the others': with ONE frame, the
-    world prior alone (the prior-recovery test's case)."""
+    world prior alone (the prior-recovery test's case); the pose sweeps are only for ``likelihood = True``
+    (``kernels.path_moves``' tests check them alone)."""
     num_frames = frames.shape[0]
     beta = jnp.float32(1.0 if likelihood else 0.0)
     smooth = smoothing_config(config, num_frames, merge_split_weight, refit_weight)
     prior, chunk, lag = config.prior, config.particle_chunk, config.lag
     k_pick, k_run = jax.random.split(key)
+    k_kinds = jax.random.fold_in(key, 1)
     idx = systematic(k_pick, jnp.exp(state.log_weights), num_particles)
     parts = jax.tree.map(lambda leaf: leaf[idx], state.particles)
     padded = jax.vmap(lambda f: ff.pad_frame(config, f))(frames)  # (T, H + 2P, W + 2P, Ch)
@@ -353,14 +369,17 @@ def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFil
                     jnp.zeros((num_particles,), jnp.float32))
     t_last = jnp.int32(num_frames - 1)
     weights = jnp.asarray(smooth.explore_log_weights)
+    num_moves = weights.shape[0]
     frame_index = jnp.arange(num_frames)
+    sweeps = num_frames > 1 and likelihood and frame_sweep_weight + block_sweep_weight > 0
+    precisions = filter_path_precisions(config, num_frames) if sweeps else None
+    block = min(BLOCK_SIZE, num_frames - 1)
 
     def rotate(part: ff.FlightParticles, order: Array) -> ff.FlightParticles:
         return part._replace(lag_poses=jnp.concatenate([part.lag_poses[:1], part.lag_poses[1:][order]]),
                              lag_stats=jax.tree.map(lambda s: s[order], part.lag_stats))
 
-    def body(w, i):
-        k_sel, k_ref, k_move = jax.random.split(jax.random.fold_in(k_run, i), 3)
+    def map_step(w, k_sel, k_ref, k_move):
         ref = jax.random.randint(k_ref, (), 0, num_frames)
         order = jnp.mod(frame_index + ref + 1, num_frames)  # the reference frame last
         back = jnp.mod(frame_index - ref - 1, num_frames)
@@ -370,19 +389,52 @@ def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFil
         def one(k, wk):
             moved, accepted = ff._explore_step(k_sel, k, smooth, wk._replace(particle=rotate(wk.particle, order)),
                                                t_last, beta, rotated_frames, proposal, num_frames)
-            return moved._replace(particle=rotate(moved.particle, back)), accepted
+            return moved._replace(particle=rotate(moved.particle, back)), accepted.astype(jnp.float32)
 
         w, accepted = ff.map_particles(one, chunk, jax.random.split(k_move, num_particles), w)
-        return w, (jax.random.categorical(k_sel, weights), jnp.mean(accepted))
+        return w, jax.random.categorical(k_sel, weights), jnp.mean(accepted)
+
+    def pose_step(sweep, move_id):
+        def step(w, k_sel, k_ref, k_move):
+            def one(k, wk):
+                part = wk.particle
+                path, stats, rate = sweep(k, part.world, part.lag_poses[1:], part.lag_stats)
+                lag_poses = jnp.concatenate([part.lag_poses[:1], path])
+                return wk._replace(particle=part._replace(lag_poses=lag_poses, lag_stats=stats)), rate
+
+            w, rates = ff.map_particles(one, chunk, jax.random.split(k_move, num_particles), w)
+            return w, jnp.int32(move_id), jnp.mean(rates)
+        return step
+
+    branches = [map_step]
+    if sweeps:
+        branches += [pose_step(lambda k, world, path, stats: frame_sweep(k, config, precisions, world, path, stats,
+                                                                         padded), num_moves),
+                     pose_step(lambda k, world, path, stats: block_sweep(k, config, precisions, world, path, stats,
+                                                                         padded, block), num_moves + 1)]
+    cut = jnp.asarray([1.0 - frame_sweep_weight - block_sweep_weight, 1.0 - block_sweep_weight], jnp.float32)
+
+    def body(w, i):
+        k_sel, k_ref, k_move = jax.random.split(jax.random.fold_in(k_run, i), 3)
+        k_kind = jax.random.fold_in(k_kinds, i)
+        if not sweeps:
+            w, move, rate = map_step(w, k_sel, k_ref, k_move)
+            return w, (move, rate)
+        # the step's kind from a key shared by all particles: an unbatched switch runs one branch only
+        kind = jnp.sum(jax.random.uniform(k_kind) >= cut)
+        w, move, rate = lax.switch(kind, branches, w, k_sel, k_ref, k_move)
+        return w, (move, rate)
 
     work, (moves, rates) = lax.scan(body, work, jnp.arange(num_steps))
-    one_hot = moves[:, None] == jnp.arange(weights.shape[0])[None, :]
+    one_hot = moves[:, None] == jnp.arange(num_moves + 2)[None, :]
     tried = jnp.sum(one_hot, axis=0)
     acceptance = jnp.sum(one_hot * rates[:, None], axis=0) / jnp.where(tried > 0, tried, jnp.nan)
     moved_stats = work.particle.lag_stats
     like = jax.vmap(lambda s: statistics_log_likelihood(prior, s))
+    moved_poses = work.particle.lag_poses[:, 1:]
+    change = jnp.sqrt(jnp.mean(jnp.sum((moved_poses[:, 1:, :2] - poses[:, 1:, :2]) ** 2, axis=-1), axis=1))
     info = MapRejuvenationInfo(acceptance, tried, like(stats), like(moved_stats), jnp.sum(parts.world.active, axis=1),
-                               jnp.sum(work.particle.world.active, axis=1), jnp.any(overflow))
+                               jnp.sum(work.particle.world.active, axis=1), jnp.any(overflow), change)
     # back to the filter's layout: the last L frames' statistics in the lag, the earlier ones frozen
     if num_frames >= lag:
         lag_stats = jax.tree.map(lambda s: s[:, num_frames - lag:], moved_stats)
@@ -391,7 +443,11 @@ def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFil
         lag_stats = jax.tree.map(lambda s: jnp.concatenate([jnp.zeros((num_particles, lag - num_frames) + s.shape[2:],
                                                                       s.dtype), s], axis=1), moved_stats)
         frozen = ComponentStatistics(*zero)
+    # the moved path (the flight state's pose is its last frame; its velocity stays the filter's)
+    last = moved_poses[:, -1]
+    flight = parts.flight._replace(pose=Pose(last[:, 0], last[:, 1], last[:, 2]))
     particles = parts._replace(world=work.particle.world, lag_stats=ComponentStatistics(*lag_stats),
-                               frozen_stats=ComponentStatistics(*frozen))
+                               frozen_stats=ComponentStatistics(*frozen), flight=flight,
+                               pose_path=parts.pose_path.at[:, :num_frames].set(moved_poses))
     log_w = jnp.full((num_particles,), -math.log(num_particles), jnp.float32)
     return ff.FlightFilterState(particles, log_w, state.log_evidence, state.t, state.lag_frames), info

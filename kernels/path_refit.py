@@ -43,6 +43,7 @@ import numpy as np
 from kernels import flight_filter as ff
 from kernels.compass_search import compass_ascent
 from kernels.map_smoothing import render_flight_statistics
+from kernels.path_moves import path_precision
 from model.flight import FlightDynamics
 from model.scene import Scene
 from model.types import Array
@@ -57,31 +58,12 @@ TURN_SD0 = 0.005
 """The prior sd of the initial turn rate (rad / frame)."""
 
 
-def path_precision(position_sd: float, velocity_sd: float, initial_sd: float, num: int) -> np.ndarray:
-    """``(num, num)`` precision ``Q`` of ``z = x_{1:num} - x_0`` under the constant-velocity model with the
-    velocity integrated out (module docstring), float64."""
-    if num < 1:
-        return np.zeros((0, 0))
-    t = np.arange(1, num + 1)
-    # z_t = t v_0 + sum_{r<=t} (t - r + 1) sigma_v u_r + sum_{s<=t} sigma_p e_s
-    lower = (t[:, None] >= t[None, :]).astype(np.float64)
-    a_u = lower * (t[:, None] - t[None, :] + 1.0)
-    cov = (initial_sd ** 2) * np.outer(t, t) + velocity_sd ** 2 * a_u @ a_u.T + position_sd ** 2 * lower @ lower.T
-    return np.linalg.inv(cov)
-
-
 def path_precisions(dynamics: FlightDynamics, num_frames: int) -> Array:
     """``(3, T - 1, T - 1)`` float32 precisions of the x, y and heading paths (``path_precision``)."""
     n = num_frames - 1
     position = path_precision(dynamics.position_sd, dynamics.velocity_sd, VELOCITY_SD0, n)
     heading = path_precision(dynamics.heading_sd, dynamics.turn_sd, TURN_SD0, n)
     return jnp.asarray(np.stack([position, position, heading]), jnp.float32)
-
-
-def path_log_prior(precisions: Array, path: Array) -> Array:
-    """``log p(x_{1:T-1} | x_0)`` up to a constant: ``-sum_a z_a^T Q_a z_a / 2`` for ``path`` ``(T, 3)``."""
-    z = path[1:] - path[0]
-    return -0.5 * jnp.einsum("at,ats,sa->", z.T, precisions, z)
 
 
 def prior_change(precisions: Array, path: Array, t: Array, delta: Array) -> Array:

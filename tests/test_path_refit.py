@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from flight_cases import padded_frames, planted_flight
-from kernels.path_refit import (path_log_prior, path_precision, path_precisions, path_rms_error, pose_sweep,
-                                prior_change, refit_path)
+from kernels.path_moves import path_log_prior, path_precision
+from kernels.path_refit import path_precisions, path_rms_error, pose_sweep, prior_change, refit_path
 from model.flight import FlightDynamics
 from quick_compile import quick_compile
 
