@@ -156,17 +156,15 @@ def newly_relevant_prior_object(key: PRNGKey, config: ff.FlightFilterConfig, pat
     return jnp.any(jax.vmap(points)(jnp.arange(size), moved))
 
 
-def path_block_move(key: PRNGKey, config: ff.FlightFilterConfig, precisions: Array, world: Scene, path: Array,
-                    stats: ComponentStatistics, padded: Array, start: Array, size: int
-                    ) -> tuple[Array, ComponentStatistics, Array]:
-    """One Metropolis move of frames ``start .. start + size - 1`` (``>= 1``) of ``path`` ``(T, 3)`` given
-    ``world`` (module docstring), with the path's per-frame statistics ``stats`` ``(T, C + 1, ...)`` and the
-    padded frames ``(T, H + 2P, W + 2P, Ch)``. Returns the path, the statistics and whether it accepted."""
-    k_scale, k_step, k_region, k_acc = jax.random.split(key, 4)
-    factor = jnp.asarray(STEP_FACTORS, jnp.float32)[jax.random.randint(k_scale, (), 0, len(STEP_FACTORS))]
-    delta = factor * jnp.asarray(POSE_STEP, jnp.float32) * jax.random.normal(k_step, (3,))
+def block_move_log_ratio(config: ff.FlightFilterConfig, precisions: Array, world: Scene, path: Array,
+                         stats: ComponentStatistics, padded: Array, start: Array, size: int, delta: Array
+                         ) -> tuple[Array, ComponentStatistics, Array]:
+    """``log r`` (module docstring: the likelihood's and the path prior's change, not the region term) of
+    moving frames ``start .. start + size - 1`` of ``path`` ``(T, 3)`` by ``delta`` ``(3,)`` given ``world``,
+    from the per-frame statistics ``stats`` ``(T, C + 1, ...)`` and the padded frames ``(T, H + 2P, W + 2P, Ch)``
+    (only the moved frames are rendered). Returns it, the moved frames' statistics and whether one of them
+    overflowed ``max_visible``."""
     old_rows = lax.dynamic_slice_in_dim(path, start, size)
-    new_path = lax.dynamic_update_slice_in_dim(path, old_rows + delta, start, axis=0)
     frames = lax.dynamic_slice_in_dim(padded, start, size)
     new_stats, overflow = jax.vmap(lambda p, f: ff.render_frame_statistics(config, world, ff._pose_of(p), f))(
         old_rows + delta, frames)
@@ -174,13 +172,30 @@ def path_block_move(key: PRNGKey, config: ff.FlightFilterConfig, precisions: Arr
     total = jax.tree.map(lambda s: jnp.sum(s, axis=0), stats)
     old_sum = jax.tree.map(lambda s: jnp.sum(s, axis=0), old_stats)
     new_sum = jax.tree.map(lambda s: jnp.sum(s, axis=0), new_stats)
+    # against the other frames' sum, so float32 does not cancel the flight's totals
     rest = jax.tree.map(lambda a, b: a - b, total, old_sum)
     log_ratio = (ff.log_marginal_change(config.prior, rest, new_sum) - ff.log_marginal_change(config.prior, rest, old_sum)
                  + block_prior_change(precisions, path, start, size, delta))
+    return log_ratio, new_stats, jnp.any(overflow)
+
+
+def path_block_move(key: PRNGKey, config: ff.FlightFilterConfig, precisions: Array, world: Scene, path: Array,
+                    stats: ComponentStatistics, padded: Array, start: Array, size: int,
+                    step: tuple[float, float, float] = POSE_STEP) -> tuple[Array, ComponentStatistics, Array]:
+    """One Metropolis move of frames ``start .. start + size - 1`` (``>= 1``) of ``path`` ``(T, 3)`` given
+    ``world`` (module docstring), with the path's per-frame statistics ``stats`` ``(T, C + 1, ...)`` and the
+    padded frames ``(T, H + 2P, W + 2P, Ch)``; ``step`` the base sd of ``(x, y, heading)`` (times one of
+    ``STEP_FACTORS``). Returns the path, the statistics and whether it accepted."""
+    k_scale, k_step, k_region, k_acc = jax.random.split(key, 4)
+    factor = jnp.asarray(STEP_FACTORS, jnp.float32)[jax.random.randint(k_scale, (), 0, len(STEP_FACTORS))]
+    delta = factor * jnp.asarray(step, jnp.float32) * jax.random.normal(k_step, (3,))
+    log_ratio, new_stats, overflow = block_move_log_ratio(config, precisions, world, path, stats, padded, start, size,
+                                                          delta)
+    new_path = lax.dynamic_update_slice_in_dim(path, lax.dynamic_slice_in_dim(path, start, size) + delta, start, axis=0)
     radius = circumradius(config.prior, world.kind, world.size, world.size2)
     stays = jnp.all(~world.active | _relevant_to(config, new_path, world.x, world.y, radius))
     hit = newly_relevant_prior_object(k_region, config, path, new_path, start, size)
-    ok = stays & ~hit & ~jnp.any(overflow) & ~jnp.isnan(log_ratio)
+    ok = stays & ~hit & ~overflow & ~jnp.isnan(log_ratio)
     accept = ok & (jnp.log(jax.random.uniform(k_acc)) < log_ratio)
     out_path = jnp.where(accept, new_path, path)
     out_stats = jax.tree.map(lambda s, n: jnp.where(accept, lax.dynamic_update_slice_in_dim(s, n, start, axis=0), s),
@@ -189,14 +204,15 @@ def path_block_move(key: PRNGKey, config: ff.FlightFilterConfig, precisions: Arr
 
 
 def frame_sweep(key: PRNGKey, config: ff.FlightFilterConfig, precisions: Array, world: Scene, path: Array,
-                stats: ComponentStatistics, padded: Array) -> tuple[Array, ComponentStatistics, Array]:
+                stats: ComponentStatistics, padded: Array, step: tuple[float, float, float] = POSE_STEP
+                ) -> tuple[Array, ComponentStatistics, Array]:
     """``path_block_move`` of frame ``t`` alone for ``t = 1 .. T-1`` in turn; returns the path, the
     statistics and the acceptance rate."""
 
     def one(carry, t):
         path, stats = carry
         path, stats, accepted = path_block_move(jax.random.fold_in(key, t), config, precisions, world, path, stats,
-                                                padded, t, 1)
+                                                padded, t, 1, step)
         return (path, stats), accepted
 
     (path, stats), accepted = lax.scan(one, (path, stats), jnp.arange(1, path.shape[0]))
@@ -204,7 +220,8 @@ def frame_sweep(key: PRNGKey, config: ff.FlightFilterConfig, precisions: Array, 
 
 
 def block_sweep(key: PRNGKey, config: ff.FlightFilterConfig, precisions: Array, world: Scene, path: Array,
-                stats: ComponentStatistics, padded: Array, size: int) -> tuple[Array, ComponentStatistics, Array]:
+                stats: ComponentStatistics, padded: Array, size: int, step: tuple[float, float, float] = POSE_STEP
+                ) -> tuple[Array, ComponentStatistics, Array]:
     """``(T - 1) // size`` moves of a run of ``size`` frames, each from a uniform start in ``1 .. T - size``;
     returns the path, the statistics and the acceptance rate."""
     num_frames = path.shape[0]
@@ -213,7 +230,8 @@ def block_sweep(key: PRNGKey, config: ff.FlightFilterConfig, precisions: Array, 
         path, stats = carry
         k_start, k_move = jax.random.split(jax.random.fold_in(key, i))
         start = jax.random.randint(k_start, (), 1, num_frames - size + 1)
-        path, stats, accepted = path_block_move(k_move, config, precisions, world, path, stats, padded, start, size)
+        path, stats, accepted = path_block_move(k_move, config, precisions, world, path, stats, padded, start, size,
+                                                step)
         return (path, stats), accepted
 
     (path, stats), accepted = lax.scan(one, (path, stats), jnp.arange(max((num_frames - 1) // size, 1)))
