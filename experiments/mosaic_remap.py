@@ -86,6 +86,14 @@ MOSAIC_WARMUP = 1500
 MOSAIC_DRAWS = 500
 ROUNDS = 2
 PATH_SWEEPS = 3
+PASS_SPLIT = 2
+"""Step 4 spends the caller's ``num_steps x num_particles`` as ``num_steps / PASS_SPLIT`` steps on
+``PASS_SPLIT x num_particles`` particles (the same particle-steps): the pass from ``X*`` re-adds fewer pieces
+in shorter chains, and more chains average them out of the map summary (session 15, module docstring)."""
+FRAME_SWEEP_WEIGHT = 0.0
+BLOCK_SWEEP_WEIGHT = 0.0
+"""The joint pass's pose sweeps in step 4 (``kernels.map_smoothing``, "The joint pass"): off, as they left the
+map F1 where it was (session 15, module docstring)."""
 
 
 class MosaicTooLarge(ValueError):
@@ -188,7 +196,9 @@ def mosaic_remap(key: PRNGKey, config: FlightFilterConfig, state: FlightFilterSt
     moved = state._replace(particles=state.particles._replace(world=jax.tree.map(every, world), pose_path=paths),
                            log_weights=jnp.full((num,), -math.log(num), jnp.float32))
     t0 = time.perf_counter()
-    out, info = rejuvenate_map(k_pass, config, moved, jnp.asarray(frames), num_steps, num_particles)
+    out, info = rejuvenate_map(k_pass, config, moved, jnp.asarray(frames), num_steps // PASS_SPLIT,
+                               num_particles * PASS_SPLIT, frame_sweep_weight=FRAME_SWEEP_WEIGHT,
+                               block_sweep_weight=BLOCK_SWEEP_WEIGHT)
     jax.block_until_ready(out)
     seconds["pass"] = time.perf_counter() - t0
     return out, RemapInfo(found, ll_mosaic, ll_climbed, path_rms_error(np.asarray(path), np.asarray(start)), seconds, info)
