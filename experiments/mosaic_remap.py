@@ -18,7 +18,8 @@ re-initialises the map globally, inheriting none of the filter's pieces:
 3. ``ROUNDS`` rounds of: every object refitted to all frames given the path
    (``kernels.object_refit``), then the path re-fitted given the map (``kernels.path_refit``, three
    sweeps), giving ``(X*, x*)``;
-4. the normal final pass from ``X*`` at ``x*`` for every particle.
+4. the normal final pass from ``X*`` at ``x*`` for every particle, the caller's ``num_steps x num_particles``
+   spent as ``num_steps / PASS_SPLIT`` steps on ``PASS_SPLIT x num_particles`` particles (session 15, below).
 
 What the final map targets
 --------------------------
@@ -64,6 +65,18 @@ on the mosaic: 16-36 objects, duplicates and rings, so frames overflowed the ren
 objects and the pass and the pose search stalled (F1 .40-.84); the mosaic without equal noise: 36
 objects on flight 3, along its one-frame edges; re-fitting the path to the mosaic's map before the
 objects (flight 4: .063 -> .116 px, flight 8: .083 -> .179 px: the map's own errors pull the poses).
+
+Session 15: the joint pass and the pass's shape (step 4 only; ``kernels.map_smoothing``, "The joint pass",
+has the table). On the nine saved states with steps 1-3 cached: the pose sweeps that make step 4 an exact
+MCMC kernel for the joint ``p(x, X | y)`` leave the map F1 where it was (800 x 4: .848 with and without;
+400 x 8: .878 with, .880 without) and move the path by 0.003-0.01 px (the likelihood is a step function of
+one frame's pose, and the map holds the path's error): off here (``FRAME_SWEEP_WEIGHT``,
+``BLOCK_SWEEP_WEIGHT``), so step 4 still targets the map given ``x*``. Half the steps on twice the
+particles (``PASS_SPLIT = 2``) gave .933 .917 .741 .857 .762 1.00 .842 1.00 .870 (mean .880) against the
+product's .848, better on four flights, worse on none (200 x 16: .867; 1600 x 2 with the sweeps: .795):
+kept. The climb (step 3) was not tried without: it brings the path 0.01-0.05 px closer to the truth on
+eight of nine flights (RMS .165 .126 .161 .134 .063 .143 .246 .069 .083 -> .123 .113 .143 .111 .065 .093
+.210 .053 .042 px), where the pass's pose moves manage 0.003-0.01, so they cannot stand in for it.
 """
 
 from __future__ import annotations

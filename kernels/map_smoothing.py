@@ -226,6 +226,50 @@ under load, where the baseline pass took 4.2-4.7 s):
   the 1 deg target), 1.9-2.5 frames per CPU second (from 3.3-3.9), log evidence -46,306 / +4,368 /
   -3,385 nats; at 0.02: F1 .765 / .917 / .759, pose .745 / .060 / .120 px (heading max 2.2 deg), log
   evidence lower on all three (-75,115 / -19,545 / -10,112). Off in the filter (the default).
+
+The joint pass (session 15: the path moves with the map)
+--------------------------------------------------------
+With ``frame_sweep_weight`` / ``block_sweep_weight`` > 0 that share of the steps (drawn from a key shared by
+all particles, so the ``lax.switch`` stays unbatched and runs one branch) is a sweep of pose moves instead
+of a map move (``kernels.path_moves``): ``frame_sweep`` moves frames ``1 .. T-1`` one at a time, ``block_sweep``
+``(T - 1) // BLOCK_SIZE`` runs of ``BLOCK_SIZE`` consecutive frames together; a move re-renders only the frames
+it moves (a sweep costs about one map move, which renders all ``T``), its ratio is the exact change of
+``sum_c log m`` over all frames plus the constant-velocity path prior's change in closed form (velocities
+integrated out, the filter's ``initial_speed_sd`` / ``initial_turn_sd`` for frame 0's velocity), and the
+region ``D(x)`` the Poisson prior lives on moves with the path (an auxiliary Poisson draw;
+``kernels.path_moves`` derives the ratio and the invariance). The map moves leave ``pi_T(X | x)`` invariant
+(above), the pose moves ``pi_T(x_{1:T-1} | X)``, so the state-independent mixture leaves the JOINT smoothing
+posterior ``pi_T(x_{1:T-1}, X)`` invariant (the velocities marginalised): the pass's target changes from
+the map given the path to the joint, and the map reported is a particle approximation of the map's
+marginal smoothing posterior. The returned particles carry the moved path (``pose_path``, the flight
+state's pose; the velocity stays the filter's, drawn given the old path). ``track.json``'s poses stay the
+filter's. Off by default, and off in ``experiments.mosaic_remap`` (figures below).
+
+Measured on the nine saved final states of session 14 (the mosaic stage's steps 1-3 run once per flight and
+cached, then only step 4 from ``(X*, x*)`` with ``experiments.bench_flight``'s pass key, so the first row
+equals the product's figures; map F1 per flight, mean; ``path``: mean over the pass's particles of the RMS
+position error, frames 1..29, against .1058 at ``x*``; acceptance of the frame and block moves; pass
+seconds on the loaded 2 cores, compiled):
+
+    steps x particles, sweeps (frame/block)   F1 per flight                                  mean   path
+    800 x 4, none (the product before)        .933 .917 .741 .818 .696 .857 .842 .960 .870  .848  .1058
+    800 x 4, 0.2 / 0.1                        .933 .846 .714 .857 .762 .923 .800 .923 .870  .848  .1018
+    800 x 4, 0.35 / 0.05                      .933 .800 .714 .857 .727 1.00 .800 .960 .833  .847  .1016
+    1600 x 2, 0.2 / 0.05                      .903 .769 .690 .818 .593 .857 .727 1.00 .800  .795  .0964
+    400 x 8, 0.2 / 0.05                       .933 .870 .769 .857 .800 1.00 .842 .960 .870  .878  .1029
+    400 x 8, none (kept: mosaic_remap)        .933 .917 .741 .857 .762 1.00 .842 1.00 .870  .880  .1058
+    200 x 16, none                            .933 .833 .769 .818 .800 1.00 .824 .960 .870  .867  .1058
+
+Frame moves accept 19-31%, block moves 1-7%; 9-16 s per pass either way (noise of the shared machine
+dominates the sweeps' cost). The gain of 400 x 8 is the split's (shorter chains re-add fewer pieces, more
+of them average out of the summary), not the pose moves': with them F1 is the same within one object per
+flight and the path moves by 0.003-0.01 px. Why it moves so little: in one frame's pose the likelihood is a
+step function (pixel centres enter and leave objects). On flight 8 at ``x*`` moving frame 10 by +-0.003 px
+costs 17-245 nats, by 0.01 px 290-480, by 0.02 px 290-1,050 (3e-5-2e-4 rad of heading: 18-750); a run of
+5 frames 355-1,900. The random walk explores within the current cell; the path's remaining 0.04-0.2 px
+error is held by the whole map (its compensating pieces), and moving one frame, or a rigid run of frames,
+given the map cannot leave that joint mode: the same finding as session 13's greedy climb, now for exact
+MCMC moves.
 """
 
 from __future__ import annotations
