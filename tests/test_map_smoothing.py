@@ -64,7 +64,8 @@ def test_rejuvenation_recovers_the_poisson_prior_without_likelihood():
         circles.append((world.active & (world.kind == 0)).sum(axis=1).mean())
         if i >= burn:
             accepted = accepted + np.nan_to_num(np.asarray(info.acceptance)) * np.asarray(info.tried) * chains
-    assert np.all(accepted > 20), accepted  # every move type was tried and accepted
+    # every move type was tried and accepted (the last two are the joint pass's pose sweeps, off here)
+    assert np.all(accepted[:-2] > 20), accepted
     from rjmcmc_checks import dilated_frame_means
 
     means = dilated_frame_means(PRIOR, SHAPE)
@@ -132,3 +133,36 @@ def test_rejuvenation_fixes_a_type_swap_and_a_fragment_pair_with_exact_statistic
     with pytest.raises(ValueError):
         no_path = state._replace(particles=state.particles._replace(pose_path=None))
         rejuvenate_map(jax.random.PRNGKey(4), config, no_path, jnp.asarray(frames), 10, num)
+
+
+def test_joint_pass_moves_the_path_towards_the_truth_with_exact_statistics():
+    """The joint pass (pose sweeps on, ``kernels.path_moves``) from the true world along a path perturbed by
+    ~0.1 px per frame: the returned paths come closer to the truth (all of them; three of four within half
+    the start's error after 30 steps), the flight state's pose is the path's
+    last frame, and each particle's statistics equal a fresh render of all frames along ITS returned path."""
+    from kernels.path_refit import path_rms_error
+
+    config = ff.FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=CAP, max_visible=16, lag=2)
+    frames, poses, truth = _planted_flight(config)
+    offsets = np.array([[0, 0, 0], [0.09, -0.07, 1e-3], [-0.1, 0.06, -1e-3], [0.08, 0.1, 0]], np.float32)
+    num = 4
+    worlds = jax.tree.map(lambda a: jnp.broadcast_to(a, (num,) + a.shape), truth)
+    state = _state(config, worlds, poses + offsets, frames)
+    new, info = rejuvenate_map(jax.random.PRNGKey(5), config, state, jnp.asarray(frames), 30, num,
+                               frame_sweep_weight=0.6, block_sweep_weight=0.3)
+    info = jax.device_get(info)
+    paths = np.asarray(new.particles.pose_path)
+    before = path_rms_error(poses + offsets, poses)
+    after = [path_rms_error(paths[i], poses) for i in range(num)]
+    assert np.all(np.asarray(after) < before) and np.sum(np.asarray(after) < before / 2) >= 3, (before, after)
+    np.testing.assert_allclose(info.path_change, [path_rms_error(paths[i], poses + offsets) for i in range(num)],
+                               rtol=1e-3, atol=1e-5)
+    assert np.all(info.tried[-2:] > 0) and np.all(info.acceptance[-2:] > 0), info
+    np.testing.assert_array_equal(np.asarray(new.particles.flight.pose.x), paths[:, -1, 0])
+    padded = jax.vmap(lambda f: ff.pad_frame(config, f))(jnp.asarray(frames))
+    total = ff.accumulated_statistics(new.particles)
+    for i in range(num):
+        one = jax.tree.map(lambda a: a[i], new.particles.world)
+        fresh, _ = render_flight_statistics(config, one, jnp.asarray(paths[i]), padded)
+        for a, b in zip(total, fresh):
+            np.testing.assert_allclose(np.asarray(a[i]), np.asarray(jnp.sum(b, axis=0)), rtol=1e-4, atol=1e-3)
