@@ -226,6 +226,50 @@ under load, where the baseline pass took 4.2-4.7 s):
   the 1 deg target), 1.9-2.5 frames per CPU second (from 3.3-3.9), log evidence -46,306 / +4,368 /
   -3,385 nats; at 0.02: F1 .765 / .917 / .759, pose .745 / .060 / .120 px (heading max 2.2 deg), log
   evidence lower on all three (-75,115 / -19,545 / -10,112). Off in the filter (the default).
+
+The joint pass (session 15: the path moves with the map)
+--------------------------------------------------------
+With ``frame_sweep_weight`` / ``block_sweep_weight`` > 0 that share of the steps (drawn from a key shared by
+all particles, so the ``lax.switch`` stays unbatched and runs one branch) is a sweep of pose moves instead
+of a map move (``kernels.path_moves``): ``frame_sweep`` moves frames ``1 .. T-1`` one at a time, ``block_sweep``
+``(T - 1) // BLOCK_SIZE`` runs of ``BLOCK_SIZE`` consecutive frames together; a move re-renders only the frames
+it moves (a sweep costs about one map move, which renders all ``T``), its ratio is the exact change of
+``sum_c log m`` over all frames plus the constant-velocity path prior's change in closed form (velocities
+integrated out, the filter's ``initial_speed_sd`` / ``initial_turn_sd`` for frame 0's velocity), and the
+region ``D(x)`` the Poisson prior lives on moves with the path (an auxiliary Poisson draw;
+``kernels.path_moves`` derives the ratio and the invariance). The map moves leave ``pi_T(X | x)`` invariant
+(above), the pose moves ``pi_T(x_{1:T-1} | X)``, so the state-independent mixture leaves the JOINT smoothing
+posterior ``pi_T(x_{1:T-1}, X)`` invariant (the velocities marginalised): the pass's target changes from
+the map given the path to the joint, and the map reported is a particle approximation of the map's
+marginal smoothing posterior. The returned particles carry the moved path (``pose_path``, the flight
+state's pose; the velocity stays the filter's, drawn given the old path). ``track.json``'s poses stay the
+filter's. Off by default, and off in ``experiments.mosaic_remap`` (figures below).
+
+Measured on the nine saved final states of session 14 (the mosaic stage's steps 1-3 run once per flight and
+cached, then only step 4 from ``(X*, x*)`` with ``experiments.bench_flight``'s pass key, so the first row
+equals the product's figures; map F1 per flight, mean; ``path``: mean over the pass's particles of the RMS
+position error, frames 1..29, against .1058 at ``x*``; acceptance of the frame and block moves; pass
+seconds on the loaded 2 cores, compiled):
+
+    steps x particles, sweeps (frame/block)   F1 per flight                                  mean   path
+    800 x 4, none (the product before)        .933 .917 .741 .818 .696 .857 .842 .960 .870  .848  .1058
+    800 x 4, 0.2 / 0.1                        .933 .846 .714 .857 .762 .923 .800 .923 .870  .848  .1018
+    800 x 4, 0.35 / 0.05                      .933 .800 .714 .857 .727 1.00 .800 .960 .833  .847  .1016
+    1600 x 2, 0.2 / 0.05                      .903 .769 .690 .818 .593 .857 .727 1.00 .800  .795  .0964
+    400 x 8, 0.2 / 0.05                       .933 .870 .769 .857 .800 1.00 .842 .960 .870  .878  .1029
+    400 x 8, none (kept: mosaic_remap)        .933 .917 .741 .857 .762 1.00 .842 1.00 .870  .880  .1058
+    200 x 16, none                            .933 .833 .769 .818 .800 1.00 .824 .960 .870  .867  .1058
+
+Frame moves accept 19-31%, block moves 1-7%; 9-16 s per pass either way (noise of the shared machine
+dominates the sweeps' cost). The gain of 400 x 8 is the split's (shorter chains re-add fewer pieces, more
+of them average out of the summary), not the pose moves': with them F1 is the same within one object per
+flight and the path moves by 0.003-0.01 px. Why it moves so little: in one frame's pose the likelihood is a
+step function (pixel centres enter and leave objects). On flight 8 at ``x*`` moving frame 10 by +-0.003 px
+costs 17-245 nats, by 0.01 px 290-480, by 0.02 px 290-1,050 (3e-5-2e-4 rad of heading: 18-750); a run of
+5 frames 355-1,900. The random walk explores within the current cell; the path's remaining 0.04-0.2 px
+error is held by the whole map (its compensating pieces), and moving one frame, or a rigid run of frames,
+given the map cannot leave that joint mode: the same finding as session 13's greedy climb, now for exact
+MCMC moves.
 """
 
 from __future__ import annotations
@@ -240,7 +284,9 @@ import jax.numpy as jnp
 from jax import lax
 
 from kernels import flight_filter as ff
+from kernels.path_moves import block_sweep, filter_path_precisions, frame_sweep
 from kernels.resampling import systematic
+from model.flight import Pose
 from model.render import ComponentStatistics
 from model.types import Array, PRNGKey
 
@@ -249,17 +295,21 @@ MERGE_SPLIT_WEIGHT = 0.15
 to 1). Off in the filter, where it hurt the pose; here the poses are fixed."""
 REFIT_WEIGHT = 0.1
 """Relative probability of the one-object refit (``flight_filter._explore_step``'s ``refit``) in the pass."""
+BLOCK_SIZE = 5
+"""Frames a block move of the path shifts together (``kernels.path_moves.block_sweep``)."""
 
 
 class MapRejuvenationInfo(NamedTuple):
     """Diagnostics of the pass.
 
-    acceptance : (num_moves,) acceptance rate of each exploration move type (``NaN`` if never tried).
-    tried : (num_moves,) steps that tried each move type.
+    acceptance : (num_moves + 2,) acceptance rate of each exploration move type, then of the frame sweep's
+        and the block sweep's pose moves (``NaN`` if never tried).
+    tried : (num_moves + 2,) steps that tried each move type (a sweep counts once).
     log_likelihood_before, log_likelihood_after : (M,) ``sum_c log m(S_c(0:T-1))`` of each moved particle.
     num_objects_before, num_objects_after : (M,) active world objects of each moved particle.
     overflow : some particle showed more than ``max_visible`` objects in some frame before the pass
         (its moves that keep it so are rejected: the filter's truncation of the prior).
+    path_change : (M,) RMS position change (px, frames 1..T-1) of each particle's path by the pass.
     """
 
     acceptance: Array
@@ -269,6 +319,7 @@ class MapRejuvenationInfo(NamedTuple):
     num_objects_before: Array
     num_objects_after: Array
     overflow: Array
+    path_change: Array
 
 
 @lru_cache(maxsize=16)
@@ -302,10 +353,13 @@ def render_flight_statistics(config: ff.FlightFilterConfig, world, poses: Array,
 
 def rejuvenate_map(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFilterState, frames: Array,
                    num_steps: int = 800, num_particles: int = 4, merge_split_weight: float = MERGE_SPLIT_WEIGHT,
-                   refit_weight: float = REFIT_WEIGHT) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
+                   refit_weight: float = REFIT_WEIGHT, frame_sweep_weight: float = 0.0,
+                   block_sweep_weight: float = 0.0) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
     """The final map rejuvenation (module docstring): ``num_particles`` particles drawn from ``state`` by
     systematic resampling, each world moved ``num_steps`` reversible-jump steps against all ``frames``
-    (``(T, H, W[, Ch])``, the frames ``0 .. T-1`` the state has assimilated) along its own pose path.
+    (``(T, H, W[, Ch])``, the frames ``0 .. T-1`` the state has assimilated) along its own pose path; with
+    ``frame_sweep_weight`` / ``block_sweep_weight`` > 0 that share of the steps are sweeps of pose moves
+    instead (``kernels.path_moves``: the path moves with the map, module docstring "The joint pass").
 
     Returns a filter state of ``num_particles`` equally weighted particles (worlds moved, statistics
     re-rendered: its lag and frozen sums are those of the moved worlds, so it could go on filtering; the
@@ -321,22 +375,28 @@ def rejuvenate_map(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.Flight
                          f"{path.shape[1]}), {num_frames} frames were given")
     if num_steps < 0 or num_particles < 1:
         raise ValueError("rejuvenate_map: num_steps must be >= 0 and num_particles >= 1")
+    if not (0.0 <= frame_sweep_weight and 0.0 <= block_sweep_weight and frame_sweep_weight + block_sweep_weight < 1.0):
+        raise ValueError("rejuvenate_map: the sweep weights must be >= 0 and sum to less than 1")
     return _rejuvenate(key, config, state, jnp.asarray(frames, jnp.float32), int(num_steps), int(num_particles),
-                       float(merge_split_weight), True, float(refit_weight))
+                       float(merge_split_weight), True, float(refit_weight), float(frame_sweep_weight),
+                       float(block_sweep_weight))
 
 
-@partial(jax.jit, static_argnums=(1, 4, 5, 6, 7, 8))
+@partial(jax.jit, static_argnums=(1, 4, 5, 6, 7, 8, 9, 10))
 def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFilterState, frames: Array,
                 num_steps: int, num_particles: int, merge_split_weight: float, likelihood: bool = True,
-                refit_weight: float = REFIT_WEIGHT) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
+                refit_weight: float = REFIT_WEIGHT, frame_sweep_weight: float = 0.0, block_sweep_weight: float = 0.0
+                ) -> tuple[ff.FlightFilterState, MapRejuvenationInfo]:
     """``rejuvenate_map``'s jitted core. ``likelihood = False`` runs the exploration at ``b = 0``, whose
     target is the reference frame's tempered-away likelihood times the others': with ONE frame, the
-    world prior alone (the prior-recovery test's case)."""
+    world prior alone (the prior-recovery test's case); the pose sweeps are only for ``likelihood = True``
+    (``kernels.path_moves``' tests check them alone)."""
     num_frames = frames.shape[0]
     beta = jnp.float32(1.0 if likelihood else 0.0)
     smooth = smoothing_config(config, num_frames, merge_split_weight, refit_weight)
     prior, chunk, lag = config.prior, config.particle_chunk, config.lag
     k_pick, k_run = jax.random.split(key)
+    k_kinds = jax.random.fold_in(key, 1)
     idx = systematic(k_pick, jnp.exp(state.log_weights), num_particles)
     parts = jax.tree.map(lambda leaf: leaf[idx], state.particles)
     padded = jax.vmap(lambda f: ff.pad_frame(config, f))(frames)  # (T, H + 2P, W + 2P, Ch)
@@ -353,14 +413,17 @@ def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFil
                     jnp.zeros((num_particles,), jnp.float32))
     t_last = jnp.int32(num_frames - 1)
     weights = jnp.asarray(smooth.explore_log_weights)
+    num_moves = weights.shape[0]
     frame_index = jnp.arange(num_frames)
+    sweeps = num_frames > 1 and likelihood and frame_sweep_weight + block_sweep_weight > 0
+    precisions = filter_path_precisions(config, num_frames) if sweeps else None
+    block = min(BLOCK_SIZE, num_frames - 1)
 
     def rotate(part: ff.FlightParticles, order: Array) -> ff.FlightParticles:
         return part._replace(lag_poses=jnp.concatenate([part.lag_poses[:1], part.lag_poses[1:][order]]),
                              lag_stats=jax.tree.map(lambda s: s[order], part.lag_stats))
 
-    def body(w, i):
-        k_sel, k_ref, k_move = jax.random.split(jax.random.fold_in(k_run, i), 3)
+    def map_step(w, k_sel, k_ref, k_move):
         ref = jax.random.randint(k_ref, (), 0, num_frames)
         order = jnp.mod(frame_index + ref + 1, num_frames)  # the reference frame last
         back = jnp.mod(frame_index - ref - 1, num_frames)
@@ -370,19 +433,52 @@ def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFil
         def one(k, wk):
             moved, accepted = ff._explore_step(k_sel, k, smooth, wk._replace(particle=rotate(wk.particle, order)),
                                                t_last, beta, rotated_frames, proposal, num_frames)
-            return moved._replace(particle=rotate(moved.particle, back)), accepted
+            return moved._replace(particle=rotate(moved.particle, back)), accepted.astype(jnp.float32)
 
         w, accepted = ff.map_particles(one, chunk, jax.random.split(k_move, num_particles), w)
-        return w, (jax.random.categorical(k_sel, weights), jnp.mean(accepted))
+        return w, jax.random.categorical(k_sel, weights), jnp.mean(accepted)
+
+    def pose_step(sweep, move_id):
+        def step(w, k_sel, k_ref, k_move):
+            def one(k, wk):
+                part = wk.particle
+                path, stats, rate = sweep(k, part.world, part.lag_poses[1:], part.lag_stats)
+                lag_poses = jnp.concatenate([part.lag_poses[:1], path])
+                return wk._replace(particle=part._replace(lag_poses=lag_poses, lag_stats=stats)), rate
+
+            w, rates = ff.map_particles(one, chunk, jax.random.split(k_move, num_particles), w)
+            return w, jnp.int32(move_id), jnp.mean(rates)
+        return step
+
+    branches = [map_step]
+    if sweeps:
+        branches += [pose_step(lambda k, world, path, stats: frame_sweep(k, config, precisions, world, path, stats,
+                                                                         padded), num_moves),
+                     pose_step(lambda k, world, path, stats: block_sweep(k, config, precisions, world, path, stats,
+                                                                         padded, block), num_moves + 1)]
+    cut = jnp.asarray([1.0 - frame_sweep_weight - block_sweep_weight, 1.0 - block_sweep_weight], jnp.float32)
+
+    def body(w, i):
+        k_sel, k_ref, k_move = jax.random.split(jax.random.fold_in(k_run, i), 3)
+        k_kind = jax.random.fold_in(k_kinds, i)
+        if not sweeps:
+            w, move, rate = map_step(w, k_sel, k_ref, k_move)
+            return w, (move, rate)
+        # the step's kind from a key shared by all particles: an unbatched switch runs one branch only
+        kind = jnp.sum(jax.random.uniform(k_kind) >= cut)
+        w, move, rate = lax.switch(kind, branches, w, k_sel, k_ref, k_move)
+        return w, (move, rate)
 
     work, (moves, rates) = lax.scan(body, work, jnp.arange(num_steps))
-    one_hot = moves[:, None] == jnp.arange(weights.shape[0])[None, :]
+    one_hot = moves[:, None] == jnp.arange(num_moves + 2)[None, :]
     tried = jnp.sum(one_hot, axis=0)
     acceptance = jnp.sum(one_hot * rates[:, None], axis=0) / jnp.where(tried > 0, tried, jnp.nan)
     moved_stats = work.particle.lag_stats
     like = jax.vmap(lambda s: statistics_log_likelihood(prior, s))
+    moved_poses = work.particle.lag_poses[:, 1:]
+    change = jnp.sqrt(jnp.mean(jnp.sum((moved_poses[:, 1:, :2] - poses[:, 1:, :2]) ** 2, axis=-1), axis=1))
     info = MapRejuvenationInfo(acceptance, tried, like(stats), like(moved_stats), jnp.sum(parts.world.active, axis=1),
-                               jnp.sum(work.particle.world.active, axis=1), jnp.any(overflow))
+                               jnp.sum(work.particle.world.active, axis=1), jnp.any(overflow), change)
     # back to the filter's layout: the last L frames' statistics in the lag, the earlier ones frozen
     if num_frames >= lag:
         lag_stats = jax.tree.map(lambda s: s[:, num_frames - lag:], moved_stats)
@@ -391,7 +487,11 @@ def _rejuvenate(key: PRNGKey, config: ff.FlightFilterConfig, state: ff.FlightFil
         lag_stats = jax.tree.map(lambda s: jnp.concatenate([jnp.zeros((num_particles, lag - num_frames) + s.shape[2:],
                                                                       s.dtype), s], axis=1), moved_stats)
         frozen = ComponentStatistics(*zero)
+    # the moved path (the flight state's pose is its last frame; its velocity stays the filter's)
+    last = moved_poses[:, -1]
+    flight = parts.flight._replace(pose=Pose(last[:, 0], last[:, 1], last[:, 2]))
     particles = parts._replace(world=work.particle.world, lag_stats=ComponentStatistics(*lag_stats),
-                               frozen_stats=ComponentStatistics(*frozen))
+                               frozen_stats=ComponentStatistics(*frozen), flight=flight,
+                               pose_path=parts.pose_path.at[:, :num_frames].set(moved_poses))
     log_w = jnp.full((num_particles,), -math.log(num_particles), jnp.float32)
     return ff.FlightFilterState(particles, log_w, state.log_evidence, state.t, state.lag_frames), info
