@@ -19,9 +19,10 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from model.pixel_moments import Observation
 from model.prior import ScenePrior, log_prior
 from model.scene import Scene
-from model.types import Array, Image, PRNGKey
+from model.types import Array, PRNGKey
 from model.window import LikelihoodCache, commit, evaluate_change, init_cache
 
 
@@ -58,10 +59,12 @@ class MoveContext:
     """Inputs every move closes over: the prior, the image (or ``None``), the image shape, and the fitted
     object proposal (``kernels.moves.object_proposal.ObjectProposal``; ``None``: fitted from the image by
     the moves that use it). The image and the proposal may be traced arrays: one compiled kernel then
-    serves every image of the shape."""
+    serves every image of the shape. A caller that only renders and scores scenes (``init_state``,
+    ``experiments.greedy_start``'s removals) may give a ``model.pixel_moments.PixelMoments`` grid as the
+    image; the moves' data-driven proposals need an image."""
 
     prior: ScenePrior
-    image: Image | None
+    image: Observation | None
     shape: tuple[int, int]
     proposal: Any = None
 

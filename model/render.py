@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from model.appearance import NormalInverseGamma, log_likelihood_known_gaussian, log_marginal_nig
+from model.pixel_moments import Observation, PixelMoments, grid_shape
 from model.prior import ScenePrior, inside
 from model.scene import Scene
 from model.types import Array, Image, OwnerMap
@@ -134,11 +135,18 @@ def background_segments(prior: ScenePrior, owner: OwnerMap, capacity: int) -> Ar
     return jnp.where(owner >= capacity, owner + tiles, owner)
 
 
-def component_statistics(owner: OwnerMap, image: Image, num_components: int, centre: float) -> ComponentStatistics:
-    """Per-owner ``(n, s1, s2)`` via segment sums over the flattened image."""
+def component_statistics(owner: OwnerMap, image: Observation, num_components: int, centre: float) -> ComponentStatistics:
+    """Per-owner ``(n, s1, s2)`` via segment sums over the flattened image; for a moment grid
+    (``model.pixel_moments``, accumulated about ``centre``) the sums of its pixels' moments."""
+    seg = owner.reshape(-1)
+    if isinstance(image, PixelMoments):
+        ch = image.s1.shape[-1]
+        return ComponentStatistics(
+            jax.ops.segment_sum(image.count.reshape(-1), seg, num_segments=num_components),
+            jax.ops.segment_sum(image.s1.reshape(-1, ch), seg, num_segments=num_components),
+            jax.ops.segment_sum(image.s2.reshape(-1, ch), seg, num_segments=num_components))
     y = as_channels(image)
     z = y.reshape(-1, y.shape[-1]) - centre
-    seg = owner.reshape(-1)
     n = jax.ops.segment_sum(jnp.ones_like(seg, jnp.float32), seg, num_segments=num_components)
     s1 = jax.ops.segment_sum(z, seg, num_segments=num_components)
     s2 = jax.ops.segment_sum(z * z, seg, num_segments=num_components)
@@ -169,17 +177,17 @@ def component_log_likelihood(prior: ScenePrior, stats: ComponentStatistics, back
     return jnp.concatenate([obj, jnp.sum(back, axis=-1)])
 
 
-def owner_log_likelihoods(prior: ScenePrior, owner: OwnerMap, image: Image,
+def owner_log_likelihoods(prior: ScenePrior, owner: OwnerMap, image: Observation,
                           capacity: int) -> tuple[ComponentStatistics, Array]:
     """The statistics and ``(C + T,)`` log marginals of the components of ``owner`` (slots, then the ``T``
-    background tiles: ``background_segments``)."""
-    tiles = num_background_tiles(prior, image.shape[:2])
+    background tiles: ``background_segments``) on an image or a moment grid."""
+    tiles = num_background_tiles(prior, grid_shape(image))
     stats = component_statistics(background_segments(prior, owner, capacity), image, capacity + tiles, prior.centre)
     return stats, component_log_likelihood(prior, stats, tiles)
 
 
-def log_likelihood(prior: ScenePrior, scene: Scene, image: Image) -> Array:
+def log_likelihood(prior: ScenePrior, scene: Scene, image: Observation) -> Array:
     """``log p(image | scene)`` by a full render (report eq. 3, colour parameters integrated out), raised to
-    the prior's likelihood power."""
-    owner = owner_map(prior, scene, image.shape[:2])
+    the prior's likelihood power; of a moment grid's observations (``model.pixel_moments``) for one."""
+    owner = owner_map(prior, scene, grid_shape(image))
     return jnp.sum(owner_log_likelihoods(prior, owner, image, scene.active.shape[0])[1])

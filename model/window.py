@@ -50,6 +50,11 @@ the delta is then NaN (a Metropolis-Hastings step rejects it) and ``CacheUpdate.
 
 Under ``vmap`` the size switch becomes a select and every size is computed; a single chain pays for
 its own window only.
+
+**Moment grids.** Every function that reads ``image`` also takes a moment grid (``model.pixel_moments``:
+per pixel the count ``n`` and the sums ``a, b`` of its observations about ``prior.centre``); a pixel that
+changes owner then moves ``(n, a, b)`` instead of ``(1, z, z^2)``, and nothing else changes. The image
+path is untouched (its programs and figures are the same as before).
 """
 
 from __future__ import annotations
@@ -63,12 +68,13 @@ from jax import lax
 from jax.scipy.special import gammaln
 
 from model.appearance import LOG_2PI, NormalInverseGamma, log_likelihood_known_gaussian
+from model.pixel_moments import Observation, PixelMoments, grid_shape
 from model.prior import ScenePrior, circumradius
 from model.render import (ComponentStatistics, as_channels, background_grid, coverage,
                           num_background_tiles, owner_log_likelihoods, owner_map, pixel_centres, powered_statistics,
                           tile_index)
 from model.scene import Scene
-from model.types import Array, Image, OwnerMap
+from model.types import Array, OwnerMap
 
 FRONT_CANDIDATES = 2
 """Candidates tested together in a window's first pass (most windows meet one or two objects)."""
@@ -276,10 +282,26 @@ def _moved_statistics(ids: Array, old: Array, new: Array, z: Array) -> Array:
     return jnp.stack(rows)
 
 
+def _moved_moments(ids: Array, old: Array, new: Array, m: Array) -> Array:
+    """``(len(ids), S)``: ``sum (1[new = c] - 1[old = c]) m`` for each component ``c``, ``m`` the window's
+    ``(h, w, S)`` per-pixel moments ``(n, a, b)`` (``_moved_statistics`` with ``(1, z, z^2)`` replaced)."""
+    rows = []
+    for q in range(ids.shape[0]):
+        d = (new == ids[q]).astype(m.dtype) - (old == ids[q]).astype(m.dtype)
+        rows.append(jnp.stack([jnp.sum(d * m[..., k]) for k in range(m.shape[-1])]))
+    return jnp.stack(rows)
+
+
+def _moment_stack(moments: PixelMoments) -> Array:
+    """``(H, W, 1 + 2 Ch)``: a moment grid's ``(n, a, b)`` stacked per pixel, the windows' slicing source."""
+    return jnp.concatenate([moments.count[..., None], moments.s1, moments.s2], axis=-1).astype(jnp.float32)
+
+
 def _moved_background(prior: ScenePrior, shape: tuple[int, int], rows: Array, cols: Array, old: Array, new: Array,
-                      z: Array, capacity: int) -> Array:
+                      z: Array, capacity: int, moments: bool = False) -> Array:
     """``(T, 1 + 2 Ch)``: ``sum (1[new = bg] - 1[old = bg]) (1, z, z^2)`` over the window's pixels of each
-    background tile (``rows``/``cols``: the window's ``(h,)``/``(w,)`` image rows and columns, consecutive).
+    background tile (``rows``/``cols``: the window's ``(h,)``/``(w,)`` image rows and columns, consecutive);
+    with ``moments``, ``z`` is the window's ``(h, w, 1 + 2 Ch)`` moment stack and those are summed.
 
     A window of ``h`` rows meets at most ``(h - 1) // s + 2`` tile rows (``s`` the tile side), so the sums
     are grouped by local tile row and column with two small one-hot products and scattered into the
@@ -294,8 +316,11 @@ def _moved_background(prior: ScenePrior, shape: tuple[int, int], rows: Array, co
     row_hot = jax.nn.one_hot(rows // s - tr0, kr, dtype=z.dtype)  # (h, kr)
     col_hot = jax.nn.one_hot(cols // s - tc0, kc, dtype=z.dtype)  # (w, kc)
     d = (new == capacity).astype(z.dtype) - (old == capacity).astype(z.dtype)
-    values = jnp.concatenate([d[None], jnp.moveaxis(d[..., None] * z, -1, 0),
-                              jnp.moveaxis(d[..., None] * z * z, -1, 0)])  # (1 + 2 Ch, h, w)
+    if moments:
+        values = jnp.moveaxis(d[..., None] * z, -1, 0)  # (1 + 2 Ch, h, w)
+    else:
+        values = jnp.concatenate([d[None], jnp.moveaxis(d[..., None] * z, -1, 0),
+                                  jnp.moveaxis(d[..., None] * z * z, -1, 0)])  # (1 + 2 Ch, h, w)
     grouped = jnp.einsum("ra,src,cb->abs", row_hot, values, col_hot).reshape(kr * kc, -1)
     tr = tr0 + jnp.arange(kr)[:, None]
     tc = tc0 + jnp.arange(kc)[None, :]
@@ -379,7 +404,7 @@ def component_log_likelihood_change(prior: ScenePrior, stats: ComponentStatistic
     return jnp.concatenate([jnp.sum(obj, axis=-1), jnp.sum(back, axis=-1)])
 
 
-def fixed_window_change(prior: ScenePrior, image: Image, cache: LikelihoodCache, new_owner_fn, box: Array,
+def fixed_window_change(prior: ScenePrior, image: Observation, cache: LikelihoodCache, new_owner_fn, box: Array,
                         shape: tuple[int, int]) -> Array:
     """``log p(image | new) - log p(image | old)`` for an edit whose pixels all lie in ``box``, on one window.
 
@@ -395,8 +420,10 @@ def fixed_window_change(prior: ScenePrior, image: Image, cache: LikelihoodCache,
     ``lax.switch`` over window sizes and culled candidate loops, costly to compile) this is one window size
     and plain reductions over a one-hot of all components: it compiles in about a second, for callers that
     score many edits of one scene (``experiments.greedy_start``). NaN if ``box`` does not fit the window.
+    A moment grid moves ``(n, a, b)`` (module docstring).
     """
-    img = as_channels(image)
+    moments = isinstance(image, PixelMoments)
+    img = _moment_stack(image) if moments else as_channels(image)
     h, w = shape
     lh, lw = window_shape(prior, shape)
     r0, r1, c0, c1 = box[0], box[1], box[2], box[3]
@@ -405,7 +432,9 @@ def fixed_window_change(prior: ScenePrior, image: Image, cache: LikelihoodCache,
     old = lax.dynamic_slice(cache.owner, (row0, col0), (lh, lw)).reshape(-1)
     px, py = pixel_centres((lh, lw), row0, col0)
     new = new_owner_fn(px, py, old.reshape(lh, lw)).reshape(-1)
-    z = lax.dynamic_slice(img, (row0, col0, 0), (lh, lw, img.shape[-1])).reshape(lh * lw, -1) - prior.centre
+    z = lax.dynamic_slice(img, (row0, col0, 0), (lh, lw, img.shape[-1])).reshape(lh * lw, -1)
+    if not moments:
+        z = z - prior.centre
     components = cache.stats.n.shape[0]
     tiles = num_background_tiles(prior, shape)
     if tiles > 1:  # background pixels belong to their tile's component
@@ -414,30 +443,38 @@ def fixed_window_change(prior: ScenePrior, image: Image, cache: LikelihoodCache,
         old = jnp.where(old >= capacity, capacity + tile, old)
         new = jnp.where(new >= capacity, capacity + tile, new)
     moved = (jax.nn.one_hot(new, components, dtype=jnp.float32) - jax.nn.one_hot(old, components, dtype=jnp.float32)).T
-    change = component_log_likelihood_change(prior, cache.stats, jnp.sum(moved, axis=1), moved @ z, moved @ (z * z),
-                                             tiles)
+    if moments:
+        ch = (img.shape[-1] - 1) // 2
+        summed = moved @ z
+        change = component_log_likelihood_change(prior, cache.stats, summed[:, 0], summed[:, 1:1 + ch],
+                                                 summed[:, 1 + ch:], tiles)
+    else:
+        change = component_log_likelihood_change(prior, cache.stats, jnp.sum(moved, axis=1), moved @ z,
+                                                 moved @ (z * z), tiles)
     return jnp.where(fits, jnp.sum(change), jnp.nan)
 
 
-def init_cache(prior: ScenePrior, scene: Scene, image: Image) -> LikelihoodCache:
-    """Render ``scene`` on ``image`` in full."""
-    owner = owner_map(prior, scene, image.shape[:2])
+def init_cache(prior: ScenePrior, scene: Scene, image: Observation) -> LikelihoodCache:
+    """Render ``scene`` on ``image`` (or a moment grid) in full."""
+    owner = owner_map(prior, scene, grid_shape(image))
     stats, comp = owner_log_likelihoods(prior, owner, image, scene.active.shape[0])
     return LikelihoodCache(owner, stats, comp, jnp.sum(comp))
 
 
-def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Scene, cache: LikelihoodCache,
+def evaluate_change(prior: ScenePrior, image: Observation, scene: Scene, new_scene: Scene, cache: LikelihoodCache,
                     slots: Array) -> tuple[Array, CacheUpdate]:
     """``log p(image | new_scene) - log p(image | scene)`` on windows, and the update ``commit`` applies.
 
     ``new_scene`` must differ from ``scene`` only in ``slots`` (``(2,)`` int32; ``slots[0] == slots[1]``
     for a one-object change). Cost: one to four windows, each the smallest size class holding its boxes,
-    with culled candidates; independent of the image size and of the number of objects.
+    with culled candidates; independent of the image size and of the number of objects. A moment grid
+    moves ``(n, a, b)`` (module docstring).
     """
-    img = as_channels(image)
+    moments = isinstance(image, PixelMoments)
+    img = _moment_stack(image) if moments else as_channels(image)
     shape = img.shape[:2]
     h, w = shape
-    ch = img.shape[-1]
+    ch = (img.shape[-1] - 1) // 2 if moments else img.shape[-1]
     num_stats = 1 + 2 * ch
     lh, lw = window_shape(prior, shape)
     classes, single_classes = window_classes(prior, shape)
@@ -496,21 +533,25 @@ def evaluate_change(prior: ScenePrior, image: Image, scene: Scene, new_scene: Sc
         _, _, owner = lax.while_loop(lambda c: first + c[0] * CANDIDATE_CHUNK < num_candidates, more_candidates,
                                      (jnp.int32(0), *best))
         owner = jnp.where(region, owner, cached)
-        z = lax.dynamic_slice(img, (r0, c0, 0), (wh, ww, ch)) - prior.centre
+        if moments:
+            z = lax.dynamic_slice(img, (r0, c0, 0), (wh, ww, num_stats))
+            moved_of = lambda ids: _moved_moments(ids, cached, owner, z)  # noqa: E731
+        else:
+            z = lax.dynamic_slice(img, (r0, c0, 0), (wh, ww, ch)) - prior.centre
+            moved_of = lambda ids: _moved_statistics(ids, cached, owner, z)  # noqa: E731
 
         listed = STATS_COMPONENTS
         ids = component_ids[:listed]
-        moved = jnp.zeros((num_components, num_stats), jnp.float32).at[ids].add(
-            _moved_statistics(ids, cached, owner, z), mode="drop")
+        moved = jnp.zeros((num_components, num_stats), jnp.float32).at[ids].add(moved_of(ids), mode="drop")
 
         def more_components(carry):
             j, moved = carry
             ids = lax.dynamic_slice(component_ids, (listed + j * STATS_CHUNK,), (STATS_CHUNK,))
-            return j + 1, moved.at[ids].add(_moved_statistics(ids, cached, owner, z), mode="drop")
+            return j + 1, moved.at[ids].add(moved_of(ids), mode="drop")
 
         _, moved = lax.while_loop(lambda c: listed + c[0] * STATS_CHUNK < num_listed, more_components,
                                   (jnp.int32(0), moved))
-        moved_tiles = (_moved_background(prior, shape, rows, cols, cached, owner, z, capacity) if tiles > 1
+        moved_tiles = (_moved_background(prior, shape, rows, cols, cached, owner, z, capacity, moments) if tiles > 1
                        else jnp.zeros((tiles, num_stats), jnp.float32))
         # Store the window in a block of the largest size, placed inside the image.
         br, bc = jnp.minimum(r0, h - mh), jnp.minimum(c0, w - mw)
