@@ -24,6 +24,26 @@ variance ``sigma^2`` -- one frame's, the detector's design point -- and draws th
 needed to explain them. ``frame_noise_sd`` estimates ``sigma`` from the frames (the median absolute
 deviation of horizontal neighbour differences, ``/ sqrt(2)``).
 
+**Moment mosaic** (``flight_moments``). Instead of averaging, every frame pixel ``j`` of every frame is
+sent to the world pixel ``w(j)`` that holds its centre's world point (``frame_to_world``; the grid's box
+is the frames' footprint, so each lands on exactly one), and each world pixel keeps the count and the
+sums of the values it received (``model.pixel_moments``): ``n(w)``, ``a(w) = sum (y_j - centre)``,
+``b(w) = sum (y_j - centre)^2``. Every frame pixel is counted once, so a scene's likelihood of these
+moments is the likelihood of ALL the frames' pixels under the assignment "frame pixel ``j`` belongs to
+the owner of world pixel ``w(j)``" -- the all-frames likelihood of ``kernels.map_smoothing`` with each
+frame pixel's centre moved to the centre of its world pixel (at most half a pixel along each axis).
+Unlike the average it needs no noise model of the mosaic: a pixel seen once weighs one frame pixel, one
+seen 30 times weighs 30, and an unseen pixel (``n = 0``) weighs nothing, whoever owns it.
+
+**Homogeneous pixels** (``homogeneous_moments``). A world pixel on an object's edge receives frame pixels
+from both sides of it (their centres lie anywhere in the pixel), so under any scene its observations mix
+two colours, and the sharp likelihood of 10-30 observations per pixel then prefers extra objects that
+take such pixels (measured at the true paths of the nine saved flights, ``experiments.mosaic_remap``).
+Where all ``n`` observations of a pixel share one mean, their scatter ``W = b - a^2 / n`` is
+``sigma^2 chi2_{n - 1}``; pixels whose ``W`` exceeds that distribution's ``1 - level`` quantile are made
+unseen (``n = 0``). What is left is the likelihood of the frame pixels in homogeneous world pixels: a
+subset of the data chosen by a within-pixel statistic (pure-noise pixels are dropped at rate ``level``).
+
 What the mosaic is for: a data-driven *initialisation* of the final map (``experiments.mosaic_remap``).
 It is a function of the frames and a pose path only, not a density; nothing that uses it as a start
 needs it to be exact.
@@ -38,9 +58,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from model.flight import Pose, world_to_frame
+from model.flight import Pose, frame_pixel_world_points, world_to_frame
+from model.pixel_moments import PixelMoments
 from model.scene import Scene
 from model.types import Array, PRNGKey
+
+
+HOMOGENEITY_LEVEL = 1e-3
+"""``homogeneous_moments``' test level: the share of pure-noise world pixels it drops."""
 
 
 class Mosaic(NamedTuple):
@@ -102,6 +127,57 @@ def _accumulate(frames: Array, poses: Array, x0: int, y0: int, width: int, heigh
     (total, count), _ = jax.lax.scan(add, (total0, jnp.zeros((height, width), jnp.int32)), (frames, poses))
     denominator = jnp.maximum(count, 1).astype(jnp.float32)
     return total / (denominator if frames.ndim == 3 else denominator[..., None]), count
+
+
+def flight_moments(frames: Array, poses: Array, centre: float) -> tuple[PixelMoments, tuple[int, int]]:
+    """The moment mosaic (module docstring) of ``frames`` ``(T, H, W[, Ch])`` along ``poses`` ``(T, 3)``, its
+    sums about ``centre``: ``(moments, origin)``, ``origin`` as in ``Mosaic``."""
+    frames = np.asarray(frames, np.float32)
+    poses = np.asarray(poses, np.float32)
+    if frames.ndim not in (3, 4) or poses.shape != (frames.shape[0], 3):
+        raise ValueError(f"flight_moments: frames (T, H, W[, Ch]) and poses (T, 3), got {frames.shape} and {poses.shape}")
+    shape = (int(frames.shape[1]), int(frames.shape[2]))
+    x0, y0, x1, y1 = footprint_box(poses, shape)
+    moments = _scatter_moments(jnp.asarray(frames), jnp.asarray(poses), x0, y0, x1 - x0, y1 - y0, float(centre))
+    return PixelMoments(*(np.asarray(a) for a in moments)), (x0, y0)
+
+
+def _scatter_moments(frames: Array, poses: Array, x0: int, y0: int, width: int, height: int,
+                     centre: float) -> tuple[Array, Array, Array]:
+    h, w = int(frames.shape[1]), int(frames.shape[2])
+    z = (frames[..., None] if frames.ndim == 3 else frames) - centre  # (T, H, W, Ch)
+    cells = height * width
+
+    def world_cell(pose: Array) -> Array:
+        wx, wy = frame_pixel_world_points(Pose(pose[0], pose[1], pose[2]), (h, w))
+        col = jnp.clip(jnp.floor(wx).astype(jnp.int32) - x0, 0, width - 1)
+        row = jnp.clip(jnp.floor(wy).astype(jnp.int32) - y0, 0, height - 1)
+        return (row * width + col).reshape(-1)
+
+    cell = jax.vmap(world_cell)(poses).reshape(-1)
+    flat = z.reshape(cell.shape[0], -1)
+    count = jax.ops.segment_sum(jnp.ones_like(cell, jnp.float32), cell, num_segments=cells)
+    s1 = jax.ops.segment_sum(flat, cell, num_segments=cells)
+    s2 = jax.ops.segment_sum(flat * flat, cell, num_segments=cells)
+    ch = flat.shape[-1]
+    return count.reshape(height, width), s1.reshape(height, width, ch), s2.reshape(height, width, ch)
+
+
+def homogeneous_moments(moments: PixelMoments, noise_sd: float, level: float = HOMOGENEITY_LEVEL) -> PixelMoments:
+    """``moments`` with every world pixel whose observations fail the homogeneity test made unseen
+    (module docstring): kept where ``n <= 1`` or ``W = sum_ch (b - a^2 / n) <= noise_sd^2 chi2_{Ch (n - 1)}(1 -
+    level)``, the chi-square quantile of ``W / noise_sd^2`` when all ``n`` share one mean."""
+    from scipy.stats import chi2
+
+    count = np.asarray(moments.count, np.float64)
+    s1, s2 = np.asarray(moments.s1, np.float64), np.asarray(moments.s2, np.float64)
+    channels = s1.shape[-1]
+    scatter = np.sum(s2 - s1 * s1 / np.maximum(count, 1.0)[..., None], axis=-1)
+    dof = channels * np.maximum(count - 1.0, 1.0)
+    keep = (count <= 1.0) | (scatter <= noise_sd ** 2 * chi2.ppf(1.0 - level, dof))
+    return PixelMoments(np.where(keep, moments.count, 0.0).astype(np.float32),
+                        np.where(keep[..., None], moments.s1, 0.0).astype(np.float32),
+                        np.where(keep[..., None], moments.s2, 0.0).astype(np.float32))
 
 
 def frame_noise_sd(frames: Array) -> float:

@@ -1,5 +1,7 @@
 """The world mosaic (``kernels.flight_mosaic``): exact values and counts for a known world and path, the
-footprint of a turned frame, and the equalised noise's variance."""
+footprint of a turned frame, the equalised noise's variance; the moment mosaic's sums for a known world and
+path, its likelihood against the frames' under the nearest-world-pixel assignment, and the homogeneity
+test's level."""
 
 from __future__ import annotations
 
@@ -8,9 +10,15 @@ import math
 import jax
 import numpy as np
 
-from kernels.flight_mosaic import Mosaic, equalise_noise, flight_mosaic, frame_noise_sd, mosaic_scene_to_world
-from model.flight import Pose, in_frame
+from kernels.flight_mosaic import (Mosaic, equalise_noise, flight_moments, flight_mosaic, frame_noise_sd,
+                                   homogeneous_moments, mosaic_scene_to_world)
+from model.flight import Pose, frame_pixel_world_points, in_frame
+from model.pixel_moments import PixelMoments
+from model.prior import ScenePrior
+from model.render import log_likelihood, owner_map
 from model.scene import scene_from_lists
+from model.shapes import circle, square
+from scene_cases import _nig64
 
 
 def test_mosaic_of_integer_shifts_reproduces_the_world_image_and_counts():
@@ -74,3 +82,69 @@ def test_frame_noise_sd_and_world_translation():
     np.testing.assert_allclose(np.asarray(moved.x)[:2], [-5.5, 3.0])
     np.testing.assert_allclose(np.asarray(moved.y)[:2], [14.5, 15.0])
     np.testing.assert_array_equal(np.asarray(moved.size), np.asarray(scene.size))
+
+
+def test_moment_mosaic_of_integer_shifts_sums_the_frames():
+    """Frames cut from one world image at integer offsets: each world pixel's count is the number of cuts
+    holding it and its sums are ``count (y - c)`` and ``count (y - c)^2``."""
+    rng = np.random.default_rng(0)
+    world = rng.random((30, 40)).astype(np.float32)
+    h, w = 12, 16
+    offsets = [(0, 0), (3, 2), (7, 5), (20, 11)]
+    frames = np.stack([world[r:r + h, c:c + w] for c, r in offsets])
+    poses = np.array([[c + w / 2, r + h / 2, 0.0] for c, r in offsets], np.float32)
+    moments, origin = flight_moments(frames, poses, 0.5)
+    assert origin == (0, 0)
+    expected = np.zeros((30, 40))
+    for c, r in offsets:
+        expected[r:r + h, c:c + w] += 1
+    hm, wm = moments.count.shape
+    expected = expected[:hm, :wm]
+    z = world[:hm, :wm] - 0.5
+    np.testing.assert_array_equal(moments.count, expected)
+    np.testing.assert_allclose(moments.s1[..., 0], expected * z, atol=1e-5)
+    np.testing.assert_allclose(moments.s2[..., 0], expected * z * z, atol=1e-5)
+
+
+def test_moment_likelihood_is_the_frames_likelihood_under_the_nearest_world_pixel():
+    """Three frames at turned, sub-pixel poses: every frame pixel lands once, and the scene's likelihood of the
+    moments equals the float64 NIG likelihood of the frame pixels, each owned by the owner of the world pixel
+    holding its centre."""
+    prior = ScenePrior(types=(circle(1e-3, (3.0, 6.0)), square(1e-3, (3.0, 5.0))), capacity=4)
+    h, w = 14, 18
+    rng = np.random.default_rng(5)
+    frames = rng.uniform(0.1, 0.9, (3, h, w)).astype(np.float32)
+    poses = np.array([[9.0, 7.0, 0.0], [11.3, 8.6, 0.15], [13.7, 6.2, -0.3]], np.float32)
+    moments, (x0, y0) = flight_moments(frames, poses, prior.centre)
+    assert float(np.sum(moments.count)) == frames.size
+    world = scene_from_lists(4, [0, 1], [10.2, 15.1], [7.7, 9.4], [4.2, 3.5], angle=[0.0, 0.4])
+    local = mosaic_scene_to_world(world, (-x0, -y0))
+    owner = np.asarray(owner_map(prior, local, moments.count.shape))
+    sums = {}
+    for t in range(3):
+        wx, wy = (np.asarray(v) for v in frame_pixel_world_points(Pose(*poses[t]), (h, w)))
+        cell_owner = owner[np.floor(wy).astype(int) - y0, np.floor(wx).astype(int) - x0]
+        for k, y in zip(cell_owner.reshape(-1), frames[t].astype(np.float64).reshape(-1)):
+            n, s1, s2 = sums.get(int(k), (0, 0.0, 0.0))
+            sums[int(k)] = (n + 1, s1 + y, s2 + y * y)
+    reference = sum(_nig64(n, s1, s2, prior.appearance if k < prior.capacity else prior.background)
+                    for k, (n, s1, s2) in sums.items())
+    observed = PixelMoments(*(jax.numpy.asarray(a) for a in moments))
+    assert abs(float(log_likelihood(prior, local, observed)) - reference) < 1e-5 * abs(reference) + 1e-2
+
+
+def test_homogeneity_test_drops_its_level_of_pure_noise_and_mixed_pixels():
+    """Pure-noise world pixels of 2, 5 and 30 observations are dropped at the test's level (within 4
+    binomial standard errors); a pixel mixing two values is dropped; one observation is always kept."""
+    sd, level, size = 0.02, 0.05, 20000
+    rng = np.random.default_rng(6)
+    for n in (2, 5, 30):
+        y = 0.4 + sd * rng.standard_normal((size, n)) - 0.5
+        moments = PixelMoments(np.full((1, size), n, np.float32), y.sum(1)[None, :, None].astype(np.float32),
+                               (y * y).sum(1)[None, :, None].astype(np.float32))
+        dropped = float(np.mean(homogeneous_moments(moments, sd, level).count == 0))
+        assert abs(dropped - level) < 4 * math.sqrt(level * (1 - level) / size), (n, dropped)
+    mixed = np.array([0.2] * 10 + [0.8] * 10) - 0.5
+    one = PixelMoments(np.array([[20.0, 1.0]], np.float32), np.array([[[mixed.sum()], [0.3]]], np.float32),
+                       np.array([[[np.sum(mixed ** 2)], [0.09]]], np.float32))
+    np.testing.assert_array_equal(homogeneous_moments(one, sd).count, [[0.0, 1.0]])
