@@ -39,6 +39,7 @@ from experiments.compiled_program import CompiledProgram
 from kernels.detection_summary import DEFAULT_GATE
 from kernels.moves.object_proposal import ObjectProposal, default_num_candidates, fit_object_proposal
 from kernels.scene_state import MoveContext, init_state, replace_slot
+from model.pixel_moments import Observation, grid_shape
 from model.prior import ScenePrior, log_prior
 from model.render import coverage, owner_from_coverage
 from model.scene import Scene, empty_scene
@@ -164,6 +165,32 @@ def scorer(prior: ScenePrior, shape: tuple[int, int]):
     return _SCORERS[key][1]
 
 
+def _remove_while_gaining(render, removals, image, state) -> tuple:
+    """Step 3: remove the object whose removal raises the log joint most while one raises it by more than
+    ``MIN_GAIN`` (one object is always kept); the state and the number removed."""
+    removed = 0
+    while int(np.sum(np.asarray(state.scene.active))) > 1:
+        losses = np.asarray(removals(image, state))
+        j = int(np.argmax(losses))
+        if not losses[j] > MIN_GAIN:
+            break
+        active = np.asarray(state.scene.active).copy()
+        active[j] = False
+        state = render(image, state.scene._replace(active=jnp.asarray(active)))
+        removed += 1
+    return state, removed
+
+
+def prune_scene(image: Observation, prior: ScenePrior, scene: Scene) -> tuple[Scene, int]:
+    """Step 3 alone from ``scene`` (``prior.capacity`` slots): its objects removed one at a time while a
+    removal raises the log joint of ``image`` -- an image or a ``model.pixel_moments.PixelMoments`` grid --
+    by more than ``MIN_GAIN`` (a greedy ascent over subsets of the scene's objects); the pruned scene (the
+    removed slots inactive, the rest unchanged) and the number removed."""
+    render, _, removals, _ = scorer(prior, grid_shape(image))
+    state, removed = _remove_while_gaining(render, removals, image, render(image, jax.tree.map(jnp.asarray, scene)))
+    return state.scene, removed
+
+
 def greedy_scene(image: np.ndarray, prior: ScenePrior, candidates: dict[str, np.ndarray] | None = None,
                  max_objects: int | None = None) -> Scene:
     """The greedy start of ``image`` (module docstring); at most ``max_objects`` objects (default: half
@@ -197,14 +224,7 @@ def greedy_scene(image: np.ndarray, prior: ScenePrior, candidates: dict[str, np.
             break
         state = render(image, place(state.scene, slot, table, jnp.int32(best[1]), jnp.float32(levels[best[0]])))
         valid &= ~_copies(cand, best[1])
-        while int(np.sum(np.asarray(state.scene.active))) > 1:
-            losses = np.asarray(removals(image, state))
-            j = int(np.argmax(losses))
-            if not losses[j] > MIN_GAIN:
-                break
-            active = np.asarray(state.scene.active).copy()
-            active[j] = False
-            state = render(image, state.scene._replace(active=jnp.asarray(active)))
+        state, _ = _remove_while_gaining(render, removals, image, state)
     # active slots first (their order kept), depths rescaled into (0, 1) in their order; in NumPy, so the
     # start costs no compilations beyond the four above
     fields = {name: np.asarray(value) for name, value in state.scene._asdict().items()}

@@ -85,6 +85,8 @@ MOSAIC_CHAINS = 4
 MOSAIC_WARMUP = 1500
 MOSAIC_DRAWS = 500
 ROUNDS = 2
+PRUNE = True
+"""Step 2's pruning of the detections under the frames' moments (module docstring); ``False``: none."""
 PATH_SWEEPS = 3
 
 
@@ -121,9 +123,11 @@ def mosaic_world(key: PRNGKey, config: FlightFilterConfig, frames: np.ndarray, p
     import jax.numpy as jnp
 
     from experiments.detect import sample_sequential
+    from experiments.greedy_start import prune_scene
     from kernels.detection_summary import summarise_scene_posterior
-    from kernels.flight_mosaic import (equalise_noise, flight_mosaic, footprint_box, frame_noise_sd,
-                                       mosaic_scene_to_world)
+    from kernels.flight_mosaic import (equalise_noise, flight_moments, flight_mosaic, footprint_box, frame_noise_sd,
+                                       homogeneous_moments, mosaic_scene_to_world)
+    from model.pixel_moments import PixelMoments
     from model.scene import scene_from_lists
 
     prior = config.prior
@@ -133,7 +137,8 @@ def mosaic_world(key: PRNGKey, config: FlightFilterConfig, frames: np.ndarray, p
         raise MosaicTooLarge(f"the flight's mosaic ({mosaic_shape[0]} x {mosaic_shape[1]} px) is too large for the scene "
                          f"prior's {prior.capacity} slots (expected {prior.expected_count(mosaic_shape):.0f} objects)")
     mosaic = flight_mosaic(frames, path)
-    image = equalise_noise(key, mosaic, frame_noise_sd(frames))
+    noise = frame_noise_sd(frames)
+    image = equalise_noise(key, mosaic, noise)
     run = sample_sequential(image, prior, seed=seed, chains=MOSAIC_CHAINS, warmup=MOSAIC_WARMUP, draws=MOSAIC_DRAWS)
     samples = {name: np.asarray(value) for name, value in run.get_samples(group_by_chain=True).items()}
     found = [d for d in summarise_scene_posterior(samples, prior, min_probability=0.5).detections]
@@ -145,10 +150,16 @@ def mosaic_world(key: PRNGKey, config: FlightFilterConfig, frames: np.ndarray, p
     rank = np.argsort([d.size for d in found], kind="stable")  # smaller objects in front
     depth = np.empty(len(found))
     depth[rank] = (np.arange(len(found)) + 0.5) / max(len(found), 1)
-    scene = scene_from_lists(config.capacity, [names.index(d.type) for d in found], [d.x for d in found],
-                             [d.y for d in found], [d.size for d in found], [d.size2 for d in found],
-                             [d.angle for d in found], depth.tolist())
-    return jax.tree.map(jnp.asarray, mosaic_scene_to_world(scene, mosaic.origin)), len(found)
+    fields = ([names.index(d.type) for d in found], [d.x for d in found], [d.y for d in found],
+              [d.size for d in found], [d.size2 for d in found], [d.angle for d in found], depth.tolist())
+    if PRUNE and 1 < len(found) <= prior.capacity:
+        moments, _ = flight_moments(frames, path, prior.centre)
+        moments = PixelMoments(*(jnp.asarray(a) for a in homogeneous_moments(moments, noise)))
+        pruned, _ = prune_scene(moments, prior, scene_from_lists(prior.capacity, *fields))
+        keep = np.asarray(pruned.active)[:len(found)]
+        fields = tuple([v for v, k in zip(field, keep) if k] for field in fields)
+    scene = scene_from_lists(config.capacity, *fields)
+    return jax.tree.map(jnp.asarray, mosaic_scene_to_world(scene, mosaic.origin)), len(fields[0])
 
 
 def mosaic_remap(key: PRNGKey, config: FlightFilterConfig, state: FlightFilterState, frames: np.ndarray, seed: int,

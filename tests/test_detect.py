@@ -264,6 +264,24 @@ def test_greedy_window_gains_match_full_renders():
     assert np.all(np.isneginf(losses[2:]))
 
 
+def test_prune_scene_removes_a_copy_and_keeps_the_objects():
+    """``greedy_start.prune_scene`` on the disc-and-square image: a shifted copy of the disc behind it and a
+    background-coloured disc are removed (each removal raises the log joint), the two objects kept; on the
+    image's moments (``model.pixel_moments.image_moments``) the same."""
+    from experiments.greedy_start import prune_scene
+    from model.pixel_moments import image_moments
+    from model.scene import scene_from_lists
+
+    image = disc_and_square_image(32, disc=(10, 11, 3.5), square=(22, 21, 3))
+    prepared, prior = detect.prepare(image)
+    scene = scene_from_lists(prior.capacity, kind=[0, 1, 0, 0], x=[10.0, 22.0, 10.8, 24.0], y=[11.0, 21.0, 11.4, 8.0],
+                             size=[3.5, 3.0, 3.2, 3.0], depth=[0.2, 0.3, 0.6, 0.4])
+    for observation in (prepared, image_moments(prepared, prior.centre)):
+        pruned, removed = prune_scene(observation, prior, scene)
+        assert removed == 2
+        np.testing.assert_array_equal(np.asarray(pruned.active)[:4], [True, True, False, False])
+
+
 def test_precompile_needs_a_given_proposal():
     """``SequentialSampler.precompile`` starts nothing for a kernel that fits its proposal to the concrete
     image in ``init`` (the state shapes cannot be traced), so ``run`` then compiles as usual."""
