@@ -13,8 +13,11 @@ re-initialises the map globally, inheriting none of the filter's pieces:
    noise equalised to one frame's (``kernels.flight_mosaic``);
 2. the single-image detector on the mosaic (``experiments.detect``'s sampler: the fitted proposal, the
    greedy start, the annealed warm-up that kills copies, ``MOSAIC_CHAINS`` chains of ``MOSAIC_WARMUP`` +
-   ``MOSAIC_DRAWS`` iterations), its detections of posterior probability >= 1/2 moved into world
-   coordinates (smaller objects in front);
+   ``MOSAIC_DRAWS`` iterations), its detections of posterior probability >= 1/2, smaller objects in front,
+   then pruned (``PRUNE``): removed one at a time while a removal raises the log joint of the frames'
+   pixels on the world grid along ``x^f`` -- the moment mosaic's count-weighted likelihood, on its
+   homogeneous pixels (``kernels.flight_mosaic.flight_moments``, ``homogeneous_moments``;
+   ``experiments.greedy_start.prune_scene``) -- and moved into world coordinates;
 3. ``ROUNDS`` rounds of: every object refitted to all frames given the path
    (``kernels.object_refit``), then the path re-fitted given the map (``kernels.path_refit``, three
    sweeps), giving ``(X*, x*)``;
@@ -58,6 +61,25 @@ object refit .874, after the pass .835 (the pass from the true world at the true
 (equal noise also discards the mosaic's averaging gain: its pixels carry one frame's noise); (b) the
 path re-fit converges only partly (.134 -> .127 px on flight 3; a third round and a second pass moved it
 by < 0.01 px and gave mean F1 .805); (c) the pass at ``x*`` re-adds pieces (.868 -> .811).
+
+Step 2's pruning (session 15, same saved states, scratch; the mosaic detector's map F1 before and after):
+at the true path .788 .833 .800 .800 .727 1.00 .941 1.00 .833 (mean .858) -> .839 .870 .800 .800 .800 1.00
+.941 1.00 .833 (.876); at the best particle's path .765 .769 .714 .857 .762 1.00 .778 .960 .870 (.831) ->
+.839 .833 .714 .857 .842 1.00 .778 1.00 .870 (.859): 0-3 objects removed per flight, better on four flights,
+worse on none. The false positives it leaves are mostly pieces beside a found object (IoU .3-.7 with it)
+and objects at the flight's edges seen in 1-9 frames; the misses are objects under 1 sd of contrast
+(4 of 12 at the true path) and members of clusters of touching objects.
+
+What did not work (session 15, same saved states, the mosaic detector's map at the true path): the
+detector's chains on the moment mosaic itself (its likelihood instead of the equal-noise image's, the
+mean image feeding the proposals): F1 mean .596 (.722 .541 .595 .621 .452 .444 .727 .727 .533), 12-22
+objects: the edge pixels' mixed observations make pieces along every object's rim win (flight 1: the map
+found scored 50,000 nats above the truth); on the homogeneous pixels only, .677 on flights 0 1 4 8
+(.933 .606 .500 .667): the truth then scores 9,600-11,600 nats above the maps found, so the chains (their
+annealed warm-up and count penalty tuned for one frame's gains) no longer reach it; with the likelihood
+tempered to ``beta = 0.1`` no better (flights 1 4: .552 .667), at ``beta = 1/30`` flight 1 as before (.833).
+Greedy additions of the fitted candidates after the pruning, on the same moments: .634 .800 .688 .692 on
+flights 0-3 (pieces again).
 
 What did not work (same saved states): the filter's own frame-0 kernel chains (no annealed warm-up)
 on the mosaic: 16-36 objects, duplicates and rings, so frames overflowed the renderer's 16 visible

@@ -93,14 +93,18 @@ def footprint_box(poses: np.ndarray, shape: tuple[int, int]) -> tuple[int, int, 
     return (int(math.floor(xs.min())), int(math.floor(ys.min())), int(math.ceil(xs.max())), int(math.ceil(ys.max())))
 
 
-def flight_mosaic(frames: Array, poses: Array) -> Mosaic:
-    """The mosaic of ``frames`` ``(T, H, W[, Ch])`` along ``poses`` ``(T, 3)`` (module docstring)."""
+def _checked_grid(name: str, frames: Array, poses: Array) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int, int]]:
+    """``frames`` and ``poses`` as float32 NumPy arrays (shapes checked) and the world grid's footprint box."""
     frames = np.asarray(frames, np.float32)
     poses = np.asarray(poses, np.float32)
     if frames.ndim not in (3, 4) or poses.shape != (frames.shape[0], 3):
-        raise ValueError(f"flight_mosaic: frames (T, H, W[, Ch]) and poses (T, 3), got {frames.shape} and {poses.shape}")
-    shape = (int(frames.shape[1]), int(frames.shape[2]))
-    x0, y0, x1, y1 = footprint_box(poses, shape)
+        raise ValueError(f"{name}: frames (T, H, W[, Ch]) and poses (T, 3), got {frames.shape} and {poses.shape}")
+    return frames, poses, footprint_box(poses, (int(frames.shape[1]), int(frames.shape[2])))
+
+
+def flight_mosaic(frames: Array, poses: Array) -> Mosaic:
+    """The mosaic of ``frames`` ``(T, H, W[, Ch])`` along ``poses`` ``(T, 3)`` (module docstring)."""
+    frames, poses, (x0, y0, x1, y1) = _checked_grid("flight_mosaic", frames, poses)
     image, count = _accumulate(jnp.asarray(frames), jnp.asarray(poses), x0, y0, x1 - x0, y1 - y0)
     return Mosaic(np.asarray(image), np.asarray(count), (x0, y0))
 
@@ -132,12 +136,7 @@ def _accumulate(frames: Array, poses: Array, x0: int, y0: int, width: int, heigh
 def flight_moments(frames: Array, poses: Array, centre: float) -> tuple[PixelMoments, tuple[int, int]]:
     """The moment mosaic (module docstring) of ``frames`` ``(T, H, W[, Ch])`` along ``poses`` ``(T, 3)``, its
     sums about ``centre``: ``(moments, origin)``, ``origin`` as in ``Mosaic``."""
-    frames = np.asarray(frames, np.float32)
-    poses = np.asarray(poses, np.float32)
-    if frames.ndim not in (3, 4) or poses.shape != (frames.shape[0], 3):
-        raise ValueError(f"flight_moments: frames (T, H, W[, Ch]) and poses (T, 3), got {frames.shape} and {poses.shape}")
-    shape = (int(frames.shape[1]), int(frames.shape[2]))
-    x0, y0, x1, y1 = footprint_box(poses, shape)
+    frames, poses, (x0, y0, x1, y1) = _checked_grid("flight_moments", frames, poses)
     moments = _scatter_moments(jnp.asarray(frames), jnp.asarray(poses), x0, y0, x1 - x0, y1 - y0, float(centre))
     return PixelMoments(*(np.asarray(a) for a in moments)), (x0, y0)
 

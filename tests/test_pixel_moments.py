@@ -1,5 +1,5 @@
 """Moment grids (``model.pixel_moments``) in the likelihood engines: a grid of one observation per pixel is
-the image; on grids of several (and no) observations per pixel the window engine's deltas and commits
+the image (the image path itself is ``tests/test_window.py``'s); on grids of several (and no) observations per pixel the window engine's deltas and commits
 equal float64 full renders of the moments' likelihood."""
 
 from __future__ import annotations
@@ -85,7 +85,8 @@ def _trials(prior: ScenePrior, observation, num: int):
 
 
 def test_one_observation_per_pixel_is_the_image():
-    """``image_moments``: the full render's likelihood and the window deltas equal the image's."""
+    """``image_moments``: the full render's likelihood is the image's, and the window engine's deltas on it
+    are the float64 image likelihood's changes."""
     rng = np.random.default_rng(0)
     image = jnp.asarray(rng.uniform(0.1, 0.9, SHAPE), jnp.float32)
     moments = image_moments(image, PRIOR.centre)
@@ -93,9 +94,10 @@ def test_one_observation_per_pixel_is_the_image():
     scene = random_state(jax.random.PRNGKey(1), PRIOR, SHAPE)
     np.testing.assert_allclose(float(render.log_likelihood(PRIOR, scene, moments)),
                                float(render.log_likelihood(PRIOR, scene, image)), rtol=1e-6)
-    plain, weighted = _trials(PRIOR, image, 40), _trials(PRIOR, moments, 40)
-    np.testing.assert_array_equal(plain["new"].owner, weighted["new"].owner)
-    np.testing.assert_allclose(weighted["delta"], plain["delta"], atol=2e-3, rtol=1e-5)
+    out = _trials(PRIOR, moments, 60)  # the shapes of the test below: one compilation
+    for i in range(out["delta"].shape[0]):
+        ref = _reference(PRIOR, out["new"].owner[i], moments) - _reference(PRIOR, out["old"][i], moments)
+        assert abs(out["delta"][i] - ref) <= 2e-2 + 1e-5 * abs(ref), (i, out["delta"][i], ref)
 
 
 @pytest.mark.parametrize("prior", [PRIOR, TILED], ids=["one_background", "tiles"])
