@@ -566,10 +566,11 @@ def run(args: argparse.Namespace, on_frame=None, layout=None) -> int:
         final_key = jax.random.fold_in(key, FINAL_REJUVENATION_KEY)
         remapped = None
         if getattr(args, "final_map", FINAL_MAP) == "mosaic":
-            from experiments.mosaic_remap import MosaicTooLarge, mosaic_remap
+            from experiments.mosaic_remap import PASS_SPLIT, MosaicTooLarge, mosaic_remap
 
-            print(f"final map: re-detected on the flight's mosaic, path re-fitted, then {REJUVENATION_STEPS} steps "
-                  f"on {REJUVENATION_PARTICLES} particles against all {num_frames} frames", flush=True)
+            steps, particles = REJUVENATION_STEPS // PASS_SPLIT, REJUVENATION_PARTICLES * PASS_SPLIT
+            print(f"final map: re-detected on the flight's mosaic, path re-fitted, then {steps} steps on {particles} "
+                  f"particles against all {num_frames} frames", flush=True)
             try:
                 remapped, _ = mosaic_remap(final_key, config, state, np.asarray(frames), args.seed, REJUVENATION_STEPS,
                                            REJUVENATION_PARTICLES)
