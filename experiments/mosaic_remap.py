@@ -99,6 +99,14 @@ product's .848, better on four flights, worse on none (200 x 16: .867; 1600 x 2 
 kept. The climb (step 3) was not tried without: it brings the path 0.01-0.05 px closer to the truth on
 eight of nine flights (RMS .165 .126 .161 .134 .063 .143 .246 .069 .083 -> .123 .113 .143 .111 .065 .093
 .210 .053 .042 px), where the pass's pose moves manage 0.003-0.01, so they cannot stand in for it.
+
+Session 15, both changes together (step 2's pruning, ``PRUNE``, and step 4's ``PASS_SPLIT``; the lead's
+merge, quiet machine, ``python -m experiments.bench_flight --flights 3 --filters rbpf --seed S --json``,
+S = 0, 3, 6): map F1 **.966 .870 .741 .857 .889 1.00 .842 1.00 .870 (mean .893)** against .848 before, the
+pruning alone .856 (helper B's runs) and the split alone .880: better than the split alone on flights 0 and
+4, worse on flight 1 (.917 -> .870), equal on six; still below 0.9 on six flights. The final stage took
+17-21 s a flight once compiled (detection 10-12 s, climb 2-4 s, pass 5-6 s) and 38-43 s on a process's
+first flight; the filter's figures are unchanged (its code is).
 """
 
 from __future__ import annotations
