@@ -75,12 +75,11 @@ def test_track_contract_fields(first_run):
         assert (out / name).stat().st_size > 0
 
 
-def test_same_seed_same_track_and_png_frames(first_run, flight, tmp_path):
+def test_png_frames_take_the_same_path(flight, tmp_path):
+    """The PNG frames (8-bit), given in reverse order, are read sorted by name. (That the same seed gives the
+    same track is asserted by ``test_resume_equals_uninterrupted``: its resumed run, a fresh invocation, must
+    equal the first run's document exactly; a third identical run here re-checked only that, at ~1 min.)"""
     pngs = sorted(str(p) for p in flight.glob("frame_*.png"))
-    out = tmp_path / "b"
-    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5", "--out", str(out)]) == 0
-    assert json.loads((out / "track.json").read_text()) == first_run[0]
-    # the PNG frames (8-bit) take the same path
     assert main(["track", *reversed(pngs), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5", "--out", str(tmp_path / "c")]) == 0
     png_doc = json.loads((tmp_path / "c" / "track.json").read_text())
     assert [f["index"] for f in png_doc["frames"]] == [0, 1, 2, 3]
@@ -97,6 +96,7 @@ def test_resume_equals_uninterrupted(first_run, flight, tmp_path):
     resumed = tmp_path / "resumed"
     assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5",
                  "--resume", str(crashed), "--out", str(resumed)]) == 0
+    # equal to the first run's document: the resume is exact, and the same seed gives the same track
     assert json.loads((resumed / "track.json").read_text()) == first_run[0]
     # a checkpoint from other options is refused with one line
     assert main(["track", str(flight / "frames.npy"), "--particles", "9", "--frame0-chains", "0", "--seed", "5",
