@@ -45,7 +45,7 @@ def test_rejuvenation_recovers_the_poisson_prior_without_likelihood():
     """Likelihood off (one frame, ``b = 0``: ``_rejuvenate(..., likelihood=False)``), every move of the
     pass (birth, death, local moves, jump, morph, refitted merge and split, one-object refit, the refits widened as in
     ``test_flight_filter``'s prior test) keeps the world's count Poisson with mean ``sum_m lambda_m
-    E[|frame + disc(r)|]`` and the circles' share of it, from empty worlds. 64 chains continue over
+    E[|frame + disc(r)|]`` and the circles' share of it, from empty worlds. 32 chains continue over
     repeated calls (equally weighted, so the pass's systematic draw keeps every chain); the tolerance is
     4 MCSE of batch means (two calls each) over the calls after burn-in."""
     config = ff.FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=CAP, max_visible=16,
