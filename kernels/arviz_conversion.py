@@ -4,7 +4,8 @@ Groups:
 
 - ``posterior``: ``num_objects``, per-type ``counts`` (dim ``type``), ``log_likelihood``, ``log_joint``,
   and the compacted slot values ``kind, x, y, size, size2, angle, depth`` (dims ``chain, draw, slot``)
-  with inactive slots (``slot >= num_objects``) as NaN. Slot labels are arbitrary (the prior is
+  with inactive slots (``slot >= num_objects``) as NaN, and with an image ``visible``: the pixels each slot's
+  object shows in its draw (``kernels.rjmcmc.scene_sites``). Slot labels are arbitrary (the prior is
   exchangeable), so per-slot summaries are not identified; the counts, the densities and the
   occupancy map are.
 - ``sample_stats``: ``lp`` (= ``log_joint``), ``move_id``, ``accepted``, ``log_accept_ratio``; the attrs
@@ -48,8 +49,9 @@ def to_inference_data(mcmc, occupancy: bool = True) -> az.InferenceData:
         "log_likelihood": (("chain", "draw"), samples["log_likelihood"]),
         "log_joint": (("chain", "draw"), samples["log_joint"]),
     }
-    for name in SLOT_FIELDS:
-        posterior[name] = (("chain", "draw", "slot"), np.where(active, samples[name].astype(np.float64), np.nan))
+    for name in (*SLOT_FIELDS, "visible"):
+        if name in samples:
+            posterior[name] = (("chain", "draw", "slot"), np.where(active, samples[name].astype(np.float64), np.nan))
 
     moves = list(kernel.move_names)
     move_id, accepted = extra["move_id"], extra["accepted"].astype(bool)

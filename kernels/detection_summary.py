@@ -27,11 +27,25 @@ most one per draw, that describe the same physical object. We find the clusters 
    one cluster), so within a draw they count once: the detection then says "an object is here" with
    the probability of at least one copy. The count distribution stays the model's (copies included).
 
-Because a draw contributes at most one object to a cluster, the detection's existence probability is
+0'. Also within each draw, an object that shows fewer than ``min_visible`` pixels (default 1: none) of
+   the image in that draw's scene -- every pixel it covers is owned by an object in front of it -- is
+   left out (the ``visible`` sample: the likelihood cache's per-object pixel count,
+   ``kernels.rjmcmc.scene_sites``). Such an object is unobservable: the likelihood does not depend on its
+   parameters, so its posterior there is its prior (rate times the hidden volume), and a chain that holds
+   one would have it reported as "an object exists here" with the share of draws holding it, a
+   probability no image can confirm or refute. ``skyscene track``'s map keeps the objects that own a
+   pixel the same way. Why 1 pixel and not a visible-area floor: it is the only threshold with no
+   parameter; an object that shows a few pixels is evidenced by them (it is the sampler's business,
+   not the summary's, to weigh that evidence), while a floor on the visible fraction would also drop
+   real objects that are mostly covered. Without a ``visible`` sample every object counts.
 
-    probability_k = #(draws with an object in cluster k) / S,
+Because a draw contributes at most one object to a cluster, the detection's probability is
 
-the posterior probability that an object with these properties exists. Per detection we also report
+    probability_k = #(draws with a visible object in cluster k) / S,
+
+the posterior probability that an object with these properties exists AND shows itself (at least
+``min_visible`` pixels) in the image. Hidden objects still count in ``K``: the count distribution stays
+the model's. Per detection we also report
 
     type_probabilities_k[m] = #(members of type m) / #members     (conditional on existence),
     x, y: mean and sd (population, ddof = 0) over all members,
@@ -66,6 +80,10 @@ smaller one of another colour is merged into it when the ring is narrower than a
 (a 2 px ring around a radius-8 disc, 0.2; 3 px or more is kept apart)."""
 
 
+MIN_VISIBLE_PIXELS = 1
+"""An object sample counts towards a detection only if it shows at least this many pixels in its draw."""
+
+
 class Detection(NamedTuple):
     """One posterior detection (a cluster of object samples across draws and chains).
 
@@ -74,7 +92,7 @@ class Detection(NamedTuple):
     size : posterior mean size of the most probable type's members.
     size2 : posterior mean second size (equal to ``size`` for one-size types).
     angle : circular mean angle modulo the type's period (0 for rotation-invariant types).
-    probability : posterior probability that the object exists.
+    probability : posterior probability that the object exists and is visible (module docstring).
     type_probabilities : ``{type name: P(type | exists)}`` over every type of the prior.
     x_sd, y_sd, size_sd : posterior standard deviations.
     angle_sd : circular standard deviation of the angle (0 for rotation-invariant types).
@@ -131,7 +149,8 @@ class PosteriorSummary(NamedTuple):
 def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence[str],
                          angle_periods: Sequence[float], *, gate: float = DEFAULT_GATE,
                          max_iterations: int = 20, min_probability: float = 0.0,
-                         merge_copies: bool = True, copy_gate: float = COPY_GATE) -> PosteriorSummary:
+                         merge_copies: bool = True, copy_gate: float = COPY_GATE,
+                         min_visible: float = MIN_VISIBLE_PIXELS) -> PosteriorSummary:
     """Cluster posterior object samples into detections (see the module docstring for the method).
 
     Parameters
@@ -145,6 +164,8 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
     min_probability : detections less probable than this are left out of the list (not of the counts).
     merge_copies : merge an object into another of the same draw within ``copy_gate`` (step 0; the one with
         the smaller ``depth`` -- in front -- is kept; without a ``depth`` sample, the lower slot).
+    min_visible : an object counts only in the draws where it shows at least this many pixels (the
+        ``visible`` sample, ``kernels.rjmcmc.scene_sites``; without it, or at 0, every object counts).
     """
     if gate <= 0:
         raise ValueError(f"gate must be positive, got {gate!r}")
@@ -166,6 +187,8 @@ def summarise_detections(samples: Mapping[str, np.ndarray], type_names: Sequence
         depth = (np.asarray(samples["depth"]).reshape(num_draws, capacity) if "depth" in samples
                  else np.broadcast_to(np.arange(capacity, dtype=np.float64), (num_draws, capacity)))
         active = active & ~_copies_behind(fields, depth, active, copy_gate)
+    if "visible" in samples and min_visible > 0:
+        active = active & (np.asarray(samples["visible"]).reshape(num_draws, capacity) >= min_visible)
     counts_kept = active.sum(axis=1)
     draw_of, slot_of = np.nonzero(active)
     objects = {name: values[draw_of, slot_of].astype(np.float64) for name, values in fields.items()}

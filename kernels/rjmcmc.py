@@ -188,8 +188,13 @@ def build_step(moves: Sequence[Callable], log_weights: Array, adapt: Array, num_
 
 
 def scene_sites(prior: ScenePrior, chain: SceneState) -> dict[str, Array]:
-    """The per-draw samples of a chain state: sites, per-type counts, log likelihood, log joint."""
+    """The per-draw samples of a chain state: sites, per-type counts, log likelihood, log joint, and (with an
+    image) ``visible``: per compacted slot, the number of pixels (a moment grid's observations) the object
+    shows in this draw's scene -- the likelihood cache's own count, front objects hiding back ones."""
     sites = scene_to_sites(chain.scene)
+    if chain.cache is not None:
+        order = jnp.argsort(~chain.scene.active, stable=True)  # model.scene.compact's order
+        sites["visible"] = chain.cache.stats.n[:prior.capacity][order]
     sites["counts"] = counts_by_type(chain.scene, prior.num_types)
     sites["log_likelihood"] = chain.log_likelihood
     sites["log_joint"] = chain.log_prior + chain.log_likelihood

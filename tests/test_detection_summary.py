@@ -226,3 +226,35 @@ def test_member_slots_and_centres_point_at_each_detections_members():
         np.testing.assert_allclose(samples["x"][draws, slots].mean(), det.x, atol=1e-9)
         np.testing.assert_allclose(centre, [samples[n][draws, slots].mean() for n in ("x", "y", "size")],
                                    atol=1e-9)
+
+
+def test_a_member_hidden_in_a_draw_does_not_count_for_its_detection():
+    """``scene_sites``' ``visible`` is the owner map's pixel count per compacted slot (front objects hide back
+    ones), and an object sample showing no pixel in its draw is no member: a disc hidden behind a bigger one
+    in half the draws exists in all of them but is seen, so reported, in the other half only."""
+    import jax.numpy as jnp
+
+    from kernels.rjmcmc import scene_sites
+    from kernels.scene_state import MoveContext, init_state
+    from model.render import owner_map
+    from model.scene import scene_from_lists
+
+    prior = ScenePrior(types=(circle(rate=1e-3, radius=(2, 12)), square(rate=1e-3, half_side=(2, 12))),
+                       capacity=CAPACITY)
+    image = jnp.zeros((40, 40), jnp.float32)
+    scenes = [scene_from_lists(CAPACITY, [0, 0, 1], [12.0, 12.3, 30.0], [12.0, 12.0, 30.0], [8.0, 3.0, 4.0],
+                               depth=[0.2, d, 0.5]) for d in (0.1, 0.9)]  # the small disc in front, then behind
+    draws = []
+    for scene in scenes:
+        sites = scene_sites(prior, init_state(MoveContext(prior, image, (40, 40)), scene))
+        owner = np.asarray(owner_map(prior, scene, (40, 40)))
+        np.testing.assert_array_equal(np.asarray(sites["visible"])[:3], [(owner == j).sum() for j in range(3)])
+        draws.append({k: np.asarray(v) for k, v in sites.items()})
+    assert draws[0]["visible"][1] > 0 and draws[1]["visible"][1] == 0
+    samples = {k: np.stack([draws[i % 2][k] for i in range(20)]) for k in draws[0]}
+    seen = summarise_detections(samples, TYPES, PERIODS)
+    assert sorted(d.probability for d in seen.detections) == [0.5, 1.0, 1.0]
+    assert find(seen, 12.3, 12.0).size == pytest.approx(3.0)
+    every = summarise_detections(samples, TYPES, PERIODS, min_visible=0)
+    assert [d.probability for d in every.detections] == [1.0, 1.0, 1.0]
+    assert seen.count_mean == every.count_mean == 3.0  # the count distribution stays the model's
