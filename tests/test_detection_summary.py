@@ -232,6 +232,7 @@ def test_a_member_hidden_in_a_draw_does_not_count_for_its_detection():
     """``scene_sites``' ``visible`` is the owner map's pixel count per compacted slot (front objects hide back
     ones), and an object sample showing no pixel in its draw is no member: a disc hidden behind a bigger one
     in half the draws exists in all of them but is seen, so reported, in the other half only."""
+    import jax
     import jax.numpy as jnp
 
     from kernels.rjmcmc import scene_sites
@@ -244,11 +245,15 @@ def test_a_member_hidden_in_a_draw_does_not_count_for_its_detection():
     image = jnp.zeros((40, 40), jnp.float32)
     scenes = [scene_from_lists(CAPACITY, [0, 0, 1], [12.0, 12.3, 30.0], [12.0, 12.0, 30.0], [8.0, 3.0, 4.0],
                                depth=[0.2, d, 0.5]) for d in (0.1, 0.9)]  # the small disc in front, then behind
+    spread = np.array([3, 4, 0, 5, 1, 6, 2, 7])  # the objects in slots 2, 4, 6: the sites must compact the counts
+    scenes = [type(sc)(*(field[spread] for field in sc)) for sc in scenes]
+    sites_of = jax.jit(lambda scene: (scene_sites(prior, init_state(MoveContext(prior, image, (40, 40)), scene)),
+                                      owner_map(prior, scene, (40, 40))))
     draws = []
     for scene in scenes:
-        sites = scene_sites(prior, init_state(MoveContext(prior, image, (40, 40)), scene))
-        owner = np.asarray(owner_map(prior, scene, (40, 40)))
-        np.testing.assert_array_equal(np.asarray(sites["visible"])[:3], [(owner == j).sum() for j in range(3)])
+        sites, owner = sites_of(scene)
+        owner = np.asarray(owner)
+        np.testing.assert_array_equal(np.asarray(sites["visible"])[:3], [(owner == j).sum() for j in (2, 4, 6)])
         draws.append({k: np.asarray(v) for k, v in sites.items()})
     assert draws[0]["visible"][1] > 0 and draws[1]["visible"][1] == 0
     samples = {k: np.stack([draws[i % 2][k] for i in range(20)]) for k in draws[0]}
