@@ -38,6 +38,13 @@ most one per draw, that describe the same physical object. We find the clusters 
    parameter; an object that shows a few pixels is evidenced by them (it is the sampler's business,
    not the summary's, to weigh that evidence), while a floor on the visible fraction would also drop
    real objects that are mostly covered. Without a ``visible`` sample every object counts.
+   Measured (``experiments.bench_detection``'s 40 scenes, seeds 0 and 1 pooled, the same draws summarised
+   both ways, default prior): F1 and type accuracy unchanged at every noise level; detections 654 -> 607,
+   pieces beside a found object 45 -> 23; ECE .041 -> .040; middle bins [0.1, 0.9) 75 at mean p .266, .093
+   real -> 65 at .293, .108 real; largest gap .656 either way (a 2-detection bin). Under the scenes' prior
+   (seed 0) ECE .049 -> .051, middle bins 35 at .333, .229 real -> 34 at .339, .235 real. A visible-fraction
+   floor of 5% (10%) of the object's area changed ECE by under .002 and moved a detection into a
+   1-detection bin (largest gap .462 -> .698 at 10%, seed 0).
 
 Because a draw contributes at most one object to a cluster, the detection's probability is
 
