@@ -42,7 +42,9 @@ most one per draw, that describe the same physical object. We find the clusters 
    both ways, default prior): F1 and type accuracy unchanged at every noise level; detections 654 -> 607,
    pieces beside a found object 45 -> 23; ECE .041 -> .040; middle bins [0.1, 0.9) 75 at mean p .266, .093
    real -> 65 at .293, .108 real; largest gap .656 either way (a 2-detection bin). Under the scenes' prior
-   (seed 0) ECE .049 -> .051, middle bins 35 at .333, .229 real -> 34 at .339, .235 real. A visible-fraction
+   (both seeds) ECE .043 -> .046: the 18 detections left out were all in [0, 0.1) and none real, so that
+   already under-confident bin (108 at mean p .033, .046 real) becomes more so (90 at .031, .056 real);
+   middle bins 71 at .350, .254 real -> 70 at .353, .257 real; largest gap .592 either way. A visible-fraction
    floor of 5% (10%) of the object's area changed ECE by under .002 and moved a detection into a
    1-detection bin (largest gap .462 -> .698 at 10%, seed 0).
 
