@@ -1,0 +1,135 @@
+"""Re-type each world object on ALL frames: the other types at equal area, refitted, kept when they win.
+
+Why
+---
+The final map's objects come from a detector run on one noisy mosaic (``experiments.mosaic_remap``), and
+``kernels.object_refit`` only moves an object's marks inside its type. At the TRUE path (the nine saved
+``bench_flight`` states, after steps 1-3 of ``experiments.mosaic_remap``) the largest single-object gains
+left are objects of the wrong type: flight 0's true square of half side 5.5 held as a circle of radius 7.8
+(replacing it by the true object: +7,758 nats), its square of 6.0 as a circle of 6.8 (+1,111); the
+object refit cannot cross types, and what the likelihood then prefers are pieces at the corners the
+wrong shape leaves out (a residual-driven birth search on all frames added them: F1 .903 -> .824).
+
+The step
+--------
+For object ``i`` (type ``k``, marks ``theta``) and every other type ``k'``: the size ``s'`` of equal area
+(``model.prior.object_area``, by bisection on ``k'``'s size range; a one-size type), angles ``angle_i + m
+P_{k'} / ANGLES`` for ``m = 0 .. ANGLES - 1`` (``P`` the type's angle period; one angle for a type without
+one), each start refitted on all frames (``kernels.object_refit.refit_object``: the compass ascent of
+``sum_c log m``, the rest of the world and the path held). The best is kept when it raises
+
+    log PP(X) + sum_c log m,     d log PP = log f(k', theta') - log f(k, theta)
+
+(the Poisson process density with respect to the unit-rate process: only the object's mark density ``f``,
+``kernels.flight_filter._log_mark_density``, changes). ``retype_objects`` visits every active object in
+turn (Gauss-Seidel, one compiled ``lax.scan`` over the slots) and never lowers the objective.
+
+What it is: a deterministic coordinate ascent over each object's type, a plug-in optimisation step like
+``kernels.object_refit`` (not an MCMC move: the exact final pass, ``kernels.map_smoothing``, with its
+equal-area morph move, comes after it).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kernels import flight_filter as ff
+from kernels.object_refit import flight_log_likelihood, refit_object
+from model.prior import object_area, type_table
+from model.scene import Scene
+from model.types import Array
+
+ANGLES = 4
+"""Start angles per type with an angle period (spread over the period)."""
+BISECTIONS = 24
+"""Bisection steps of the equal-area size."""
+
+
+def equal_area_size(prior, kind: int, area: Array) -> Array:
+    """The size of a one-size object of type ``kind`` with ``area`` (clipped to the type's size range)."""
+    table = type_table(prior)
+    lo, hi = jnp.float32(table["size_lo"][kind]), jnp.float32(table["size_hi"][kind])
+
+    def step(_, bounds):
+        a, b = bounds
+        mid = 0.5 * (a + b)
+        small = object_area(prior, jnp.int32(kind), mid, mid) < area
+        return jnp.where(small, mid, a), jnp.where(small, b, mid)
+
+    a, b = jax.lax.fori_loop(0, BISECTIONS, step, (lo, hi))
+    return 0.5 * (a + b)
+
+
+def _log_object_prior(config: ff.FlightFilterConfig, world: Scene) -> Array:
+    """``sum_i log f(nu_i)`` over the active objects (the count's factor does not change here)."""
+    value = ff._log_mark_density(config, world.kind, world.size, world.size2, world.angle)
+    return jnp.sum(jnp.where(world.active, value, 0.0))
+
+
+def _retyped(world: Scene, slot: Array, kind: int, size: Array, angle: Array) -> Scene:
+    return world._replace(kind=world.kind.at[slot].set(kind), size=world.size.at[slot].set(size),
+                          size2=world.size2.at[slot].set(size), angle=world.angle.at[slot].set(angle))
+
+
+def retype_object(config: ff.FlightFilterConfig, world: Scene, slot: Array, path: Array, padded: Array
+                  ) -> tuple[Scene, Array]:
+    """The best re-typed, refitted version of object ``slot`` (module docstring) and its objective
+    ``sum_c log m + sum_i log f(nu_i)`` (``-inf`` when no other type is valid); traceable."""
+    prior = config.prior
+    table = type_table(prior)
+    area = object_area(prior, world.kind[slot], world.size[slot], world.size2[slot])
+    best_world, best_value = world, jnp.float32(-jnp.inf)
+    for kind in range(len(prior.types)):
+        if bool(table["has_size2"][kind]):
+            continue  # a two-size type has no single equal-area size; the pass's morph covers it
+        period = float(table["angle_period"][kind])
+        size = equal_area_size(prior, kind, area)
+        spread = jnp.asarray(period * np.arange(ANGLES) / ANGLES if period > 0 else np.zeros(1), jnp.float32)
+        angles = jnp.mod(world.angle[slot] + spread, period) if period > 0 else spread
+
+        def refitted(angle, kind=kind, size=size):
+            start = _retyped(world, slot, kind, size, angle)
+            theta, value = refit_object(config, start, slot, path, padded)
+            candidate = _retyped(start, slot, kind, theta[2], theta[3])._replace(
+                x=world.x.at[slot].set(theta[0]), y=world.y.at[slot].set(theta[1]))
+            return candidate, value + _log_object_prior(config, candidate)
+
+        def ascents(_, refitted=refitted, angles=angles):
+            candidates, values = jax.vmap(refitted)(angles)  # the starts' ascents side by side
+            k = jnp.argmax(values)
+            return jax.tree.map(lambda a: a[k], candidates), values[k]
+
+        # the object's own type is skipped (lax.cond on an unbatched index runs one branch)
+        candidate, value = jax.lax.cond(world.kind[slot] == kind, lambda _: (world, jnp.float32(-jnp.inf)),
+                                        ascents, None)
+        better = value > best_value
+        best_world = jax.tree.map(lambda new, old: jnp.where(better, new, old), candidate, best_world)
+        best_value = jnp.where(better, value, best_value)
+    return best_world, best_value
+
+
+@partial(jax.jit, static_argnums=(0,))
+def retype_objects(config: ff.FlightFilterConfig, world: Scene, path: Array, padded: Array) -> tuple[Scene, Array]:
+    """Every active object re-typed in turn where that raises the objective (module docstring); the world and
+    how many objects changed type."""
+
+    def objective(w):
+        return flight_log_likelihood(config, w, path, padded) + _log_object_prior(config, w)
+
+    def visit(carry, slot):
+        def retype(c):
+            world, current, changed = c
+            new, value = retype_object(config, world, slot, path, padded)
+            better = value > current + 1e-3
+            chosen = jax.tree.map(lambda a, b: jnp.where(better, a, b), new, world)
+            return chosen, jnp.where(better, value, current), changed + better.astype(jnp.int32)
+
+        return jax.lax.cond(carry[0].active[slot], retype, lambda c: c, carry), None
+
+    (world, _, changed), _ = jax.lax.scan(visit, (world, objective(world), jnp.zeros((), jnp.int32)),
+                                          jnp.arange(world.active.shape[0]))
+    return world, changed
