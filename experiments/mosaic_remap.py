@@ -108,6 +108,34 @@ pruning alone .856 (helper B's runs) and the split alone .880: better than the s
 4, worse on flight 1 (.917 -> .870), equal on six; still below 0.9 on six flights. The final stage took
 17-21 s a flight once compiled (detection 10-12 s, climb 2-4 s, pass 5-6 s) and 38-43 s on a process's
 first flight; the filter's figures are unchanged (its code is).
+
+Session 16: re-typing in step 3 (``RETYPE``, ``kernels.type_refit``). At the TRUE path (the nine saved states,
+steps 1-3 with the object refits only; scratch, the truth enters the scores only) the map after step 3 scored
+F1 .903 .957 .833 .900 .800 1.00 .824 1.00 .833 (mean .894), ``sum_c log m`` 2,400-20,900 nats below the true
+world's. Per error, the all-frames gain of the single-object fix (``log PP`` change included): of the 9 misses,
+7 gain when the true object is added (+25 to +1,851 nats; two of them, flight 6, are the two halves of one map
+object across a touching pair) and 2 lose (-9: flight 3's, between two map objects; -16: flight 4's, 0.2 sd of
+contrast in 4 frames); of the 12 false positives only
+2 gain when removed (+9, +19): the others hold pixels (removal -88 to -36,719 nats), being duplicates beside a
+found object or objects of the WRONG TYPE's missing corners -- flight 0's true square of half side 5.5 held as a
+circle of radius 7.8 (the true object in its place: +7,758 nats), its square of 6.0 as a circle of 6.8 (+1,111).
+Re-typing at the true path: F1 .933 .957 .833 .900 .800 1.00 .941 1.00 .833 (mean .911), the gap to the truth
+closed by 194-6,415 nats on seven flights, lowered on none. The product's stage on the saved states (steps
+1-2 shared, then step 3 and step 4 with the product's keys; main's figures are reproduced exactly), map F1
+after step 4, main -> re-typing: .966 -> .966, .870 -> .957, .741 -> .769, .857 -> .952, .889 -> .842, 1.00 ->
+1.00, .842 -> .889, 1.00 -> 1.00, .870 -> .870 (mean .893 -> .916): better on four flights, worse on one (flight 4: step 3
+equal at .842, the pass's draw differs), equal on the rest. Step 3 took 64-165 s against 9-23 s on the loaded
+shared machine (load ~10 on 2 cores; before the own-type branch was skipped, which halves the ascents).
+
+What did not work (session 16, same states): residual-driven births on all frames -- candidates from a matched
+filter ``|sum_D e|^2 / (2 sigma^2 sum_D n)`` of the moment mosaic's residual ``e = a - n mu_owner`` against the
+map's fitted colours (homogeneous pixels), screened by their unrefitted all-frames gain, the best refitted on all
+frames (``kernels.object_refit``) and added in front, behind, or in place of the map objects they cover when
+``log PP + sum_c log m`` rose. At the true path they added pieces, not the misses: flights 0 2 8 .903 .833 .833
+-> .824 .759 .815 (+1,300 to +7,200 nats: the likelihood prefers the pieces that fill a wrong-typed or misplaced
+object's edges); restricted to candidates lying >= 80% on the background, flight 2 .833 -> .759, flight 8 .833
+-> .815 (the miss found, two edge objects with it); after re-typing, flights 2 8 0 6 .833 .833 .933 .941 -> .786
+.846 .933 .941. Not kept.
 """
 
 from __future__ import annotations

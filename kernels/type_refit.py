@@ -24,6 +24,11 @@ one), each start refitted on all frames (``kernels.object_refit.refit_object``: 
 ``kernels.flight_filter._log_mark_density``, changes). ``retype_objects`` visits every active object in
 turn (Gauss-Seidel, one compiled ``lax.scan`` over the slots) and never lowers the objective.
 
+Measured (``experiments.mosaic_remap``'s docstring, session 16): at the true path it re-typed 0-6 objects a
+flight and raised the map F1 after step 3 from a mean of .894 to .911; in the product's stage the map F1 after
+the pass rose on four of the nine flights and fell on one. The search is local like the object refit's: a
+start at the equal-area size and a spread of angles, then the compass ascent.
+
 What it is: a deterministic coordinate ascent over each object's type, a plug-in optimisation step like
 ``kernels.object_refit`` (not an MCMC move: the exact final pass, ``kernels.map_smoothing``, with its
 equal-area morph move, comes after it).
