@@ -127,6 +127,13 @@ after step 4, main -> re-typing: .966 -> .966, .870 -> .957, .741 -> .769, .857 
 equal at .842, the pass's draw differs), equal on the rest. Step 3 took 64-165 s against 9-23 s on the loaded
 shared machine (load ~10 on 2 cores; before the own-type branch was skipped, which halves the ascents).
 
+The product (``python -m experiments.bench_flight --flights 3 --filters rbpf --seed S --json``, S = 0, 3, 6,
+with session 16's summary of visible objects, ``kernels.detection_summary``): map F1 **.966 .957 .769 .952 .889
+1.00 .889 1.00 .870 (mean .921)** against .893; the filter unchanged (pose, heading, ESS bit-identical). On a
+slow, quiet machine the stage took 38-67 s a flight once compiled, 77-126 s on a process's first flight
+(detection 13-29 s, climb 10-52 s, pass 8-46 s); main's stage in the same minutes 29-30 s (seed 0, flights 1-2;
+climb 6-7 s).
+
 What did not work (session 16, same states): residual-driven births on all frames -- candidates from a matched
 filter ``|sum_D e|^2 / (2 sigma^2 sum_D n)`` of the moment mosaic's residual ``e = a - n mu_owner`` against the
 map's fitted colours (homogeneous pixels), screened by their unrefitted all-frames gain, the best refitted on all
