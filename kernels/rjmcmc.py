@@ -70,7 +70,7 @@ from kernels.moves.object_proposal import (ObjectProposal, default_num_candidate
                                            prior_only_proposal)
 from kernels.scene_state import MoveContext, SceneState, init_state
 from model.prior import ScenePrior
-from model.scene import Scene, counts_by_type, empty_scene, scene_to_sites, sites_to_scene
+from model.scene import Scene, compact_order, counts_by_type, empty_scene, scene_to_sites, sites_to_scene
 from model.types import Array, PRNGKey
 
 FITTED_MOVES = ("birth_death_fit", "replace", "split_merge_fit", "replace_local", "split_merge_pair")
@@ -193,8 +193,7 @@ def scene_sites(prior: ScenePrior, chain: SceneState) -> dict[str, Array]:
     shows in this draw's scene -- the likelihood cache's own count, front objects hiding back ones."""
     sites = scene_to_sites(chain.scene)
     if chain.cache is not None:
-        order = jnp.argsort(~chain.scene.active, stable=True)  # model.scene.compact's order
-        sites["visible"] = chain.cache.stats.n[:prior.capacity][order]
+        sites["visible"] = chain.cache.stats.n[:prior.capacity][compact_order(chain.scene.active)]
     sites["counts"] = counts_by_type(chain.scene, prior.num_types)
     sites["log_likelihood"] = chain.log_likelihood
     sites["log_joint"] = chain.log_prior + chain.log_likelihood

@@ -64,9 +64,14 @@ def counts_by_type(scene: Scene, num_types: int) -> Array:
     return jnp.sum(onehot & scene.active[..., None], axis=-2).astype(jnp.int32)
 
 
+def compact_order(active: Array) -> Array:
+    """The slot permutation of ``compact``: the active slots first, in their original order (stable)."""
+    return jnp.argsort(~active, stable=True)
+
+
 def compact(scene: Scene) -> Scene:
     """The same objects with the active slots first, in their original order (stable)."""
-    order = jnp.argsort(~scene.active, stable=True)
+    order = compact_order(scene.active)
     return Scene(*(field[order] for field in scene))
 
 
