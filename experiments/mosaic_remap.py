@@ -134,6 +134,9 @@ slow, quiet machine the stage took 38-67 s a flight once compiled, 77-126 s on a
 (detection 13-29 s, climb 10-52 s, pass 8-46 s); main's stage in the same minutes 29-30 s (seed 0, flights 1-2;
 climb 6-7 s).
 
+Re-typing in the first round only (the same product runs, same machine, later minutes): the same F1 on eight
+flights, flight 6 .889 -> .842, the climb about 25-50% shorter; so both rounds re-type.
+
 What did not work (session 16, same states): residual-driven births on all frames -- candidates from a matched
 filter ``|sum_D e|^2 / (2 sigma^2 sum_D n)`` of the moment mosaic's residual ``e = a - n mu_owner`` against the
 map's fitted colours (homogeneous pixels), screened by their unrefitted all-frames gain, the best refitted on all
