@@ -1113,7 +1113,7 @@ def _log_birth_density(config: FlightFilterConfig, proposal: BirthProposal, fx: 
     if proposal.fitted is not None:
         log_g = object_proposal.log_density(config.prior, proposal.fitted, _one_object(kind, fx, fy, size, size2, angle),
                                             0, config.shape)
-        log_fitted = proposal.log_fitted_fraction + log_g - _log_mark_density(config, kind, size, size2, angle)
+        log_fitted = proposal.log_fitted_fraction + log_g - log_mark_density(config, kind, size, size2, angle)
         log_ratio = jnp.logaddexp(jnp.log1p(-jnp.exp(proposal.log_fitted_fraction)) + log_ratio, log_fitted)
     return jnp.where(in_q, log_ratio, -jnp.inf)
 
@@ -1125,7 +1125,7 @@ def _one_object(kind: Array, x: Array, y: Array, size: Array, size2: Array, angl
                  depth=one(0.5), active=jnp.ones((1,), bool))
 
 
-def _log_mark_density(config: FlightFilterConfig, kind: Array, size: Array, size2: Array, angle: Array) -> Array:
+def log_mark_density(config: FlightFilterConfig, kind: Array, size: Array, size2: Array, angle: Array) -> Array:
     """``log f(nu)`` without the location: type probability, uniform sizes and angle, depth ``U(0, 1)``
     (the object's values are taken inside the support; a proposal outside it is rejected anyway)."""
     tab = {name: jnp.asarray(v) for name, v in type_table(config.prior).items()}
@@ -1443,7 +1443,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         ok = ((num_recent >= 2) & jnp.any(near_i) & ~tab["has_size2"][kind] & in_support(kind, size, size)
               & _recent(config, part, t, wx, wy, r_new) & _relevant(config, part, t, wx, wy, r_new))
         log_q_merge = log_p[kind] + refit_merge.log_perturbation_density(prior, kind, theta, mu, config.refit_merge_sd)
-        extra = (-log_rate + _log_mark_density(config, kind, size, size, theta[3]) - log_q_merge
+        extra = (-log_rate + log_mark_density(config, kind, size, size, theta[3]) - log_q_merge
                  + pair_terms(world, radius, recent, i, j)
                  + jnp.log(jnp.maximum(num_recent, 2.0)) - jnp.log(jnp.maximum(num_recent - 1.0, 1.0)))
         return new_world, ok, extra
@@ -1481,7 +1481,7 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         log_q_merge = log_p[kind] + refit_merge.log_perturbation_density(prior, kind, theta, modes[kind],
                                                                          config.refit_merge_sd)
         ok = ok & ~tab["has_size2"][kind]
-        extra = (log_rate - _log_mark_density(config, kind, world.size[c], world.size2[c], world.angle[c]) + log_q_merge
+        extra = (log_rate - log_mark_density(config, kind, world.size[c], world.size2[c], world.angle[c]) + log_q_merge
                  - pair_terms(new_world, new_radius, new_recent, c, free)
                  - jnp.log(num_recent + 1.0) + jnp.log(jnp.maximum(num_recent, 1.0)))
         return new_world, ok, extra
@@ -1536,8 +1536,8 @@ def _explore_step(select_key: PRNGKey, key: PRNGKey, config: FlightFilterConfig,
         log_forward = log_p_i[kind] + refit_merge.log_perturbation_density(prior, kind, theta, mu_i[kind], sd)
         log_reverse = log_p_c[old_kind] + refit_merge.log_perturbation_density(prior, old_kind, theta_i,
                                                                                 mu_c[old_kind], sd)
-        extra = (_log_mark_density(config, kind, size, size, theta[3])
-                 - _log_mark_density(config, old_kind, world.size[i], world.size2[i], world.angle[i])
+        extra = (log_mark_density(config, kind, size, size, theta[3])
+                 - log_mark_density(config, old_kind, world.size[i], world.size2[i], world.angle[i])
                  + log_reverse - log_forward)
         return new_world, ok, extra
 

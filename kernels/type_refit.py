@@ -13,7 +13,8 @@ wrong shape leaves out (a residual-driven birth search on all frames added them:
 The step
 --------
 For object ``i`` (type ``k``, marks ``theta``) and every other type ``k'``: the size ``s'`` of equal area
-(``model.prior.object_area``, by bisection on ``k'``'s size range; a one-size type), angles ``angle_i + m
+(``model.prior.object_area``; a one-size type's area goes as its size squared, so ``s'`` is the equal-area
+radius times ``kernels.refit_merge.equal_area_factors``, clipped to ``k'``'s size range), angles ``angle_i + m
 P_{k'} / ANGLES`` for ``m = 0 .. ANGLES - 1`` (``P`` the type's angle period; one angle for a type without
 one), each start refitted on all frames (``kernels.object_refit.refit_object``: the compass ascent of
 ``sum_c log m``, the rest of the world and the path held). The best is kept when it raises
@@ -21,7 +22,7 @@ one), each start refitted on all frames (``kernels.object_refit.refit_object``: 
     log PP(X) + sum_c log m,     d log PP = log f(k', theta') - log f(k, theta)
 
 (the Poisson process density with respect to the unit-rate process: only the object's mark density ``f``,
-``kernels.flight_filter._log_mark_density``, changes). ``retype_objects`` visits every active object in
+``kernels.flight_filter.log_mark_density``, changes). ``retype_objects`` visits every active object in
 turn (Gauss-Seidel, one compiled ``lax.scan`` over the slots) and never lowers the objective.
 
 Measured (``experiments.mosaic_remap``'s docstring, session 16): at the true path it re-typed 0-6 objects a
@@ -44,34 +45,27 @@ import numpy as np
 
 from kernels import flight_filter as ff
 from kernels.object_refit import flight_log_likelihood, refit_object
+from kernels.refit_merge import equal_area_factors
 from model.prior import object_area, type_table
 from model.scene import Scene
 from model.types import Array
 
 ANGLES = 4
 """Start angles per type with an angle period (spread over the period)."""
-BISECTIONS = 24
-"""Bisection steps of the equal-area size."""
 
 
 def equal_area_size(prior, kind: int, area: Array) -> Array:
-    """The size of a one-size object of type ``kind`` with ``area`` (clipped to the type's size range)."""
+    """The size of a one-size object of type ``kind`` with ``area`` (clipped to the type's size range): every
+    one-size type's area goes as ``size^2``, so it is the equal-area radius ``sqrt(area / pi)`` times the type's
+    ``kernels.refit_merge.equal_area_factors``."""
     table = type_table(prior)
-    lo, hi = jnp.float32(table["size_lo"][kind]), jnp.float32(table["size_hi"][kind])
-
-    def step(_, bounds):
-        a, b = bounds
-        mid = 0.5 * (a + b)
-        small = object_area(prior, jnp.int32(kind), mid, mid) < area
-        return jnp.where(small, mid, a), jnp.where(small, b, mid)
-
-    a, b = jax.lax.fori_loop(0, BISECTIONS, step, (lo, hi))
-    return 0.5 * (a + b)
+    size = jnp.sqrt(area / jnp.pi) * equal_area_factors(prior)[kind]
+    return jnp.clip(size, jnp.float32(table["size_lo"][kind]), jnp.float32(table["size_hi"][kind]))
 
 
 def _log_object_prior(config: ff.FlightFilterConfig, world: Scene) -> Array:
     """``sum_i log f(nu_i)`` over the active objects (the count's factor does not change here)."""
-    value = ff._log_mark_density(config, world.kind, world.size, world.size2, world.angle)
+    value = ff.log_mark_density(config, world.kind, world.size, world.size2, world.angle)
     return jnp.sum(jnp.where(world.active, value, 0.0))
 
 
