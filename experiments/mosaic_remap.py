@@ -19,9 +19,12 @@ re-initialises the map globally, inheriting none of the filter's pieces:
    homogeneous pixels (``kernels.flight_mosaic.flight_moments``, ``homogeneous_moments``;
    ``experiments.greedy_start.prune_scene``) -- and moved into world coordinates;
 3. ``ROUNDS`` rounds of: every object refitted to all frames given the path
-   (``kernels.object_refit``), every object re-typed where another type of equal area, refitted, raises
-   ``log PP(X) + sum_c log m`` (``kernels.type_refit``, ``RETYPE``; session 16, below), then the path
-   re-fitted given the map (``kernels.path_refit``, three sweeps), giving ``(X*, x*)``;
+   (``kernels.object_refit``), the structural climb -- pairs of touching objects replaced by one, objects
+   large enough replaced by two, refitted on all frames, where that raises ``log PP(X) + sum_c log m``
+   (``kernels.structure_refit``, ``RESTRUCTURE``; session 17, below) --, every object re-typed where another
+   type of equal area, refitted, raises ``log PP(X) + sum_c log m`` (``kernels.type_refit``, ``RETYPE``;
+   session 16, below), then the path re-fitted given the map (``kernels.path_refit``, three sweeps), giving
+   ``(X*, x*)``: a deterministic climb, each of its steps raising its objective given the rest;
 4. the normal final pass from ``X*`` at ``x*`` for every particle, the caller's ``num_steps x num_particles``
    spent as ``num_steps / PASS_SPLIT`` steps on ``PASS_SPLIT x num_particles`` particles (session 15, below).
 
@@ -170,6 +173,9 @@ ROUNDS = 2
 PRUNE = True
 """Step 2's pruning of the detections under the frames' moments (module docstring); ``False``: none."""
 PATH_SWEEPS = 3
+RESTRUCTURE = True
+"""Step 3 runs the structural climb (merges 2 -> 1, splits 1 -> 2; ``kernels.structure_refit``, session 17, module
+docstring) after the object refit."""
 RETYPE = True
 """Step 3 re-types every object after its refit (``kernels.type_refit``, session 16, module docstring)."""
 PASS_SPLIT = 2
@@ -266,6 +272,7 @@ def mosaic_remap(key: PRNGKey, config: FlightFilterConfig, state: FlightFilterSt
     from kernels.map_smoothing import rejuvenate_map
     from kernels.object_refit import flight_log_likelihood, refit_objects
     from kernels.path_refit import path_rms_error, refit_path
+    from kernels.structure_refit import restructure_objects
     from kernels.type_refit import retype_objects
 
     num_frames = int(frames.shape[0])
@@ -283,6 +290,8 @@ def mosaic_remap(key: PRNGKey, config: FlightFilterConfig, state: FlightFilterSt
     path = start
     for _ in range(ROUNDS):
         world, _ = refit_objects(config, world, path, padded)
+        if RESTRUCTURE:
+            world, _ = restructure_objects(config, world, path, padded)
         if RETYPE:
             world, _ = retype_objects(config, world, path, padded)
         path = refit_path(config, world, path, padded, PATH_SWEEPS)

@@ -18,11 +18,13 @@ SHAPE = (40, 48)
 CAP = 16
 
 
-def planted_flight(num_frames: int = 5):
+def planted_flight(num_frames: int = 5, world=None):
     """``(config, frames (T, H, W), poses (T, 3), world)``: a square (half side 5) and a circle (radius 6)
-    moving 2 px per frame with a slow turn, noise sd 0.02."""
+    (or the two objects of ``world``, colours 0.85 and 0.2) moving 2 px per frame with a slow turn, noise sd
+    0.02."""
     config = ff.FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=CAP, max_visible=16)
-    world = scene_from_lists(CAP, [1, 0], [20.0, 30.0], [18.0, 22.0], [5.0, 6.0], angle=[0.3, 0.0], depth=[0.3, 0.6])
+    if world is None:
+        world = scene_from_lists(CAP, [1, 0], [20.0, 30.0], [18.0, 22.0], [5.0, 6.0], angle=[0.3, 0.0], depth=[0.3, 0.6])
     colours = jnp.asarray([[0.85], [0.2]] + [[0.5]] * (CAP - 2), jnp.float32)
     appearance = Appearance(colours, jnp.asarray([0.5], jnp.float32))
     poses = np.array([[SHAPE[1] / 2 - 1.0 * t, SHAPE[0] / 2 + 0.5 * t, 0.01 * t] for t in range(num_frames)], np.float32)
