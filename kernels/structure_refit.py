@@ -49,6 +49,11 @@ work per candidate, skipped by ``lax.cond`` when its objects are gone):
   split is for (touching or overlapping ones, whose centres lie apart). ``kernels.type_refit``, after this
   step in ``experiments.mosaic_remap``, may re-type the halves.
 
+Measured (``experiments.mosaic_remap``'s docstring, session 17): at the true path the map F1 after step 3 on
+flights 2 4 6 8 rose from .833 .800 .941 .833 to .917 .889 1.00 .833; in the product's stage on the nine saved
+states the mean map F1 after the pass rose from .921 to .936 (better on two flights, worse by one object on one);
+two sweeps cost ~14 s a flight compiled on the loaded machine.
+
 Every kept change raises ``J``, so a sweep never lowers it. What it is: a deterministic climb like the rest of
 step 3 of ``experiments.mosaic_remap`` (a plug-in optimisation of the map given the path, not an MCMC move: the
 exact final pass, ``kernels.map_smoothing``, with its reversible split/merge, comes after it).
