@@ -24,7 +24,8 @@ def planted_flight(num_frames: int = 5, world=None):
     0.02."""
     config = ff.FlightFilterConfig(prior=PRIOR, shape=SHAPE, capacity=CAP, max_visible=16)
     if world is None:
-        world = scene_from_lists(CAP, [1, 0], [20.0, 30.0], [18.0, 22.0], [5.0, 6.0], angle=[0.3, 0.0], depth=[0.3, 0.6])
+        world = scene_from_lists(CAP, [1, 0], [20.0, 30.0], [18.0, 22.0], [5.0, 6.0], angle=[0.3, 0.0],
+                                 depth=[0.3, 0.6])
     colours = jnp.asarray([[0.85], [0.2]] + [[0.5]] * (CAP - 2), jnp.float32)
     appearance = Appearance(colours, jnp.asarray([0.5], jnp.float32))
     poses = np.array([[SHAPE[1] / 2 - 1.0 * t, SHAPE[0] / 2 + 0.5 * t, 0.01 * t] for t in range(num_frames)], np.float32)
