@@ -156,9 +156,9 @@ rises). At the TRUE path (session 16's step-3 worlds with re-typing, one sweep, 
 second sweep; scratch) flights 2 4 6 8: map F1 .833 .800 .941 .833 -> .917 .889 1.00 .833, the gap of ``log PP +
 sum_c log m`` to the true world's closed by 1,472 / 57 / 2,131 / 0 nats (flight 6: the object over the touching
 pair split; flight 2: two merges, two splits; flight 4: one merge; flight 8: its span of two, a circle of
-radius 7.7 over two true circles, is not split from the halves' starts, -1,045 nats at the particle path). The product's stage on the nine
-saved states (steps 1-2 cached and shared, then step 3 and step 4 with the product's keys; main's figures
-reproduced exactly), map F1 after step 4, main -> climb: .966 -> .966, .957 -> .917, .769 -> .880, .952 -> .952,
+radius 7.7 over two true circles, is not split from the halves' starts, -1,045 nats at the particle path).
+The product's stage on the nine saved states (steps 1-2 cached and shared, then step 3 and step 4 with the
+product's keys; main's figures reproduced exactly), map F1 after step 4, main -> climb: .966 -> .966, .957 -> .917, .769 -> .880, .952 -> .952,
 .889 -> .889, 1.00 -> 1.00, .889 -> .947, 1.00 -> 1.00, .870 -> .870 (mean .921 -> .936); after step 3 .966 .870
 .769 .952 .842 1.00 .778 1.00 .870 -> .966 .957 .846 .952 .842 1.00 .947 1.00 .870: better on two flights after
 the pass (three after step 3), worse on one by one object (flight 1: step 3 .870 -> .957, the pass's draw then
