@@ -55,6 +55,14 @@ def run_chains(ctx: MoveContext, builders: Sequence[tuple[Callable, float]], num
     return run(states, jax.random.PRNGKey(seed))
 
 
+def prior_states(ctx: MoveContext, num_chains: int, seed: int) -> SceneState:
+    """``num_chains`` exact, independent prior draws (``model.simulate.sample_scene``, active slots first) as
+    states: the start of a test that moves alone leave the prior invariant. (Birth/death chains from the
+    empty scene gave approximately the same start at the cost of one more compiled program and its run.)"""
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_chains)
+    return jax.jit(jax.vmap(lambda k: init_state(ctx, sample_scene(k, ctx.prior, ctx.shape))))(keys)
+
+
 def count_chi_square_pvalue(counts: np.ndarray, log_probs: np.ndarray) -> float:
     """Chi-square p-value of observed counts ``K`` against ``P(K = k) = exp(log_probs[k])``.
 

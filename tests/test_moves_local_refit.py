@@ -12,13 +12,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kernels.moves.birth_death import build_birth_death_move
 from kernels.moves.local_refit import (build_close_pair_split_merge_move, build_local_replace_move,
                                        build_pair_split_merge_move, log_local_density)
 from kernels.scene_state import MoveContext
 from model.scene import scene_from_lists
 from quick_compile import quick_compile
-from rjmcmc_checks import assert_consistent_state, assert_recovered, prior_recovery_pvalues, run_chains
+from rjmcmc_checks import assert_consistent_state, assert_recovered, prior_recovery_pvalues, prior_states, run_chains
 from test_moves_object_proposal import synthetic_proposal
 from test_moves_split_merge import SHAPE, _prior
 
@@ -31,11 +30,11 @@ def _ctx(seed: int) -> MoveContext:
 
 @pytest.mark.slow
 def test_local_replace_and_pair_split_merges_leave_the_prior_invariant():
-    # exact prior draws (birth/death chains), then the three local moves only (one compiled mixture: the
-    # uniform-pair and the close-pair split/merge, and the local replace): an error in any ratio moves the
-    # count law, the type proportions or the location/size marginals away from the prior
+    # exact prior draws, then the three local moves only (one compiled mixture: the uniform-pair and the
+    # close-pair split/merge, and the local replace): an error in any ratio moves the count law, the type
+    # proportions or the location/size marginals away from the prior
     ctx = _ctx(seed=21)
-    start = run_chains(ctx, [(build_birth_death_move, 1.0)], num_chains=2500, num_steps=200, seed=22)
+    start = prior_states(ctx, num_chains=2500, seed=22)
     final = run_chains(ctx, [(build_pair_split_merge_move, 0.35), (build_close_pair_split_merge_move, 0.35),
                              (build_local_replace_move, 0.3)], num_chains=2500, num_steps=120, seed=23, init=start)
     assert_consistent_state(ctx, final)

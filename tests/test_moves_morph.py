@@ -16,7 +16,7 @@ from kernels.scene_state import MoveContext, init_state
 from model.prior import ScenePrior, object_area
 from model.scene import scene_from_lists
 from model.shapes import circle, ellipse, rectangle, square
-from rjmcmc_checks import assert_consistent_state, assert_recovered, prior_recovery_pvalues, run_chains
+from rjmcmc_checks import assert_consistent_state, assert_recovered, prior_recovery_pvalues, prior_states, run_chains
 
 SHAPE = (24, 32)
 
@@ -41,7 +41,7 @@ def test_morph_recovers_the_prior_paired_with_birth_death():
 @pytest.mark.slow
 def test_morph_alone_leaves_the_prior_invariant():
     ctx = MoveContext(_prior(), None, SHAPE)
-    start = run_chains(ctx, [(build_birth_death_move, 1.0)], num_chains=3000, num_steps=200, seed=22)
+    start = prior_states(ctx, num_chains=3000, seed=22)  # exact prior draws
     final = run_chains(ctx, [(build_morph_move, 1.0)], num_chains=3000, num_steps=60, seed=23, init=start)
     assert_consistent_state(ctx, final)
     changed = np.mean(np.asarray(final.scene.kind != start.scene.kind)[np.asarray(final.scene.active)])

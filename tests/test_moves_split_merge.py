@@ -18,7 +18,7 @@ from model.prior import ScenePrior
 from model.scene import num_objects, scene_from_lists
 from model.shapes import circle, rectangle, square
 from quick_compile import quick_compile
-from rjmcmc_checks import assert_consistent_state, assert_recovered, prior_recovery_pvalues, run_chains
+from rjmcmc_checks import assert_consistent_state, assert_recovered, prior_recovery_pvalues, prior_states, run_chains
 
 SHAPE = (24, 32)
 
@@ -42,10 +42,10 @@ def test_split_merge_recovers_the_prior_paired_with_birth_death():
 
 @pytest.mark.slow
 def test_split_merge_alone_leaves_the_prior_invariant():
-    # exact prior draws (birth/death chains, checked in test_moves_birth_death), then split/merge only:
-    # any error in the ratio moves the count law and the location marginals away from the prior
+    # exact prior draws, then split/merge only: any error in the ratio moves the count law and the
+    # location marginals away from the prior
     ctx = MoveContext(_prior(), None, SHAPE)
-    start = run_chains(ctx, [(build_birth_death_move, 1.0)], num_chains=3000, num_steps=200, seed=12)
+    start = prior_states(ctx, num_chains=3000, seed=12)
     final = run_chains(ctx, [(build_split_merge_move, 1.0)], num_chains=3000, num_steps=150, seed=13, init=start)
     assert_consistent_state(ctx, final)
     assert_recovered(prior_recovery_pvalues(ctx.prior, SHAPE, final.scene))
