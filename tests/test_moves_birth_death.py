@@ -17,7 +17,10 @@ from model.prior import ScenePrior
 from model.render import log_likelihood
 from model.scene import empty_scene, num_objects, scene_from_lists
 from model.shapes import circle, rectangle, square
+from quick_compile import quick_compile
 from rjmcmc_checks import P_MIN, assert_consistent_state, use_full_render_engine, assert_recovered, prior_recovery_pvalues, run_chains
+
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)  # compiling, not running, is these tests' cost
 
 SHAPE = (24, 32)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from kernels.moves.object_proposal import (ObjectProposal, draw, fit_object_proposal, log_density,
                                            prior_only_proposal)
@@ -12,6 +13,9 @@ from model.prior import ScenePrior, log_object_density
 from model.scene import empty_scene, scene_from_lists
 from model.shapes import circle, rectangle, square
 from model.simulate import paint, sample_appearance
+from quick_compile import quick_compile
+
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)  # compiling, not running, is these tests' cost
 
 SHAPE = (24, 32)
 

@@ -1,11 +1,13 @@
 """Slice-sampling moves of location, size and angle: prior recovery, Geweke, SBC, state consistency."""
 
+import contextlib
 import functools
 
 import pytest
 
 from kernels.moves.slice import build_slice_angle_move, build_slice_location_move, build_slice_size_move
 from model.scene import scene_from_lists
+from quick_compile import quick_compile
 from within_model_checks import assert_pvalues, geweke, prior_recovery, rank_pvalue, sbc_ranks
 
 # smaller loop caps: under vmap every chain waits for the slowest one's stepping out and shrinkage
@@ -17,7 +19,10 @@ CHAINS = 200  # under vmap every chain runs all three slice loops: the costliest
 @pytest.mark.slow
 def test_slice_moves_recover_the_prior_from_a_fixed_scene():
     start = scene_from_lists(4, [0, 1], [1.0, 1.5], [1.0, 1.5], [2.0, 2.0])
-    p, scenes, acc = prior_recovery(BUILDERS, start, fields=("x", "y", "size", "angle"), num_steps=60)
+    # its 60 steps cost less than compiling them (21.6 -> 11.9 s at load ~6); the Geweke and SBC tests below
+    # run long enough that the default compilation is the cheaper one (34.8 -> 62.2 s with it off)
+    with contextlib.contextmanager(quick_compile)():
+        p, scenes, acc = prior_recovery(BUILDERS, start, fields=("x", "y", "size", "angle"), num_steps=60)
     assert_pvalues(p)
     assert acc == 1.0  # slice updates always move (no accept/reject step)
 

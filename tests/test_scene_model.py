@@ -16,7 +16,10 @@ from model.scene_model import scene_model
 from model.shapes import circle, ellipse, rectangle, square
 from model.simulate import paint, sample_appearance
 from model.window import init_cache
+from quick_compile import quick_compile
 from scene_cases import random_state, reference_log_likelihood
+
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)  # compiling, not running, is these tests' cost
 
 TYPES = (circle(2e-3, (2.0, 6.0)), square(1e-3, (2.0, 5.0)), rectangle(1e-3, (1.5, 4.0), (2.0, 5.0)),
          ellipse(1e-3, (2.0, 5.0), (1.5, 4.0)))

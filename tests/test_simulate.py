@@ -12,6 +12,9 @@ from model.prior import KnownGaussian, ScenePrior
 from model.scene import num_objects
 from model.shapes import circle, rectangle, square
 from model.simulate import sample_scene, simulate_scene
+from quick_compile import quick_compile
+
+quick = pytest.fixture(scope="module", autouse=True)(quick_compile)  # compiling, not running, is these tests' cost
 
 
 @pytest.mark.slow
