@@ -37,10 +37,21 @@ def flight(tmp_path_factory):
     return d
 
 
+def _pngs(flight) -> list[str]:
+    """The flight's 8-bit PNG frames, in reverse order (``track`` must sort them by name)."""
+    return sorted((str(p) for p in flight.glob("frame_*.png")), reverse=True)
+
+
 @pytest.fixture(scope="module")
 def first_run(flight, tmp_path_factory):
+    """``track`` on the PNG frames given in reverse order. ``test_resume_equals_uninterrupted`` resumes a run on
+    the same 8-bit values stored as ``.npy`` (``frames8.npy``) and must give this document exactly, so the PNG
+    path, its sorting and the ``.npy`` path are one (a separate PNG run re-checked that at ~1 min)."""
+    from experiments.track import read_frames
+
+    np.save(flight / "frames8.npy", read_frames(_pngs(flight)))
     out = tmp_path_factory.mktemp("track") / "a"
-    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5",
+    assert main(["track", *_pngs(flight), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5",
                  "--truth", str(flight / "truth.json"), "--out", str(out)]) == 0
     return json.loads((out / "track.json").read_text()), out
 
@@ -75,18 +86,22 @@ def test_track_contract_fields(first_run):
         assert (out / name).stat().st_size > 0
 
 
-def test_png_frames_take_the_same_path(flight, tmp_path):
-    """The PNG frames (8-bit), given in reverse order, are read sorted by name. (That the same seed gives the
-    same track is asserted by ``test_resume_equals_uninterrupted``: its resumed run, a fresh invocation, must
-    equal the first run's document exactly; a third identical run here re-checked only that, at ~1 min.)"""
-    pngs = sorted(str(p) for p in flight.glob("frame_*.png"))
-    assert main(["track", *reversed(pngs), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5", "--out", str(tmp_path / "c")]) == 0
-    png_doc = json.loads((tmp_path / "c" / "track.json").read_text())
-    assert [f["index"] for f in png_doc["frames"]] == [0, 1, 2, 3]
+def test_png_frames_are_read_sorted_by_name(flight, first_run):
+    """The PNG frames (8-bit), given in reverse order, are read sorted by name: within half a grey level of the
+    float frames. (That ``track`` on them equals ``track`` on their values as ``.npy``, and that the same seed
+    gives the same track, is asserted by ``test_resume_equals_uninterrupted``.)"""
+    from experiments.track import read_frames
+
+    frames = np.load(flight / "frames.npy")
+    pngs = read_frames(_pngs(flight))
+    assert pngs.shape == frames.shape and pngs.dtype == np.float32
+    np.testing.assert_allclose(pngs, frames, atol=0.5 / 255 + 1e-6)
+    np.testing.assert_array_equal(pngs, np.load(flight / "frames8.npy"))
+    assert [f["index"] for f in first_run[0]["frames"]] == [0, 1, 2, 3]
 
 
 def test_resume_equals_uninterrupted(first_run, flight, tmp_path):
-    frames = np.load(flight / "frames.npy")
+    frames = np.load(flight / "frames8.npy")  # the first run's PNG frames' values
     np.save(tmp_path / "first3.npy", frames[:3])
     crashed = tmp_path / "crashed"
     # an interrupted run never reaches the final map rejuvenation
@@ -94,9 +109,10 @@ def test_resume_equals_uninterrupted(first_run, flight, tmp_path):
                  "--checkpoint-every", "2", "--no-final-rejuvenation", "--out", str(crashed)]) == 0
     assert (crashed / "checkpoint.npz").exists()
     resumed = tmp_path / "resumed"
-    assert main(["track", str(flight / "frames.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5",
+    assert main(["track", str(flight / "frames8.npy"), "--particles", PARTICLES, "--frame0-chains", "0", "--seed", "5",
                  "--resume", str(crashed), "--out", str(resumed)]) == 0
-    # equal to the first run's document: the resume is exact, and the same seed gives the same track
+    # equal to the first run's document: the resume is exact, the same seed gives the same track, and the
+    # PNG frames (the first run's input, in reverse order) take the .npy path
     assert json.loads((resumed / "track.json").read_text()) == first_run[0]
     # a checkpoint from other options is refused with one line
     assert main(["track", str(flight / "frames.npy"), "--particles", "9", "--frame0-chains", "0", "--seed", "5",
