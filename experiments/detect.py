@@ -144,7 +144,30 @@ def kernel_moves() -> dict[str, float]:
     .462 -> .834 and ECE .036 -> .039 (pieces 17 -> 11, nothing near 4 -> 8). So the move stays out of the
     mixture and out of the code. Session 14's SBC failure of ``birth_death_behind`` was probably not a wrong
     ratio: at that test's appearance prior (kappa = 1, capacity 2) the trusted moves alone also give U-shaped
-    ranks of the summed centres (p 4e-11): stuck chains."""
+    ranks of the summed centres (p 4e-11): stuck chains.
+
+    Session 17: what the over-confident detections are (saved draws of ``bench_detection``'s sampler, 40
+    scenes, seeds 0 and 1 pooled). Under the scenes' prior, of the 26 detections at p 0.3-0.9 (7 real) the 19
+    unreal are: (a) chains that disagree (a chain's share >= 0.5 above another's) 13 -- the best chain (mean
+    log joint) lacks the object and is > 10 nats above the chains that hold it 6, it holds it 4, within 10
+    nats 3 --; (b) one object's draws split into two clusters that no draw holds together 3; (c) an IoU of
+    0.3-0.5 with an otherwise unmatched true object 2; every chain holding it part of the time 1. Of the 33
+    unreal at 0.1-0.3: (a) 16, (b) 11, (c) 4, shared 2. 11 of the 19 and 20 of the 33 sit on a *difficult*
+    true object. The reported mean shape is not the cause: of the 52 unreal detections at 0.1-0.9 those with
+    most of their member samples at IoU >= 0.5 with the true object (9) have a mean shape at IoU >= 0.5 too
+    (second copies of an object another detection matched). The match rule is part of it: scored at IoU >=
+    0.3 the same detections give largest gap .592 -> .460, ECE .0455 -> .0373 and the middle bins 70 at mean
+    p .353 with .257 -> .357 real (default prior: .656 -> .462, .0400 -> .0278, 65 at .293 with .108 ->
+    .215 real); the benchmark keeps IoU >= 0.5. Measured on the sampler's side, scenes' prior, seeds 0 and 1
+    pooled, against largest gap .592, ECE .0455, middle bins 70 / .353 / .257 (n / mean p / real): a second
+    warm-up restart at the warm-up's end (``RESTART_FRACTIONS`` (0.8, 1.0)) .670, .0475, 59 / .349 / .237;
+    8 chains of 500 draws (1.6 times the iterations) .870, .0500, 56 / .304 / .214, F1 at sd 0.2 .965 ->
+    .924; a warm-up of 3000 (annealed over 80%, restart at 2500; 1.6 times the iterations) .631 (a bin of one
+    detection), .0402, 50 / .386 / .380 -- the middle bins within 0.01, but F1 at sd 0.2 .965 -> .945 and
+    the top bin .971 -> .963 real; merging clusters that no draw holds together when their centres lie within the smaller's size
+    (``kernels.detection_summary``), all pairs (seed 1): ECE .050 -> .057; only pairs one chain holds both
+    of: .592, .0443, 64 / .343 / .234, default prior ECE .0400 -> .0417 -- merged descriptions of a faint
+    object from different modes become one unmatched detection at a higher probability. None kept."""
     from kernels.rjmcmc import DEFAULT_WEIGHTS
 
     return dict(DEFAULT_WEIGHTS)
