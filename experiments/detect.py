@@ -164,7 +164,9 @@ def kernel_moves() -> dict[str, float]:
     8 chains of 500 draws (1.6 times the iterations) .870, .0500, 56 / .304 / .214, F1 at sd 0.2 .965 ->
     .924; a warm-up of 3000 (annealed over 80%, restart at 2500; 1.6 times the iterations) .631 (a bin of one
     detection), .0402, 50 / .386 / .380 -- the middle bins within 0.01, but F1 at sd 0.2 .965 -> .945 and
-    the top bin .971 -> .963 real; merging clusters that no draw holds together when their centres lie within the smaller's size
+    the top bin .971 -> .963 real (default prior, seed 0: .462 -> .569, ECE .0357 -> .0326, middle bins
+    35 / .263 / .114 -> 39 / .238 / .179, F1 at sd 0.2 .960 -> .935; coins and cold start not measured);
+    merging clusters that no draw holds together when their centres lie within the smaller's size
     (``kernels.detection_summary``), all pairs (seed 1): ECE .050 -> .057; only pairs one chain holds both
     of: .592, .0443, 64 / .343 / .234, default prior ECE .0400 -> .0417 -- merged descriptions of a faint
     object from different modes become one unmatched detection at a higher probability. None kept."""
