@@ -1,5 +1,6 @@
 """Split/merge move: prior recovery paired with birth/death and location moves, invariance of the
-prior under split/merge alone (from exact prior draws), and the selection rules at the boundaries."""
+prior under split/merge alone (from exact prior draws), the exact reversibility of its proposal ratios (a
+merge and its reverse split), and the selection rules at the boundaries."""
 
 from __future__ import annotations
 
@@ -68,6 +69,49 @@ def test_merge_picks_only_objects_centred_in_the_box_and_split_respects_capacity
             assert not bool(info.accepted)
         elif bool(info.accepted):  # a merge removes object 0 or 1 (each in the other's box), never 2
             assert bool(new.scene.active[2]) and int(num_objects(new.scene)) == 2
+
+
+def test_a_merge_and_its_reverse_split_have_inverse_proposal_ratios():
+    """The proposal ratio's exact reversibility. From S = {A: circle r = 6 at (15, 12); B: r = 2.5 at (19.5, 13), centred
+    in A's box while A's centre is outside B's; C far away} the only valid merge anchors A and removes B; from
+    S' = S without B, a split anchored at A adds nu centred in A's box (b = 1 both ways). Then for every such nu
+
+        log r_merge(S -> S') + log r_split(S' -> S' + nu) = log f_0(B) - log f_0(nu),
+
+    which is what detailed balance needs of the two ratios. A count off by one in either ratio's anchor choice
+    (a bias of log(3/2) here; ~0.2-0.3 nats at the prior tests' counts, below what they detect) breaks it."""
+    from kernels.moves.split_merge import log_density_without_location
+
+    prior = _prior()
+    ctx = MoveContext(prior, None, SHAPE)
+    scene = scene_from_lists(prior.capacity, [0, 0, 0], [15.0, 19.5, 4.0], [12.0, 13.0, 21.0], [6.0, 2.5, 2.0],
+                             depth=[0.3, 0.6, 0.8])
+    assert np.asarray(centred_in_box(scene, 15.0, 12.0, 6.0)).tolist()[:3] == [True, True, False]
+    assert not bool(centred_in_box(scene, 19.5, 13.0, 2.5)[0])
+    without_b = scene._replace(active=scene.active.at[1].set(False))
+    move = build_split_merge_move(ctx)
+    propose = jax.jit(jax.vmap(move.propose, in_axes=(0, None, None)))
+    keys = jax.random.split(jax.random.PRNGKey(21), 400)
+    merges = propose(keys, init_state(ctx, scene), jnp.float32(1.0))
+    merged = np.asarray(merges.valid) & (np.asarray(jax.vmap(num_objects)(merges.new_scene)) == 2)
+    assert merged.sum() > 20
+    assert np.all(np.asarray(merges.slots)[merged, 0] == 1)  # B, never A or C
+    log_merge = np.asarray(merges.log_proposal_ratio)[merged]
+    np.testing.assert_allclose(log_merge, log_merge[0], rtol=0, atol=1e-5)  # deterministic given S
+    log_f0_b = float(log_density_without_location(prior, scene, jnp.int32(1), SHAPE))
+
+    splits = propose(keys, init_state(ctx, without_b), jnp.float32(1.0))
+    new_slot = np.asarray(splits.slots)[:, 0]
+    anchored_at_a = np.asarray(splits.valid) & (np.asarray(jax.vmap(num_objects)(splits.new_scene)) == 3) & \
+        np.asarray(jax.vmap(lambda s, k: centred_in_box(s, 15.0, 12.0, 6.0)[k])(splits.new_scene, jnp.asarray(new_slot)))
+    anchored_at_a &= np.abs(np.asarray(splits.new_scene.x)[np.arange(400), new_slot] - 4.0) > 2.0  # not in C's box
+    assert anchored_at_a.sum() > 20
+    log_f0_new = np.asarray(jax.vmap(lambda s, k: log_density_without_location(prior, s, k, SHAPE))(
+        splits.new_scene, jnp.asarray(new_slot)))
+    finite = anchored_at_a & np.isfinite(log_f0_new)
+    assert finite.sum() > 20
+    np.testing.assert_allclose(log_merge[0] + np.asarray(splits.log_proposal_ratio)[finite],
+                               log_f0_b - log_f0_new[finite], rtol=0, atol=2e-4)
 
 
 def test_transdimensional_moves_keep_the_window_cache_exact():
