@@ -153,6 +153,40 @@ def dilated_frame_means(prior: ScenePrior, shape: tuple[int, int]) -> list[float
     return means
 
 
+def _same_objects(a, b) -> bool:
+    """Whether two scenes hold the same objects in the same slots (inactive slots' leftover marks ignored)."""
+    active = np.asarray(a.active)
+    if not np.array_equal(active, np.asarray(b.active)):
+        return False
+    return all(np.array_equal(np.asarray(getattr(a, f))[active], np.asarray(getattr(b, f))[active])
+               for f in ("kind", "x", "y", "size", "size2", "angle", "depth"))
+
+
+def assert_reversible_up_down(ctx: MoveContext, move, scene, seed: int, num_forward: int = 64,
+                              num_reverse: int = 256, max_states: int = 12, atol: float = 2e-4) -> int:
+    """Exact reversibility of a dimension-changing move's proposal ratio. For each valid forward proposal
+    ``S -> S'`` that adds one object (a birth, a split), the proposals from ``S'`` that return EXACTLY to ``S``
+    (a death or merge is a discrete choice) must carry ``log r(S' -> S) = -log r(S -> S')``, which detailed balance
+    needs (the target's ratio is antisymmetric by itself). A ratio error of any size, e.g. a count off by one in
+    either direction's choice, breaks it, where the prior tests only see errors of ~1 nat. Returns the number of
+    reverse proposals checked."""
+    propose = jax.jit(jax.vmap(move.propose, in_axes=(0, None, None)))
+    count = int(np.asarray(scene.active).sum())
+    forward = propose(jax.random.split(jax.random.PRNGKey(seed), num_forward), init_state(ctx, scene), jnp.float32(1.0))
+    grew = np.asarray(forward.valid) & (np.asarray(forward.new_scene.active).sum(axis=1) == count + 1)
+    reverse_keys = jax.random.split(jax.random.PRNGKey(seed + 1), num_reverse)
+    checked = 0
+    for f in np.flatnonzero(grew)[:max_states]:
+        grown = jax.tree.map(lambda a: a[f], forward.new_scene)
+        back = propose(reverse_keys, init_state(ctx, grown), jnp.float32(1.0))
+        returns = [r for r in np.flatnonzero(np.asarray(back.valid))
+                   if _same_objects(jax.tree.map(lambda a: a[r], back.new_scene), scene)]
+        np.testing.assert_allclose(np.asarray(back.log_proposal_ratio)[returns],
+                                   -float(forward.log_proposal_ratio[f]), rtol=0, atol=atol)
+        checked += len(returns)
+    return checked
+
+
 def assert_consistent_state(ctx: MoveContext, states: SceneState) -> None:
     """The carried log prior equals a fresh evaluation (the moves keep ``SceneState`` consistent)."""
     from model.prior import log_prior

@@ -18,7 +18,8 @@ from model.render import log_likelihood
 from model.scene import empty_scene, num_objects, scene_from_lists
 from model.shapes import circle, rectangle, square
 from quick_compile import quick_compile
-from rjmcmc_checks import P_MIN, assert_consistent_state, use_full_render_engine, assert_recovered, prior_recovery_pvalues, run_chains
+from rjmcmc_checks import (P_MIN, assert_consistent_state, assert_recovered, assert_reversible_up_down, prior_recovery_pvalues,
+                           run_chains, use_full_render_engine)
 
 quick = pytest.fixture(scope="module", autouse=True)(quick_compile)  # compiling, not running, is these tests' cost
 
@@ -52,6 +53,21 @@ def test_data_driven_birth_death_recovers_the_prior_with_a_peaked_map():
     final = run_chains(ctx, [(build, 0.8), (build_location_move, 0.2)], num_chains=2000, num_steps=250, seed=2)
     assert_consistent_state(ctx, final)
     assert_recovered(prior_recovery_pvalues(ctx.prior, SHAPE, final.scene))
+
+
+def _three_objects():
+    return scene_from_lists(6, [0, 1, 2], [8.0, 20.0, 26.0], [7.0, 15.0, 6.0], [3.0, 2.5, 2.0], size2=[3.0, 2.5, 4.0],
+                            angle=[0.0, 0.4, 0.2], depth=[0.2, 0.5, 0.7])
+
+
+def test_births_and_their_deaths_have_inverse_proposal_ratios():
+    """Plain and data-driven (peaked map) birth/death: every death that undoes a birth carries minus its ratio
+    (``rjmcmc_checks.assert_reversible_up_down``; a death's ``1/(K+1)`` choice off by one breaks it)."""
+    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
+    peaked = np.exp(-((cols - 6.0) ** 2 + (rows - 16.0) ** 2) / 20.0) * 50.0
+    ctx = MoveContext(_prior(), None, SHAPE)
+    for move in (build_birth_death_move(ctx), build_data_driven_birth_death_move(ctx, proposal_map=peaked, p_uniform=0.2)):
+        assert assert_reversible_up_down(ctx, move, _three_objects(), seed=4) > 50
 
 
 @pytest.mark.slow

@@ -17,9 +17,9 @@ from kernels.scene_state import MoveContext, init_state
 from model.render import log_likelihood
 from model.scene import empty_scene, num_objects
 from quick_compile import quick_compile
-from rjmcmc_checks import (assert_consistent_state, assert_recovered, prior_recovery_pvalues, run_chains,
-                           use_full_render_engine)
-from test_moves_birth_death import SHAPE, _prior
+from rjmcmc_checks import (assert_consistent_state, assert_recovered, assert_reversible_up_down, prior_recovery_pvalues,
+                           run_chains, use_full_render_engine)
+from test_moves_birth_death import SHAPE, _prior, _three_objects
 from test_moves_object_proposal import synthetic_proposal
 
 
@@ -32,6 +32,14 @@ def test_fitted_birth_death_and_replace_recover_the_prior():
                        num_chains=2000, num_steps=250, seed=4)
     assert_consistent_state(ctx, final)
     assert_recovered(prior_recovery_pvalues(prior, SHAPE, final.scene))
+
+
+def test_fitted_births_and_their_deaths_have_inverse_proposal_ratios():
+    """Every death that undoes a fitted birth (``q = p f + (1 - p) sum_c w_c g_c``) carries minus its ratio
+    (``rjmcmc_checks.assert_reversible_up_down``)."""
+    prior = _prior()
+    ctx = MoveContext(prior, None, SHAPE, synthetic_proposal(prior, SHAPE, seed=3))
+    assert assert_reversible_up_down(ctx, build_fitted_birth_death_move(ctx), _three_objects(), seed=5) > 50
 
 
 @pytest.mark.slow
