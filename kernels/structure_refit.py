@@ -71,6 +71,8 @@ import numpy as np
 from kernels import flight_filter as ff
 from kernels.object_refit import flight_log_likelihood, refit_object
 from kernels.refit_merge import equal_area_factors, stack_start
+from kernels.scene_state import replace_slot
+from kernels.type_refit import log_mark_sum
 from model.prior import circumradius, type_table
 from model.scene import Scene
 from model.types import Array
@@ -89,9 +91,7 @@ HALF_RADIUS = 0.6
 
 def log_process_density(config: ff.FlightFilterConfig, world: Scene) -> Array:
     """``log PP(X) = sum_i (log Lambda + log f(nu_i))`` over the active objects (module docstring)."""
-    value = math.log(config.prior.total_rate) + ff.log_mark_density(config, world.kind, world.size, world.size2,
-                                                                     world.angle)
-    return jnp.sum(jnp.where(world.active, value, 0.0))
+    return log_mark_sum(config, world, math.log(config.prior.total_rate))
 
 
 def world_objective(config: ff.FlightFilterConfig, world: Scene, path: Array, padded: Array) -> Array:
@@ -101,10 +101,13 @@ def world_objective(config: ff.FlightFilterConfig, world: Scene, path: Array, pa
 
 def _place(world: Scene, slot: Array, kind: Array, theta: Array, depth: Array) -> Scene:
     """``world`` with a one-size object ``(kind, theta = (x, y, size, angle), depth)`` active in ``slot``."""
-    return world._replace(kind=world.kind.at[slot].set(kind), x=world.x.at[slot].set(theta[0]),
-                          y=world.y.at[slot].set(theta[1]), size=world.size.at[slot].set(theta[2]),
-                          size2=world.size2.at[slot].set(theta[2]), angle=world.angle.at[slot].set(theta[3]),
-                          depth=world.depth.at[slot].set(depth), active=world.active.at[slot].set(True))
+    return replace_slot(world, slot, kind=kind, x=theta[0], y=theta[1], size=theta[2], size2=theta[2], angle=theta[3],
+                        depth=depth, active=True)
+
+
+def _equal_area_radius(config: ff.FlightFilterConfig, world: Scene, slots) -> Array:
+    """The equal-area radius of one-size objects ``slots``: size over the type's ``equal_area_factors``."""
+    return world.size[slots] / equal_area_factors(config.prior)[world.kind[slots]]
 
 
 def _one_size_kinds(config: ff.FlightFilterConfig) -> np.ndarray:
@@ -128,9 +131,8 @@ def split_candidates(config: ff.FlightFilterConfig, world: Scene) -> tuple[Array
     """``(slot, valid)`` ``(MAX_SPLITS,)``: the largest active one-size objects whose equal-area radius is at least
     ``r_min / HALF_RADIUS`` (module docstring)."""
     table = type_table(config.prior)
-    factors = equal_area_factors(config.prior)
     r_min = min(t.size_range[0] * math.sqrt(float(t.area(1.0, 1.0)) / math.pi) for t in config.prior.types)
-    radius = world.size / factors[world.kind]
+    radius = _equal_area_radius(config, world, slice(None))
     ok = world.active & ~jnp.asarray(table["has_size2"])[world.kind] & (radius >= r_min / HALF_RADIUS)
     score, slot = jax.lax.top_k(jnp.where(ok, radius, -jnp.inf), MAX_SPLITS)
     return slot, jnp.isfinite(score)
@@ -182,7 +184,7 @@ def _apart(config: ff.FlightFilterConfig, world: Scene, slots: Array) -> Array:
     """Whether a split's refitted halves (slots ``slots[0]``, ``slots[1]``) are two objects, not two copies of one:
     their centres at least the smaller equal-area radius apart (module docstring)."""
     pair = slots[:2]
-    radius = world.size[pair] / equal_area_factors(config.prior)[world.kind[pair]]
+    radius = _equal_area_radius(config, world, pair)
     return jnp.hypot(world.x[pair[0]] - world.x[pair[1]], world.y[pair[0]] - world.y[pair[1]]) >= jnp.min(radius)
 
 

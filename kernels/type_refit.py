@@ -46,6 +46,7 @@ import numpy as np
 from kernels import flight_filter as ff
 from kernels.object_refit import flight_log_likelihood, refit_object
 from kernels.refit_merge import equal_area_factors
+from kernels.scene_state import replace_slot
 from model.prior import object_area, type_table
 from model.scene import Scene
 from model.types import Array
@@ -63,15 +64,16 @@ def equal_area_size(prior, kind: int, area: Array) -> Array:
     return jnp.clip(size, jnp.float32(table["size_lo"][kind]), jnp.float32(table["size_hi"][kind]))
 
 
-def _log_object_prior(config: ff.FlightFilterConfig, world: Scene) -> Array:
-    """``sum_i log f(nu_i)`` over the active objects (the count's factor does not change here)."""
-    value = ff.log_mark_density(config, world.kind, world.size, world.size2, world.angle)
+def log_mark_sum(config: ff.FlightFilterConfig, world: Scene, per_object: float = 0.0) -> Array:
+    """``sum_i (per_object + log f(nu_i))`` over the active objects (``kernels.flight_filter.log_mark_density``).
+    Re-typing keeps the count, so its objective needs only ``per_object = 0``; ``kernels.structure_refit``'s
+    ``log PP`` is ``per_object = log Lambda``."""
+    value = per_object + ff.log_mark_density(config, world.kind, world.size, world.size2, world.angle)
     return jnp.sum(jnp.where(world.active, value, 0.0))
 
 
 def _retyped(world: Scene, slot: Array, kind: int, size: Array, angle: Array) -> Scene:
-    return world._replace(kind=world.kind.at[slot].set(kind), size=world.size.at[slot].set(size),
-                          size2=world.size2.at[slot].set(size), angle=world.angle.at[slot].set(angle))
+    return replace_slot(world, slot, kind=kind, size=size, size2=size, angle=angle)
 
 
 def retype_object(config: ff.FlightFilterConfig, world: Scene, slot: Array, path: Array, padded: Array
@@ -95,7 +97,7 @@ def retype_object(config: ff.FlightFilterConfig, world: Scene, slot: Array, path
             theta, value = refit_object(config, start, slot, path, padded)
             candidate = _retyped(start, slot, kind, theta[2], theta[3])._replace(
                 x=world.x.at[slot].set(theta[0]), y=world.y.at[slot].set(theta[1]))
-            return candidate, value + _log_object_prior(config, candidate)
+            return candidate, value + log_mark_sum(config, candidate)
 
         def ascents(_, refitted=refitted, angles=angles):
             candidates, values = jax.vmap(refitted)(angles)  # the starts' ascents side by side
@@ -117,7 +119,7 @@ def retype_objects(config: ff.FlightFilterConfig, world: Scene, path: Array, pad
     how many objects changed type."""
 
     def objective(w):
-        return flight_log_likelihood(config, w, path, padded) + _log_object_prior(config, w)
+        return flight_log_likelihood(config, w, path, padded) + log_mark_sum(config, w)
 
     def visit(carry, slot):
         def retype(c):
