@@ -169,7 +169,28 @@ def kernel_moves() -> dict[str, float]:
     merging clusters that no draw holds together when their centres lie within the smaller's size
     (``kernels.detection_summary``), all pairs (seed 1): ECE .050 -> .057; only pairs one chain holds both
     of: .592, .0443, 64 / .343 / .234, default prior ECE .0400 -> .0417 -- merged descriptions of a faint
-    object from different modes become one unmatched detection at a higher probability. None kept."""
+    object from different modes become one unmatched detection at a higher probability. None kept.
+
+    Session 18 (``bench_detection --warmup 2500 --seed 0`` and ``--seed 1``: 80 scenes, both priors; main's
+    figures as above, seeds 0 and 1 pooled; load 9-12 on the shared 2 cores). A warm-up of 2500 (annealed
+    over 80%, restart at 2000, 500 iterations for the copies to decorrelate; 1.4 times the iterations):
+    default prior largest gap .656 -> .865 (a 2-detection bin at .865, none real), ECE .0400 -> .0400,
+    middle bins 65 / .293 / .108 -> 83 / .311 / .193 (n / mean p / real); scenes' prior .592 -> .607, ECE
+    .0455 -> .0424, middle 70 / .353 / .257 -> 74 / .390 / .351, the [0.1, 0.2) bin 15 at .142 with .400
+    real (now under-confident). F1 at sd 0.02 / 0.05 / 0.1 / 0.2 .965 / .989 / .975 / .905 (default
+    prior; seed 0 against main's .964 / 1.000 / 1.000 / .960: .971 / 1.000 / .977 / .935), type accuracy
+    .992 / 1.000 / 1.000 / .970. Better middle bins under both priors, but the largest gap is worse under
+    both: not kept. Also measured on those runs' draws (a summary change, the chains untouched): each
+    chain's draws weighted by an estimate of the posterior mass of the region it explores -- chains whose
+    every cluster's share of draws agrees within 0.5 form one region g, ``w_c = Z_g / n_g``, ``log Z``
+    by the Gibbs identity ``log Z = E[log p~] + H`` (H from each cluster's presence, type and Gaussian
+    parameter entropies, plus ``log K!``), or ``H`` left out (``w_c ~ exp`` of the mean log joint). The
+    weights are decisive (chains tens of nats apart) and often choose the wrong chain: ECE .0400 ->
+    .0481 / .0561 (Gibbs / log joint) under the default prior and .0424 -> .0496 / .0456 under the
+    scenes', the top bin .976 -> .953 / .943 real and .971 -> .959 / .959 (largest gap .450 / .461 and
+    .550 / .562, a one- or two-detection bin). Not kept. (A swap of one region's objects between two
+    chains at the same temperature is exact on the product of the chains' targets but only exchanges
+    descriptions, so it cannot move the pooled probabilities; only a move within a chain can.)"""
     from kernels.rjmcmc import DEFAULT_WEIGHTS
 
     return dict(DEFAULT_WEIGHTS)
