@@ -175,9 +175,10 @@ with the product's key; F1 after step 3 / after step 4, ``sum_c log m`` of ``(X*
 against the truth, main -> ridges: flight 1 .917/.917 -> 1.00/1.00, 672,936 -> 676,086, .112 -> .110 px; flight 2
 .741/.741 -> .870/.870, 669,469 -> 677,802, .201 -> .191 px; flight 4 .889/.889 -> .941/.889, 677,417 -> 681,894,
 .070 -> .046 px; flight 8 .818/.783 -> .818/.783, 655,424 -> 656,852, .579 -> .581 px. A third round (``ROUNDS =
-3``, flight 4): +86 nats, the same F1; not kept. Each compass round scores 16 points instead of 8, so the climb
-costs up to twice as much; on the loaded machine (load 7-13 on 2 cores, not the same minutes) it took 228-1,148 s
-against 228-698 s.
+3``, flight 4): +86 nats, the same F1; not kept. Each compass round scores 16 points instead of 8: one compiled
+``refit_objects`` pass on the planted flight of ``tests/test_object_refit.py`` took 0.24-0.36 s against 0.09-0.13 s
+(same minutes, load 5.5-6.5 on 2 cores); the flights' climbs, on the loaded machine (load 7-13, not the same
+minutes), 228-1,148 s against 228-698 s.
 """
 
 from __future__ import annotations
