@@ -24,7 +24,7 @@ import kernels.scene_state
 from kernels.move_mixture import mixture_step
 from kernels.move_registry import MOVES, build_move
 from kernels.scene_state import MoveContext, SceneState, init_state
-from model.prior import ScenePrior, type_table
+from model.prior import ScenePrior, log_prior, type_table
 from model.render import ComponentStatistics, component_log_likelihood, component_statistics, owner_map
 from model.scene import empty_scene
 from model.simulate import sample_scene
@@ -162,35 +162,44 @@ def _same_objects(a, b) -> bool:
                for f in ("kind", "x", "y", "size", "size2", "angle", "depth"))
 
 
-def assert_reversible_up_down(ctx: MoveContext, move, scene, seed: int, num_forward: int = 64,
-                              num_reverse: int = 256, max_states: int = 12, atol: float = 2e-4) -> int:
-    """Exact reversibility of a dimension-changing move's proposal ratio. For each valid forward proposal
-    ``S -> S'`` that adds one object (a birth, a split), the proposals from ``S'`` that return EXACTLY to ``S``
-    (a death or merge is a discrete choice) must carry ``log r(S' -> S) = -log r(S -> S')``, which detailed balance
-    needs (the target's ratio is antisymmetric by itself). A ratio error of any size, e.g. a count off by one in
-    either direction's choice, breaks it, where the prior tests only see errors of ~1 nat. Returns the number of
-    reverse proposals checked."""
+def assert_reversible(ctx: MoveContext, move, scene, seed: int, change: int = 1, num_proposals: int = 256,
+                      max_states: int = 12, atol: float = 2e-4) -> int:
+    """Exact reversibility of a move's proposal ratio. For each valid forward proposal ``S -> S'`` inside the
+    target's support (finite log prior) that changes the count by ``change`` (``1``: a birth, a split; ``0``: a
+    replacement), the ratio must be finite, and the proposals from ``S'`` that return EXACTLY to ``S`` (a death or
+    merge is a discrete choice; a redraw from a continuous proposal returns only when the proposal is discrete,
+    ``atom_proposals``) along the same path (the same changed slots: the anchor and the object added or replaced)
+    must carry ``log r(S' -> S) = -log r(S -> S')``, which detailed balance needs (the target's ratio is
+    antisymmetric by itself; only the same path, as when a split's redraw returns its own object a split anchored at
+    another object may reach the same ``S'`` with its own count and box). A ratio error of any size that is not the
+    same in both directions, e.g. a count off by one in either direction's choice, breaks it, where the prior tests
+    only see errors of ~1 nat; an error made the same way in both directions (both counts off, a density evaluated
+    at the wrong anchors by both) keeps the antisymmetry and is left to them. Returns the number of reverse
+    proposals checked."""
     propose = jax.jit(jax.vmap(move.propose, in_axes=(0, None, None)))
     count = int(np.asarray(scene.active).sum())
-    forward = propose(jax.random.split(jax.random.PRNGKey(seed), num_forward), init_state(ctx, scene), jnp.float32(1.0))
-    grew = np.asarray(forward.valid) & (np.asarray(forward.new_scene.active).sum(axis=1) == count + 1)
-    reverse_keys = jax.random.split(jax.random.PRNGKey(seed + 1), num_reverse)
+    forward = propose(jax.random.split(jax.random.PRNGKey(seed), num_proposals), init_state(ctx, scene),
+                      jnp.float32(1.0))
+    in_support = np.isfinite(np.asarray(jax.vmap(lambda s: log_prior(ctx.prior, s, ctx.shape))(forward.new_scene)))
+    chosen = (np.asarray(forward.valid) & in_support
+              & (np.asarray(forward.new_scene.active).sum(axis=1) == count + change))
+    reverse_keys = jax.random.split(jax.random.PRNGKey(seed + 1), num_proposals)
     checked = 0
-    for f in np.flatnonzero(grew)[:max_states]:
-        grown = jax.tree.map(lambda a: a[f], forward.new_scene)
-        back = propose(reverse_keys, init_state(ctx, grown), jnp.float32(1.0))
-        returns = [r for r in np.flatnonzero(np.asarray(back.valid))
+    for f in np.flatnonzero(chosen)[:max_states]:
+        log_r = float(forward.log_proposal_ratio[f])
+        assert math.isfinite(log_r), f"forward proposal {f} inside the support with log ratio {log_r}"
+        moved = jax.tree.map(lambda a: a[f], forward.new_scene)
+        same_slots = lambda slots: np.all(np.asarray(slots) == np.asarray(forward.slots[f]), axis=1)  # noqa: E731
+        back = propose(reverse_keys, init_state(ctx, moved), jnp.float32(1.0))
+        returns = [r for r in np.flatnonzero(np.asarray(back.valid) & same_slots(back.slots))
                    if _same_objects(jax.tree.map(lambda a: a[r], back.new_scene), scene)]
-        np.testing.assert_allclose(np.asarray(back.log_proposal_ratio)[returns],
-                                   -float(forward.log_proposal_ratio[f]), rtol=0, atol=atol)
+        np.testing.assert_allclose(np.asarray(back.log_proposal_ratio)[returns], -log_r, rtol=0, atol=atol)
         checked += len(returns)
     return checked
 
 
 def assert_consistent_state(ctx: MoveContext, states: SceneState) -> None:
     """The carried log prior equals a fresh evaluation (the moves keep ``SceneState`` consistent)."""
-    from model.prior import log_prior
-
     fresh = jax.vmap(lambda s: log_prior(ctx.prior, s, ctx.shape))(states.scene)
     np.testing.assert_allclose(np.asarray(states.log_prior), np.asarray(fresh), rtol=1e-4, atol=1e-3)
     assert math.isfinite(float(np.max(np.asarray(states.log_prior))))

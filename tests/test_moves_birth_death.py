@@ -18,7 +18,7 @@ from model.render import log_likelihood
 from model.scene import empty_scene, num_objects, scene_from_lists
 from model.shapes import circle, rectangle, square
 from quick_compile import quick_compile
-from rjmcmc_checks import (P_MIN, assert_consistent_state, assert_recovered, assert_reversible_up_down, prior_recovery_pvalues,
+from rjmcmc_checks import (P_MIN, assert_consistent_state, assert_recovered, assert_reversible, prior_recovery_pvalues,
                            run_chains, use_full_render_engine)
 
 quick = pytest.fixture(scope="module", autouse=True)(quick_compile)  # compiling, not running, is these tests' cost
@@ -62,12 +62,12 @@ def _three_objects():
 
 def test_births_and_their_deaths_have_inverse_proposal_ratios():
     """Plain and data-driven (peaked map) birth/death: every death that undoes a birth carries minus its ratio
-    (``rjmcmc_checks.assert_reversible_up_down``; a death's ``1/(K+1)`` choice off by one breaks it)."""
+    (``rjmcmc_checks.assert_reversible``; a death's ``1/(K+1)`` choice off by one breaks it)."""
     rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
     peaked = np.exp(-((cols - 6.0) ** 2 + (rows - 16.0) ** 2) / 20.0) * 50.0
     ctx = MoveContext(_prior(), None, SHAPE)
     for move in (build_birth_death_move(ctx), build_data_driven_birth_death_move(ctx, proposal_map=peaked, p_uniform=0.2)):
-        assert assert_reversible_up_down(ctx, move, _three_objects(), seed=4) > 50
+        assert assert_reversible(ctx, move, _three_objects(), seed=4) > 50
 
 
 @pytest.mark.slow

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from atom_proposals import assert_reversible_on_atoms
 from kernels.moves.fitted_objects import (build_fitted_birth_death_move, build_fitted_split_merge_move,
                                           build_replace_move)
 from kernels.moves.location import build_location_move
@@ -17,7 +18,7 @@ from kernels.scene_state import MoveContext, init_state
 from model.render import log_likelihood
 from model.scene import empty_scene, num_objects
 from quick_compile import quick_compile
-from rjmcmc_checks import (assert_consistent_state, assert_recovered, assert_reversible_up_down, prior_recovery_pvalues,
+from rjmcmc_checks import (assert_consistent_state, assert_recovered, assert_reversible, prior_recovery_pvalues,
                            run_chains, use_full_render_engine)
 from test_moves_birth_death import SHAPE, _prior, _three_objects
 from test_moves_object_proposal import synthetic_proposal
@@ -36,10 +37,10 @@ def test_fitted_birth_death_and_replace_recover_the_prior():
 
 def test_fitted_births_and_their_deaths_have_inverse_proposal_ratios():
     """Every death that undoes a fitted birth (``q = p f + (1 - p) sum_c w_c g_c``) carries minus its ratio
-    (``rjmcmc_checks.assert_reversible_up_down``)."""
+    (``rjmcmc_checks.assert_reversible``)."""
     prior = _prior()
     ctx = MoveContext(prior, None, SHAPE, synthetic_proposal(prior, SHAPE, seed=3))
-    assert assert_reversible_up_down(ctx, build_fitted_birth_death_move(ctx), _three_objects(), seed=5) > 50
+    assert assert_reversible(ctx, build_fitted_birth_death_move(ctx), _three_objects(), seed=5) > 50
 
 
 @pytest.mark.slow
@@ -81,3 +82,17 @@ def test_fitted_moves_find_an_object_and_keep_the_state_consistent(monkeypatch):
     assert found.any()
     np.testing.assert_allclose(float(state.log_likelihood), float(log_likelihood(prior, sc, ctx.image)),
                                rtol=1e-5, atol=1e-2)
+
+
+@pytest.mark.parametrize("build, change", [(build_fitted_split_merge_move, 1), (build_replace_move, 0)],
+                         ids=["split_merge_fit", "replace"])
+def test_fitted_redraws_and_their_reverses_have_inverse_proposal_ratios(monkeypatch, build, change):
+    """Every fitted merge that undoes a split, and every replacement that undoes one, carries minus its ratio
+    (``rjmcmc_checks.assert_reversible``). Both redraw an object from ``q``, so ``q`` is made discrete
+    (``atom_proposals``: five atoms of different probabilities, the start's objects among them) for a reverse to
+    return exactly; the choices, neighbour counts, box areas and ``q`` terms are the moves' own. Planted and
+    caught: either direction's count off by one, the merge's ``log b`` as ``log(b - 1)``, the split's as
+    ``log(b + 1)``, a dropped box area (either direction), the split's box of the old object, a merge without its
+    ``q`` terms, a 0.1-nat merge bias; a replacement without ``log q(nu')``, a 0.1-nat replacement bias. Not caught
+    (the same in both directions): both counts off by one together."""
+    assert assert_reversible_on_atoms(monkeypatch, _prior(), build, change, seed=6) > 30

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from atom_proposals import assert_reversible_on_atoms
 from kernels.moves.local_refit import (build_close_pair_split_merge_move, build_local_replace_move,
                                        build_pair_split_merge_move, log_local_density)
 from kernels.scene_state import MoveContext
@@ -114,3 +115,20 @@ def test_two_object_posteriors_are_calibrated(monkeypatch):
         assert_sbc_ranks_uniform(jax.random.PRNGKey(34), prior, shape, proposal, names, weights, options,
                                  simulate_image, statistics, ("count", "covered_area", "covered_mean_x"), reps=reps,
                                  num_draws=num_draws, thin=thin, burn=burn)
+
+
+@pytest.mark.parametrize("build, change", [(build_pair_split_merge_move, 1), (build_close_pair_split_merge_move, 1),
+                                           (build_local_replace_move, 0)],
+                         ids=["split_merge_pair", "split_merge_close", "replace_local"])
+def test_local_redraws_and_their_reverses_have_inverse_proposal_ratios(monkeypatch, build, change):
+    """Every pair merge that undoes a split, and every local replacement that undoes one, carries minus its ratio
+    (``rjmcmc_checks.assert_reversible``). The moves redraw an object from ``Q``, so its continuous pieces are made
+    discrete (``atom_proposals``: the candidates' densities point masses at five atoms of different probabilities,
+    the start's objects among them, and the jitter a step left or right); the choices, counts, box areas, offset
+    densities, near weights, mixture weights and anchors are the moves' own. Planted and caught: either
+    direction's count off by one (both pair moves), the merge's ``log b`` as ``log(b - 1)``, the split's box area
+    dropped, the merge's ``Q`` anchored at ``j`` alone, the close pair's offset density dropped (either direction)
+    or its pair weight unnormalised, a 0.1-nat merge bias (both), the local replacement's reverse ``Q`` anchored
+    at the old object, a 0.1-nat replacement bias. Not caught (the same in both directions): both refit densities
+    anchored at ``j`` alone while the merge draws from both anchors."""
+    assert assert_reversible_on_atoms(monkeypatch, _prior(), build, change, seed=7) > 30
