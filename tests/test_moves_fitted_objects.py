@@ -40,7 +40,8 @@ def test_fitted_births_and_their_deaths_have_inverse_proposal_ratios():
     (``rjmcmc_checks.assert_reversible``)."""
     prior = _prior()
     ctx = MoveContext(prior, None, SHAPE, synthetic_proposal(prior, SHAPE, seed=3))
-    assert assert_reversible(ctx, build_fitted_birth_death_move(ctx), _three_objects(), seed=5) > 50
+    with contextlib.contextmanager(quick_compile)():  # compiling is the test's cost
+        assert assert_reversible(ctx, build_fitted_birth_death_move(ctx), _three_objects(), seed=5) > 50
 
 
 @pytest.mark.slow
