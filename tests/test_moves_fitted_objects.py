@@ -94,6 +94,8 @@ def test_fitted_redraws_and_their_reverses_have_inverse_proposal_ratios(monkeypa
     return exactly; the choices, neighbour counts, box areas and ``q`` terms are the moves' own. Planted and
     caught: either direction's count off by one, the merge's ``log b`` as ``log(b - 1)``, the split's as
     ``log(b + 1)``, a dropped box area (either direction), the split's box of the old object, a merge without its
-    ``q`` terms, a 0.1-nat merge bias; a replacement without ``log q(nu')``, a 0.1-nat replacement bias. Not caught
-    (the same in both directions): both counts off by one together."""
+    ``q`` terms, a 0.1-nat merge bias; a replacement without ``log q(nu')``, a 0.1-nat replacement bias. The prior
+    recovery tests above missed the merge's count, both biases and the replacement without ``log q(nu')`` (the
+    split/merge one also caught the split's count and old box). Not caught here (the same in both directions): both
+    counts off by one together, which the split/merge prior test caught."""
     assert assert_reversible_on_atoms(monkeypatch, _prior(), build, change, seed=6) > 30

@@ -129,6 +129,8 @@ def test_local_redraws_and_their_reverses_have_inverse_proposal_ratios(monkeypat
     direction's count off by one (both pair moves), the merge's ``log b`` as ``log(b - 1)``, the split's box area
     dropped, the merge's ``Q`` anchored at ``j`` alone, the close pair's offset density dropped (either direction)
     or its pair weight unnormalised, a 0.1-nat merge bias (both), the local replacement's reverse ``Q`` anchored
-    at the old object, a 0.1-nat replacement bias. Not caught (the same in both directions): both refit densities
+    at the old object, a 0.1-nat replacement bias. The prior-invariance test above missed both merges' counts, the
+    close split's count, the merge's ``Q`` anchored at ``j`` alone and the 0.1-nat biases (SBC missed the counts and
+    the replacement bias too). Not caught here nor by those two (the same in both directions): both refit densities
     anchored at ``j`` alone while the merge draws from both anchors."""
     assert assert_reversible_on_atoms(monkeypatch, _prior(), build, change, seed=7) > 30
