@@ -119,7 +119,8 @@ def atoms_around_a_pair(capacity: int) -> Scene:
     other's boxes (a pair to merge), a rectangle and a circle apart, and a square near the pair; every coordinate
     dyadic. A test starts from the first three (``first_atoms``) and proposes from all five."""
     return scene_from_lists(capacity, [0, 1, 2, 0, 1], [12.0, 14.5, 25.0, 6.0, 13.0], [10.0, 11.0, 17.0, 19.0, 9.5],
-                            [4.0, 2.5, 2.0, 2.5, 3.0], size2=[4.0, 2.5, 3.0, 2.5, 3.0], angle=[0.0, 0.5, 1.0, 0.0, 0.25])
+                            [4.0, 2.5, 2.0, 2.5, 3.0], size2=[4.0, 2.5, 3.0, 2.5, 3.0],
+                            angle=[0.0, 0.5, 1.0, 0.0, 0.25])
 
 
 ATOM_WEIGHTS = np.array([0.4, 0.25, 0.15, 0.12, 0.08])
@@ -128,7 +129,8 @@ ATOM_WEIGHTS = np.array([0.4, 0.25, 0.15, 0.12, 0.08])
 
 def first_atoms(atoms: Scene, count: int) -> Scene:
     """The start scene: the first ``count`` atoms active, at depth ``ATOM_DEPTH``."""
-    return atoms._replace(depth=jnp.full_like(atoms.depth, ATOM_DEPTH), active=jnp.arange(atoms.active.shape[0]) < count)
+    active = jnp.arange(atoms.active.shape[0]) < count
+    return atoms._replace(depth=jnp.full_like(atoms.depth, ATOM_DEPTH), active=active)
 
 
 def assert_reversible_on_atoms(monkeypatch, prior: ScenePrior, build: Callable[[MoveContext], Move], change: int,
