@@ -166,19 +166,6 @@ differs). Step 3 on flight 6, compiled, in the same minutes on the loaded machin
 (the two sweeps 13.6 s), +31 s on a process's first flight (compilation). A first version that required the
 split's halves to lie a LARGER equal-area radius apart rejected flight 6's true pair (centres 4.4 px apart,
 radii 4.6 and 3.8): .889 there, the same elsewhere.
-
-Session 18: the object refit's ridge moves (``kernels.object_refit``, ``RIDGES``: centre and size together, one
-rim held; used by every refit of step 3). Filter states regenerated with ``bench_flight``'s keys (scratch; flights
-1 and 4 give main's product F1 exactly, .917 and .889; flights 2 and 8 came out of the filter differently from the
-product's, pose RMSE .208 and .627 px, main's stage scoring .741 and .783 on them), steps 1-2 shared, steps 3-4
-with the product's key; F1 after step 3 / after step 4, ``sum_c log m`` of ``(X*, x*)``, the path's RMS error
-against the truth, main -> ridges: flight 1 .917/.917 -> 1.00/1.00, 672,936 -> 676,086, .112 -> .110 px; flight 2
-.741/.741 -> .870/.870, 669,469 -> 677,802, .201 -> .191 px; flight 4 .889/.889 -> .941/.889, 677,417 -> 681,894,
-.070 -> .046 px; flight 8 .818/.783 -> .818/.783, 655,424 -> 656,852, .579 -> .581 px. A third round (``ROUNDS =
-3``, flight 4): +86 nats, the same F1; not kept. Each compass round scores 16 points instead of 8: one compiled
-``refit_objects`` pass on the planted flight of ``tests/test_object_refit.py`` took 0.24-0.36 s against 0.09-0.13 s
-(same minutes, load 5.5-6.5 on 2 cores); the flights' climbs, on the loaded machine (load 7-13, not the same
-minutes), 228-1,148 s against 228-698 s.
 """
 
 from __future__ import annotations

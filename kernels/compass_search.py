@@ -3,11 +3,7 @@
 A coordinate pattern search (Torczon 1997; "compass search", Kolda, Lewis & Torczon 2003) of a score
 ``s(x)``, ``x`` in ``R^d``: from ``x_0`` with per-coordinate steps ``h`` and scale ``a_0 = 1``, round ``r``
 scores the ``2 d`` points ``x_r +- a_r h_j e_j`` (those marked usable), moves to the best if it beats
-``s(x_r)`` by more than ``tolerance`` (``a_{r+1} = a_r``), else stays and halves the scale. With ``extra``
-``(m, d)`` the round also scores ``x_r +- a_r (h * v_i)`` for each row ``v_i`` (``*`` elementwise): directions
-off the axes, for a score whose ridges run diagonally (``kernels.object_refit``'s centre and size moving
-together), which axis steps alone cannot follow -- every axis step off a narrow ridge loses, so the scale
-halves away and the search stalls on its side. A fixed number
+``s(x_r)`` by more than ``tolerance`` (``a_{r+1} = a_r``), else stays and halves the scale. A fixed number
 of rounds, so every particle under ``vmap`` does the same work. It never lowers the score and needs no
 gradient -- the collapsed likelihood is piecewise constant in the marks and poses (a pixel belongs to
 an object when its centre is inside), so gradients are zero almost everywhere -- and it is a
@@ -36,22 +32,14 @@ class CompassResult(NamedTuple):
 
 
 def compass_ascent(score: Callable[[Array], tuple[Array, Any]], start: Array, steps: tuple[float, ...] | Array,
-                   iterations: int, tolerance: float, usable: Array | None = None, extra: Array | None = None
-                   ) -> CompassResult:
+                   iterations: int, tolerance: float, usable: Array | None = None) -> CompassResult:
     """``(x, s(x), aux, s(start))`` after ``iterations`` rounds of the compass search (module docstring) from ``start``
     ``(d,)`` with first steps ``steps`` ``(d,)``. ``score(x)`` returns ``(value, aux)``: ``aux`` (any pytree,
     e.g. statistics rendered on the way) is kept for the returned point. ``usable`` ``(2 d,)`` masks the
-    directions ``+e_1 .. +e_d, -e_1 .. -e_d`` (a coordinate a type lacks); ``extra`` ``(m, d)`` adds the
-    directions ``+v_1 .. +v_m, -v_1 .. -v_m`` (in units of ``steps``; always usable)."""
+    directions ``+e_1 .. +e_d, -e_1 .. -e_d`` (a coordinate a type lacks)."""
     d = start.shape[0]
-    basis = jnp.eye(d, dtype=jnp.float32)
-    if extra is not None:
-        basis = jnp.concatenate([basis, jnp.asarray(extra, jnp.float32)])
-        if usable is not None:
-            m = basis.shape[0] - d
-            usable = jnp.concatenate([usable[:d], jnp.ones((m,), bool), usable[d:], jnp.ones((m,), bool)])
-    scaled = basis * jnp.asarray(steps, jnp.float32)
-    directions = jnp.concatenate([scaled, -scaled])
+    eye = jnp.eye(d, dtype=jnp.float32) * jnp.asarray(steps, jnp.float32)
+    directions = jnp.concatenate([eye, -eye])
     value0, aux0 = score(start)
 
     def body(_, carry):

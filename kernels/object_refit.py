@@ -4,24 +4,16 @@ For object ``i`` of type ``k`` with marks ``theta = (x, y, size, angle)`` and th
 the path fixed, the log posterior of ``theta`` is ``sum_c log m(S_c(0:T-1))`` (every frame re-rendered,
 ``kernels.map_smoothing.render_flight_statistics``) plus the log mark density, which is uniform in
 ``theta`` inside the type's ranges (``model.prior``): so on its support the conditional is the all-frames
-collapsed likelihood. ``refit_object`` climbs it by a compass search (the eight moves ``+- h_j e_j`` and
-the eight ridge moves ``RIDGES``, centre and size together; the best taken when it raises ``sum_c log m`` by
-more than ``1e-3`` nats, else ``h`` halves; ``ITERATIONS`` steps from ``h = INITIAL_STEP``; sizes outside the
-type's range score ``-inf``).
+collapsed likelihood. ``refit_object`` climbs it by a compass search (the eight moves ``+- h_j e_j``;
+the best taken when it raises ``sum_c log m`` by more than ``1e-3`` nats, else ``h`` halves;
+``ITERATIONS`` steps from ``h = INITIAL_STEP``; sizes outside the type's range score ``-inf``).
 ``refit_objects`` does it for every active object in turn (Gauss-Seidel), keeping a refit only when it
 raised the flight's log likelihood: it never lowers it.
 
 The search is local: the collapsed likelihood is piecewise constant in the marks (a pixel belongs to an
-object when its centre is inside), so coordinate steps stall on plateaus and ridges. The sharpest ridge is
-the rim's: moving the centre by ``d`` along ``x`` and the size by ``+-d`` keeps one side's rim where it is, so
-the pixels there keep their owner while every axis step alone moves both rims and loses; the axis-only
-search stalled on it (session 18). ``RIDGES`` adds those directions, ``(+-d, 0, +-d, 0)`` and ``(0, +-d, +-d,
-0)``, twice the points per compass round. On the planted flight of ``tests/test_object_refit.py`` (5 frames,
-true path), from errors of 0.3-0.4 px in centre and size: axes only, the gap to the true world's log
-likelihood fell from 5,499 nats to 1,783 after one pass and 1,228 after two, the square stopping 0.21 px too
-large and 0.11 px off in ``x``, the circle 0.10 px off (a third pass: no change); with the ridge moves 1,438
-after one pass and 0.0 after two, both objects within 0.03 px of the truth in centre and size (the second
-pass is needed: the square overlaps the circle, whose first refit moves the square's optimum).
+object when its centre is inside), so coordinate steps stall on plateaus and ridges. On the planted
+flight of ``tests/test_object_refit.py`` (5 frames, true path), from errors of 0.3-0.4 px in centre and
+size it closes most of the gap to the true world's log likelihood but stops ~0.2 px off.
 
 What it is: a deterministic coordinate ascent of the map's conditional given the path, a plug-in
 *optimisation* step (the session-13 diagnosis, ``kernels.map_smoothing`` "Joint climb": one object
@@ -48,10 +40,6 @@ ITERATIONS = 24
 """Compass steps per object (the step halves on failure)."""
 INITIAL_STEP = (0.5, 0.5, 0.5, 0.1)
 """First compass step of ``(x, y, size, angle)``: px, px, px, rad."""
-RIDGES = ((1.0, 0.0, 1.0, 0.0), (1.0, 0.0, -1.0, 0.0), (0.0, 1.0, 1.0, 0.0), (0.0, 1.0, -1.0, 0.0))
-"""The compass search's directions off the axes (``kernels.compass_search``'s ``extra``, in units of
-``INITIAL_STEP``): the centre and the size moving together, ``(+-d, 0, +-d, 0)`` and ``(0, +-d, +-d, 0)``, along
-which one side's rim stays put (module docstring)."""
 
 
 @partial(jax.jit, static_argnums=(0,))
@@ -85,8 +73,7 @@ def refit_object(config: ff.FlightFilterConfig, world: Scene, slot: Array, path:
         return jnp.where((theta[2] >= lo) & (theta[2] <= hi), value, -jnp.inf)
 
     theta0 = jnp.stack([world.x[slot], world.y[slot], world.size[slot], world.angle[slot]])
-    theta, value, _, _ = compass_ascent(without_aux(score), theta0, INITIAL_STEP, ITERATIONS, 1e-3,
-                                        extra=jnp.asarray(RIDGES) if RIDGES else None)
+    theta, value, _, _ = compass_ascent(without_aux(score), theta0, INITIAL_STEP, ITERATIONS, 1e-3)
     period = jnp.asarray(table["angle_period"])[kind]  # the mark density's support: [0, period) (0: any)
     angle = jnp.where(period > 0, jnp.mod(theta[3], jnp.where(period > 0, period, 1.0)), theta[3])
     return theta.at[3].set(angle), value

@@ -46,11 +46,7 @@ work per candidate, skipped by ``lax.cond`` when its objects are gone):
   compass refit stalls ~0.2 px off an object's mode (``kernels.object_refit``), and there two nearly
   coincident copies of the object fit its rim better than one (on the planted flight of
   ``tests/test_structure_refit.py``, +700 nats): the duplicates the merge removes, not the two objects the
-  split is for (touching or overlapping ones, whose centres lie apart). Session 18: with the object refit's
-  ridge moves (``kernels.object_refit``, ``RIDGES``) the planted tests pass without the condition, but on
-  flight 2 (the session's regenerated filter state, the product's key) dropping it raised ``J`` by 941 nats
-  and lowered the map F1 after step 3 from .870 to .800 (after the pass .870 -> .833): at the filter's path
-  (0.19 px RMS off) the pixels still pay for halves that are not two true objects, so it stays. ``kernels.type_refit``, after this
+  split is for (touching or overlapping ones, whose centres lie apart). ``kernels.type_refit``, after this
   step in ``experiments.mosaic_remap``, may re-type the halves.
 
 Measured (``experiments.mosaic_remap``'s docstring, session 17): at the true path the map F1 after step 3 on

@@ -1,6 +1,5 @@
 """The compass search: it climbs a concave score to its maximum, never lowers the score, keeps the
-auxiliary output of the point it returns and leaves masked directions alone; with extra directions it
-follows a diagonal ridge that axis steps cannot."""
+auxiliary output of the point it returns and leaves masked directions alone."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -30,20 +29,3 @@ def test_compass_ascent_keeps_the_aux_of_its_point_and_respects_the_mask():
     np.testing.assert_allclose(np.asarray(found.aux), 2.0 * np.asarray(found.x))
     # float32 resolves the score only to ~1e-7 of its value (-2.89 here, coordinate 1 held at 0)
     np.testing.assert_allclose(np.asarray(found.x)[[0, 2]], [0.3, 2.2], atol=1e-3)
-
-
-def test_extra_directions_follow_a_diagonal_ridge_that_axis_steps_cannot():
-    """``s(x) = -100 |x_0 - x_1| - |x_0 + x_1 - 4|``: from ``(0, 0)``, on the ridge, every axis step loses (99 of
-    every 100 nats it could gain), so the axes alone never move; with the direction ``(1, 1)`` the search walks
-    the ridge to its top ``(2, 2)``."""
-    def ridge(x):
-        return -100.0 * jnp.abs(x[0] - x[1]) - jnp.abs(x[0] + x[1] - 4.0)
-
-    start = jnp.zeros(2)
-    axes = compass_ascent(without_aux(ridge), start, (1.0, 1.0), 40, 1e-6)
-    np.testing.assert_array_equal(np.asarray(axes.x), [0.0, 0.0])
-    diagonal = compass_ascent(without_aux(ridge), start, (1.0, 1.0), 40, 1e-6, extra=jnp.asarray([[1.0, 1.0]]))
-    np.testing.assert_allclose(np.asarray(diagonal.x), [2.0, 2.0], atol=1e-4)
-    masked = compass_ascent(without_aux(ridge), start, (1.0, 1.0), 40, 1e-6, jnp.asarray([True, False, True, False]),
-                            jnp.asarray([[1.0, 1.0]]))  # the mask covers the axes only
-    np.testing.assert_allclose(np.asarray(masked.x), [2.0, 2.0], atol=1e-4)
